@@ -1,0 +1,215 @@
+//! `auvnet bench filter`: the Bernoulli filter on the workload that
+//! `shared/peers/stonesoup_bench.py --mode bernoulli` runs in Stone Soup, timed over
+//! predict + update + resample only, printed as JSON.
+
+use std::time::Instant;
+
+use anyhow::{ensure, Context, Result};
+use auvnet_science::rng::{stream, Purpose};
+use auvnet_science::target::position;
+use auvnet_science::{
+    declaration, ArrayKind, Area, BernoulliFilter, ClutterModel, ConstantDetection, FilterConfig, Receiver,
+    ReceiverScan, SensorModel, SensorNoise, State, TargetModel, Vec2,
+};
+use clap::Args;
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::Serialize;
+
+#[derive(Debug, Args)]
+pub struct FilterBenchArgs {
+    /// N, particles kept after each resampling.
+    #[arg(long, default_value_t = 10_000)]
+    pub particles: usize,
+    /// B, measurement-driven birth particles per scan.
+    #[arg(long, default_value_t = 1_000)]
+    pub births: usize,
+    /// Scans per run.
+    #[arg(long, default_value_t = 100)]
+    pub scans: u64,
+    /// Seed of the truth, the contacts and the filter.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Timed runs of the same workload; the median throughput is reported.
+    #[arg(long, default_value_t = 5)]
+    pub repeat: usize,
+}
+
+/// The Stone Soup workload in auvnet's terms. Stone Soup's sensor measures one-way range r
+/// (sigma 5 m, clutter on [0, 2000] m); auvnet's measures the bistatic range, which for a
+/// monostatic sensor is b = 2 r. Doubling the range noise and the clutter window poses the
+/// same problem: the likelihood ratio f_t / (lambda c) is unchanged by the scaling.
+struct Workload {
+    target: TargetModel,
+    sensor: SensorModel,
+    config: FilterConfig,
+    /// Where births go when the previous scan had no contact (Stone Soup's backup sampler).
+    area: Area,
+    receiver: Receiver,
+    detection: ConstantDetection,
+    initial_truth: State,
+}
+
+const ONE_WAY_RANGE_SIGMA_M: f64 = 5.0;
+const ONE_WAY_MAX_RANGE_M: f64 = 2000.0;
+
+impl Workload {
+    fn new(args: &FilterBenchArgs) -> Result<Self> {
+        ensure!(args.particles > 0, "--particles must be at least 1");
+        ensure!(args.scans >= 50, "--scans must be at least 50 (the metrics cover the last 50)");
+        ensure!(args.repeat > 0, "--repeat must be at least 1");
+        Ok(Self {
+            target: TargetModel {
+                scan_period_s: 1.0,
+                process_noise: 0.05,
+                birth_probability: 0.01,
+                survival_probability: 0.99,
+                initial_presence: 0.5,
+            },
+            sensor: SensorModel {
+                noise: SensorNoise {
+                    sigma_range_m: 2.0 * ONE_WAY_RANGE_SIGMA_M,
+                    sigma_bearing_deg: 1.0,
+                },
+                clutter: ClutterModel {
+                    mean_count: 5.0,
+                    max_range_m: 2.0 * ONE_WAY_MAX_RANGE_M,
+                },
+            },
+            config: FilterConfig {
+                particles: args.particles,
+                births: args.births,
+                uniform_birth_fraction: 0.0,
+                birth_velocity_std_mps: 2.0,
+                resample_jitter: 0.2,
+                gate_sigmas: 6.0,
+            },
+            area: Area::new(
+                -ONE_WAY_MAX_RANGE_M,
+                ONE_WAY_MAX_RANGE_M,
+                -ONE_WAY_MAX_RANGE_M,
+                ONE_WAY_MAX_RANGE_M,
+            )?,
+            receiver: Receiver {
+                position: Vec2::zeros(),
+                heading_rad: 0.0,
+                kind: ArrayKind::RangeBearing,
+            },
+            detection: ConstantDetection::new(0.9)?,
+            initial_truth: State::new(500.0, 5.0, 800.0, -3.0),
+        })
+    }
+
+    /// The true track and every scan's contacts, simulated before any timing.
+    fn simulate(&self, seed: u64, scans: u64) -> (Vec<State>, Vec<Vec<ReceiverScan>>) {
+        let motion = self.target.sampler();
+        let mut truth = Vec::with_capacity(scans as usize);
+        let mut x = self.initial_truth;
+        let mut data = Vec::with_capacity(scans as usize);
+        for scan in 1..=scans {
+            x = motion.sample(&x, &mut stream(seed, scan, Purpose::TruthMotion));
+            let mut rng = stream(seed, scan, Purpose::Contacts { receiver: 0 });
+            let drawn = self.receiver.draw_contacts(
+                self.receiver.position,
+                Some((&x, self.detection.probability)),
+                &self.sensor,
+                &mut rng,
+            );
+            truth.push(x);
+            data.push(vec![ReceiverScan {
+                receiver: self.receiver,
+                source: self.receiver.position,
+                contacts: drawn.contacts,
+            }]);
+        }
+        (truth, data)
+    }
+
+    /// The initial cloud: Gaussian around the true start, std (50 m, 2 m/s) per axis.
+    fn initial_particles(&self, seed: u64) -> Vec<State> {
+        let mut rng = stream(seed, 0, Purpose::FilterInit);
+        let spread = State::new(50.0, 2.0, 50.0, 2.0);
+        (0..self.config.particles)
+            .map(|_| {
+                let n = State::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal));
+                self.initial_truth + spread.component_mul(&n)
+            })
+            .collect()
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct FilterBenchReport {
+    particle_scans_per_s: f64,
+    /// Counting the birth particles too: (N + B) x scans per second.
+    processed_particle_scans_per_s: f64,
+    ms_per_scan: f64,
+    pos_rmse_last50_m: f64,
+    presence_mean_last50: f64,
+    declared_scan: Option<u64>,
+    particles: usize,
+    births: usize,
+    scans: u64,
+    seed: u64,
+    threads: usize,
+    repeats: usize,
+    elapsed_s_per_run: Vec<f64>,
+}
+
+pub fn filter(args: &FilterBenchArgs) -> Result<()> {
+    let workload = Workload::new(args)?;
+    let (truth, data) = workload.simulate(args.seed, args.scans);
+    let mut elapsed = Vec::with_capacity(args.repeat);
+    let mut last_run = None;
+    for _ in 0..args.repeat {
+        let mut filter = BernoulliFilter::from_particles(
+            workload.target,
+            workload.sensor,
+            workload.config,
+            workload.area,
+            args.seed,
+            workload.initial_particles(args.seed),
+        )
+        .context("building the benchmark filter")?;
+        let mut estimates = Vec::with_capacity(data.len());
+        let start = Instant::now();
+        for (k, scan_data) in data.iter().enumerate() {
+            estimates.push(filter.step(k as u64 + 1, scan_data, &workload.detection));
+        }
+        elapsed.push(start.elapsed().as_secs_f64());
+        last_run = Some(estimates);
+    }
+    let estimates = last_run.expect("at least one repeat");
+
+    let tail = estimates.len() - 50;
+    let squared: f64 = estimates[tail..]
+        .iter()
+        .zip(&truth[tail..])
+        .map(|(e, x)| (e.mean_position() - position(x)).norm_squared())
+        .sum();
+    let presence: f64 = estimates[tail..].iter().map(|e| e.presence).sum();
+    let mut sorted = elapsed.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    let scans = args.scans as f64;
+    let report = FilterBenchReport {
+        particle_scans_per_s: args.particles as f64 * scans / median,
+        processed_particle_scans_per_s: (args.particles + args.births) as f64 * scans / median,
+        ms_per_scan: 1e3 * median / scans,
+        pos_rmse_last50_m: (squared / 50.0).sqrt(),
+        presence_mean_last50: presence / 50.0,
+        declared_scan: declaration::declaration_scan(
+            estimates.iter().map(|e| (e.scan, e.presence)),
+            declaration::DEFAULT_DECLARATION_THRESHOLD,
+        ),
+        particles: args.particles,
+        births: args.births,
+        scans: args.scans,
+        seed: args.seed,
+        threads: 1,
+        repeats: args.repeat,
+        elapsed_s_per_run: elapsed,
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}

@@ -1,0 +1,139 @@
+//! Detection probability P_D(target, receiver, source): the interface through which the
+//! acoustic model reaches the filter and the planner, and two simple models for tests and
+//! benchmarks.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{positive, probability, ConfigError};
+use crate::geometry::Vec2;
+use crate::sensor::Receiver;
+use crate::target::{position, State};
+
+/// The probability that a target in `target` gives a contact at `receiver` when `source`
+/// pings. Called for every particle and receiver at every scan, and by the planner for
+/// every candidate position: implementations must be cheap and must not allocate.
+pub trait DetectionModel: Send + Sync {
+    fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64;
+}
+
+impl<D: DetectionModel + ?Sized> DetectionModel for &D {
+    fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
+        (**self).detection_probability(target, receiver, source)
+    }
+}
+
+/// The same P_D everywhere.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConstantDetection {
+    pub probability: f64,
+}
+
+impl ConstantDetection {
+    pub fn new(probability: f64) -> Result<Self, ConfigError> {
+        probability_field(probability)?;
+        Ok(Self { probability })
+    }
+}
+
+fn probability_field(value: f64) -> Result<(), ConfigError> {
+    probability("probability", value)
+}
+
+impl DetectionModel for ConstantDetection {
+    #[inline]
+    fn detection_probability(&self, _: &State, _: &Receiver, _: Vec2) -> f64 {
+        self.probability
+    }
+}
+
+/// P_D falling off with range, for studies that need geometry but no acoustics:
+/// P_D = max / (1 + (r / r50)^slope), with r = sqrt(|x - s| |x - p|) the geometric mean of
+/// the two legs (the sonar equation depends on their product), so P_D = max / 2 at r = r50.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RangeDetection {
+    /// P_D at zero range.
+    pub max_probability: f64,
+    /// The geometric-mean range at which P_D is half its maximum, metres.
+    pub half_range_m: f64,
+    /// How sharply P_D falls around `half_range_m`.
+    pub slope: f64,
+}
+
+impl RangeDetection {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        probability("max_probability", self.max_probability)?;
+        positive("half_range_m", self.half_range_m)?;
+        positive("slope", self.slope)?;
+        Ok(())
+    }
+}
+
+impl DetectionModel for RangeDetection {
+    #[inline]
+    fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
+        let p = position(target);
+        let product = (p - source).norm() * (p - receiver.position).norm();
+        // (sqrt(product) / r50)^slope without the square root.
+        let ratio = (product / (self.half_range_m * self.half_range_m)).powf(0.5 * self.slope);
+        self.max_probability / (1.0 + ratio)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::ArrayKind;
+
+    fn receiver_at(x: f64, y: f64) -> Receiver {
+        Receiver {
+            position: Vec2::new(x, y),
+            heading_rad: 0.0,
+            kind: ArrayKind::TowedLine,
+        }
+    }
+
+    #[test]
+    fn range_model_halves_at_the_half_range_and_decreases() {
+        let model = RangeDetection {
+            max_probability: 0.9,
+            half_range_m: 2000.0,
+            slope: 4.0,
+        };
+        model.validate().unwrap();
+        let source = Vec2::new(0.0, 0.0);
+        let receiver = receiver_at(0.0, 0.0);
+        let at = |r: f64| model.detection_probability(&State::new(r, 0.0, 0.0, 0.0), &receiver, source);
+        assert!((at(2000.0) - 0.45).abs() < 1e-12);
+        assert!((at(0.0) - 0.9).abs() < 1e-12);
+        let mut last = at(0.0);
+        for i in 1..100 {
+            let p = at(i as f64 * 100.0);
+            assert!(p < last && p > 0.0);
+            last = p;
+        }
+    }
+
+    #[test]
+    fn range_model_is_symmetric_in_source_and_receiver() {
+        let model = RangeDetection {
+            max_probability: 1.0,
+            half_range_m: 1500.0,
+            slope: 3.0,
+        };
+        let target = State::new(700.0, 0.0, -300.0, 0.0);
+        let a = Vec2::new(100.0, 50.0);
+        let b = Vec2::new(-900.0, 400.0);
+        let forward = model.detection_probability(&target, &receiver_at(a.x, a.y), b);
+        let swapped = model.detection_probability(&target, &receiver_at(b.x, b.y), a);
+        assert!((forward - swapped).abs() < 1e-15);
+    }
+
+    #[test]
+    fn constant_model_rejects_non_probabilities() {
+        assert!(ConstantDetection::new(1.2).is_err());
+        assert!(ConstantDetection::new(f64::NAN).is_err());
+        assert_eq!(ConstantDetection::new(0.3).unwrap().probability, 0.3);
+    }
+}

@@ -1,0 +1,448 @@
+//! The Bernoulli particle filter (SPEC section 3): the presence probability of a single
+//! target and its spatial density given presence, carried by weighted particles through
+//! prediction with births, the multi-receiver update, and systematic resampling.
+//!
+//! Every random draw comes from a stream keyed by (seed, scan, purpose), so a replica fed
+//! the same data produces the same bits, wherever it runs.
+
+use nalgebra::Matrix4;
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{non_negative, positive, probability, ConfigError};
+use crate::detection::DetectionModel;
+use crate::geometry::{Area, Vec2};
+use crate::rng::{stream, Purpose, StreamRng};
+use crate::sensor::{ArrayKind, Contact, ContactLikelihood, Receiver, SensorModel, Side};
+use crate::target::{position, state, MotionSampler, State, TargetModel};
+
+/// Settings of the particle machinery (the models themselves are in [`TargetModel`] and
+/// [`SensorModel`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilterConfig {
+    /// N, particles kept after resampling.
+    pub particles: usize,
+    /// B, birth particles added at every prediction.
+    pub births: usize,
+    /// Share of the births drawn uniformly over the surveillance area when the previous
+    /// scan had contacts (with none, every birth is uniform).
+    pub uniform_birth_fraction: f64,
+    /// Standard deviation of each velocity component of a birth or initial particle, m/s.
+    pub birth_velocity_std_mps: f64,
+    /// Regularising jitter after resampling, as a multiple of one scan's process noise:
+    /// jitter ~ N(0, jitter^2 Q). Scaled by Q, not by the posterior covariance, so that the
+    /// two modes of a line array's ambiguity are never smeared into each other.
+    pub resample_jitter: f64,
+    /// Contacts farther than this many standard deviations from a particle's predicted
+    /// measurement are skipped in the likelihood (their term is below exp(-gate^2/2)).
+    pub gate_sigmas: f64,
+}
+
+impl FilterConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.particles == 0 {
+            return Err(ConfigError::new("particles", "must be at least 1"));
+        }
+        probability("uniform_birth_fraction", self.uniform_birth_fraction)?;
+        non_negative("birth_velocity_std_mps", self.birth_velocity_std_mps)?;
+        non_negative("resample_jitter", self.resample_jitter)?;
+        positive("gate_sigmas", self.gate_sigmas)?;
+        if self.gate_sigmas < 3.0 {
+            return Err(ConfigError::new(
+                "gate_sigmas",
+                format!("must be at least 3 to keep the likelihood faithful, got {}", self.gate_sigmas),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One receiver's data at one scan: where it was, which source pinged, what it heard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReceiverScan {
+    pub receiver: Receiver,
+    pub source: Vec2,
+    pub contacts: Vec<Contact>,
+}
+
+/// The filter's output at one scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanEstimate {
+    pub scan: u64,
+    /// q_k, the posterior probability that the target is present.
+    pub presence: f64,
+    /// q-, the predicted presence before this scan's data.
+    pub predicted_presence: f64,
+    /// Posterior mean of the state given presence.
+    pub mean: State,
+    /// Posterior covariance of the state given presence.
+    pub covariance: Matrix4<f64>,
+    /// 1 / sum w^2 after the update, before resampling, out of N + B particles.
+    pub effective_sample_size: f64,
+    /// ln I, the log of the measurement likelihood ratio of presence against absence.
+    pub log_likelihood_ratio: f64,
+}
+
+impl ScanEstimate {
+    pub fn mean_position(&self) -> Vec2 {
+        position(&self.mean)
+    }
+}
+
+/// The Bernoulli particle filter of one replica.
+#[derive(Debug, Clone)]
+pub struct BernoulliFilter {
+    target: TargetModel,
+    sensor: SensorModel,
+    config: FilterConfig,
+    area: Area,
+    seed: u64,
+    motion: MotionSampler,
+    presence: f64,
+    particles: Vec<State>,
+    weights: Vec<f64>,
+    /// The data of the last processed scan, from which the next births are drawn.
+    previous: Vec<ReceiverScan>,
+    /// Per-particle log likelihood ratio of the last update, kept to avoid reallocating.
+    log_ratio: Vec<f64>,
+}
+
+/// How the config pieces failed validation, with the table they belong to.
+fn validated(target: &TargetModel, sensor: &SensorModel, config: &FilterConfig, area: &Area) -> Result<(), ConfigError> {
+    target.validate().map_err(|e| e.within("target"))?;
+    sensor.validate().map_err(|e| e.within("sensor"))?;
+    config.validate().map_err(|e| e.within("filter"))?;
+    area.validate().map_err(|e| e.within("area"))?;
+    Ok(())
+}
+
+impl BernoulliFilter {
+    /// A filter whose initial density is uniform over `area` with presence q_0.
+    pub fn new(
+        target: TargetModel,
+        sensor: SensorModel,
+        config: FilterConfig,
+        area: Area,
+        seed: u64,
+    ) -> Result<Self, ConfigError> {
+        validated(&target, &sensor, &config, &area)?;
+        let mut rng = stream(seed, 0, Purpose::FilterInit);
+        let particles = (0..config.particles)
+            .map(|_| state(area.sample_uniform(&mut rng), birth_velocity(&config, &mut rng)))
+            .collect();
+        Ok(Self::assemble(target, sensor, config, area, seed, particles))
+    }
+
+    /// A filter that starts from the given particles (equally weighted) and q_0.
+    pub fn from_particles(
+        target: TargetModel,
+        sensor: SensorModel,
+        config: FilterConfig,
+        area: Area,
+        seed: u64,
+        particles: Vec<State>,
+    ) -> Result<Self, ConfigError> {
+        validated(&target, &sensor, &config, &area)?;
+        if particles.is_empty() {
+            return Err(ConfigError::new("filter.particles", "the initial particle set is empty"));
+        }
+        Ok(Self::assemble(target, sensor, config, area, seed, particles))
+    }
+
+    fn assemble(
+        target: TargetModel,
+        sensor: SensorModel,
+        config: FilterConfig,
+        area: Area,
+        seed: u64,
+        particles: Vec<State>,
+    ) -> Self {
+        let n = particles.len();
+        Self {
+            motion: target.sampler(),
+            presence: target.initial_presence,
+            target,
+            sensor,
+            config,
+            area,
+            seed,
+            particles,
+            weights: vec![1.0 / n as f64; n],
+            previous: Vec::new(),
+            log_ratio: Vec::new(),
+        }
+    }
+
+    pub fn presence(&self) -> f64 {
+        self.presence
+    }
+
+    pub fn particles(&self) -> &[State] {
+        &self.particles
+    }
+
+    /// Normalised weights of the particles given presence.
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
+    }
+
+    pub fn target_model(&self) -> &TargetModel {
+        &self.target
+    }
+
+    pub fn sensor_model(&self) -> &SensorModel {
+        &self.sensor
+    }
+
+    pub fn config(&self) -> &FilterConfig {
+        &self.config
+    }
+
+    /// One full scan: predict (with births from the previous scan's contacts), update with
+    /// every receiver's contacts of `scan`, resample.
+    pub fn step<D: DetectionModel + ?Sized>(&mut self, scan: u64, data: &[ReceiverScan], detection: &D) -> ScanEstimate {
+        let predicted_presence = self.predict(scan);
+        let estimate = self.update(scan, predicted_presence, data, detection);
+        self.resample(scan);
+        self.previous.clear();
+        self.previous.extend_from_slice(data);
+        estimate
+    }
+
+    /// Step 1: q- = p_b (1 - q) + p_s q; survivors move with the motion model and keep
+    /// weight p_s q w_i; B births share p_b (1 - q). Returns q-.
+    pub fn predict(&mut self, scan: u64) -> f64 {
+        let q = self.presence;
+        let predicted = self.target.predict_presence(q);
+        let mut rng = stream(self.seed, scan, Purpose::FilterPredict);
+        for x in &mut self.particles {
+            *x = self.motion.sample(x, &mut rng);
+        }
+        let survivor_mass = self.target.survival_probability * q;
+        let birth_mass = if self.config.births > 0 {
+            self.target.birth_probability * (1.0 - q)
+        } else {
+            0.0
+        };
+        let total = survivor_mass + birth_mass;
+        let (survivor_share, birth_share) = if total > 0.0 {
+            (survivor_mass / total, birth_mass / total)
+        } else {
+            // Presence is certain to be zero; keep a usable density all the same.
+            (1.0, 0.0)
+        };
+        for w in &mut self.weights {
+            *w *= survivor_share;
+        }
+        if self.config.births > 0 {
+            let births = self.draw_births(scan);
+            let w = birth_share / births.len() as f64;
+            self.particles.extend(births);
+            self.weights.resize(self.particles.len(), w);
+        }
+        predicted
+    }
+
+    /// The birth particles of `scan`: drawn at the previous scan from its contacts (both
+    /// sides of a line array) or uniformly over the area, then moved one scan.
+    fn draw_births(&self, scan: u64) -> Vec<State> {
+        let mut rng = stream(self.seed, scan, Purpose::FilterBirth);
+        let sources: Vec<(&ReceiverScan, &Contact)> = self
+            .previous
+            .iter()
+            .flat_map(|d| d.contacts.iter().map(move |c| (d, c)))
+            .collect();
+        let births = self.config.births;
+        let uniform = if sources.is_empty() {
+            births
+        } else {
+            (births as f64 * self.config.uniform_birth_fraction).round() as usize
+        };
+        let noise = &self.sensor.noise;
+        (0..births)
+            .map(|i| {
+                let from_contact = (i < births - uniform).then(|| {
+                    let (data, contact) = sources[i % sources.len()];
+                    let sampled = Contact {
+                        range_m: contact.range_m + noise.sigma_range_m * rng.sample::<f64, _>(StandardNormal),
+                        bearing_rad: contact.bearing_rad
+                            + noise.sigma_bearing_rad() * rng.sample::<f64, _>(StandardNormal),
+                    };
+                    let side = match data.receiver.kind {
+                        ArrayKind::TowedLine if rng.random::<bool>() => Side::Starboard,
+                        _ => Side::Port,
+                    };
+                    data.receiver.invert(&sampled, side, data.source)
+                });
+                let place = from_contact
+                    .flatten()
+                    .unwrap_or_else(|| self.area.sample_uniform(&mut rng));
+                let born = state(place, birth_velocity(&self.config, &mut rng));
+                self.motion.sample(&born, &mut rng)
+            })
+            .collect()
+    }
+
+    /// Step 2: l(x) = prod_s [1 - P_D,s(x) + P_D,s(x) sum_j f_t(z_sj | x) / (lambda c)],
+    /// I = sum_i w_i l(x_i), q = q- I / (1 - q- + q- I), w_i <- w_i l(x_i) / I.
+    pub fn update<D: DetectionModel + ?Sized>(
+        &mut self,
+        scan: u64,
+        predicted_presence: f64,
+        data: &[ReceiverScan],
+        detection: &D,
+    ) -> ScanEstimate {
+        let terms: Vec<ContactLikelihood> = data
+            .iter()
+            .map(|d| ContactLikelihood::new(&d.receiver, d.source, &d.contacts, &self.sensor, self.config.gate_sigmas))
+            .collect();
+        self.log_ratio.clear();
+        self.log_ratio.reserve(self.particles.len());
+        let mut max_log = f64::NEG_INFINITY;
+        for x in &self.particles {
+            let log_l = log_likelihood_ratio(x, data, &terms, detection);
+            max_log = max_log.max(log_l);
+            self.log_ratio.push(log_l);
+        }
+
+        // I is taken relative to the predicted weights' own total, so that data carrying no
+        // information (l = 1 everywhere) give I = 1 exactly, not 1 plus rounding.
+        let prior_total: f64 = self.weights.iter().sum();
+        let mut scaled_integral = 0.0;
+        if max_log > f64::NEG_INFINITY {
+            for (w, &log_l) in self.weights.iter_mut().zip(&self.log_ratio) {
+                *w *= (log_l - max_log).exp();
+                scaled_integral += *w;
+            }
+        }
+        let log_integral = if scaled_integral > 0.0 {
+            (scaled_integral / prior_total).ln() + max_log
+        } else {
+            f64::NEG_INFINITY
+        };
+        if scaled_integral > 0.0 {
+            let inv = 1.0 / scaled_integral;
+            for w in &mut self.weights {
+                *w *= inv;
+            }
+        } else {
+            // The data rule out every particle: keep the predicted shape, presence goes to 0.
+            let n = self.weights.len() as f64;
+            self.weights.iter_mut().for_each(|w| *w = 1.0 / n);
+        }
+        self.presence = posterior_presence(predicted_presence, log_integral);
+
+        let (mean, covariance) = weighted_moments(&self.particles, &self.weights);
+        let effective_sample_size = 1.0 / self.weights.iter().map(|w| w * w).sum::<f64>();
+        ScanEstimate {
+            scan,
+            presence: self.presence,
+            predicted_presence,
+            mean,
+            covariance,
+            effective_sample_size,
+            log_likelihood_ratio: log_integral,
+        }
+    }
+
+    /// Step 3: systematic resampling back to N equally weighted particles, then the
+    /// regularising jitter.
+    pub fn resample(&mut self, scan: u64) {
+        let n = self.config.particles;
+        let mut rng = stream(self.seed, scan, Purpose::FilterResample);
+        let step = 1.0 / n as f64;
+        let mut threshold = step * rng.random::<f64>();
+        let mut cumulative = 0.0;
+        let mut source = 0usize;
+        let last = self.particles.len() - 1;
+        let mut chosen = Vec::with_capacity(n);
+        for _ in 0..n {
+            while source < last && cumulative + self.weights[source] < threshold {
+                cumulative += self.weights[source];
+                source += 1;
+            }
+            chosen.push(self.particles[source]);
+            threshold += step;
+        }
+        if self.config.resample_jitter > 0.0 {
+            let mut rng = stream(self.seed, scan, Purpose::FilterJitter);
+            let jitter = self.motion.scaled(self.config.resample_jitter);
+            for x in &mut chosen {
+                *x += jitter.draw(&mut rng);
+            }
+        }
+        self.particles = chosen;
+        self.weights.clear();
+        self.weights.resize(n, step);
+    }
+}
+
+fn birth_velocity(config: &FilterConfig, rng: &mut StreamRng) -> Vec2 {
+    Vec2::new(
+        config.birth_velocity_std_mps * rng.sample::<f64, _>(StandardNormal),
+        config.birth_velocity_std_mps * rng.sample::<f64, _>(StandardNormal),
+    )
+}
+
+/// ln l(x) for one particle. The product over receivers is formed directly and folded into
+/// a log only when it leaves a safe range, so the common case costs one logarithm.
+#[inline]
+fn log_likelihood_ratio<D: DetectionModel + ?Sized>(
+    x: &State,
+    data: &[ReceiverScan],
+    terms: &[ContactLikelihood],
+    detection: &D,
+) -> f64 {
+    let p = position(x);
+    let mut product = 1.0;
+    let mut log_sum = 0.0;
+    for (d, term) in data.iter().zip(terms) {
+        let pd = detection.detection_probability(x, &d.receiver, d.source);
+        if pd <= 0.0 {
+            continue;
+        }
+        let sum = term.ratio_sum(p);
+        product *= 1.0 - pd + pd * sum;
+        if !(1e-200..=1e200).contains(&product) {
+            log_sum += product.ln();
+            product = 1.0;
+        }
+    }
+    log_sum + product.ln()
+}
+
+/// q = q- I / (1 - q- + q- I), evaluated from ln I without overflow.
+fn posterior_presence(predicted: f64, log_integral: f64) -> f64 {
+    if log_integral == f64::NEG_INFINITY || predicted <= 0.0 {
+        return 0.0;
+    }
+    if predicted >= 1.0 {
+        return 1.0;
+    }
+    if log_integral == 0.0 {
+        // No information: the posterior is the prior, bit for bit.
+        return predicted;
+    }
+    // q = 1 / (1 + (1 - q-) / (q- I)).
+    let log_odds = predicted.ln() + log_integral - (1.0 - predicted).ln();
+    1.0 / (1.0 + (-log_odds).exp())
+}
+
+/// Weighted mean and covariance of normalised particles.
+pub fn weighted_moments(particles: &[State], weights: &[f64]) -> (State, Matrix4<f64>) {
+    let mut mean = State::zeros();
+    for (x, &w) in particles.iter().zip(weights) {
+        mean += w * x;
+    }
+    let mut covariance = Matrix4::zeros();
+    for (x, &w) in particles.iter().zip(weights) {
+        let d = x - mean;
+        covariance += w * d * d.transpose();
+    }
+    (mean, covariance)
+}
+
+#[cfg(test)]
+mod tests;

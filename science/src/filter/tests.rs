@@ -1,0 +1,368 @@
+//! Seeded behaviour tests of the Bernoulli filter on small synthetic scenarios.
+
+use super::*;
+use crate::detection::ConstantDetection;
+use crate::rng::{stream, Purpose};
+use crate::sensor::{ClutterModel, SensorNoise};
+use std::f64::consts::FRAC_PI_2;
+
+fn target_model() -> TargetModel {
+    TargetModel {
+        scan_period_s: 60.0,
+        process_noise: 5e-4,
+        birth_probability: 0.01,
+        survival_probability: 0.99,
+        initial_presence: 0.5,
+    }
+}
+
+fn sensor(clutter: f64) -> SensorModel {
+    SensorModel {
+        noise: SensorNoise {
+            sigma_range_m: 15.0,
+            sigma_bearing_deg: 2.0,
+        },
+        clutter: ClutterModel {
+            mean_count: clutter,
+            max_range_m: 20_000.0,
+        },
+    }
+}
+
+fn config() -> FilterConfig {
+    FilterConfig {
+        particles: 10_000,
+        births: 1_000,
+        uniform_birth_fraction: 0.1,
+        birth_velocity_std_mps: 1.5,
+        resample_jitter: 0.2,
+        gate_sigmas: 6.0,
+    }
+}
+
+fn area() -> Area {
+    Area::new(0.0, 10_000.0, 0.0, 10_000.0).unwrap()
+}
+
+/// A receiver's track: where it starts, its constant velocity, its heading.
+#[derive(Clone, Copy)]
+struct Track {
+    start: Vec2,
+    velocity: Vec2,
+    heading: f64,
+}
+
+impl Track {
+    fn fixed(x: f64, y: f64, heading: f64) -> Self {
+        Self {
+            start: Vec2::new(x, y),
+            velocity: Vec2::zeros(),
+            heading,
+        }
+    }
+
+    fn at(&self, scan: u64, period: f64) -> Receiver {
+        Receiver {
+            position: self.start + self.velocity * (scan as f64 * period),
+            heading_rad: self.heading,
+            kind: ArrayKind::TowedLine,
+        }
+    }
+}
+
+struct Scenario {
+    sensor: SensorModel,
+    source: Vec2,
+    receivers: Vec<Track>,
+    /// The target at scan 0 moving at constant velocity, or no target.
+    target: Option<State>,
+    detection: ConstantDetection,
+}
+
+struct Outcome {
+    estimates: Vec<ScanEstimate>,
+    truth: Vec<Option<State>>,
+    filter: BernoulliFilter,
+}
+
+impl Scenario {
+    fn truth_at(&self, scan: u64) -> Option<State> {
+        let period = target_model().scan_period_s;
+        self.target.map(|x0| {
+            let t = scan as f64 * period;
+            State::new(x0[0] + x0[1] * t, x0[1], x0[2] + x0[3] * t, x0[3])
+        })
+    }
+
+    fn data(&self, seed: u64, scan: u64) -> Vec<ReceiverScan> {
+        let period = target_model().scan_period_s;
+        let truth = self.truth_at(scan);
+        self.receivers
+            .iter()
+            .enumerate()
+            .map(|(i, track)| {
+                let receiver = track.at(scan, period);
+                let mut rng = stream(seed, scan, Purpose::Contacts { receiver: i as u32 });
+                let pd = self.detection.probability;
+                let drawn = receiver.draw_contacts(self.source, truth.as_ref().map(|x| (x, pd)), &self.sensor, &mut rng);
+                ReceiverScan {
+                    receiver,
+                    source: self.source,
+                    contacts: drawn.contacts,
+                }
+            })
+            .collect()
+    }
+
+    fn run(&self, seed: u64, scans: u64) -> Outcome {
+        let mut filter = BernoulliFilter::new(target_model(), self.sensor, config(), area(), seed).unwrap();
+        let mut estimates = Vec::new();
+        let mut truth = Vec::new();
+        for scan in 1..=scans {
+            let data = self.data(seed, scan);
+            estimates.push(filter.step(scan, &data, &self.detection));
+            truth.push(self.truth_at(scan));
+        }
+        Outcome {
+            estimates,
+            truth,
+            filter,
+        }
+    }
+}
+
+/// Two line arrays whose lines of sight to the target cross at about a right angle, each
+/// seeing it near broadside from about 3 km, with the source between them.
+fn crossing_pair(target: Option<State>, pd: f64, clutter: f64) -> Scenario {
+    Scenario {
+        sensor: sensor(clutter),
+        source: Vec2::new(6500.0, 6500.0),
+        receivers: vec![Track::fixed(7500.0, 4000.0, FRAC_PI_2), Track::fixed(4500.0, 7500.0, 0.0)],
+        target,
+        detection: ConstantDetection::new(pd).unwrap(),
+    }
+}
+
+fn walking_target() -> State {
+    // From (5 km, 3 km), north-west at 1.25 m/s.
+    State::new(5000.0, -0.5, 3000.0, 1.15)
+}
+
+/// Posterior mass of the particles within `radius` of `point`.
+fn mass_near(filter: &BernoulliFilter, point: Vec2, radius: f64) -> f64 {
+    filter
+        .particles()
+        .iter()
+        .zip(filter.weights())
+        .filter(|(x, _)| (position(x) - point).norm() < radius)
+        .map(|(_, w)| w)
+        .sum()
+}
+
+#[test]
+fn without_a_target_presence_falls_below_005_within_20_scans_and_stays_low() {
+    // With no target, I is a likelihood ratio with expectation 1 under the data, so a
+    // correct filter has rare upward excursions: measured 12 scans in 1,000 above 0.05
+    // (10 seeds x 100 scans, this geometry). Allow at most 5% and never a false declaration.
+    let scenario = crossing_pair(None, 0.9, 10.0);
+    for seed in [1, 2, 3] {
+        let out = scenario.run(seed, 60);
+        let first_low = out.estimates.iter().position(|e| e.presence < 0.05).map(|i| i + 1);
+        assert!(matches!(first_low, Some(k) if k <= 20), "seed {seed}: first scan below 0.05: {first_low:?}");
+        let after = &out.estimates[first_low.unwrap()..];
+        let excursions = after.iter().filter(|e| e.presence >= 0.05).count();
+        assert!(excursions * 20 <= after.len(), "seed {seed}: {excursions} scans of {} at or above 0.05", after.len());
+        let worst = after.iter().map(|e| e.presence).fold(0.0, f64::max);
+        assert!(worst < 0.5, "seed {seed}: presence rose to {worst}");
+    }
+}
+
+#[test]
+fn with_a_target_presence_exceeds_095_within_10_scans_and_the_estimate_converges() {
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    for seed in [1, 2, 3] {
+        let out = scenario.run(seed, 40);
+        let first_high = out.estimates.iter().position(|e| e.presence > 0.95).map(|i| i + 1);
+        assert!(matches!(first_high, Some(k) if k <= 10), "seed {seed}: first scan above 0.95: {first_high:?}");
+
+        // Bound: with the lines of sight crossing at about 90 degrees, each axis is fixed by
+        // one receiver's bistatic range. A range error sigma_b moves the position by
+        // sigma_b / |grad b| along the ellipse normal, |grad b| = 2 cos(beta / 2) >= 1.4 here,
+        // so a single scan's fix has at most 15 m per axis, 21 m radial RMS. Every scan after
+        // convergence must be within 3.5 times that (75 m); the mean, which the filter
+        // improves by averaging scans, within 25 m.
+        let errors: Vec<f64> = out.estimates[15..]
+            .iter()
+            .zip(&out.truth[15..])
+            .map(|(e, truth)| {
+                let error = (e.mean_position() - position(truth.as_ref().unwrap())).norm();
+                assert!(error < 75.0, "seed {seed} scan {}: error {error:.1} m", e.scan);
+                error
+            })
+            .collect();
+        let mean_error = errors.iter().sum::<f64>() / errors.len() as f64;
+        assert!(mean_error < 25.0, "seed {seed}: mean error {mean_error:.1} m");
+        assert!(out.estimates[15..].iter().all(|e| e.presence > 0.95));
+    }
+}
+
+#[test]
+fn with_zero_detection_probability_only_the_markov_chain_moves_presence() {
+    let model = target_model();
+    let with_data = crossing_pair(Some(walking_target()), 0.0, 10.0).run(5, 300);
+    let without_target = crossing_pair(None, 0.0, 10.0).run(6, 300);
+    let mut q = model.initial_presence;
+    for (a, b) in with_data.estimates.iter().zip(&without_target.estimates) {
+        q = model.predict_presence(q);
+        assert!((a.presence - q).abs() < 1e-12, "scan {}: {} vs chain {q}", a.scan, a.presence);
+        assert_eq!(a.presence.to_bits(), b.presence.to_bits(), "scan {}", a.scan);
+        assert_eq!(a.log_likelihood_ratio, 0.0);
+    }
+    let last = with_data.estimates.last().unwrap().presence;
+    assert!((last - model.stationary_presence()).abs() < 1e-3, "presence {last} vs {}", model.stationary_presence());
+}
+
+/// One line array on an eastbound leg, with the source on its track line: the ghost is the
+/// mirror image of the target across that line.
+fn straight_leg(extra_receiver: bool) -> Scenario {
+    let mut receivers = vec![Track {
+        start: Vec2::new(2000.0, 5000.0),
+        velocity: Vec2::new(2.0, 0.0),
+        heading: 0.0,
+    }];
+    if extra_receiver {
+        receivers.push(Track::fixed(6000.0, 4000.0, FRAC_PI_2));
+    }
+    Scenario {
+        sensor: sensor(10.0),
+        source: Vec2::new(1000.0, 5000.0),
+        receivers,
+        target: Some(State::new(4000.0, 0.6, 7000.0, 0.8)),
+        detection: ConstantDetection::new(0.9).unwrap(),
+    }
+}
+
+/// Runs the straight-leg scenario and returns the posterior mass near the target and near
+/// its ghost (the mirror image across the track line) after `scans`.
+fn mode_masses(scenario: &Scenario, seed: u64, scans: u64, births: usize) -> (f64, f64) {
+    let mut cfg = config();
+    cfg.births = births;
+    let mut filter = BernoulliFilter::new(target_model(), scenario.sensor, cfg, area(), seed).unwrap();
+    for scan in 1..=scans {
+        filter.step(scan, &scenario.data(seed, scan), &scenario.detection);
+    }
+    let truth = position(&scenario.truth_at(scans).unwrap());
+    let ghost = Vec2::new(truth.x, 2.0 * 5000.0 - truth.y);
+    (mass_near(&filter, truth, 400.0), mass_near(&filter, ghost, 400.0))
+}
+
+#[test]
+fn the_update_cannot_tell_a_line_array_ghost_from_the_target() {
+    let scenario = straight_leg(false);
+    let mirror = |x: &State| State::new(x[0], x[1], 2.0 * 5000.0 - x[2], -x[3]);
+    let mut filter = BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), 3).unwrap();
+    let mut informative = 0;
+    for scan in 1..=12 {
+        let data = scenario.data(3, scan);
+        let terms: Vec<ContactLikelihood> = data
+            .iter()
+            .map(|d| ContactLikelihood::new(&d.receiver, d.source, &d.contacts, &scenario.sensor, 6.0))
+            .collect();
+        for x in filter.particles() {
+            let a = log_likelihood_ratio(x, &data, &terms, &scenario.detection);
+            let b = log_likelihood_ratio(&mirror(x), &data, &terms, &scenario.detection);
+            assert!((a - b).abs() < 1e-9 * (1.0 + a.abs()), "{x:?}: {a} vs mirror {b}");
+            informative += usize::from(a > 0.0);
+        }
+        filter.step(scan, &data, &scenario.detection);
+    }
+    assert!(informative > 50, "only {informative} particles near a contact");
+}
+
+#[test]
+fn one_line_array_on_a_straight_leg_keeps_target_and_ghost() {
+    // The exact posterior is mirror-symmetric, so the ghost holds half the mass. A particle
+    // filter's split between two separated modes drifts from run to run (each mode's cloud
+    // starts from the few births near one contact, and a cloud with a worse velocity sample
+    // keeps losing), so the claim is tested over seeds: the mass sits on the two modes in
+    // every run, and the ghost keeps a real share in most. 5,000 births give each mode
+    // hundreds of starting particles.
+    let scenario = straight_leg(false);
+    let seeds = 1..=12u64;
+    let mut both_kept = 0;
+    for seed in seeds.clone() {
+        let (target, ghost) = mode_masses(&scenario, seed, 20, 5_000);
+        assert!(target + ghost > 0.9, "seed {seed}: target {target:.3} + ghost {ghost:.3}");
+        both_kept += usize::from(target > 0.1 && ghost > 0.1);
+    }
+    assert!(both_kept * 2 >= seeds.count(), "both modes kept in only {both_kept} of 12 runs");
+}
+
+#[test]
+fn a_second_heading_collapses_the_ghost() {
+    let scenario = straight_leg(true);
+    for seed in 1..=4 {
+        let (target, ghost) = mode_masses(&scenario, seed, 20, 5_000);
+        assert!(target > 0.9 && ghost < 0.02, "seed {seed}: target {target:.3}, ghost {ghost:.3}");
+    }
+}
+
+#[test]
+fn same_seed_same_bits_different_seed_different_posterior() {
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    let a = scenario.run(11, 8);
+    let b = scenario.run(11, 8);
+    let c = scenario.run(12, 8);
+    for (x, y) in a.estimates.iter().zip(&b.estimates) {
+        assert_eq!(x.presence.to_bits(), y.presence.to_bits());
+    }
+    assert_eq!(a.filter.particles(), b.filter.particles());
+    assert_eq!(a.filter.weights(), b.filter.weights());
+    assert_ne!(a.filter.particles(), c.filter.particles());
+    assert!(a.estimates.iter().zip(&c.estimates).any(|(x, y)| x.presence != y.presence));
+}
+
+#[test]
+fn same_data_different_filter_seed_gives_the_same_presence_trend() {
+    // Replicas differ only by their filter seed here; the data are the same. Presence must
+    // agree closely: the Monte Carlo error of I with 11,000 particles is small.
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    let data: Vec<_> = (1..=20).map(|k| scenario.data(3, k)).collect();
+    let run = |seed| {
+        let mut f = BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), seed).unwrap();
+        data.iter()
+            .enumerate()
+            .map(|(k, d)| f.step(k as u64 + 1, d, &scenario.detection).presence)
+            .collect::<Vec<_>>()
+    };
+    let (p, q) = (run(100), run(200));
+    for (k, (a, b)) in p.iter().zip(&q).enumerate().skip(10) {
+        assert!((a - b).abs() < 0.02, "scan {}: {a} vs {b}", k + 1);
+    }
+}
+
+#[test]
+fn resampling_keeps_n_particles_and_the_weighted_mean() {
+    let mut filter = BernoulliFilter::new(target_model(), sensor(10.0), config(), area(), 9).unwrap();
+    let q_pred = filter.predict(1);
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    let estimate = filter.update(1, q_pred, &scenario.data(9, 1), &scenario.detection);
+    assert_eq!(filter.particles().len(), 11_000);
+    filter.resample(1);
+    assert_eq!(filter.particles().len(), 10_000);
+    assert!(filter.weights().iter().all(|&w| w == 1e-4));
+    let (mean, _) = weighted_moments(filter.particles(), filter.weights());
+    let spread = estimate.covariance[(0, 0)].sqrt();
+    assert!((mean[0] - estimate.mean[0]).abs() < 0.05 * spread.max(1.0));
+}
+
+#[test]
+fn a_bad_config_names_its_field() {
+    let mut cfg = config();
+    cfg.uniform_birth_fraction = 2.0;
+    let err = BernoulliFilter::new(target_model(), sensor(10.0), cfg, area(), 1).unwrap_err();
+    assert_eq!(err.field, "filter.uniform_birth_fraction");
+    let err = BernoulliFilter::new(target_model(), sensor(0.0), config(), area(), 1).unwrap_err();
+    assert_eq!(err.field, "sensor.clutter.mean_count");
+    assert_eq!(err.to_string(), "sensor.clutter.mean_count: must be a finite number > 0, got 0");
+}

@@ -1,0 +1,133 @@
+//! Plane geometry shared by the models: positions, angle wrapping, and the rectangular
+//! surveillance area.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{finite, ConfigError};
+
+/// A position or displacement in the horizontal plane, metres.
+pub type Vec2 = nalgebra::Vector2<f64>;
+
+/// Wraps an angle to (-pi, pi].
+pub fn wrap_angle(angle: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let wrapped = (angle + PI).rem_euclid(TAU) - PI;
+    if wrapped <= -PI {
+        wrapped + TAU
+    } else {
+        wrapped
+    }
+}
+
+/// Wraps a difference of two angles that are each in [-pi, pi] to (-pi, pi]; a single
+/// conditional instead of a division, for the filter's inner loop.
+#[inline]
+pub(crate) fn wrap_difference(d: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    if d > PI {
+        d - TAU
+    } else if d <= -PI {
+        d + TAU
+    } else {
+        d
+    }
+}
+
+/// An axis-aligned rectangle: where the target is searched for and uniform births land.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Area {
+    pub x_min_m: f64,
+    pub x_max_m: f64,
+    pub y_min_m: f64,
+    pub y_max_m: f64,
+}
+
+impl Area {
+    pub fn new(x_min_m: f64, x_max_m: f64, y_min_m: f64, y_max_m: f64) -> Result<Self, ConfigError> {
+        let area = Self {
+            x_min_m,
+            x_max_m,
+            y_min_m,
+            y_max_m,
+        };
+        area.validate()?;
+        Ok(area)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        finite("x_min_m", self.x_min_m)?;
+        finite("x_max_m", self.x_max_m)?;
+        finite("y_min_m", self.y_min_m)?;
+        finite("y_max_m", self.y_max_m)?;
+        if self.x_max_m <= self.x_min_m {
+            return Err(ConfigError::new(
+                "x_max_m",
+                format!("must exceed x_min_m ({} <= {})", self.x_max_m, self.x_min_m),
+            ));
+        }
+        if self.y_max_m <= self.y_min_m {
+            return Err(ConfigError::new(
+                "y_max_m",
+                format!("must exceed y_min_m ({} <= {})", self.y_max_m, self.y_min_m),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn contains(&self, p: Vec2) -> bool {
+        (self.x_min_m..=self.x_max_m).contains(&p.x) && (self.y_min_m..=self.y_max_m).contains(&p.y)
+    }
+
+    pub fn width_m(&self) -> f64 {
+        self.x_max_m - self.x_min_m
+    }
+
+    pub fn height_m(&self) -> f64 {
+        self.y_max_m - self.y_min_m
+    }
+
+    /// A point drawn uniformly over the rectangle.
+    pub fn sample_uniform<R: Rng + ?Sized>(&self, rng: &mut R) -> Vec2 {
+        Vec2::new(
+            self.x_min_m + self.width_m() * rng.random::<f64>(),
+            self.y_min_m + self.height_m() * rng.random::<f64>(),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use std::f64::consts::PI;
+
+    #[test]
+    fn wrap_angle_lands_in_half_open_interval() {
+        assert_eq!(wrap_angle(PI), PI);
+        assert_eq!(wrap_angle(-PI), PI);
+        assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
+        assert!((wrap_angle(0.5) - 0.5).abs() < 1e-15);
+    }
+
+    proptest! {
+        #[test]
+        fn wrap_angle_preserves_direction(a in -100.0f64..100.0) {
+            let w = wrap_angle(a);
+            prop_assert!(w > -PI && w <= PI);
+            prop_assert!((w.cos() - a.cos()).abs() < 1e-9 && (w.sin() - a.sin()).abs() < 1e-9);
+        }
+
+        #[test]
+        fn wrap_difference_matches_wrap_angle(a in -PI..PI, b in -PI..PI) {
+            prop_assert!((wrap_difference(a - b) - wrap_angle(a - b)).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn degenerate_area_names_the_field() {
+        let err = Area::new(0.0, 0.0, 0.0, 1.0).unwrap_err();
+        assert_eq!(err.field, "x_max_m");
+    }
+}

@@ -1,0 +1,241 @@
+//! The target (SPEC section 1): a Bernoulli random finite set, absent or present with a
+//! nearly-constant-velocity state `[x, vx, y, vy]`, appearing with the birth probability
+//! and staying with the survival probability.
+
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{positive, probability, ConfigError};
+use crate::geometry::Vec2;
+
+/// A target state `[x, vx, y, vy]`: metres and metres per second.
+pub type State = nalgebra::Vector4<f64>;
+
+/// The position part of a state.
+#[inline]
+pub fn position(state: &State) -> Vec2 {
+    Vec2::new(state[0], state[2])
+}
+
+/// The velocity part of a state.
+#[inline]
+pub fn velocity(state: &State) -> Vec2 {
+    Vec2::new(state[1], state[3])
+}
+
+/// Builds a state from a position and a velocity.
+pub fn state(position: Vec2, velocity: Vec2) -> State {
+    State::new(position.x, velocity.x, position.y, velocity.y)
+}
+
+/// Dynamics and the presence Markov chain of the target.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetModel {
+    /// T, the time between scans, seconds.
+    pub scan_period_s: f64,
+    /// q, the power spectral density of the white acceleration noise, m^2/s^3.
+    pub process_noise: f64,
+    /// p_b, the probability that an absent target appears at the next scan.
+    pub birth_probability: f64,
+    /// p_s, the probability that a present target is still present at the next scan.
+    pub survival_probability: f64,
+    /// q_0, the presence probability before the first scan.
+    pub initial_presence: f64,
+}
+
+impl TargetModel {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        positive("scan_period_s", self.scan_period_s)?;
+        positive("process_noise", self.process_noise)?;
+        probability("birth_probability", self.birth_probability)?;
+        probability("survival_probability", self.survival_probability)?;
+        probability("initial_presence", self.initial_presence)?;
+        Ok(())
+    }
+
+    /// The state transition F.
+    pub fn transition(&self) -> nalgebra::Matrix4<f64> {
+        let t = self.scan_period_s;
+        nalgebra::Matrix4::new(
+            1.0, t, 0.0, 0.0, //
+            0.0, 1.0, 0.0, 0.0, //
+            0.0, 0.0, 1.0, t, //
+            0.0, 0.0, 0.0, 1.0,
+        )
+    }
+
+    /// The process noise covariance Q.
+    pub fn process_covariance(&self) -> nalgebra::Matrix4<f64> {
+        let (a, b, c) = self.axis_covariance();
+        nalgebra::Matrix4::new(
+            a, b, 0.0, 0.0, //
+            b, c, 0.0, 0.0, //
+            0.0, 0.0, a, b, //
+            0.0, 0.0, b, c,
+        )
+    }
+
+    /// Per-axis Q entries: (q T^3/3, q T^2/2, q T).
+    fn axis_covariance(&self) -> (f64, f64, f64) {
+        let (t, q) = (self.scan_period_s, self.process_noise);
+        (q * t.powi(3) / 3.0, q * t * t / 2.0, q * t)
+    }
+
+    /// The noise-free one-scan prediction F x.
+    #[inline]
+    pub fn propagate(&self, x: &State) -> State {
+        let t = self.scan_period_s;
+        State::new(x[0] + t * x[1], x[1], x[2] + t * x[3], x[3])
+    }
+
+    /// A sampler of F x + v with v ~ N(0, Q), its Cholesky factor computed once.
+    pub fn sampler(&self) -> MotionSampler {
+        let (a, b, c) = self.axis_covariance();
+        let l11 = a.sqrt();
+        let l21 = b / l11;
+        let l22 = (c - l21 * l21).max(0.0).sqrt();
+        MotionSampler {
+            model: *self,
+            noise: ProcessNoise { l11, l21, l22 },
+        }
+    }
+
+    /// The presence probability one scan later: q- = p_b (1 - q) + p_s q.
+    pub fn predict_presence(&self, q: f64) -> f64 {
+        self.birth_probability * (1.0 - q) + self.survival_probability * q
+    }
+
+    /// The presence probability that the Markov chain tends to without data:
+    /// p_b / (1 - p_s + p_b).
+    pub fn stationary_presence(&self) -> f64 {
+        let denominator = 1.0 - self.survival_probability + self.birth_probability;
+        if denominator > 0.0 {
+            self.birth_probability / denominator
+        } else {
+            self.initial_presence
+        }
+    }
+}
+
+/// Draws noisy one-scan predictions for the nearly-constant-velocity model.
+#[derive(Debug, Clone, Copy)]
+pub struct MotionSampler {
+    model: TargetModel,
+    noise: ProcessNoise,
+}
+
+impl MotionSampler {
+    #[inline]
+    pub fn sample<R: Rng + ?Sized>(&self, x: &State, rng: &mut R) -> State {
+        self.model.propagate(x) + self.noise.draw(rng)
+    }
+
+    /// Noise distributed as N(0, factor^2 Q).
+    pub fn scaled(&self, factor: f64) -> ProcessNoise {
+        let n = self.noise;
+        ProcessNoise {
+            l11: factor * n.l11,
+            l21: factor * n.l21,
+            l22: factor * n.l22,
+        }
+    }
+}
+
+/// Zero-mean Gaussian noise with the block structure of Q, drawn through its Cholesky factor.
+#[derive(Debug, Clone, Copy)]
+pub struct ProcessNoise {
+    l11: f64,
+    l21: f64,
+    l22: f64,
+}
+
+impl ProcessNoise {
+    #[inline]
+    pub fn draw<R: Rng + ?Sized>(&self, rng: &mut R) -> State {
+        let n: [f64; 4] = [
+            rng.sample(StandardNormal),
+            rng.sample(StandardNormal),
+            rng.sample(StandardNormal),
+            rng.sample(StandardNormal),
+        ];
+        State::new(
+            self.l11 * n[0],
+            self.l21 * n[0] + self.l22 * n[1],
+            self.l11 * n[2],
+            self.l21 * n[2] + self.l22 * n[3],
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::{stream, Purpose};
+
+    fn model() -> TargetModel {
+        TargetModel {
+            scan_period_s: 60.0,
+            process_noise: 5e-4,
+            birth_probability: 0.01,
+            survival_probability: 0.99,
+            initial_presence: 0.5,
+        }
+    }
+
+    #[test]
+    fn sampled_noise_has_the_covariance_q() {
+        let m = model();
+        let sampler = m.sampler();
+        let mut rng = stream(1, 0, Purpose::FilterPredict);
+        let x = State::new(100.0, 1.0, -50.0, 0.5);
+        let mean = m.propagate(&x);
+        let n = 200_000;
+        let mut cov = nalgebra::Matrix4::zeros();
+        for _ in 0..n {
+            let d = sampler.sample(&x, &mut rng) - mean;
+            cov += d * d.transpose();
+        }
+        cov /= n as f64;
+        let q = m.process_covariance();
+        for i in 0..4 {
+            for j in 0..4 {
+                let scale = (q[(i, i)] * q[(j, j)]).sqrt();
+                // 200k samples: the standard error of a covariance entry is about
+                // scale * sqrt(2 / n) = 0.3% of scale; allow 2%.
+                assert!(
+                    (cov[(i, j)] - q[(i, j)]).abs() < 0.02 * scale,
+                    "entry ({i},{j}): sampled {} vs Q {}",
+                    cov[(i, j)],
+                    q[(i, j)]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn transition_matches_propagate() {
+        let m = model();
+        let x = State::new(1.0, 2.0, 3.0, -4.0);
+        assert_eq!(m.transition() * x, m.propagate(&x));
+    }
+
+    #[test]
+    fn presence_chain_reaches_its_stationary_value() {
+        let m = model();
+        let mut q = 0.9;
+        for _ in 0..5000 {
+            q = m.predict_presence(q);
+        }
+        assert!((q - m.stationary_presence()).abs() < 1e-12);
+        assert!((m.stationary_presence() - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_probability_names_the_field() {
+        let mut m = model();
+        m.survival_probability = 1.5;
+        assert_eq!(m.validate().unwrap_err().field, "survival_probability");
+    }
+}
