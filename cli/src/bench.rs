@@ -8,8 +8,8 @@ use anyhow::{ensure, Context, Result};
 use auvnet_science::rng::{stream, Purpose};
 use auvnet_science::target::position;
 use auvnet_science::{
-    declaration, ArrayKind, Area, BernoulliFilter, ClutterModel, ConstantDetection, FilterConfig, Receiver,
-    ReceiverScan, SensorModel, SensorNoise, State, TargetModel, Vec2,
+    declaration, Area, ArrayKind, BernoulliFilter, ClutterModel, ConstantDetection, FilterConfig,
+    Receiver, ReceiverScan, SensorModel, SensorNoise, State, TargetModel, Vec2,
 };
 use clap::Args;
 use rand::Rng;
@@ -56,7 +56,10 @@ const ONE_WAY_MAX_RANGE_M: f64 = 2000.0;
 impl Workload {
     fn new(args: &FilterBenchArgs) -> Result<Self> {
         ensure!(args.particles > 0, "--particles must be at least 1");
-        ensure!(args.scans >= 50, "--scans must be at least 50 (the metrics cover the last 50)");
+        ensure!(
+            args.scans >= 50,
+            "--scans must be at least 50 (the metrics cover the last 50)"
+        );
         ensure!(args.repeat > 0, "--repeat must be at least 1");
         Ok(Self {
             target: TargetModel {

@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand};
 mod bench;
 
 #[derive(Debug, Parser)]
-#[command(name = "auvnet", version, about = "Cognitive multistatic AUV networks: tracking, acoustics, planning")]
+#[command(
+    name = "auvnet",
+    version,
+    about = "Cognitive multistatic AUV networks: tracking, acoustics, planning"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

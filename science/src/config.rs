@@ -34,7 +34,10 @@ pub(crate) fn positive(field: &str, value: f64) -> Result<(), ConfigError> {
     if value.is_finite() && value > 0.0 {
         Ok(())
     } else {
-        Err(ConfigError::new(field, format!("must be a finite number > 0, got {value}")))
+        Err(ConfigError::new(
+            field,
+            format!("must be a finite number > 0, got {value}"),
+        ))
     }
 }
 
@@ -42,7 +45,10 @@ pub(crate) fn non_negative(field: &str, value: f64) -> Result<(), ConfigError> {
     if value.is_finite() && value >= 0.0 {
         Ok(())
     } else {
-        Err(ConfigError::new(field, format!("must be a finite number >= 0, got {value}")))
+        Err(ConfigError::new(
+            field,
+            format!("must be a finite number >= 0, got {value}"),
+        ))
     }
 }
 
@@ -50,7 +56,10 @@ pub(crate) fn probability(field: &str, value: f64) -> Result<(), ConfigError> {
     if (0.0..=1.0).contains(&value) {
         Ok(())
     } else {
-        Err(ConfigError::new(field, format!("must be a probability in [0, 1], got {value}")))
+        Err(ConfigError::new(
+            field,
+            format!("must be a probability in [0, 1], got {value}"),
+        ))
     }
 }
 
@@ -58,6 +67,9 @@ pub(crate) fn finite(field: &str, value: f64) -> Result<(), ConfigError> {
     if value.is_finite() {
         Ok(())
     } else {
-        Err(ConfigError::new(field, format!("must be finite, got {value}")))
+        Err(ConfigError::new(
+            field,
+            format!("must be finite, got {value}"),
+        ))
     }
 }

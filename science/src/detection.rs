@@ -104,7 +104,8 @@ mod tests {
         model.validate().unwrap();
         let source = Vec2::new(0.0, 0.0);
         let receiver = receiver_at(0.0, 0.0);
-        let at = |r: f64| model.detection_probability(&State::new(r, 0.0, 0.0, 0.0), &receiver, source);
+        let at =
+            |r: f64| model.detection_probability(&State::new(r, 0.0, 0.0, 0.0), &receiver, source);
         assert!((at(2000.0) - 0.45).abs() < 1e-12);
         assert!((at(0.0) - 0.9).abs() < 1e-12);
         let mut last = at(0.0);

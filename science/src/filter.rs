@@ -31,9 +31,11 @@ pub struct FilterConfig {
     pub uniform_birth_fraction: f64,
     /// Standard deviation of each velocity component of a birth or initial particle, m/s.
     pub birth_velocity_std_mps: f64,
-    /// Regularising jitter after resampling, as a multiple of one scan's process noise:
-    /// jitter ~ N(0, jitter^2 Q). Scaled by Q, not by the posterior covariance, so that the
-    /// two modes of a line array's ambiguity are never smeared into each other.
+    /// Regularising jitter of the resampled particles, as a multiple of one scan's process
+    /// noise: jitter ~ N(0, jitter^2 Q). Scaled by Q, not by the posterior covariance, so that
+    /// the two modes of a line array's ambiguity are never smeared into each other. It is
+    /// drawn together with the next prediction's process noise (the same distribution, half
+    /// the draws), so the resampled set itself holds exact copies.
     pub resample_jitter: f64,
     /// Contacts farther than this many standard deviations from a particle's predicted
     /// measurement are skipped in the likelihood (their term is below exp(-gate^2/2)).
@@ -52,7 +54,10 @@ impl FilterConfig {
         if self.gate_sigmas < 3.0 {
             return Err(ConfigError::new(
                 "gate_sigmas",
-                format!("must be at least 3 to keep the likelihood faithful, got {}", self.gate_sigmas),
+                format!(
+                    "must be at least 3 to keep the likelihood faithful, got {}",
+                    self.gate_sigmas
+                ),
             ));
         }
         Ok(())
@@ -99,18 +104,30 @@ pub struct BernoulliFilter {
     config: FilterConfig,
     area: Area,
     seed: u64,
+    /// Births and never-resampled particles move with `motion`; resampled ones with
+    /// `jittered_motion`, which carries the resampling jitter.
     motion: MotionSampler,
+    jittered_motion: MotionSampler,
+    resampled: bool,
     presence: f64,
     particles: Vec<State>,
     weights: Vec<f64>,
     /// The data of the last processed scan, from which the next births are drawn.
     previous: Vec<ReceiverScan>,
-    /// Per-particle log likelihood ratio of the last update, kept to avoid reallocating.
-    log_ratio: Vec<f64>,
+    /// Per-particle likelihood ratio of the last update, kept to avoid reallocating.
+    ratio: Vec<ScaledRatio>,
+    /// The resampler's output buffer, swapped with `particles`: a fresh allocation of this
+    /// size every scan costs page faults that showed in the profile.
+    resampled_buffer: Vec<State>,
 }
 
 /// How the config pieces failed validation, with the table they belong to.
-fn validated(target: &TargetModel, sensor: &SensorModel, config: &FilterConfig, area: &Area) -> Result<(), ConfigError> {
+fn validated(
+    target: &TargetModel,
+    sensor: &SensorModel,
+    config: &FilterConfig,
+    area: &Area,
+) -> Result<(), ConfigError> {
     target.validate().map_err(|e| e.within("target"))?;
     sensor.validate().map_err(|e| e.within("sensor"))?;
     config.validate().map_err(|e| e.within("filter"))?;
@@ -130,9 +147,16 @@ impl BernoulliFilter {
         validated(&target, &sensor, &config, &area)?;
         let mut rng = stream(seed, 0, Purpose::FilterInit);
         let particles = (0..config.particles)
-            .map(|_| state(area.sample_uniform(&mut rng), birth_velocity(&config, &mut rng)))
+            .map(|_| {
+                state(
+                    area.sample_uniform(&mut rng),
+                    birth_velocity(&config, &mut rng),
+                )
+            })
             .collect();
-        Ok(Self::assemble(target, sensor, config, area, seed, particles))
+        Ok(Self::assemble(
+            target, sensor, config, area, seed, particles,
+        ))
     }
 
     /// A filter that starts from the given particles (equally weighted) and q_0.
@@ -146,9 +170,14 @@ impl BernoulliFilter {
     ) -> Result<Self, ConfigError> {
         validated(&target, &sensor, &config, &area)?;
         if particles.is_empty() {
-            return Err(ConfigError::new("filter.particles", "the initial particle set is empty"));
+            return Err(ConfigError::new(
+                "filter.particles",
+                "the initial particle set is empty",
+            ));
         }
-        Ok(Self::assemble(target, sensor, config, area, seed, particles))
+        Ok(Self::assemble(
+            target, sensor, config, area, seed, particles,
+        ))
     }
 
     fn assemble(
@@ -162,6 +191,8 @@ impl BernoulliFilter {
         let n = particles.len();
         Self {
             motion: target.sampler(),
+            jittered_motion: target.jittered_sampler(config.resample_jitter),
+            resampled: false,
             presence: target.initial_presence,
             target,
             sensor,
@@ -171,7 +202,8 @@ impl BernoulliFilter {
             particles,
             weights: vec![1.0 / n as f64; n],
             previous: Vec::new(),
-            log_ratio: Vec::new(),
+            ratio: Vec::new(),
+            resampled_buffer: Vec::new(),
         }
     }
 
@@ -202,7 +234,12 @@ impl BernoulliFilter {
 
     /// One full scan: predict (with births from the previous scan's contacts), update with
     /// every receiver's contacts of `scan`, resample.
-    pub fn step<D: DetectionModel + ?Sized>(&mut self, scan: u64, data: &[ReceiverScan], detection: &D) -> ScanEstimate {
+    pub fn step<D: DetectionModel + ?Sized>(
+        &mut self,
+        scan: u64,
+        data: &[ReceiverScan],
+        detection: &D,
+    ) -> ScanEstimate {
         let predicted_presence = self.predict(scan);
         let estimate = self.update(scan, predicted_presence, data, detection);
         self.resample(scan);
@@ -217,8 +254,13 @@ impl BernoulliFilter {
         let q = self.presence;
         let predicted = self.target.predict_presence(q);
         let mut rng = stream(self.seed, scan, Purpose::FilterPredict);
+        let motion = if self.resampled {
+            self.jittered_motion
+        } else {
+            self.motion
+        };
         for x in &mut self.particles {
-            *x = self.motion.sample(x, &mut rng);
+            *x = motion.sample(x, &mut rng);
         }
         let survivor_mass = self.target.survival_probability * q;
         let birth_mass = if self.config.births > 0 {
@@ -266,7 +308,8 @@ impl BernoulliFilter {
                 let from_contact = (i < births - uniform).then(|| {
                     let (data, contact) = sources[i % sources.len()];
                     let sampled = Contact {
-                        range_m: contact.range_m + noise.sigma_range_m * rng.sample::<f64, _>(StandardNormal),
+                        range_m: contact.range_m
+                            + noise.sigma_range_m * rng.sample::<f64, _>(StandardNormal),
                         bearing_rad: contact.bearing_rad
                             + noise.sigma_bearing_rad() * rng.sample::<f64, _>(StandardNormal),
                     };
@@ -296,34 +339,66 @@ impl BernoulliFilter {
     ) -> ScanEstimate {
         let terms: Vec<ContactLikelihood> = data
             .iter()
-            .map(|d| ContactLikelihood::new(&d.receiver, d.source, &d.contacts, &self.sensor, self.config.gate_sigmas))
+            .map(|d| {
+                ContactLikelihood::new(
+                    &d.receiver,
+                    d.source,
+                    &d.contacts,
+                    &self.sensor,
+                    self.config.gate_sigmas,
+                )
+            })
             .collect();
-        self.log_ratio.clear();
-        self.log_ratio.reserve(self.particles.len());
-        let mut max_log = f64::NEG_INFINITY;
+        self.ratio.clear();
+        self.ratio.reserve(self.particles.len());
+        let mut needs_logs = false;
         for x in &self.particles {
-            let log_l = log_likelihood_ratio(x, data, &terms, detection);
-            max_log = max_log.max(log_l);
-            self.log_ratio.push(log_l);
+            let ratio = likelihood_ratio(x, data, &terms, detection);
+            needs_logs |= ratio.log_scale != 0.0;
+            self.ratio.push(ratio);
         }
 
         // I is taken relative to the predicted weights' own total, so that data carrying no
         // information (l = 1 everywhere) give I = 1 exactly, not 1 plus rounding.
         let prior_total: f64 = self.weights.iter().sum();
-        let mut scaled_integral = 0.0;
-        if max_log > f64::NEG_INFINITY {
-            for (w, &log_l) in self.weights.iter_mut().zip(&self.log_ratio) {
-                *w *= (log_l - max_log).exp();
-                scaled_integral += *w;
+        let log_integral = if needs_logs {
+            // Some l(x) left the range where plain products are safe: weigh in log space,
+            // relative to the largest.
+            let max_log = self
+                .ratio
+                .iter()
+                .map(ScaledRatio::ln)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let mut scaled = 0.0;
+            if max_log > f64::NEG_INFINITY {
+                for (w, r) in self.weights.iter_mut().zip(&self.ratio) {
+                    *w *= (r.ln() - max_log).exp();
+                    scaled += *w;
+                }
             }
-        }
-        let log_integral = if scaled_integral > 0.0 {
-            (scaled_integral / prior_total).ln() + max_log
+            if scaled > 0.0 {
+                (scaled / prior_total).ln() + max_log
+            } else {
+                f64::NEG_INFINITY
+            }
         } else {
-            f64::NEG_INFINITY
+            // Every l(x) is within [1e-200, 1e200] and the heaviest weights are at least
+            // 1 / (N + B), so the plain products can neither overflow nor lose the total to
+            // underflow, and no logarithm is needed.
+            let mut total = 0.0;
+            for (w, r) in self.weights.iter_mut().zip(&self.ratio) {
+                *w *= r.product;
+                total += *w;
+            }
+            if total > 0.0 {
+                (total / prior_total).ln()
+            } else {
+                f64::NEG_INFINITY
+            }
         };
-        if scaled_integral > 0.0 {
-            let inv = 1.0 / scaled_integral;
+        let total: f64 = self.weights.iter().sum();
+        if log_integral > f64::NEG_INFINITY && total > 0.0 {
+            let inv = 1.0 / total;
             for w in &mut self.weights {
                 *w *= inv;
             }
@@ -347,8 +422,8 @@ impl BernoulliFilter {
         }
     }
 
-    /// Step 3: systematic resampling back to N equally weighted particles, then the
-    /// regularising jitter.
+    /// Step 3: systematic resampling back to N equally weighted particles. The regularising
+    /// jitter is drawn with the next prediction.
     pub fn resample(&mut self, scan: u64) {
         let n = self.config.particles;
         let mut rng = stream(self.seed, scan, Purpose::FilterResample);
@@ -357,7 +432,9 @@ impl BernoulliFilter {
         let mut cumulative = 0.0;
         let mut source = 0usize;
         let last = self.particles.len() - 1;
-        let mut chosen = Vec::with_capacity(n);
+        let mut chosen = std::mem::take(&mut self.resampled_buffer);
+        chosen.clear();
+        chosen.reserve(n);
         for _ in 0..n {
             while source < last && cumulative + self.weights[source] < threshold {
                 cumulative += self.weights[source];
@@ -366,16 +443,10 @@ impl BernoulliFilter {
             chosen.push(self.particles[source]);
             threshold += step;
         }
-        if self.config.resample_jitter > 0.0 {
-            let mut rng = stream(self.seed, scan, Purpose::FilterJitter);
-            let jitter = self.motion.scaled(self.config.resample_jitter);
-            for x in &mut chosen {
-                *x += jitter.draw(&mut rng);
-            }
-        }
-        self.particles = chosen;
+        self.resampled_buffer = std::mem::replace(&mut self.particles, chosen);
         self.weights.clear();
         self.weights.resize(n, step);
+        self.resampled = true;
     }
 }
 
@@ -386,18 +457,32 @@ fn birth_velocity(config: &FilterConfig, rng: &mut StreamRng) -> Vec2 {
     )
 }
 
-/// ln l(x) for one particle. The product over receivers is formed directly and folded into
-/// a log only when it leaves a safe range, so the common case costs one logarithm.
+/// A likelihood ratio l = product * exp(log_scale): the product over receivers is formed
+/// directly and folded into `log_scale` only when it leaves a safe range, so the common case
+/// costs no logarithm at all.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ScaledRatio {
+    product: f64,
+    log_scale: f64,
+}
+
+impl ScaledRatio {
+    fn ln(&self) -> f64 {
+        self.log_scale + self.product.ln()
+    }
+}
+
+/// l(x) = prod_s [1 - P_D,s(x) + P_D,s(x) sum_j f_t(z_sj | x) / (lambda c)] for one particle.
 #[inline]
-fn log_likelihood_ratio<D: DetectionModel + ?Sized>(
+fn likelihood_ratio<D: DetectionModel + ?Sized>(
     x: &State,
     data: &[ReceiverScan],
     terms: &[ContactLikelihood],
     detection: &D,
-) -> f64 {
+) -> ScaledRatio {
     let p = position(x);
     let mut product = 1.0;
-    let mut log_sum = 0.0;
+    let mut log_scale = 0.0;
     for (d, term) in data.iter().zip(terms) {
         let pd = detection.detection_probability(x, &d.receiver, d.source);
         if pd <= 0.0 {
@@ -406,11 +491,11 @@ fn log_likelihood_ratio<D: DetectionModel + ?Sized>(
         let sum = term.ratio_sum(p);
         product *= 1.0 - pd + pd * sum;
         if !(1e-200..=1e200).contains(&product) {
-            log_sum += product.ln();
+            log_scale += product.ln();
             product = 1.0;
         }
     }
-    log_sum + product.ln()
+    ScaledRatio { product, log_scale }
 }
 
 /// q = q- I / (1 - q- + q- I), evaluated from ln I without overflow.

@@ -34,6 +34,50 @@ pub(crate) fn wrap_difference(d: f64) -> f64 {
     }
 }
 
+/// atan2(y, x) to within 1e-8 rad, by an odd polynomial fitted to atan on [0, 1] (degree 17,
+/// least squares at Chebyshev nodes) and octant reduction. The filter's inner loop needs a
+/// bearing per particle, and libm's atan2 dominated its profile; the error is 1e-6 of the
+/// smallest bearing noise anyone configures. Pure arithmetic, so it gives the same bits on
+/// every platform.
+#[inline]
+pub fn fast_atan2(y: f64, x: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    const C: [f64; 9] = [
+        0.999_999_905_545_710_2,
+        -0.333_326_578_525_957_15,
+        0.199_865_374_891_382_15,
+        -0.141_643_333_750_839_23,
+        0.105_073_197_869_089_81,
+        -0.072_479_506_620_822_7,
+        0.039_899_560_038_549_84,
+        -0.014_458_697_067_175_99,
+        0.002_468_246_624_644_273,
+    ];
+    let (ax, ay) = (x.abs(), y.abs());
+    let (num, den) = if ay > ax { (ax, ay) } else { (ay, ax) };
+    if den == 0.0 {
+        return 0.0;
+    }
+    let a = num / den;
+    let s = a * a;
+    let mut p = C[8];
+    for &c in C[..8].iter().rev() {
+        p = p * s + c;
+    }
+    let mut r = a * p;
+    if ay > ax {
+        r = FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = PI - r;
+    }
+    if y < 0.0 {
+        -r
+    } else {
+        r
+    }
+}
+
 /// An axis-aligned rectangle: where the target is searched for and uniform births land.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -45,7 +89,12 @@ pub struct Area {
 }
 
 impl Area {
-    pub fn new(x_min_m: f64, x_max_m: f64, y_min_m: f64, y_max_m: f64) -> Result<Self, ConfigError> {
+    pub fn new(
+        x_min_m: f64,
+        x_max_m: f64,
+        y_min_m: f64,
+        y_max_m: f64,
+    ) -> Result<Self, ConfigError> {
         let area = Self {
             x_min_m,
             x_max_m,
@@ -120,9 +169,33 @@ mod tests {
         }
 
         #[test]
+        fn fast_atan2_matches_libm(y in -1e4f64..1e4, x in -1e4f64..1e4) {
+            prop_assert!((fast_atan2(y, x) - y.atan2(x)).abs() < 1e-8);
+        }
+
+        #[test]
         fn wrap_difference_matches_wrap_angle(a in -PI..PI, b in -PI..PI) {
             prop_assert!((wrap_difference(a - b) - wrap_angle(a - b)).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn fast_atan2_on_the_axes_and_diagonals() {
+        for (y, x) in [
+            (0.0, 1.0),
+            (1.0, 0.0),
+            (0.0, -1.0),
+            (-1.0, 0.0),
+            (1.0, 1.0),
+            (-1.0, -1.0),
+            (2.0, -2.0),
+        ] {
+            assert!(
+                (fast_atan2(y, x) - f64::atan2(y, x)).abs() < 1e-8,
+                "({y}, {x})"
+            );
+        }
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
     }
 
     #[test]

@@ -21,8 +21,6 @@ pub enum Purpose {
     FilterBirth,
     /// The systematic resampler's offset.
     FilterResample,
-    /// The regularising jitter after resampling.
-    FilterJitter,
     /// The true target's motion.
     TruthMotion,
     /// One receiver's contacts (detection draw, noise, clutter).
@@ -36,7 +34,6 @@ impl Purpose {
             Purpose::FilterPredict => 2,
             Purpose::FilterBirth => 3,
             Purpose::FilterResample => 4,
-            Purpose::FilterJitter => 5,
             Purpose::TruthMotion => 16,
             Purpose::Contacts { receiver } => (1 << 32) | u64::from(receiver),
         }
@@ -83,7 +80,10 @@ mod tests {
         assert_ne!(base, first(8, 3, Purpose::FilterBirth));
         assert_ne!(base, first(7, 4, Purpose::FilterBirth));
         assert_ne!(base, first(7, 3, Purpose::FilterPredict));
-        assert_ne!(first(7, 3, Purpose::Contacts { receiver: 0 }), first(7, 3, Purpose::Contacts { receiver: 1 }));
+        assert_ne!(
+            first(7, 3, Purpose::Contacts { receiver: 0 }),
+            first(7, 3, Purpose::Contacts { receiver: 1 })
+        );
     }
 
     #[test]

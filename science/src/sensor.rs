@@ -11,7 +11,7 @@ use rand_distr::{Distribution, Poisson, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{positive, ConfigError};
-use crate::geometry::{wrap_angle, wrap_difference, Vec2};
+use crate::geometry::{fast_atan2, wrap_angle, wrap_difference, Vec2};
 use crate::target::{position, State};
 
 /// What a receiver can tell about the bearing of a contact.
@@ -154,7 +154,8 @@ impl MeasurementSpace {
     /// Its volume in metre-radians; zero when the receiver is farther from the source than
     /// the largest range it processes.
     pub fn volume(&self) -> f64 {
-        (self.range_max_m - self.range_min_m).max(0.0) * (self.bearing_max_rad - self.bearing_min_rad)
+        (self.range_max_m - self.range_min_m).max(0.0)
+            * (self.bearing_max_rad - self.bearing_min_rad)
     }
 
     /// The clutter density c(z) = 1 / volume.
@@ -210,7 +211,11 @@ impl Receiver {
     pub fn observe(&self, target: Vec2, source: Vec2) -> Contact {
         Contact {
             range_m: bistatic_range(target, self.position, source),
-            bearing_rad: self.reported_bearing(relative_bearing(target, self.position, self.heading_rad)),
+            bearing_rad: self.reported_bearing(relative_bearing(
+                target,
+                self.position,
+                self.heading_rad,
+            )),
         }
     }
 
@@ -228,7 +233,7 @@ impl Receiver {
         let b = contact.range_m;
         let direct_sq = d.norm_squared();
         // |r u - d| = b - r  =>  r = (b^2 - |d|^2) / (2 (b - u.d)).
-        if !(b * b > direct_sq) || b <= 0.0 {
+        if b.is_nan() || b <= 0.0 || b * b <= direct_sq {
             return None;
         }
         let r = (b * b - direct_sq) / (2.0 * (b - u.dot(&d)));
@@ -252,7 +257,13 @@ impl Receiver {
     /// `target`. For a line array the folded two-hypothesis mixture
     /// N(b; b(x), s_b^2) [N(theta_P; theta(x), s_t^2) + N(theta_P; -theta(x), s_t^2)], with
     /// bearing differences taken on the circle so that it stays a density at endfire.
-    pub fn target_density(&self, contact: &Contact, target: Vec2, source: Vec2, noise: &SensorNoise) -> f64 {
+    pub fn target_density(
+        &self,
+        contact: &Contact,
+        target: Vec2,
+        source: Vec2,
+        noise: &SensorNoise,
+    ) -> f64 {
         let sigma_t = noise.sigma_bearing_rad();
         let predicted = bistatic_range(target, self.position, source);
         let theta = relative_bearing(target, self.position, self.heading_rad);
@@ -262,7 +273,9 @@ impl Receiver {
                 normal_pdf(wrap_difference(contact.bearing_rad - theta), sigma_t)
                     + normal_pdf(wrap_difference(contact.bearing_rad + theta), sigma_t)
             }
-            ArrayKind::RangeBearing => normal_pdf(wrap_difference(contact.bearing_rad - theta), sigma_t),
+            ArrayKind::RangeBearing => {
+                normal_pdf(wrap_difference(contact.bearing_rad - theta), sigma_t)
+            }
         };
         range_term * bearing_term
     }
@@ -285,7 +298,8 @@ impl Receiver {
                 let p = position(state);
                 let noise_b: f64 = rng.sample(StandardNormal);
                 let noise_t: f64 = rng.sample(StandardNormal);
-                let range = bistatic_range(p, self.position, source) + sensor.noise.sigma_range_m * noise_b;
+                let range =
+                    bistatic_range(p, self.position, source) + sensor.noise.sigma_range_m * noise_b;
                 let theta = relative_bearing(p, self.position, self.heading_rad)
                     + sensor.noise.sigma_bearing_rad() * noise_t;
                 if range <= space.range_max_m {
@@ -303,7 +317,8 @@ impl Receiver {
                 .unwrap_or(0);
             for _ in 0..count {
                 contacts.push(Contact {
-                    range_m: space.range_min_m + (space.range_max_m - space.range_min_m) * rng.random::<f64>(),
+                    range_m: space.range_min_m
+                        + (space.range_max_m - space.range_min_m) * rng.random::<f64>(),
                     bearing_rad: space.bearing_min_rad
                         + (space.bearing_max_rad - space.bearing_min_rad) * rng.random::<f64>(),
                 });
@@ -314,7 +329,10 @@ impl Receiver {
         if let Some(i) = target_index {
             contacts.swap(0, i);
         }
-        DrawnContacts { contacts, target_index }
+        DrawnContacts {
+            contacts,
+            target_index,
+        }
     }
 }
 
@@ -345,7 +363,13 @@ pub struct ContactLikelihood {
 impl ContactLikelihood {
     /// `gate_sigmas`: contacts farther than this many standard deviations in range or
     /// bearing contribute at most exp(-gate^2 / 2) of their peak and are skipped.
-    pub fn new(receiver: &Receiver, source: Vec2, contacts: &[Contact], sensor: &SensorModel, gate_sigmas: f64) -> Self {
+    pub fn new(
+        receiver: &Receiver,
+        source: Vec2,
+        contacts: &[Contact],
+        sensor: &SensorModel,
+        gate_sigmas: f64,
+    ) -> Self {
         let sigma_b = sensor.noise.sigma_range_m;
         let sigma_t = sensor.noise.sigma_bearing_rad();
         let space = receiver.measurement_space(source, &sensor.clutter);
@@ -354,7 +378,8 @@ impl ContactLikelihood {
         let scale = space.volume() / sensor.clutter.mean_count / (TAU * sigma_b * sigma_t);
         Self {
             receiver: receiver.position,
-            heading_rad: receiver.heading_rad,
+            // Wrapped once here so that the inner loop's bearing needs one conditional.
+            heading_rad: wrap_angle(receiver.heading_rad),
             source,
             folded: receiver.kind == ArrayKind::TowedLine,
             ranges: contacts.iter().map(|c| c.range_m).collect(),
@@ -387,7 +412,7 @@ impl ContactLikelihood {
             }
             if theta.is_nan() {
                 let d = target - self.receiver;
-                theta = wrap_angle(d.y.atan2(d.x) - self.heading_rad);
+                theta = wrap_difference(fast_atan2(d.y, d.x) - self.heading_rad);
             }
             let range_exponent = db * db * self.half_inv_var_range;
             let dt = wrap_difference(bearing - theta);
@@ -508,7 +533,9 @@ mod tests {
             let space = receiver.measurement_space(source, &sensor.clutter);
             let intensity = sensor.clutter.mean_count * space.clutter_density();
             let exact: f64 = contacts.iter().map(|c| receiver.target_density(c, target, source, &sensor.noise) / intensity).sum();
-            prop_assert!((fast - exact).abs() <= 1e-9 * exact + 1e-12 * (1.0 + exact), "fast {fast} exact {exact}");
+            // fast_atan2 is within 1e-8 rad: at 0.15 rad off a 2 degree sigma that moves the
+            // term by d * 1e-8 / sigma^2, about 1e-6 of it.
+            prop_assert!((fast - exact).abs() <= 1e-5 * exact + 1e-12, "fast {fast} exact {exact}");
         }
     }
 
@@ -521,14 +548,25 @@ mod tests {
             ArrayKind::RangeBearing => (-PI, PI),
         };
         let (nb, nt) = (400, 20_000);
-        let (b_lo, b_hi) = (b0 - 10.0 * noise.sigma_range_m, b0 + 10.0 * noise.sigma_range_m);
+        let (b_lo, b_hi) = (
+            b0 - 10.0 * noise.sigma_range_m,
+            b0 + 10.0 * noise.sigma_range_m,
+        );
         let (db, dt) = ((b_hi - b_lo) / nb as f64, (hi - lo) / nt as f64);
         let mut total = 0.0;
         for i in 0..nb {
             let range_m = b_lo + (i as f64 + 0.5) * db;
             for j in 0..nt {
                 let bearing_rad = lo + (j as f64 + 0.5) * dt;
-                total += receiver.target_density(&Contact { range_m, bearing_rad }, target, source, &noise);
+                total += receiver.target_density(
+                    &Contact {
+                        range_m,
+                        bearing_rad,
+                    },
+                    target,
+                    source,
+                    &noise,
+                );
             }
         }
         total * db * dt
@@ -540,11 +578,18 @@ mod tests {
         // Broadside, near endfire forward, near endfire aft, and off the axis on starboard.
         for bearing_deg in [70.0f64, 1.0, 179.0, -120.0] {
             for kind in [ArrayKind::TowedLine, ArrayKind::RangeBearing] {
-                let receiver = Receiver { position: Vec2::new(0.0, 0.0), heading_rad: 0.4, kind };
+                let receiver = Receiver {
+                    position: Vec2::new(0.0, 0.0),
+                    heading_rad: 0.4,
+                    kind,
+                };
                 let direction = 0.4 + bearing_deg.to_radians();
                 let target = 3000.0 * Vec2::new(direction.cos(), direction.sin());
                 let integral = integrate(&receiver, target, source);
-                assert!((integral - 1.0).abs() < 1e-3, "{kind:?} at {bearing_deg} deg: {integral}");
+                assert!(
+                    (integral - 1.0).abs() < 1e-3,
+                    "{kind:?} at {bearing_deg} deg: {integral}"
+                );
             }
         }
     }
@@ -553,7 +598,10 @@ mod tests {
     fn no_ellipse_inside_the_direct_path() {
         let receiver = line(0.0, 0.0, 0.0);
         let source = Vec2::new(1000.0, 0.0);
-        let contact = Contact { range_m: 999.0, bearing_rad: 1.0 };
+        let contact = Contact {
+            range_m: 999.0,
+            bearing_rad: 1.0,
+        };
         assert_eq!(receiver.invert(&contact, Side::Port, source), None);
     }
 
@@ -589,7 +637,12 @@ mod tests {
         let mut rng = crate::rng::stream(4, 0, crate::rng::Purpose::Contacts { receiver: 0 });
         let scans = 10_000;
         let detected = (0..scans)
-            .filter(|_| receiver.draw_contacts(source, Some((&target, 0.7)), &sensor, &mut rng).target_index.is_some())
+            .filter(|_| {
+                receiver
+                    .draw_contacts(source, Some((&target, 0.7)), &sensor, &mut rng)
+                    .target_index
+                    .is_some()
+            })
             .count();
         let rate = detected as f64 / scans as f64;
         assert!((rate - 0.7).abs() < 0.02, "detection rate {rate}");

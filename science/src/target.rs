@@ -92,7 +92,19 @@ impl TargetModel {
 
     /// A sampler of F x + v with v ~ N(0, Q), its Cholesky factor computed once.
     pub fn sampler(&self) -> MotionSampler {
+        self.jittered_sampler(0.0)
+    }
+
+    /// A sampler of F (x + e) + v with e ~ N(0, jitter^2 Q) and v ~ N(0, Q): the prediction of
+    /// a particle that was jittered after resampling, drawn in one step as
+    /// F x + N(0, Q + jitter^2 F Q F^T), which is the same distribution at half the draws.
+    pub fn jittered_sampler(&self, jitter: f64) -> MotionSampler {
         let (a, b, c) = self.axis_covariance();
+        let (t, j2) = (self.scan_period_s, jitter * jitter);
+        // Per axis, F Q F^T = [[a + 2 b T + c T^2, b + c T], [b + c T, c]].
+        let a = a + j2 * (a + 2.0 * b * t + c * t * t);
+        let b = b + j2 * (b + c * t);
+        let c = c * (1.0 + j2);
         let l11 = a.sqrt();
         let l21 = b / l11;
         let l22 = (c - l21 * l21).max(0.0).sqrt();
@@ -130,16 +142,6 @@ impl MotionSampler {
     #[inline]
     pub fn sample<R: Rng + ?Sized>(&self, x: &State, rng: &mut R) -> State {
         self.model.propagate(x) + self.noise.draw(rng)
-    }
-
-    /// Noise distributed as N(0, factor^2 Q).
-    pub fn scaled(&self, factor: f64) -> ProcessNoise {
-        let n = self.noise;
-        ProcessNoise {
-            l11: factor * n.l11,
-            l21: factor * n.l21,
-            l22: factor * n.l22,
-        }
     }
 }
 
@@ -209,6 +211,35 @@ mod tests {
                     "entry ({i},{j}): sampled {} vs Q {}",
                     cov[(i, j)],
                     q[(i, j)]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn jittered_sampler_adds_the_propagated_jitter_covariance() {
+        let m = model();
+        let jitter = 0.5;
+        let sampler = m.jittered_sampler(jitter);
+        let mut rng = stream(2, 0, Purpose::FilterPredict);
+        let x = State::new(0.0, 1.0, 0.0, -1.0);
+        let mean = m.propagate(&x);
+        let n = 200_000;
+        let mut cov = nalgebra::Matrix4::zeros();
+        for _ in 0..n {
+            let d = sampler.sample(&x, &mut rng) - mean;
+            cov += d * d.transpose();
+        }
+        cov /= n as f64;
+        let f = m.transition();
+        let q = m.process_covariance();
+        let expected = q + jitter * jitter * f * q * f.transpose();
+        for i in 0..4 {
+            for j in 0..4 {
+                let scale = (expected[(i, i)] * expected[(j, j)]).sqrt();
+                assert!(
+                    (cov[(i, j)] - expected[(i, j)]).abs() < 0.02 * scale,
+                    "entry ({i},{j})"
                 );
             }
         }

@@ -104,7 +104,12 @@ impl Scenario {
                 let receiver = track.at(scan, period);
                 let mut rng = stream(seed, scan, Purpose::Contacts { receiver: i as u32 });
                 let pd = self.detection.probability;
-                let drawn = receiver.draw_contacts(self.source, truth.as_ref().map(|x| (x, pd)), &self.sensor, &mut rng);
+                let drawn = receiver.draw_contacts(
+                    self.source,
+                    truth.as_ref().map(|x| (x, pd)),
+                    &self.sensor,
+                    &mut rng,
+                );
                 ReceiverScan {
                     receiver,
                     source: self.source,
@@ -115,7 +120,8 @@ impl Scenario {
     }
 
     fn run(&self, seed: u64, scans: u64) -> Outcome {
-        let mut filter = BernoulliFilter::new(target_model(), self.sensor, config(), area(), seed).unwrap();
+        let mut filter =
+            BernoulliFilter::new(target_model(), self.sensor, config(), area(), seed).unwrap();
         let mut estimates = Vec::new();
         let mut truth = Vec::new();
         for scan in 1..=scans {
@@ -137,7 +143,10 @@ fn crossing_pair(target: Option<State>, pd: f64, clutter: f64) -> Scenario {
     Scenario {
         sensor: sensor(clutter),
         source: Vec2::new(6500.0, 6500.0),
-        receivers: vec![Track::fixed(7500.0, 4000.0, FRAC_PI_2), Track::fixed(4500.0, 7500.0, 0.0)],
+        receivers: vec![
+            Track::fixed(7500.0, 4000.0, FRAC_PI_2),
+            Track::fixed(4500.0, 7500.0, 0.0),
+        ],
         target,
         detection: ConstantDetection::new(pd).unwrap(),
     }
@@ -167,11 +176,22 @@ fn without_a_target_presence_falls_below_005_within_20_scans_and_stays_low() {
     let scenario = crossing_pair(None, 0.9, 10.0);
     for seed in [1, 2, 3] {
         let out = scenario.run(seed, 60);
-        let first_low = out.estimates.iter().position(|e| e.presence < 0.05).map(|i| i + 1);
-        assert!(matches!(first_low, Some(k) if k <= 20), "seed {seed}: first scan below 0.05: {first_low:?}");
+        let first_low = out
+            .estimates
+            .iter()
+            .position(|e| e.presence < 0.05)
+            .map(|i| i + 1);
+        assert!(
+            matches!(first_low, Some(k) if k <= 20),
+            "seed {seed}: first scan below 0.05: {first_low:?}"
+        );
         let after = &out.estimates[first_low.unwrap()..];
         let excursions = after.iter().filter(|e| e.presence >= 0.05).count();
-        assert!(excursions * 20 <= after.len(), "seed {seed}: {excursions} scans of {} at or above 0.05", after.len());
+        assert!(
+            excursions * 20 <= after.len(),
+            "seed {seed}: {excursions} scans of {} at or above 0.05",
+            after.len()
+        );
         let worst = after.iter().map(|e| e.presence).fold(0.0, f64::max);
         assert!(worst < 0.5, "seed {seed}: presence rose to {worst}");
     }
@@ -182,8 +202,15 @@ fn with_a_target_presence_exceeds_095_within_10_scans_and_the_estimate_converges
     let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
     for seed in [1, 2, 3] {
         let out = scenario.run(seed, 40);
-        let first_high = out.estimates.iter().position(|e| e.presence > 0.95).map(|i| i + 1);
-        assert!(matches!(first_high, Some(k) if k <= 10), "seed {seed}: first scan above 0.95: {first_high:?}");
+        let first_high = out
+            .estimates
+            .iter()
+            .position(|e| e.presence > 0.95)
+            .map(|i| i + 1);
+        assert!(
+            matches!(first_high, Some(k) if k <= 10),
+            "seed {seed}: first scan above 0.95: {first_high:?}"
+        );
 
         // Bound: with the lines of sight crossing at about 90 degrees, each axis is fixed by
         // one receiver's bistatic range. A range error sigma_b moves the position by
@@ -196,12 +223,19 @@ fn with_a_target_presence_exceeds_095_within_10_scans_and_the_estimate_converges
             .zip(&out.truth[15..])
             .map(|(e, truth)| {
                 let error = (e.mean_position() - position(truth.as_ref().unwrap())).norm();
-                assert!(error < 75.0, "seed {seed} scan {}: error {error:.1} m", e.scan);
+                assert!(
+                    error < 75.0,
+                    "seed {seed} scan {}: error {error:.1} m",
+                    e.scan
+                );
                 error
             })
             .collect();
         let mean_error = errors.iter().sum::<f64>() / errors.len() as f64;
-        assert!(mean_error < 25.0, "seed {seed}: mean error {mean_error:.1} m");
+        assert!(
+            mean_error < 25.0,
+            "seed {seed}: mean error {mean_error:.1} m"
+        );
         assert!(out.estimates[15..].iter().all(|e| e.presence > 0.95));
     }
 }
@@ -214,12 +248,26 @@ fn with_zero_detection_probability_only_the_markov_chain_moves_presence() {
     let mut q = model.initial_presence;
     for (a, b) in with_data.estimates.iter().zip(&without_target.estimates) {
         q = model.predict_presence(q);
-        assert!((a.presence - q).abs() < 1e-12, "scan {}: {} vs chain {q}", a.scan, a.presence);
-        assert_eq!(a.presence.to_bits(), b.presence.to_bits(), "scan {}", a.scan);
+        assert!(
+            (a.presence - q).abs() < 1e-12,
+            "scan {}: {} vs chain {q}",
+            a.scan,
+            a.presence
+        );
+        assert_eq!(
+            a.presence.to_bits(),
+            b.presence.to_bits(),
+            "scan {}",
+            a.scan
+        );
         assert_eq!(a.log_likelihood_ratio, 0.0);
     }
     let last = with_data.estimates.last().unwrap().presence;
-    assert!((last - model.stationary_presence()).abs() < 1e-3, "presence {last} vs {}", model.stationary_presence());
+    assert!(
+        (last - model.stationary_presence()).abs() < 1e-3,
+        "presence {last} vs {}",
+        model.stationary_presence()
+    );
 }
 
 /// One line array on an eastbound leg, with the source on its track line: the ghost is the
@@ -247,36 +295,49 @@ fn straight_leg(extra_receiver: bool) -> Scenario {
 fn mode_masses(scenario: &Scenario, seed: u64, scans: u64, births: usize) -> (f64, f64) {
     let mut cfg = config();
     cfg.births = births;
-    let mut filter = BernoulliFilter::new(target_model(), scenario.sensor, cfg, area(), seed).unwrap();
+    let mut filter =
+        BernoulliFilter::new(target_model(), scenario.sensor, cfg, area(), seed).unwrap();
     for scan in 1..=scans {
         filter.step(scan, &scenario.data(seed, scan), &scenario.detection);
     }
     let truth = position(&scenario.truth_at(scans).unwrap());
     let ghost = Vec2::new(truth.x, 2.0 * 5000.0 - truth.y);
-    (mass_near(&filter, truth, 400.0), mass_near(&filter, ghost, 400.0))
+    (
+        mass_near(&filter, truth, 400.0),
+        mass_near(&filter, ghost, 400.0),
+    )
 }
 
 #[test]
 fn the_update_cannot_tell_a_line_array_ghost_from_the_target() {
     let scenario = straight_leg(false);
     let mirror = |x: &State| State::new(x[0], x[1], 2.0 * 5000.0 - x[2], -x[3]);
-    let mut filter = BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), 3).unwrap();
+    let mut filter =
+        BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), 3).unwrap();
     let mut informative = 0;
     for scan in 1..=12 {
         let data = scenario.data(3, scan);
         let terms: Vec<ContactLikelihood> = data
             .iter()
-            .map(|d| ContactLikelihood::new(&d.receiver, d.source, &d.contacts, &scenario.sensor, 6.0))
+            .map(|d| {
+                ContactLikelihood::new(&d.receiver, d.source, &d.contacts, &scenario.sensor, 6.0)
+            })
             .collect();
         for x in filter.particles() {
-            let a = log_likelihood_ratio(x, &data, &terms, &scenario.detection);
-            let b = log_likelihood_ratio(&mirror(x), &data, &terms, &scenario.detection);
-            assert!((a - b).abs() < 1e-9 * (1.0 + a.abs()), "{x:?}: {a} vs mirror {b}");
+            let a = likelihood_ratio(x, &data, &terms, &scenario.detection).ln();
+            let b = likelihood_ratio(&mirror(x), &data, &terms, &scenario.detection).ln();
+            assert!(
+                (a - b).abs() < 1e-9 * (1.0 + a.abs()),
+                "{x:?}: {a} vs mirror {b}"
+            );
             informative += usize::from(a > 0.0);
         }
         filter.step(scan, &data, &scenario.detection);
     }
-    assert!(informative > 50, "only {informative} particles near a contact");
+    assert!(
+        informative > 50,
+        "only {informative} particles near a contact"
+    );
 }
 
 #[test]
@@ -292,10 +353,16 @@ fn one_line_array_on_a_straight_leg_keeps_target_and_ghost() {
     let mut both_kept = 0;
     for seed in seeds.clone() {
         let (target, ghost) = mode_masses(&scenario, seed, 20, 5_000);
-        assert!(target + ghost > 0.9, "seed {seed}: target {target:.3} + ghost {ghost:.3}");
+        assert!(
+            target + ghost > 0.9,
+            "seed {seed}: target {target:.3} + ghost {ghost:.3}"
+        );
         both_kept += usize::from(target > 0.1 && ghost > 0.1);
     }
-    assert!(both_kept * 2 >= seeds.count(), "both modes kept in only {both_kept} of 12 runs");
+    assert!(
+        both_kept * 2 >= seeds.count(),
+        "both modes kept in only {both_kept} of 12 runs"
+    );
 }
 
 #[test]
@@ -303,7 +370,10 @@ fn a_second_heading_collapses_the_ghost() {
     let scenario = straight_leg(true);
     for seed in 1..=4 {
         let (target, ghost) = mode_masses(&scenario, seed, 20, 5_000);
-        assert!(target > 0.9 && ghost < 0.02, "seed {seed}: target {target:.3}, ghost {ghost:.3}");
+        assert!(
+            target > 0.9 && ghost < 0.02,
+            "seed {seed}: target {target:.3}, ghost {ghost:.3}"
+        );
     }
 }
 
@@ -319,7 +389,11 @@ fn same_seed_same_bits_different_seed_different_posterior() {
     assert_eq!(a.filter.particles(), b.filter.particles());
     assert_eq!(a.filter.weights(), b.filter.weights());
     assert_ne!(a.filter.particles(), c.filter.particles());
-    assert!(a.estimates.iter().zip(&c.estimates).any(|(x, y)| x.presence != y.presence));
+    assert!(a
+        .estimates
+        .iter()
+        .zip(&c.estimates)
+        .any(|(x, y)| x.presence != y.presence));
 }
 
 #[test]
@@ -329,7 +403,8 @@ fn same_data_different_filter_seed_gives_the_same_presence_trend() {
     let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
     let data: Vec<_> = (1..=20).map(|k| scenario.data(3, k)).collect();
     let run = |seed| {
-        let mut f = BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), seed).unwrap();
+        let mut f =
+            BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), seed).unwrap();
         data.iter()
             .enumerate()
             .map(|(k, d)| f.step(k as u64 + 1, d, &scenario.detection).presence)
@@ -343,7 +418,8 @@ fn same_data_different_filter_seed_gives_the_same_presence_trend() {
 
 #[test]
 fn resampling_keeps_n_particles_and_the_weighted_mean() {
-    let mut filter = BernoulliFilter::new(target_model(), sensor(10.0), config(), area(), 9).unwrap();
+    let mut filter =
+        BernoulliFilter::new(target_model(), sensor(10.0), config(), area(), 9).unwrap();
     let q_pred = filter.predict(1);
     let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
     let estimate = filter.update(1, q_pred, &scenario.data(9, 1), &scenario.detection);
@@ -364,5 +440,8 @@ fn a_bad_config_names_its_field() {
     assert_eq!(err.field, "filter.uniform_birth_fraction");
     let err = BernoulliFilter::new(target_model(), sensor(0.0), config(), area(), 1).unwrap_err();
     assert_eq!(err.field, "sensor.clutter.mean_count");
-    assert_eq!(err.to_string(), "sensor.clutter.mean_count: must be a finite number > 0, got 0");
+    assert_eq!(
+        err.to_string(),
+        "sensor.clutter.mean_count: must be a finite number > 0, got 0"
+    );
 }
