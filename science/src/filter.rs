@@ -515,16 +515,33 @@ fn posterior_presence(predicted: f64, log_integral: f64) -> f64 {
     1.0 / (1.0 + (-log_odds).exp())
 }
 
-/// Weighted mean and covariance of normalised particles.
+/// Weighted mean and covariance of normalised particles (two passes, for accuracy when the
+/// spread is small against the coordinates; the covariance's ten distinct entries only).
 pub fn weighted_moments(particles: &[State], weights: &[f64]) -> (State, Matrix4<f64>) {
     let mut mean = State::zeros();
     for (x, &w) in particles.iter().zip(weights) {
         mean += w * x;
     }
-    let mut covariance = Matrix4::zeros();
+    let mut upper = [0.0; 10];
     for (x, &w) in particles.iter().zip(weights) {
         let d = x - mean;
-        covariance += w * d * d.transpose();
+        let mut k = 0;
+        for i in 0..4 {
+            let wd = w * d[i];
+            for j in i..4 {
+                upper[k] += wd * d[j];
+                k += 1;
+            }
+        }
+    }
+    let mut covariance = Matrix4::zeros();
+    let mut k = 0;
+    for i in 0..4 {
+        for j in i..4 {
+            covariance[(i, j)] = upper[k];
+            covariance[(j, i)] = upper[k];
+            k += 1;
+        }
     }
     (mean, covariance)
 }

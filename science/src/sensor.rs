@@ -350,6 +350,8 @@ pub struct ContactLikelihood {
     receiver: Vec2,
     heading_rad: f64,
     source: Vec2,
+    /// Source and receiver coincide: b = 2 |x - p|, one square root instead of two.
+    monostatic: bool,
     folded: bool,
     ranges: Vec<f64>,
     bearings: Vec<f64>,
@@ -381,6 +383,7 @@ impl ContactLikelihood {
             // Wrapped once here so that the inner loop's bearing needs one conditional.
             heading_rad: wrap_angle(receiver.heading_rad),
             source,
+            monostatic: source == receiver.position,
             folded: receiver.kind == ArrayKind::TowedLine,
             ranges: contacts.iter().map(|c| c.range_m).collect(),
             bearings: contacts.iter().map(|c| c.bearing_rad).collect(),
@@ -402,7 +405,13 @@ impl ContactLikelihood {
         if self.ranges.is_empty() {
             return 0.0;
         }
-        let b = (target - self.receiver).norm() + (target - self.source).norm();
+        let d = target - self.receiver;
+        let to_receiver = d.norm();
+        let b = if self.monostatic {
+            2.0 * to_receiver
+        } else {
+            to_receiver + (target - self.source).norm()
+        };
         let mut theta = f64::NAN;
         let mut sum = 0.0;
         for (&range, &bearing) in self.ranges.iter().zip(&self.bearings) {
@@ -411,7 +420,6 @@ impl ContactLikelihood {
                 continue;
             }
             if theta.is_nan() {
-                let d = target - self.receiver;
                 theta = wrap_difference(fast_atan2(d.y, d.x) - self.heading_rad);
             }
             let range_exponent = db * db * self.half_inv_var_range;
