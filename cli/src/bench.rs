@@ -213,6 +213,137 @@ pub fn filter(args: &FilterBenchArgs) -> Result<()> {
         repeats: args.repeat,
         elapsed_s_per_run: elapsed,
     };
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    crate::print_json(&report)?;
+    Ok(())
+}
+
+/// The default scenario, built in so that the benchmarks run from any directory.
+const DEFAULT_SCENARIO: &str = include_str!("../../launch/scenarios/collab13.toml");
+
+#[derive(Debug, Args)]
+pub struct PlannerBenchArgs {
+    /// Scenario file; the built-in collab13 when absent.
+    #[arg(long)]
+    pub scenario: Option<std::path::PathBuf>,
+    /// Particles of the posterior the decision is made from.
+    #[arg(long, default_value_t = 10_000)]
+    pub particles: usize,
+    /// Posterior subsample that scores the arcs; the scenario's planner.planning_particles
+    /// when absent.
+    #[arg(long)]
+    pub planning_particles: Option<usize>,
+    /// Scans run before timing, so that the posterior has taken shape.
+    #[arg(long, default_value_t = 10)]
+    pub warmup_scans: u64,
+    /// Timed decisions; the median is reported.
+    #[arg(long, default_value_t = 20)]
+    pub repeat: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+#[derive(Debug, Serialize)]
+struct PlannerBenchReport {
+    decision_ms: f64,
+    decision_ms_min: f64,
+    /// Of the decision: drawing and predicting the subsample, then scoring every arc.
+    prediction_ms: f64,
+    particles: usize,
+    planning_particles: usize,
+    speeds: usize,
+    heading_changes: usize,
+    horizon_scans: usize,
+    pd_evaluations: usize,
+    ns_per_pd_evaluation: f64,
+    detection_model: String,
+    threads: usize,
+}
+
+pub fn planner(args: &PlannerBenchArgs) -> Result<()> {
+    use auvnet_science::agent::{AuvAgent, ContactReport, Mission};
+    use auvnet_science::planner::{PlanningContext, PredictedDensity, Strategy};
+    use auvnet_science::scenario::Scenario;
+    use auvnet_science::world::World;
+    use std::sync::Arc;
+
+    ensure!(args.repeat > 0, "--repeat must be at least 1");
+    let mut overrides = vec![("filter.particles".to_string(), args.particles.to_string())];
+    if let Some(m) = args.planning_particles {
+        overrides.push(("planner.planning_particles".to_string(), m.to_string()));
+    }
+    let scenario = match &args.scenario {
+        Some(path) => crate::run::load_scenario(
+            path,
+            &overrides
+                .iter()
+                .map(|(k, v)| format!("{k}={v}"))
+                .collect::<Vec<_>>(),
+        )?,
+        None => Scenario::from_toml(DEFAULT_SCENARIO, &overrides)
+            .context("the built-in collab13 scenario")?,
+    };
+    let mission = Arc::new(Mission::from_scenario(&scenario)?);
+    let world = World::new(&scenario, args.seed);
+    let mut agent = AuvAgent::new(0, mission.clone(), Strategy::Cnet, args.seed)?;
+    for scan in 1..=args.warmup_scans {
+        let drawn = world.contacts(args.seed, scan, 0, agent.pose(), &mission.detection);
+        let report = ContactReport {
+            auv: 0,
+            scan,
+            pose: agent.pose(),
+            contacts: drawn.contacts,
+        };
+        agent.step(scan, &[report]);
+    }
+
+    let horizon = mission.planner.cnet_horizon_scans;
+    let scan = args.warmup_scans + 1;
+    let mut decisions = Vec::with_capacity(args.repeat);
+    let mut predictions = Vec::with_capacity(args.repeat);
+    for _ in 0..args.repeat {
+        let start = Instant::now();
+        let density = PredictedDensity::new(
+            agent.filter().posterior(),
+            &mission.target,
+            mission.planner.planning_particles,
+            horizon,
+            args.seed,
+            scan,
+        );
+        let predicted = start.elapsed();
+        let context = PlanningContext {
+            config: &mission.planner,
+            arcs: &mission.arcs,
+            density: &density,
+            detection: &mission.detection,
+            source: mission.source,
+            terrain: &mission.terrain,
+            period_s: mission.period_s(),
+        };
+        std::hint::black_box(context.plan(agent.pose(), &[]));
+        decisions.push(start.elapsed().as_secs_f64() * 1e3);
+        predictions.push(predicted.as_secs_f64() * 1e3);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let decision_ms = median(&mut decisions);
+    let pd_evaluations = mission.arcs.len() * horizon * mission.planner.planning_particles;
+    let report = PlannerBenchReport {
+        decision_ms,
+        decision_ms_min: decisions[0],
+        prediction_ms: median(&mut predictions),
+        particles: agent.filter().particles().len(),
+        planning_particles: mission.planner.planning_particles,
+        speeds: mission.planner.speeds_mps.len(),
+        heading_changes: mission.planner.heading_changes_deg.len(),
+        horizon_scans: horizon,
+        pd_evaluations,
+        ns_per_pd_evaluation: decision_ms * 1e6 / pd_evaluations as f64,
+        detection_model: format!("{:?}", scenario.detection),
+        threads: 1,
+    };
+    crate::print_json(&report)?;
     Ok(())
 }

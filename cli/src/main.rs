@@ -5,7 +5,11 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod acoustic;
 mod bench;
+mod pdmap;
+mod plots;
+mod run;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -23,12 +27,35 @@ enum Command {
     /// Benchmarks; each prints one JSON object on stdout.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Transmission loss of an isovelocity waveguide (flux or normal modes), as JSON.
+    Tl(acoustic::TlArgs),
+    /// One in-process run of a scenario: records, summary and figures in a folder.
+    Run(run::RunArgs),
+    /// Monte Carlo runs over seeds and strategies on every core, with a table and a figure.
+    Sweep(run::SweepArgs),
+    /// The P_D map of a scenario for one receiver pose, as PNG and CSV.
+    Pdmap(pdmap::PdmapArgs),
 }
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
     /// Bernoulli particle filter throughput on the Stone Soup comparison workload.
     Filter(bench::FilterBenchArgs),
+    /// One C-NET planning decision for one AUV.
+    Planner(bench::PlannerBenchArgs),
+    /// Tabulated detection probability: nanoseconds per evaluation and error against the exact path.
+    Pd(acoustic::BenchPdArgs),
+}
+
+/// Prints one JSON object on stdout. A reader that closes the pipe early (`| head`) is not
+/// an error of ours.
+pub fn print_json<T: serde::Serialize>(value: &T) -> anyhow::Result<()> {
+    use std::io::Write;
+    let text = serde_json::to_string_pretty(value)?;
+    match writeln!(std::io::stdout().lock(), "{text}") {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        other => Ok(other?),
+    }
 }
 
 fn main() -> ExitCode {
@@ -41,6 +68,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Bench(BenchCommand::Filter(args)) => bench::filter(&args),
+        Command::Bench(BenchCommand::Planner(args)) => bench::planner(&args),
+        Command::Bench(BenchCommand::Pd(args)) => acoustic::bench_pd(&args),
+        Command::Tl(args) => acoustic::tl(&args),
+        Command::Run(args) => run::run(&args),
+        Command::Sweep(args) => run::sweep(&args),
+        Command::Pdmap(args) => pdmap::pdmap(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

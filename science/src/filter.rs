@@ -96,6 +96,15 @@ impl ScanEstimate {
     }
 }
 
+/// A borrowed view of a posterior: presence and the weighted particles given presence.
+#[derive(Debug, Clone, Copy)]
+pub struct Posterior<'a> {
+    pub presence: f64,
+    pub particles: &'a [State],
+    /// Normalised.
+    pub weights: &'a [f64],
+}
+
 /// The Bernoulli particle filter of one replica.
 #[derive(Debug, Clone)]
 pub struct BernoulliFilter {
@@ -218,6 +227,14 @@ impl BernoulliFilter {
     /// Normalised weights of the particles given presence.
     pub fn weights(&self) -> &[f64] {
         &self.weights
+    }
+
+    pub fn posterior(&self) -> Posterior<'_> {
+        Posterior {
+            presence: self.presence,
+            particles: &self.particles,
+            weights: &self.weights,
+        }
     }
 
     pub fn target_model(&self) -> &TargetModel {

@@ -7,14 +7,21 @@
 //! are radians, headings counter-clockwise from the +x (east) axis; ranges are bistatic
 //! (source to target to receiver) unless a name says otherwise.
 
+pub mod acoustics;
+pub mod agent;
 pub mod config;
 pub mod declaration;
 pub mod detection;
+pub mod engine;
 pub mod filter;
 pub mod geometry;
+pub mod planner;
 pub mod rng;
+pub mod scenario;
 pub mod sensor;
 pub mod target;
+pub mod terrain;
+pub mod world;
 
 pub use config::ConfigError;
 pub use declaration::declaration_scan;

@@ -1,0 +1,441 @@
+//! `auvnet run` and `auvnet sweep`: one in-process run of a scenario with its records and
+//! figures, and Monte Carlo runs over seeds and strategies on every core.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use auvnet_science::agent::Mission;
+use auvnet_science::engine::{self, RunSummary, ScanRecord};
+use auvnet_science::planner::Strategy;
+use auvnet_science::scenario::Scenario;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::plots;
+
+/// A scenario file and the settings that override it.
+#[derive(Debug, Args)]
+pub struct ScenarioArgs {
+    /// The scenario file (TOML), e.g. launch/scenarios/collab13.toml.
+    pub scenario: PathBuf,
+    /// Overrides one setting: a dotted key and a TOML value, e.g. filter.particles=5000 or
+    /// auv.1.speed_mps=3. Repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+impl ScenarioArgs {
+    pub fn load(&self) -> Result<Scenario> {
+        load_scenario(&self.scenario, &self.sets)
+    }
+}
+
+/// Reads and validates a scenario; errors carry the file's path and the field at fault.
+pub fn load_scenario(path: &Path, sets: &[String]) -> Result<Scenario> {
+    let overrides = sets
+        .iter()
+        .map(|s| match s.split_once('=') {
+            Some((k, v)) if !k.trim().is_empty() => {
+                Ok((k.trim().to_string(), v.trim().to_string()))
+            }
+            _ => bail!("--set {s}: expected KEY=VALUE"),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading scenario {}", path.display()))?;
+    Scenario::from_toml(&text, &overrides).with_context(|| format!("scenario {}", path.display()))
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// cnet, cmnet, ncnet or coordinated.
+    #[arg(long, default_value = "cnet")]
+    pub strategy: Strategy,
+    /// Seed of the truth, the contacts and every replica.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Folder for the records and figures (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(args: &RunArgs) -> Result<()> {
+    let scenario = args.scenario.load()?;
+    let started = Instant::now();
+    let mission = Arc::new(Mission::from_scenario(&scenario).context("building the mission")?);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+
+    let progress = progress_bar(scenario.scans, "scans");
+    let outcome = engine::run(&scenario, mission.clone(), args.strategy, args.seed, |_| {
+        progress.inc(1)
+    })?;
+    progress.finish_and_clear();
+
+    let out = &args.out;
+    write_json(&out.join("summary.json"), &outcome.summary)?;
+    write_file(&out.join("scans.csv"), &scans_csv(&outcome.records))?;
+    write_file(&out.join("contacts.csv"), &contacts_csv(&outcome.records))?;
+    write_file(
+        &out.join("scenario.toml"),
+        &toml::to_string(&scenario).context("serialising the effective scenario")?,
+    )?;
+    let title = |what: &str| {
+        format!(
+            "{what}: {} {}, seed {}",
+            scenario.name, args.strategy, args.seed
+        )
+    };
+    plots::presence(
+        &outcome.records,
+        mission.declaration_threshold,
+        &title("Presence"),
+        &out.join("presence.png"),
+    )?;
+    plots::trajectories(
+        &outcome.records,
+        &scenario.area,
+        mission.source,
+        &title("Trajectories"),
+        &out.join("trajectories.png"),
+    )?;
+    for snapshot in outcome.snapshots.iter().filter(|s| s.auv == 0) {
+        let record = outcome.records.iter().find(|r| r.scan == snapshot.scan);
+        let path = out.join(format!("posterior_k{:03}.png", snapshot.scan));
+        plots::snapshot(snapshot, record, &scenario.area, mission.source, &path)?;
+    }
+    let s = &outcome.summary;
+    eprintln!(
+        "{} {} seed {}: declared at scan {}, final presence {:.3}, error after declaration {} ({:.1} s) -> {}",
+        scenario.name,
+        args.strategy,
+        args.seed,
+        s.declared_scan.map_or("never".into(), |k| k.to_string()),
+        s.final_presence,
+        s.position_error_after_declaration_m
+            .map_or("-".into(), |e| format!("{e:.0} m")),
+        started.elapsed().as_secs_f64(),
+        out.display()
+    );
+    Ok(())
+}
+
+fn progress_bar(length: u64, unit: &str) -> ProgressBar {
+    // indicatif draws only on a terminal: piped output stays clean.
+    let bar = ProgressBar::new(length);
+    if let Ok(style) =
+        ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {unit} {{elapsed}}"))
+    {
+        bar.set_style(style);
+    }
+    bar
+}
+
+fn write_file(path: &Path, text: &str) -> Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    write_file(path, &(serde_json::to_string_pretty(value)? + "\n"))
+}
+
+/// One row per scan per AUV replica.
+fn scans_csv(records: &[ScanRecord]) -> String {
+    let mut csv = String::from(
+        "scan,auv,presence,est_x,est_y,auv_x,auv_y,auv_heading,target_present,true_x,true_y,\
+         predicted_presence,est_vx,est_vy,est_sd_x,est_sd_y,effective_sample_size,contacts,target_detected,plan_cost\n",
+    );
+    for record in records {
+        let truth = record.truth;
+        for a in &record.auvs {
+            let e = &a.estimate;
+            let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.3}"));
+            let _ = writeln!(
+                csv,
+                "{},{},{:.6},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{:.6},{:.4},{:.4},{:.2},{:.2},{:.1},{},{},{}",
+                record.scan,
+                a.auv,
+                e.presence,
+                e.mean[0],
+                e.mean[2],
+                a.pose.position.x,
+                a.pose.position.y,
+                a.pose.heading_rad.to_degrees(),
+                u8::from(truth.is_some()),
+                opt(truth.map(|x| x[0])),
+                opt(truth.map(|x| x[2])),
+                e.predicted_presence,
+                e.mean[1],
+                e.mean[3],
+                e.covariance[(0, 0)].max(0.0).sqrt(),
+                e.covariance[(2, 2)].max(0.0).sqrt(),
+                e.effective_sample_size,
+                a.contacts.len(),
+                u8::from(a.target_contact.is_some()),
+                opt(a.plan_cost),
+            );
+        }
+    }
+    csv
+}
+
+/// One row per contact.
+fn contacts_csv(records: &[ScanRecord]) -> String {
+    let mut csv = String::from("scan,auv,range_m,bearing_deg,from_target\n");
+    for record in records {
+        for a in &record.auvs {
+            for (i, c) in a.contacts.iter().enumerate() {
+                let _ = writeln!(
+                    csv,
+                    "{},{},{:.2},{:.3},{}",
+                    record.scan,
+                    a.auv,
+                    c.range_m,
+                    c.bearing_rad.to_degrees(),
+                    u8::from(a.target_contact == Some(i))
+                );
+            }
+        }
+    }
+    csv
+}
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Runs per strategy, with seeds seed .. seed + runs - 1 (the same seeds for every strategy).
+    #[arg(long, default_value_t = 100)]
+    pub runs: u64,
+    /// Comma-separated strategies.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "cnet,cmnet,ncnet,coordinated"
+    )]
+    pub strategies: Vec<Strategy>,
+    /// First seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Folder for sweep.json, runs.csv and the figure.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// The statistics of one strategy over the runs of a sweep.
+#[derive(Debug, Serialize)]
+struct StrategyStats {
+    /// Runs that declared the target by the last scan, over all runs.
+    declared_fraction: f64,
+    /// Quartiles of the declaration scan over all runs, a run that never declares counting
+    /// as later than any scan; `null` where that quantile falls on such runs.
+    declared_scan_median: Option<f64>,
+    declared_scan_q1: Option<f64>,
+    declared_scan_q3: Option<f64>,
+    /// Median over the declaring runs of their mean position error after declaration.
+    position_error_median_m: Option<f64>,
+    declared_runs: usize,
+    /// Declarations made while the target was absent.
+    false_declarations: usize,
+    runs: usize,
+}
+
+#[derive(Debug, Serialize)]
+struct SweepReport {
+    scenario: String,
+    runs: u64,
+    first_seed: u64,
+    scans: u64,
+    elapsed_s: f64,
+    threads: usize,
+    strategies: std::collections::BTreeMap<String, StrategyStats>,
+}
+
+pub fn sweep(args: &SweepArgs) -> Result<()> {
+    if args.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    if args.strategies.is_empty() {
+        bail!("--strategies needs at least one strategy");
+    }
+    let scenario = args.scenario.load()?;
+    let started = Instant::now();
+    let mission = Arc::new(Mission::from_scenario(&scenario).context("building the mission")?);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+
+    let jobs: Vec<(Strategy, u64)> = args
+        .strategies
+        .iter()
+        .flat_map(|&s| (args.seed..args.seed + args.runs).map(move |seed| (s, seed)))
+        .collect();
+    let progress = progress_bar(jobs.len() as u64, "runs");
+    let summaries: Vec<RunSummary> = jobs
+        .par_iter()
+        .map(|&(strategy, seed)| {
+            let outcome = engine::run(&scenario, mission.clone(), strategy, seed, |_| {});
+            progress.inc(1);
+            outcome.map(|o| o.summary)
+        })
+        .collect::<Result<_, _>>()?;
+    progress.finish_and_clear();
+
+    let mut strategies = std::collections::BTreeMap::new();
+    let mut curves = Vec::new();
+    for &strategy in &args.strategies {
+        let runs: Vec<&RunSummary> = summaries
+            .iter()
+            .filter(|s| s.strategy == strategy)
+            .collect();
+        curves.push((
+            strategy.name().to_string(),
+            declared_by_scan(&runs, scenario.scans),
+        ));
+        strategies.insert(strategy.name().to_string(), strategy_stats(&runs));
+    }
+    let report = SweepReport {
+        scenario: scenario.name.clone(),
+        runs: args.runs,
+        first_seed: args.seed,
+        scans: scenario.scans,
+        elapsed_s: started.elapsed().as_secs_f64(),
+        threads: rayon::current_num_threads(),
+        strategies,
+    };
+    write_json(&args.out.join("sweep.json"), &report)?;
+    write_file(&args.out.join("runs.csv"), &runs_csv(&summaries))?;
+    plots::declared_fraction(
+        &curves,
+        scenario.scans,
+        &format!("{}: {} runs per strategy", scenario.name, args.runs),
+        &args.out.join("declared_fraction.png"),
+    )?;
+    print!("{}", sweep_table(&report));
+    Ok(())
+}
+
+/// Linear-interpolated quantile of sorted values (`f64::INFINITY` for never).
+fn quantile(sorted: &[f64], p: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let position = p * (sorted.len() - 1) as f64;
+    let (lo, hi) = (position.floor() as usize, position.ceil() as usize);
+    let value = sorted[lo] + (sorted[hi] - sorted[lo]) * (position - lo as f64);
+    value.is_finite().then_some(value)
+}
+
+fn strategy_stats(runs: &[&RunSummary]) -> StrategyStats {
+    let mut scans: Vec<f64> = runs
+        .iter()
+        .map(|r| r.declared_scan.map_or(f64::INFINITY, |k| k as f64))
+        .collect();
+    scans.sort_by(f64::total_cmp);
+    let mut errors: Vec<f64> = runs
+        .iter()
+        .filter_map(|r| r.position_error_after_declaration_m)
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let declared = runs.iter().filter(|r| r.declared_scan.is_some()).count();
+    StrategyStats {
+        declared_fraction: declared as f64 / runs.len().max(1) as f64,
+        declared_scan_median: quantile(&scans, 0.5),
+        declared_scan_q1: quantile(&scans, 0.25),
+        declared_scan_q3: quantile(&scans, 0.75),
+        position_error_median_m: quantile(&errors, 0.5),
+        declared_runs: declared,
+        false_declarations: runs
+            .iter()
+            .filter(|r| r.declaration_correct == Some(false))
+            .count(),
+        runs: runs.len(),
+    }
+}
+
+/// The fraction of runs declared at or before each scan 1..=scans.
+fn declared_by_scan(runs: &[&RunSummary], scans: u64) -> Vec<f64> {
+    (1..=scans)
+        .map(|k| {
+            runs.iter()
+                .filter(|r| r.declared_scan.is_some_and(|d| d <= k))
+                .count() as f64
+                / runs.len().max(1) as f64
+        })
+        .collect()
+}
+
+fn runs_csv(summaries: &[RunSummary]) -> String {
+    let mut csv = String::from("strategy,seed,declared_scan,declared_by,declaration_correct,final_presence,position_error_after_declaration_m\n");
+    for s in summaries {
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{:.6},{}",
+            s.strategy,
+            s.seed,
+            s.declared_scan.map_or(String::new(), |k| k.to_string()),
+            s.declared_by.map_or(String::new(), |a| a.to_string()),
+            s.declaration_correct
+                .map_or(String::new(), |c| c.to_string()),
+            s.final_presence,
+            s.position_error_after_declaration_m
+                .map_or(String::new(), |e| format!("{e:.2}")),
+        );
+    }
+    csv
+}
+
+fn sweep_table(report: &SweepReport) -> String {
+    let fmt = |v: Option<f64>| v.map_or("never".to_string(), |v| format!("{v:.1}"));
+    let mut table = format!(
+        "{} runs per strategy of {} ({:.0} s on {} threads)\n{:<12} {:>9} {:>8} {:>8} {:>8} {:>12} {:>6}\n",
+        report.runs,
+        report.scenario,
+        report.elapsed_s,
+        report.threads,
+        "strategy",
+        "declared",
+        "q1",
+        "median",
+        "q3",
+        "error med m",
+        "false"
+    );
+    for (name, s) in &report.strategies {
+        let _ = writeln!(
+            table,
+            "{:<12} {:>8.0}% {:>8} {:>8} {:>8} {:>12} {:>6}",
+            name,
+            100.0 * s.declared_fraction,
+            fmt(s.declared_scan_q1),
+            fmt(s.declared_scan_median),
+            fmt(s.declared_scan_q3),
+            s.position_error_median_m
+                .map_or("-".to_string(), |e| format!("{e:.0}")),
+            s.false_declarations
+        );
+    }
+    table
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_treat_never_as_latest() {
+        let sorted = [10.0, 20.0, 30.0, f64::INFINITY, f64::INFINITY];
+        assert_eq!(quantile(&sorted, 0.0), Some(10.0));
+        assert_eq!(quantile(&sorted, 0.25), Some(20.0));
+        assert_eq!(quantile(&sorted, 0.5), Some(30.0));
+        assert_eq!(quantile(&sorted, 0.75), None);
+        assert_eq!(quantile(&[4.0, 8.0], 0.5), Some(6.0));
+        assert_eq!(quantile(&[], 0.5), None);
+    }
+}

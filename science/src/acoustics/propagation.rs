@@ -1,0 +1,115 @@
+//! The one interface to the propagation models: one-way intensity (and TL) against range
+//! for given source and receiver depths, whichever model the scenario chose.
+
+use serde::{Deserialize, Serialize};
+
+use super::environment::Waveguide;
+use super::flux::FluxModel;
+use super::modes::PekerisModes;
+use crate::config::ConfigError;
+
+/// Which propagation model a scenario uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PropagationKind {
+    /// Harrison's energy flux: depth-averaged, closed in angle, cheap.
+    Flux,
+    /// Pekeris normal modes, incoherent sum (the coherent one is phase-fragile at kHz).
+    Modes,
+}
+
+/// One-way propagation, intensity re 1 m.
+pub trait Propagation: Send + Sync {
+    /// Intensity at horizontal `range_m` from a source at `source_depth_m` to a receiver at
+    /// `receiver_depth_m` (models that average over depth ignore the depths).
+    fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64;
+
+    /// Transmission loss, dB re 1 m.
+    fn transmission_loss_db(
+        &self,
+        range_m: f64,
+        source_depth_m: f64,
+        receiver_depth_m: f64,
+    ) -> f64 {
+        -10.0
+            * self
+                .intensity(range_m, source_depth_m, receiver_depth_m)
+                .log10()
+    }
+}
+
+impl Propagation for FluxModel {
+    fn intensity(&self, range_m: f64, _: f64, _: f64) -> f64 {
+        FluxModel::intensity(self, range_m)
+    }
+}
+
+impl Propagation for PekerisModes {
+    fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64 {
+        self.incoherent_intensity(range_m, source_depth_m, receiver_depth_m)
+    }
+}
+
+/// A propagation model chosen at run time.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PropagationModel {
+    Flux(FluxModel),
+    Modes(PekerisModes),
+}
+
+impl PropagationModel {
+    pub fn new(kind: PropagationKind, waveguide: &Waveguide) -> Result<Self, ConfigError> {
+        Ok(match kind {
+            PropagationKind::Flux => Self::Flux(FluxModel::new(waveguide)),
+            PropagationKind::Modes => Self::Modes(PekerisModes::new(waveguide)?),
+        })
+    }
+
+    pub fn kind(&self) -> PropagationKind {
+        match self {
+            Self::Flux(_) => PropagationKind::Flux,
+            Self::Modes(_) => PropagationKind::Modes,
+        }
+    }
+}
+
+impl Propagation for PropagationModel {
+    fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64 {
+        match self {
+            Self::Flux(model) => {
+                Propagation::intensity(model, range_m, source_depth_m, receiver_depth_m)
+            }
+            Self::Modes(model) => model.intensity(range_m, source_depth_m, receiver_depth_m),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acoustics::environment::{BottomConfig, EnvironmentConfig};
+
+    #[test]
+    fn both_models_agree_on_the_shelf_at_3_khz() {
+        // The incoherent mode sum and the flux integral describe the same energy.
+        let env = EnvironmentConfig::isovelocity(
+            100.0,
+            1500.0,
+            BottomConfig {
+                sound_speed_m_s: 1650.0,
+                density_g_cm3: 1.9,
+                attenuation_db_per_wavelength: 0.8,
+            },
+            false,
+        );
+        let guide = Waveguide::new(&env, 3000.0).unwrap();
+        let flux = PropagationModel::new(PropagationKind::Flux, &guide).unwrap();
+        let modes = PropagationModel::new(PropagationKind::Modes, &guide).unwrap();
+        assert_eq!(modes.kind(), PropagationKind::Modes);
+        for range in [1000.0, 5000.0, 10_000.0] {
+            let a = flux.transmission_loss_db(range, 30.0, 50.0);
+            let b = modes.transmission_loss_db(range, 30.0, 50.0);
+            assert!((a - b).abs() < 0.5, "r {range}: flux {a} modes {b}");
+        }
+    }
+}

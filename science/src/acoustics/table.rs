@@ -1,0 +1,327 @@
+//! The fast path of the detection probability, for the filter's and the planner's inner
+//! loops: everything of the sonar equation that depends on one leg's range alone (r^2 I(r)
+//! of each leg, r K(r) of the reverberation kernel) is tabulated once per environment on a
+//! uniform range grid, and P_D on a uniform grid of w = 1 / (1 + SRNR); an evaluation is
+//! then two square roots, two interpolations, one division and a third interpolation.
+//! Past the fine table a coarse one reaches ten times as far: particles that wander far
+//! outside the area (where P_D is nearly zero, so nothing stops them) stay on the fast path.
+//! Legs beyond both fall back to the exact path, so a too-short table is slow, never wrong.
+
+use super::sonar::{in_direct_blast, inverse_snr_weight, Levels, SonarModel};
+use crate::config::{positive, ConfigError};
+use crate::detection::DetectionModel;
+use crate::geometry::Vec2;
+use crate::sensor::Receiver;
+use crate::target::State;
+
+/// Range steps per water depth: the near-field structure of the flux integral and the
+/// kernel scales with H / pi, so a step of H / 10 resolves it whatever the depth (on the
+/// shelf its interpolation error in P_D is a few 1e-6, below that of the P_D table).
+const STEPS_PER_DEPTH: f64 = 10.0;
+const MIN_STEP_M: f64 = 1.0;
+const MAX_STEP_M: f64 = 10.0;
+/// Above this many entries the table would no longer sit in cache and could take seconds
+/// to build: a sign that the maximum range is wrong.
+const MAX_ENTRIES: usize = 1 << 22;
+/// Intervals of the P_D(w) table on [0, 1]: P_FA^w has second derivative ln(P_FA)^2 P_FA^w,
+/// so linear interpolation errs by at most ln(P_FA)^2 / (8 * 1024^2), 1e-5 at P_FA = 1e-4.
+const PD_INTERVALS: usize = 1024;
+/// The coarse table's step in fine steps, and its reach in multiples of the fine table's.
+/// Far out the range functions vary on the scale of the range itself, so a step of 20 fine
+/// steps (200 m on the shelf) interpolates them to well below the P_D table's error.
+const FAR_STEP_FACTOR: f64 = 20.0;
+const FAR_REACH_FACTOR: f64 = 10.0;
+
+/// The range functions at one range, in single precision: their relative rounding (6e-8)
+/// is far below the interpolation error, and 16-byte entries keep the table of a 10 km
+/// area in L1 cache with an entry and its neighbour usually in one line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(16))]
+struct Entry {
+    /// r^2 I(r) of the source-to-target leg.
+    source_intensity: f32,
+    /// r^2 I(r) of the target-to-receiver leg (differs from the source leg only when the
+    /// model depends on depth).
+    receiver_intensity: f32,
+    /// r K(r), the reverberation kernel.
+    kernel: f32,
+}
+
+/// An entry interpolated to one range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Interpolated {
+    source_intensity: f64,
+    receiver_intensity: f64,
+    kernel: f64,
+}
+
+/// Tabulated P_D: a [`DetectionModel`] within interpolation error of the exact
+/// [`SonarModel`] it was built from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TabulatedDetection {
+    inv_step: f64,
+    blanking_m: f64,
+    levels: Levels,
+    entries: Vec<Entry>,
+    far_inv_step: f64,
+    far_entries: Vec<Entry>,
+    pd: Vec<f64>,
+    step_m: f64,
+    max_range_m: f64,
+    exact: SonarModel,
+}
+
+impl TabulatedDetection {
+    /// Tabulates `exact` for legs up to `max_range_m` (the longest source-target or
+    /// target-receiver distance the scenario can produce).
+    pub fn new(exact: SonarModel, max_range_m: f64) -> Result<Self, ConfigError> {
+        positive("max_range_m", max_range_m)?;
+        let step_m = (exact.waveguide().depth_m / STEPS_PER_DEPTH).clamp(MIN_STEP_M, MAX_STEP_M);
+        // One entry beyond max_range_m so that its interpolation interval exists.
+        let count = (max_range_m / step_m).ceil() as usize + 2;
+        if count > MAX_ENTRIES {
+            return Err(ConfigError::new(
+                "max_range_m",
+                format!(
+                    "{max_range_m} m needs {count} table entries at {step_m} m steps (at most {MAX_ENTRIES})"
+                ),
+            ));
+        }
+        let entry_at = |range_m: f64| {
+            let (source_intensity, receiver_intensity, kernel) = exact.legs_at(range_m);
+            Entry {
+                source_intensity: source_intensity as f32,
+                receiver_intensity: receiver_intensity as f32,
+                kernel: kernel as f32,
+            }
+        };
+        let entries = (0..count).map(|i| entry_at(i as f64 * step_m)).collect();
+        let far_step_m = FAR_STEP_FACTOR * step_m;
+        let far_count = (FAR_REACH_FACTOR * max_range_m / far_step_m).ceil() as usize + 2;
+        let far_entries = (0..far_count)
+            .map(|i| entry_at(i as f64 * far_step_m))
+            .collect();
+        let sonar = exact.config();
+        let pd = (0..=PD_INTERVALS)
+            .map(|i| {
+                sonar.detector.probability_from_weight(
+                    sonar.false_alarm_probability,
+                    i as f64 / PD_INTERVALS as f64,
+                )
+            })
+            .collect();
+        Ok(Self {
+            inv_step: 1.0 / step_m,
+            blanking_m: exact.blanking_distance_m(),
+            levels: *exact.levels(),
+            entries,
+            far_inv_step: 1.0 / far_step_m,
+            far_entries,
+            pd,
+            step_m,
+            max_range_m: (count - 2) as f64 * step_m,
+            exact,
+        })
+    }
+
+    /// The exact model behind the table.
+    pub fn exact(&self) -> &SonarModel {
+        &self.exact
+    }
+
+    /// The range grid's step, m.
+    pub fn step_m(&self) -> f64 {
+        self.step_m
+    }
+
+    /// Legs up to this range are interpolated on the fine grid; longer ones on the coarse
+    /// grid up to ten times as far, and computed exactly beyond.
+    pub fn max_range_m(&self) -> f64 {
+        self.max_range_m
+    }
+
+    /// The interpolated entry at `range_m`, None beyond both tables.
+    #[inline(always)]
+    fn lookup(&self, range_m: f64) -> Option<Interpolated> {
+        interpolate(&self.entries, range_m * self.inv_step).or_else(|| self.lookup_far(range_m))
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn lookup_far(&self, range_m: f64) -> Option<Interpolated> {
+        interpolate(&self.far_entries, range_m * self.far_inv_step)
+    }
+
+    #[inline(always)]
+    fn probability_from_weight(&self, w: f64) -> f64 {
+        let x = w * PD_INTERVALS as f64;
+        let i = (x as usize).min(PD_INTERVALS - 1);
+        let f = x - i as f64;
+        self.pd[i] + f * (self.pd[i + 1] - self.pd[i])
+    }
+
+    /// P_D of a target at `target` for a receiver at `receiver` and the source at `source`.
+    #[inline]
+    pub fn detection_probability_at(&self, target: Vec2, receiver: Vec2, source: Vec2) -> f64 {
+        let u = source - target;
+        let v = receiver - target;
+        let r1 = u.norm();
+        let r2 = v.norm();
+        if in_direct_blast(r1, r2, (receiver - source).norm_squared(), self.blanking_m) {
+            return 0.0;
+        }
+        match (self.lookup(r1), self.lookup(r2)) {
+            (Some(a), Some(b)) => {
+                let w = inverse_snr_weight(
+                    &self.levels,
+                    (a.source_intensity, a.kernel),
+                    (b.receiver_intensity, b.kernel),
+                    r1,
+                    r2,
+                    u.dot(&v),
+                );
+                self.probability_from_weight(w)
+            }
+            _ => self.beyond_table(target, receiver, source),
+        }
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn beyond_table(&self, target: Vec2, receiver: Vec2, source: Vec2) -> f64 {
+        self.exact
+            .detection_probability_at(target, receiver, source)
+    }
+}
+
+/// Linear interpolation in `entries` at fractional index `x`, None past the end.
+#[inline(always)]
+fn interpolate(entries: &[Entry], x: f64) -> Option<Interpolated> {
+    let i = x as usize;
+    let pair = entries.get(i..i + 2)?;
+    let f = x - i as f64;
+    let lerp = |a: f32, b: f32| f64::from(a) + f * (f64::from(b) - f64::from(a));
+    let (a, b) = (pair[0], pair[1]);
+    Some(Interpolated {
+        source_intensity: lerp(a.source_intensity, b.source_intensity),
+        receiver_intensity: lerp(a.receiver_intensity, b.receiver_intensity),
+        kernel: lerp(a.kernel, b.kernel),
+    })
+}
+
+impl DetectionModel for TabulatedDetection {
+    #[inline]
+    fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
+        self.detection_probability_at(Vec2::new(target[0], target[2]), receiver.position, source)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acoustics::environment::{BottomConfig, EnvironmentConfig};
+    use crate::acoustics::propagation::PropagationKind;
+    use crate::acoustics::sonar::{Detector, SonarConfig};
+
+    fn exact(propagation: PropagationKind, detector: Detector) -> SonarModel {
+        let env = EnvironmentConfig::isovelocity(
+            100.0,
+            1500.0,
+            BottomConfig {
+                sound_speed_m_s: 1650.0,
+                density_g_cm3: 1.9,
+                attenuation_db_per_wavelength: 0.8,
+            },
+            true,
+        );
+        let sonar = SonarConfig {
+            frequency_hz: 3000.0,
+            source_level_db: 205.0,
+            bandwidth_hz: 500.0,
+            pulse_length_s: 0.5,
+            target_strength_db: 15.0,
+            lambert_db: -27.0,
+            noise_level_db: 55.0,
+            array_gain_db: 10.0,
+            receiver_beam_width_deg: 5.0,
+            false_alarm_probability: 1e-4,
+            direct_blast_guard_s: 0.1,
+            detector,
+            propagation,
+            source_depth_m: Some(30.0),
+            receiver_depth_m: Some(50.0),
+            target_depth_m: Some(40.0),
+        };
+        SonarModel::new(&env, &sonar).unwrap()
+    }
+
+    #[test]
+    fn table_follows_the_exact_path_over_a_grid() {
+        for (propagation, detector) in [
+            (PropagationKind::Flux, Detector::Swerling1),
+            (PropagationKind::Modes, Detector::Albersheim),
+        ] {
+            let table = TabulatedDetection::new(exact(propagation, detector), 15_000.0).unwrap();
+            let source = Vec2::new(7000.0, 6000.0);
+            let receiver = Vec2::new(6500.0, 5200.0);
+            let mut worst: f64 = 0.0;
+            let mut positive = 0;
+            for i in 0..=40 {
+                for j in 0..=40 {
+                    let target = Vec2::new(250.0 * i as f64, 250.0 * j as f64);
+                    let fast = table.detection_probability_at(target, receiver, source);
+                    let slow = table
+                        .exact()
+                        .detection_probability_at(target, receiver, source);
+                    worst = worst.max((fast - slow).abs());
+                    positive += usize::from(slow > 0.01);
+                }
+            }
+            assert!(worst < 1e-3, "{propagation:?}: worst |dP_D| = {worst}");
+            assert!(positive > 100, "a grid with little to compare: {positive}");
+        }
+    }
+
+    #[test]
+    fn the_coarse_table_covers_ten_times_the_range() {
+        let table =
+            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 2000.0)
+                .unwrap();
+        assert!(table.max_range_m() >= 2000.0);
+        let source = Vec2::new(0.0, 0.0);
+        let receiver = Vec2::new(300.0, 0.0);
+        let mut worst: f64 = 0.0;
+        let mut positive = 0;
+        for i in 0..60 {
+            // From just past the fine table to 9 times its reach.
+            let far = Vec2::new(0.0, 2100.0 + 300.0 * i as f64);
+            let fast = table.detection_probability_at(far, receiver, source);
+            let slow = table
+                .exact()
+                .detection_probability_at(far, receiver, source);
+            worst = worst.max((fast - slow).abs());
+            positive += usize::from(slow > 0.01);
+        }
+        assert!(worst < 1e-3, "worst |dP_D| = {worst}");
+        assert!(positive > 20, "a range with little to compare: {positive}");
+    }
+
+    #[test]
+    fn legs_beyond_both_tables_fall_back_to_the_exact_path() {
+        let table =
+            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 2000.0)
+                .unwrap();
+        let source = Vec2::new(0.0, 0.0);
+        let receiver = Vec2::new(300.0, 0.0);
+        let far = Vec2::new(0.0, 25_000.0);
+        assert_eq!(
+            table.detection_probability_at(far, receiver, source),
+            table
+                .exact()
+                .detection_probability_at(far, receiver, source)
+        );
+        let err = TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 0.0)
+            .unwrap_err();
+        assert_eq!(err.field, "max_range_m");
+    }
+}

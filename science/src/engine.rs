@@ -1,0 +1,222 @@
+//! The in-process engine: the whole scan loop of a run in one process (world, every AUV's
+//! agent, a perfect network between them), producing the per-scan records and the summary
+//! that the distributed runtime must reproduce.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{AuvAgent, ContactReport, Mission};
+use crate::config::ConfigError;
+use crate::declaration::declaration_scan;
+use crate::filter::ScanEstimate;
+use crate::geometry::Vec2;
+use crate::planner::{Pose, Strategy};
+use crate::scenario::Scenario;
+use crate::sensor::Contact;
+use crate::target::{position, State};
+use crate::world::World;
+
+/// One AUV replica at one scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AuvScanRecord {
+    pub auv: u32,
+    /// Where it was at the ping.
+    pub pose: Pose,
+    pub contacts: Vec<Contact>,
+    /// Which of `contacts` came from the target (ground truth, for the records only).
+    pub target_contact: Option<usize>,
+    /// Its replica's posterior after fusing the scan.
+    pub estimate: ScanEstimate,
+    /// The expected cost-to-go of the arc it chose, for planning strategies.
+    pub plan_cost: Option<f64>,
+}
+
+/// Everything that happened at one scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanRecord {
+    pub scan: u64,
+    pub truth: Option<State>,
+    pub auvs: Vec<AuvScanRecord>,
+}
+
+/// A replica's particles at one scan, for the posterior figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    pub scan: u64,
+    pub auv: u32,
+    pub presence: f64,
+    pub positions: Vec<Vec2>,
+    pub truth: Option<Vec2>,
+}
+
+/// What a run amounts to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub scenario: String,
+    pub strategy: Strategy,
+    pub seed: u64,
+    pub scans: u64,
+    pub auvs: usize,
+    /// The first scan at which any AUV's replica declares the target; `None` if never.
+    pub declared_scan: Option<u64>,
+    /// The replica that declared first (lowest id on a tie).
+    pub declared_by: Option<u32>,
+    /// Whether the target was present at the declaration scan.
+    pub declaration_correct: Option<bool>,
+    /// Presence of AUV 0's replica at the last scan.
+    pub final_presence: f64,
+    pub final_presence_per_auv: Vec<f64>,
+    /// Mean distance from the declaring replica's estimate to the target over the scans
+    /// from the declaration on where the target is present.
+    pub position_error_after_declaration_m: Option<f64>,
+    pub declaration_threshold: f64,
+}
+
+/// The records and summary of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunOutcome {
+    pub records: Vec<ScanRecord>,
+    pub snapshots: Vec<Snapshot>,
+    pub summary: RunSummary,
+}
+
+/// Particles kept per snapshot: enough to show the shape of the posterior.
+const SNAPSHOT_PARTICLES: usize = 2000;
+
+/// Runs `scenario` with `strategy` and `seed`, calling `on_scan` after every scan (for a
+/// progress display).
+pub fn run(
+    scenario: &Scenario,
+    mission: Arc<Mission>,
+    strategy: Strategy,
+    seed: u64,
+    mut on_scan: impl FnMut(&ScanRecord),
+) -> Result<RunOutcome, ConfigError> {
+    let world = World::new(scenario, seed);
+    let mut agents: Vec<AuvAgent> = (0..mission.fleet.len() as u32)
+        .map(|id| AuvAgent::new(id, mission.clone(), strategy, seed))
+        .collect::<Result<_, _>>()?;
+    let mut records = Vec::with_capacity(scenario.scans as usize);
+    let mut snapshots = Vec::new();
+    for scan in 1..=scenario.scans {
+        let drawn: Vec<_> = agents
+            .iter()
+            .map(|agent| world.contacts(seed, scan, agent.id(), agent.pose(), &mission.detection))
+            .collect();
+        let reports: Vec<ContactReport> = agents
+            .iter()
+            .zip(&drawn)
+            .map(|(agent, d)| ContactReport {
+                auv: agent.id(),
+                scan,
+                pose: agent.pose(),
+                contacts: d.contacts.clone(),
+            })
+            .collect();
+        let truth = world.truth(scan);
+        let auvs: Vec<AuvScanRecord> = agents
+            .iter_mut()
+            .zip(reports.iter().zip(&drawn))
+            .map(|(agent, (report, d))| {
+                let step = agent.step(scan, &reports);
+                AuvScanRecord {
+                    auv: agent.id(),
+                    pose: report.pose,
+                    contacts: report.contacts.clone(),
+                    target_contact: d.target_index,
+                    estimate: step.estimate,
+                    plan_cost: step.plan.map(|p| p.cost),
+                }
+            })
+            .collect();
+        if scenario.report.snapshot_scans.contains(&scan) {
+            for agent in &agents {
+                snapshots.push(snapshot(scan, agent, truth));
+            }
+        }
+        let record = ScanRecord { scan, truth, auvs };
+        on_scan(&record);
+        records.push(record);
+    }
+    let summary = summarize(
+        &scenario.name,
+        strategy,
+        seed,
+        mission.declaration_threshold,
+        &records,
+    );
+    Ok(RunOutcome {
+        records,
+        snapshots,
+        summary,
+    })
+}
+
+fn snapshot(scan: u64, agent: &AuvAgent, truth: Option<State>) -> Snapshot {
+    let particles = agent.filter().particles();
+    let stride = particles.len().div_ceil(SNAPSHOT_PARTICLES).max(1);
+    Snapshot {
+        scan,
+        auv: agent.id(),
+        presence: agent.filter().presence(),
+        positions: particles.iter().step_by(stride).map(position).collect(),
+        truth: truth.as_ref().map(position),
+    }
+}
+
+/// The summary of a run's records; the distributed recorder computes it the same way.
+pub fn summarize(
+    scenario: &str,
+    strategy: Strategy,
+    seed: u64,
+    threshold: f64,
+    records: &[ScanRecord],
+) -> RunSummary {
+    let auvs = records.first().map_or(0, |r| r.auvs.len());
+    let per_auv: Vec<Option<u64>> = (0..auvs)
+        .map(|i| {
+            declaration_scan(
+                records
+                    .iter()
+                    .map(|r| (r.scan, r.auvs[i].estimate.presence)),
+                threshold,
+            )
+        })
+        .collect();
+    let first = per_auv
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| s.map(|s| (s, i)))
+        .min();
+    let position_error = first.and_then(|(scan, i)| {
+        let errors: Vec<f64> = records
+            .iter()
+            .filter(|r| r.scan >= scan)
+            .filter_map(|r| {
+                r.truth
+                    .map(|x| (r.auvs[i].estimate.mean_position() - position(&x)).norm())
+            })
+            .collect();
+        (!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64)
+    });
+    let last = records.last();
+    let final_presence_per_auv: Vec<f64> = last.map_or_else(Vec::new, |r| {
+        r.auvs.iter().map(|a| a.estimate.presence).collect()
+    });
+    RunSummary {
+        scenario: scenario.to_string(),
+        strategy,
+        seed,
+        scans: records.len() as u64,
+        auvs,
+        declared_scan: first.map(|(s, _)| s),
+        declared_by: first.map(|(_, i)| i as u32),
+        declaration_correct: first
+            .map(|(s, _)| records.iter().any(|r| r.scan == s && r.truth.is_some())),
+        final_presence: final_presence_per_auv.first().copied().unwrap_or(f64::NAN),
+        final_presence_per_auv,
+        position_error_after_declaration_m: position_error,
+        declaration_threshold: threshold,
+    }
+}

@@ -1,0 +1,416 @@
+//! Cognitive path planning (SPEC section 5): smooth arcs (a speed and a heading change held
+//! over the horizon), their cost-to-go under the posterior predicted along the horizon, and
+//! the choice of the cheapest admissible arc, replanned every scan (receding horizon).
+//! Independent planning scores one AUV (C = 1 - P_D); coordinated planning scores the
+//! network (C = prod_s (1 - P_D,s)) given the plans of the AUVs before it.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{positive, ConfigError};
+use crate::detection::DetectionModel;
+use crate::filter::Posterior;
+use crate::geometry::{wrap_angle, Vec2};
+use crate::rng::{stream, Purpose};
+use crate::sensor::{ArrayKind, Receiver};
+use crate::target::{State, TargetModel};
+use crate::terrain::Terrain;
+
+/// Settings of the planner, from the scenario.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// V, the speeds an arc may hold, m/s.
+    pub speeds_mps: Vec<f64>,
+    /// H, the heading changes per scan an arc may hold, degrees.
+    pub heading_changes_deg: Vec<f64>,
+    /// L for C-NET and coordinated planning, scans.
+    pub cnet_horizon_scans: usize,
+    /// L for CM-NET (myopic), scans.
+    pub cmnet_horizon_scans: usize,
+    /// Particles drawn (systematically, by weight) from the posterior to score arcs.
+    pub planning_particles: usize,
+}
+
+impl PlannerConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.speeds_mps.is_empty() {
+            return Err(ConfigError::new("speeds_mps", "needs at least one speed"));
+        }
+        for (i, &v) in self.speeds_mps.iter().enumerate() {
+            positive(&format!("speeds_mps[{i}]"), v)?;
+        }
+        if self.heading_changes_deg.is_empty() {
+            return Err(ConfigError::new(
+                "heading_changes_deg",
+                "needs at least one heading change",
+            ));
+        }
+        for (i, &dh) in self.heading_changes_deg.iter().enumerate() {
+            if !dh.is_finite() || dh.abs() >= 180.0 {
+                return Err(ConfigError::new(
+                    format!("heading_changes_deg[{i}]"),
+                    format!("must be finite and within (-180, 180), got {dh}"),
+                ));
+            }
+        }
+        if self.cnet_horizon_scans == 0 {
+            return Err(ConfigError::new("cnet_horizon_scans", "must be at least 1"));
+        }
+        if self.cmnet_horizon_scans == 0 {
+            return Err(ConfigError::new(
+                "cmnet_horizon_scans",
+                "must be at least 1",
+            ));
+        }
+        if self.planning_particles == 0 {
+            return Err(ConfigError::new("planning_particles", "must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// Every arc of V x H, speeds outermost, in the order of the scenario lists: the order
+    /// in which ties are broken (the first arc of equal cost wins).
+    pub fn arcs(&self) -> Vec<ArcChoice> {
+        self.speeds_mps
+            .iter()
+            .flat_map(|&speed_mps| {
+                self.heading_changes_deg.iter().map(move |&dh| ArcChoice {
+                    speed_mps,
+                    heading_change_rad: dh.to_radians(),
+                })
+            })
+            .collect()
+    }
+}
+
+/// Where an AUV is and where it points.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: Vec2,
+    pub heading_rad: f64,
+}
+
+impl Pose {
+    /// The receiver this pose makes of a towed line array.
+    pub fn receiver(&self) -> Receiver {
+        Receiver {
+            position: self.position,
+            heading_rad: self.heading_rad,
+            kind: ArrayKind::TowedLine,
+        }
+    }
+}
+
+/// A smooth arc: a speed and a heading change per scan, held over the horizon.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ArcChoice {
+    pub speed_mps: f64,
+    pub heading_change_rad: f64,
+}
+
+impl ArcChoice {
+    /// The poses at the next `horizon` scans: h_{n+1} = h_n + dh,
+    /// p_{n+1} = p_n + v T [cos h_{n+1}, sin h_{n+1}].
+    pub fn poses(&self, from: Pose, period_s: f64, horizon: usize) -> Vec<Pose> {
+        let step = self.speed_mps * period_s;
+        let mut pose = from;
+        (0..horizon)
+            .map(|_| {
+                let heading_rad = wrap_angle(pose.heading_rad + self.heading_change_rad);
+                let position =
+                    pose.position + step * Vec2::new(heading_rad.cos(), heading_rad.sin());
+                pose = Pose {
+                    position,
+                    heading_rad,
+                };
+                pose
+            })
+            .collect()
+    }
+}
+
+/// How an AUV chooses where to go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Strategy {
+    /// Cognitive, independent, L = cnet_horizon_scans.
+    Cnet,
+    /// Cognitive, independent, myopic: L = cmnet_horizon_scans.
+    Cmnet,
+    /// Not cognitive: predefined stations or paths.
+    Ncnet,
+    /// Cognitive, scoring the network's probability of missing the target, planned in AUV order.
+    Coordinated,
+}
+
+impl Strategy {
+    pub const ALL: [Strategy; 4] = [
+        Strategy::Cnet,
+        Strategy::Cmnet,
+        Strategy::Ncnet,
+        Strategy::Coordinated,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::Cnet => "cnet",
+            Strategy::Cmnet => "cmnet",
+            Strategy::Ncnet => "ncnet",
+            Strategy::Coordinated => "coordinated",
+        }
+    }
+
+    /// The horizon this strategy plans over, `None` when it does not plan.
+    pub fn horizon(self, config: &PlannerConfig) -> Option<usize> {
+        match self {
+            Strategy::Cnet | Strategy::Coordinated => Some(config.cnet_horizon_scans),
+            Strategy::Cmnet => Some(config.cmnet_horizon_scans),
+            Strategy::Ncnet => None,
+        }
+    }
+}
+
+impl std::str::FromStr for Strategy {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Strategy::ALL
+            .into_iter()
+            .find(|strategy| strategy.name() == s)
+            .ok_or_else(|| {
+                format!("unknown strategy '{s}' (expected one of cnet, cmnet, ncnet, coordinated)")
+            })
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The posterior predicted 1..L scans ahead, on a weighted subsample of particles: drawn
+/// once per scan and shared by every arc and every AUV a replica plans for.
+#[derive(Debug, Clone)]
+pub struct PredictedDensity {
+    /// `states[n]`: the subsample n + 1 scans ahead, equally weighted.
+    states: Vec<Vec<State>>,
+    /// The presence probability n + 1 scans ahead, carried along the Markov chain.
+    presence: Vec<f64>,
+}
+
+impl PredictedDensity {
+    /// Draws `count` particles from the weighted posterior (systematic resampling) and
+    /// propagates them `horizon` scans with the motion model. Seeded from (seed, scan), not
+    /// from the AUV, so every replica holding the same posterior predicts the same.
+    pub fn new(
+        posterior: Posterior<'_>,
+        target: &TargetModel,
+        count: usize,
+        horizon: usize,
+        seed: u64,
+        scan: u64,
+    ) -> Self {
+        let Posterior {
+            presence,
+            particles,
+            weights,
+        } = posterior;
+        let mut rng = stream(seed, scan, Purpose::PlannerPrediction);
+        let step = 1.0 / count as f64;
+        let mut threshold = step * rng.random::<f64>();
+        let mut cumulative = 0.0;
+        let mut source = 0usize;
+        let last = particles.len().saturating_sub(1);
+        let mut current = Vec::with_capacity(count);
+        for _ in 0..count {
+            while source < last && cumulative + weights[source] < threshold {
+                cumulative += weights[source];
+                source += 1;
+            }
+            current.push(particles[source]);
+            threshold += step;
+        }
+        let motion = target.sampler();
+        let mut states = Vec::with_capacity(horizon);
+        let mut presence_ahead = Vec::with_capacity(horizon);
+        let mut q = presence;
+        for _ in 0..horizon {
+            for x in &mut current {
+                *x = motion.sample(x, &mut rng);
+            }
+            q = target.predict_presence(q);
+            states.push(current.clone());
+            presence_ahead.push(q);
+        }
+        Self {
+            states,
+            presence: presence_ahead,
+        }
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.states.len()
+    }
+
+    pub fn states(&self, ahead: usize) -> &[State] {
+        &self.states[ahead]
+    }
+
+    pub fn presence(&self, ahead: usize) -> f64 {
+        self.presence[ahead]
+    }
+}
+
+/// One AUV's chosen arc and what it expects of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    pub arc: ArcChoice,
+    /// The poses at the next L scans along the arc.
+    pub poses: Vec<Pose>,
+    /// rho, the expected cost-to-go of the arc.
+    pub cost: f64,
+    /// Whether every pose of the arc is admissible; false only when no arc was, and the
+    /// planner took the one that stays admissible longest.
+    pub admissible: bool,
+}
+
+/// Everything a planning decision reads besides the AUV's own pose.
+pub struct PlanningContext<'a, D: DetectionModel + ?Sized> {
+    pub config: &'a PlannerConfig,
+    pub arcs: &'a [ArcChoice],
+    pub density: &'a PredictedDensity,
+    pub detection: &'a D,
+    pub source: Vec2,
+    pub terrain: &'a Terrain,
+    pub period_s: f64,
+}
+
+impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
+    /// Chooses the arc of least expected cost. `others` holds the planned poses of the AUVs
+    /// planned before this one (coordinated planning); empty for independent planning.
+    pub fn plan(&self, from: Pose, others: &[&[Pose]]) -> Plan {
+        let horizon = self.density.horizon();
+        // The others' joint miss probability for each predicted particle and step does not
+        // depend on this AUV's arc: compute it once.
+        let others_miss: Vec<Vec<f64>> = (0..horizon)
+            .map(|n| {
+                self.density
+                    .states(n)
+                    .iter()
+                    .map(|x| {
+                        others
+                            .iter()
+                            .map(|poses| {
+                                let pose = poses[n.min(poses.len() - 1)];
+                                1.0 - self.detection.detection_probability(
+                                    x,
+                                    &pose.receiver(),
+                                    self.source,
+                                )
+                            })
+                            .product()
+                    })
+                    .collect()
+            })
+            .collect();
+
+        let mut best: Option<Plan> = None;
+        let mut fallback: Option<(usize, Plan)> = None;
+        for arc in self.arcs {
+            let poses = arc.poses(from, self.period_s, horizon);
+            let admissible_steps = poses
+                .iter()
+                .take_while(|p| self.terrain.admissible(p.position))
+                .count();
+            if admissible_steps < horizon {
+                // Keep the arc that stays admissible longest, in case none is admissible.
+                if fallback
+                    .as_ref()
+                    .is_none_or(|(steps, _)| admissible_steps > *steps)
+                {
+                    let cost = self.cost(&poses, &others_miss);
+                    fallback = Some((
+                        admissible_steps,
+                        Plan {
+                            arc: *arc,
+                            poses,
+                            cost,
+                            admissible: false,
+                        },
+                    ));
+                }
+                continue;
+            }
+            let cost = self.cost(&poses, &others_miss);
+            if best.as_ref().is_none_or(|b| cost < b.cost) {
+                best = Some(Plan {
+                    arc: *arc,
+                    poses,
+                    cost,
+                    admissible: true,
+                });
+            }
+        }
+        best.or(fallback.map(|(_, plan)| plan))
+            .expect("the planner config has at least one arc")
+    }
+
+    /// rho(tau) = sum_n q_n E[C(X_n, p_n)], C = (1 - P_D(x, p_n)) prod_others (1 - P_D).
+    fn cost(&self, poses: &[Pose], others_miss: &[Vec<f64>]) -> f64 {
+        poses
+            .iter()
+            .enumerate()
+            .map(|(n, pose)| {
+                let receiver = pose.receiver();
+                let states = self.density.states(n);
+                let miss: f64 = states
+                    .iter()
+                    .zip(&others_miss[n])
+                    .map(|(x, others)| {
+                        (1.0 - self
+                            .detection
+                            .detection_probability(x, &receiver, self.source))
+                            * others
+                    })
+                    .sum();
+                self.density.presence(n) * miss / states.len() as f64
+            })
+            .sum()
+    }
+}
+
+/// Follows a predefined path (NC-NET): heads for the next waypoint at `speed_mps` and holds
+/// station at the last one. Returns the next pose and the index of the waypoint it heads for.
+pub fn follow_path(
+    from: Pose,
+    waypoints: &[Vec2],
+    next: usize,
+    speed_mps: f64,
+    period_s: f64,
+) -> (Pose, usize) {
+    let mut next = next;
+    let mut pose = from;
+    let mut budget = speed_mps * period_s;
+    while next < waypoints.len() && budget > 0.0 {
+        let to = waypoints[next] - pose.position;
+        let distance = to.norm();
+        if distance <= budget {
+            pose.position = waypoints[next];
+            if distance > 0.0 {
+                pose.heading_rad = to.y.atan2(to.x);
+            }
+            budget -= distance;
+            next += 1;
+        } else {
+            pose.heading_rad = to.y.atan2(to.x);
+            pose.position += to * (budget / distance);
+            budget = 0.0;
+        }
+    }
+    (pose, next)
+}
+
+#[cfg(test)]
+mod tests;

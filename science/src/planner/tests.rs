@@ -1,0 +1,269 @@
+//! Hand-made planning cases where the right answer is obvious.
+
+use super::*;
+use crate::detection::RangeDetection;
+use crate::geometry::Area;
+use std::f64::consts::{FRAC_PI_2, PI};
+
+fn config() -> PlannerConfig {
+    PlannerConfig {
+        speeds_mps: vec![1.0, 2.0, 3.0, 4.0, 5.0],
+        heading_changes_deg: vec![0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0],
+        cnet_horizon_scans: 15,
+        cmnet_horizon_scans: 1,
+        planning_particles: 400,
+    }
+}
+
+fn target_model() -> TargetModel {
+    TargetModel {
+        scan_period_s: 60.0,
+        process_noise: 5e-4,
+        birth_probability: 0.01,
+        survival_probability: 0.99,
+        initial_presence: 0.5,
+    }
+}
+
+fn detection() -> RangeDetection {
+    RangeDetection {
+        max_probability: 0.9,
+        half_range_m: 1500.0,
+        slope: 4.0,
+    }
+}
+
+fn open_sea() -> Terrain {
+    Terrain::new(
+        Area::new(-20_000.0, 20_000.0, -20_000.0, 20_000.0).unwrap(),
+        100.0,
+        None,
+        30.0,
+    )
+}
+
+fn posterior<'a>(particles: &'a [State], weights: &'a [f64]) -> Posterior<'a> {
+    Posterior {
+        presence: 0.9,
+        particles,
+        weights,
+    }
+}
+
+/// All the posterior mass in a tight cloud at `at`, motionless.
+fn cloud(at: Vec2, horizon: usize) -> PredictedDensity {
+    let particles: Vec<State> = (0..100)
+        .map(|i| {
+            State::new(
+                at.x + (i % 10) as f64 * 20.0,
+                0.0,
+                at.y + (i / 10) as f64 * 20.0,
+                0.0,
+            )
+        })
+        .collect();
+    let weights = vec![0.01; 100];
+    PredictedDensity::new(
+        posterior(&particles, &weights),
+        &target_model(),
+        400,
+        horizon,
+        1,
+        1,
+    )
+}
+
+fn plan_with(density: &PredictedDensity, terrain: &Terrain, from: Pose, source: Vec2) -> Plan {
+    let config = config();
+    let arcs = config.arcs();
+    let detection = detection();
+    PlanningContext {
+        config: &config,
+        arcs: &arcs,
+        density,
+        detection: &detection,
+        source,
+        terrain,
+        period_s: 60.0,
+    }
+    .plan(from, &[])
+}
+
+#[test]
+fn arcs_follow_the_kinematics() {
+    let arc = ArcChoice {
+        speed_mps: 2.0,
+        heading_change_rad: 10f64.to_radians(),
+    };
+    let from = Pose {
+        position: Vec2::new(100.0, -50.0),
+        heading_rad: 0.3,
+    };
+    let poses = arc.poses(from, 60.0, 15);
+    assert_eq!(poses.len(), 15);
+    let mut previous = from;
+    for (n, pose) in poses.iter().enumerate() {
+        let expected_heading = wrap_angle(0.3 + (n + 1) as f64 * 10f64.to_radians());
+        assert!((pose.heading_rad - expected_heading).abs() < 1e-12);
+        let step = pose.position - previous.position;
+        assert!((step.norm() - 120.0).abs() < 1e-9, "each step covers v T");
+        assert!(
+            (step.y.atan2(step.x) - expected_heading).abs() < 1e-9,
+            "along the new heading"
+        );
+        previous = *pose;
+    }
+}
+
+#[test]
+fn with_all_the_mass_to_the_east_it_heads_east() {
+    let density = cloud(Vec2::new(8000.0, 0.0), 15);
+    let from = Pose {
+        position: Vec2::zeros(),
+        heading_rad: FRAC_PI_2,
+    };
+    let plan = plan_with(&density, &open_sea(), from, Vec2::new(0.0, 0.0));
+    assert!(plan.admissible);
+    // A right turn towards the east at full speed, ending closer to the mass than any other arc.
+    assert!(plan.arc.heading_change_rad < 0.0, "{:?}", plan.arc);
+    assert_eq!(plan.arc.speed_mps, 5.0);
+    let end = plan.poses.last().unwrap().position;
+    for arc in config().arcs() {
+        let other = arc.poses(from, 60.0, 15).last().unwrap().position;
+        assert!(
+            (end - Vec2::new(8000.0, 0.0)).norm() <= (other - Vec2::new(8000.0, 0.0)).norm() + 1e-6
+        );
+    }
+}
+
+#[test]
+fn a_turn_that_pays_off_only_later_separates_l1_from_l15() {
+    // The mass is behind the AUV: any first step moves it away, so the myopic planner
+    // crawls; the long horizon turns round at speed and gets there.
+    let mass = Vec2::new(-500.0, -5000.0);
+    let from = Pose {
+        position: Vec2::zeros(),
+        heading_rad: FRAC_PI_2,
+    };
+    let terrain = open_sea();
+    let myopic = plan_with(&cloud(mass, 1), &terrain, from, Vec2::zeros());
+    let long = plan_with(&cloud(mass, 15), &terrain, from, Vec2::zeros());
+    assert_ne!(myopic.arc, long.arc);
+    assert_eq!(myopic.arc.speed_mps, 1.0, "{:?}", myopic.arc);
+    let end_of = |arc: ArcChoice| arc.poses(from, 60.0, 15).last().unwrap().position;
+    assert!((end_of(long.arc) - mass).norm() < (end_of(myopic.arc) - mass).norm());
+}
+
+#[test]
+fn inadmissible_arcs_are_never_chosen() {
+    // Heading east 300 m from the east edge, with the mass beyond it: every arc that would
+    // reach the mass leaves the area.
+    let area = Area::new(0.0, 10_000.0, 0.0, 10_000.0).unwrap();
+    let terrain = Terrain::new(area, 100.0, None, 30.0);
+    let density = cloud(Vec2::new(12_000.0, 5000.0), 15);
+    let from = Pose {
+        position: Vec2::new(9700.0, 5000.0),
+        heading_rad: 0.0,
+    };
+    let plan = plan_with(&density, &terrain, from, Vec2::new(7000.0, 6000.0));
+    let chosen_ok = plan.poses.iter().all(|p| terrain.admissible(p.position));
+    assert_eq!(plan.admissible, chosen_ok);
+    assert!(
+        !chosen_ok || plan.poses.iter().all(|p| area.contains(p.position)),
+        "an admissible plan stays inside"
+    );
+    // Some arc is admissible here (a slow hard turn), so the plan must be one.
+    assert!(plan.admissible, "{:?}", plan.arc);
+}
+
+#[test]
+fn coordinated_planning_spreads_the_fleet() {
+    // Two clouds of equal mass east and west. The first AUV takes one; given its plan, the
+    // second gains nothing there and takes the other.
+    let particles: Vec<State> = (0..200)
+        .map(|i| {
+            let x = if i % 2 == 0 { 6000.0 } else { -6000.0 };
+            State::new(x + (i % 7) as f64 * 10.0, 0.0, (i % 5) as f64 * 10.0, 0.0)
+        })
+        .collect();
+    let weights = vec![1.0 / 200.0; 200];
+    let density = PredictedDensity::new(
+        posterior(&particles, &weights),
+        &target_model(),
+        400,
+        15,
+        1,
+        1,
+    );
+    let config = config();
+    let arcs = config.arcs();
+    // Long enough reach that the first AUV's coverage of its cloud leaves little to gain there.
+    let detection = RangeDetection {
+        max_probability: 0.9,
+        half_range_m: 4000.0,
+        slope: 4.0,
+    };
+    let terrain = open_sea();
+    let context = PlanningContext {
+        config: &config,
+        arcs: &arcs,
+        density: &density,
+        detection: &detection,
+        source: Vec2::zeros(),
+        terrain: &terrain,
+        period_s: 60.0,
+    };
+    let north = Pose {
+        position: Vec2::new(0.0, 500.0),
+        heading_rad: FRAC_PI_2,
+    };
+    let first = context.plan(north, &[]);
+    let alone = context.plan(north, &[]);
+    let second = context.plan(north, &[&first.poses]);
+    let east_side = |plan: &Plan| plan.poses.last().unwrap().position.x > 0.0;
+    assert_eq!(
+        east_side(&first),
+        east_side(&alone),
+        "planning is deterministic"
+    );
+    assert_ne!(
+        east_side(&first),
+        east_side(&second),
+        "the second AUV goes the other way"
+    );
+}
+
+#[test]
+fn path_following_reaches_waypoints_and_holds_station() {
+    let waypoints = [Vec2::new(300.0, 0.0), Vec2::new(300.0, 300.0)];
+    let mut pose = Pose {
+        position: Vec2::zeros(),
+        heading_rad: PI,
+    };
+    let mut next = 0;
+    let mut visited = Vec::new();
+    for _ in 0..6 {
+        (pose, next) = follow_path(pose, &waypoints, next, 2.0, 60.0);
+        visited.push(pose.position);
+    }
+    assert!((visited[0] - Vec2::new(120.0, 0.0)).norm() < 1e-9);
+    assert!(
+        (visited[2] - Vec2::new(300.0, 60.0)).norm() < 1e-9,
+        "turns the corner within a scan"
+    );
+    assert!(
+        (visited[5] - Vec2::new(300.0, 300.0)).norm() < 1e-9,
+        "holds the last waypoint"
+    );
+    assert_eq!(next, 2);
+}
+
+#[test]
+fn bad_planner_settings_name_the_field() {
+    let mut c = config();
+    c.speeds_mps[2] = -1.0;
+    assert_eq!(c.validate().unwrap_err().field, "speeds_mps[2]");
+    let mut c = config();
+    c.heading_changes_deg.clear();
+    assert_eq!(c.validate().unwrap_err().field, "heading_changes_deg");
+}

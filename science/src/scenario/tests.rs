@@ -1,0 +1,89 @@
+//! Loading, overriding and rejecting scenario files.
+
+use super::*;
+
+const COLLAB13: &str = include_str!("../../../launch/scenarios/collab13.toml");
+
+fn load(overrides: &[(&str, &str)]) -> Result<Scenario, ScenarioError> {
+    let overrides: Vec<(String, String)> = overrides
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    Scenario::from_toml(COLLAB13, &overrides)
+}
+
+#[test]
+fn the_default_scenario_loads_with_the_spec_values() {
+    let s = load(&[]).unwrap();
+    assert_eq!(s.name, "collab13");
+    assert_eq!(s.auvs.len(), 2);
+    assert_eq!(s.source_position(), Vec2::new(7000.0, 6000.0));
+    assert_eq!(s.target.scan_period_s, 60.0);
+    assert_eq!(s.detection, DetectionConfig::Acoustic);
+    assert!(s.environment.is_some() && s.sonar.is_some());
+    for auv in &s.auvs {
+        assert!(
+            (auv.start() - s.source_position()).norm() <= 1000.0,
+            "AUVs start within 1 km of the source"
+        );
+    }
+}
+
+#[test]
+fn overrides_reach_tables_lists_and_new_keys() {
+    let s = load(&[
+        ("filter.particles", "2000"),
+        ("auv.1.speed_mps", "3.5"),
+        ("truth.track.speed_mps", "2"),
+        ("detection.model", "constant"),
+        ("detection.probability", "0.8"),
+    ])
+    .unwrap();
+    assert_eq!(s.filter.particles, 2000);
+    assert_eq!(s.auvs[1].speed_mps, 3.5);
+    assert!(matches!(s.truth.track, TrackConfig::Waypoints { speed_mps, .. } if speed_mps == 2.0));
+    assert_eq!(s.detection, DetectionConfig::Constant { probability: 0.8 });
+}
+
+#[test]
+fn errors_name_the_field_at_fault() {
+    let message = |overrides: &[(&str, &str)]| load(overrides).unwrap_err().to_string();
+    assert_eq!(
+        message(&[("target.survival_probability", "1.5")]),
+        "target.survival_probability: must be a probability in [0, 1], got 1.5"
+    );
+    assert!(message(&[("filter.particels", "5")])
+        .starts_with("filter.particels: unknown field `particels`, expected one of `particles`"));
+    assert!(
+        message(&[("filter.particles", "\"many\"")]).starts_with("filter.particles: invalid type")
+    );
+    assert!(
+        message(&[("auv.5.speed_mps", "1")]).contains("index 5 is past the end of 'auv' (2 items)")
+    );
+    assert_eq!(
+        message(&[("auv.0.start_m", "[-50.0, 100.0]")]),
+        "auv[0].start_m: must lie inside the area in water deeper than navigation.min_water_depth_m"
+    );
+    assert!(
+        message(&[("environment.water_depth_m", "-3")]).starts_with("environment.water_depth_m")
+    );
+    assert!(message(&[("sonar.false_alarm_probability", "1.5")])
+        .starts_with("sonar.false_alarm_probability"));
+}
+
+#[test]
+fn broken_toml_is_a_syntax_error() {
+    let err = Scenario::from_toml("name = \"x\"\nscans = [", &[]).unwrap_err();
+    assert!(matches!(err, ScenarioError::Syntax(_)), "{err}");
+}
+
+#[test]
+fn override_values_parse_as_toml_or_as_words() {
+    assert_eq!(parse_value("50"), toml::Value::Integer(50));
+    assert_eq!(parse_value("true"), toml::Value::Boolean(true));
+    assert_eq!(parse_value("flux"), toml::Value::String("flux".into()));
+    assert_eq!(
+        parse_value("[1.0, 2.0]").as_array().map(|a| a.len()),
+        Some(2)
+    );
+}

@@ -1,0 +1,156 @@
+//! The simulated world (no network): the true target, present or absent and moving along its
+//! track, and each AUV's contacts at each ping, drawn from the P_D at the true target and
+//! Poisson clutter. Every draw is seeded from (run seed, scan, purpose), so the in-process
+//! engine and a distributed world node produce the same contacts from the same poses.
+
+use crate::detection::DetectionModel;
+use crate::geometry::Vec2;
+use crate::planner::Pose;
+use crate::rng::{stream, Purpose};
+use crate::scenario::{Scenario, TrackConfig};
+use crate::sensor::{DrawnContacts, SensorModel};
+use crate::target::{state, State, TargetModel};
+
+/// The ground truth of one run and the contact generator.
+#[derive(Debug, Clone)]
+pub struct World {
+    /// The target at scans 1..=scans (index scan - 1), `None` where absent.
+    truth: Vec<Option<State>>,
+    sensor: SensorModel,
+    source: Vec2,
+}
+
+impl World {
+    pub fn new(scenario: &Scenario, seed: u64) -> Self {
+        Self {
+            truth: true_track(scenario, seed),
+            sensor: scenario.sensor,
+            source: scenario.source_position(),
+        }
+    }
+
+    pub fn scans(&self) -> u64 {
+        self.truth.len() as u64
+    }
+
+    pub fn source(&self) -> Vec2 {
+        self.source
+    }
+
+    /// The true target at `scan` (1-based), `None` when absent or out of the run.
+    pub fn truth(&self, scan: u64) -> Option<State> {
+        scan.checked_sub(1)
+            .and_then(|i| self.truth.get(i as usize))
+            .copied()
+            .flatten()
+    }
+
+    /// AUV `auv`'s contacts when the source pings at `scan` and the AUV is at `pose`.
+    pub fn contacts<D: DetectionModel + ?Sized>(
+        &self,
+        seed: u64,
+        scan: u64,
+        auv: u32,
+        pose: Pose,
+        detection: &D,
+    ) -> DrawnContacts {
+        let receiver = pose.receiver();
+        let truth = self.truth(scan);
+        let target = truth.as_ref().map(|x| {
+            (
+                x,
+                detection.detection_probability(x, &receiver, self.source),
+            )
+        });
+        let mut rng = stream(seed, scan, Purpose::Contacts { receiver: auv });
+        receiver.draw_contacts(self.source, target, &self.sensor, &mut rng)
+    }
+}
+
+/// The target's state at every scan of the run.
+fn true_track(scenario: &Scenario, seed: u64) -> Vec<Option<State>> {
+    let truth = &scenario.truth;
+    let period = scenario.target.scan_period_s;
+    let present = |scan: u64| {
+        truth.appears_at_scan.is_some_and(|first| scan >= first)
+            && truth.leaves_after_scan.is_none_or(|last| scan <= last)
+    };
+    let mut ncv_state: Option<State> = None;
+    (1..=scenario.scans)
+        .map(|scan| {
+            if !present(scan) {
+                return None;
+            }
+            let since = scan
+                - truth
+                    .appears_at_scan
+                    .expect("present implies an appearance");
+            Some(match &truth.track {
+                TrackConfig::Waypoints {
+                    speed_mps,
+                    waypoints_m,
+                } => {
+                    let waypoints: Vec<Vec2> =
+                        waypoints_m.iter().map(|p| Vec2::new(p[0], p[1])).collect();
+                    along_waypoints(&waypoints, *speed_mps, since as f64 * period)
+                }
+                TrackConfig::Ncv { initial_state } => {
+                    let next = match ncv_state {
+                        None => State::from_row_slice(initial_state),
+                        Some(previous) => ncv_step(&scenario.target, &previous, seed, scan),
+                    };
+                    ncv_state = Some(next);
+                    next
+                }
+            })
+        })
+        .collect()
+}
+
+fn ncv_step(model: &TargetModel, previous: &State, seed: u64, scan: u64) -> State {
+    model
+        .sampler()
+        .sample(previous, &mut stream(seed, scan, Purpose::TruthMotion))
+}
+
+/// The state `elapsed_s` seconds along a polyline at constant speed; at rest at the end.
+fn along_waypoints(waypoints: &[Vec2], speed_mps: f64, elapsed_s: f64) -> State {
+    let mut remaining = speed_mps * elapsed_s;
+    for leg in waypoints.windows(2) {
+        let d = leg[1] - leg[0];
+        let length = d.norm();
+        if length == 0.0 {
+            continue;
+        }
+        let direction = d / length;
+        if remaining <= length {
+            return state(leg[0] + direction * remaining, direction * speed_mps);
+        }
+        remaining -= length;
+    }
+    state(
+        *waypoints.last().expect("validated: at least one waypoint"),
+        Vec2::zeros(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn waypoint_track_moves_at_its_speed_and_stops_at_the_end() {
+        let w = [
+            Vec2::new(0.0, 0.0),
+            Vec2::new(0.0, 1000.0),
+            Vec2::new(500.0, 1000.0),
+        ];
+        let at = |t: f64| along_waypoints(&w, 2.0, t);
+        assert_eq!(at(0.0), State::new(0.0, 0.0, 0.0, 2.0));
+        assert_eq!(at(250.0), State::new(0.0, 0.0, 500.0, 2.0));
+        let corner = at(600.0);
+        assert!((corner[0] - 200.0).abs() < 1e-9 && (corner[2] - 1000.0).abs() < 1e-9);
+        assert_eq!((corner[1], corner[3]), (2.0, 0.0));
+        assert_eq!(at(10_000.0), State::new(500.0, 0.0, 1000.0, 0.0));
+    }
+}
