@@ -224,6 +224,10 @@ pub struct SweepArgs {
     /// First seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Declaration thresholds to report besides the scenario's own, comma-separated
+    /// (from the same runs).
+    #[arg(long, value_delimiter = ',')]
+    pub thresholds: Vec<f64>,
     /// Folder for sweep.json, runs.csv and the figure.
     #[arg(long)]
     pub out: PathBuf,
@@ -241,11 +245,17 @@ struct StrategyStats {
     declared_scan_q3: Option<f64>,
     /// Median over the declaring runs of their mean position error after declaration.
     position_error_median_m: Option<f64>,
+    /// Runs whose declaration was within report.on_target_radius_m of the target, over all
+    /// runs (absent without a radius).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    declared_on_target_fraction: Option<f64>,
     declared_runs: usize,
     /// Declarations made while the target was absent.
     false_declarations: usize,
     runs: usize,
 }
+
+type StatsByStrategy = std::collections::BTreeMap<String, StrategyStats>;
 
 #[derive(Debug, Serialize)]
 struct SweepReport {
@@ -255,7 +265,12 @@ struct SweepReport {
     scans: u64,
     elapsed_s: f64,
     threads: usize,
-    strategies: std::collections::BTreeMap<String, StrategyStats>,
+    /// The scenario's threshold, which `strategies` is computed with.
+    declaration_threshold: f64,
+    strategies: StatsByStrategy,
+    /// The same runs judged with the extra thresholds of --thresholds.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    by_threshold: std::collections::BTreeMap<String, StatsByStrategy>,
 }
 
 pub fn sweep(args: &SweepArgs) -> Result<()> {
@@ -271,34 +286,78 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
+    let mut thresholds = vec![scenario.report.declaration_threshold];
+    for &t in &args.thresholds {
+        if !(0.0..1.0).contains(&t) {
+            bail!("--thresholds: {t} is not a probability in [0, 1)");
+        }
+        if !thresholds.contains(&t) {
+            thresholds.push(t);
+        }
+    }
     let jobs: Vec<(Strategy, u64)> = args
         .strategies
         .iter()
         .flat_map(|&s| (args.seed..args.seed + args.runs).map(move |seed| (s, seed)))
         .collect();
     let progress = progress_bar(jobs.len() as u64, "runs");
-    let summaries: Vec<RunSummary> = jobs
+    // One summary per threshold for every run, all from the same records.
+    let summaries: Vec<Vec<RunSummary>> = jobs
         .par_iter()
         .map(|&(strategy, seed)| {
             let outcome = engine::run(&scenario, mission.clone(), strategy, seed, |_| {});
             progress.inc(1);
-            outcome.map(|o| o.summary)
+            outcome.map(|o| {
+                thresholds
+                    .iter()
+                    .map(|&t| engine::summarize(&scenario.name, strategy, seed, t, &o.records))
+                    .collect()
+            })
         })
         .collect::<Result<_, _>>()?;
     progress.finish_and_clear();
 
-    let mut strategies = std::collections::BTreeMap::new();
-    let mut curves = Vec::new();
-    for &strategy in &args.strategies {
-        let runs: Vec<&RunSummary> = summaries
+    let radius = scenario.report.on_target_radius_m;
+    let mut by_threshold = std::collections::BTreeMap::new();
+    let mut strategies = StatsByStrategy::new();
+    for (t, &threshold) in thresholds.iter().enumerate() {
+        let judged: Vec<&RunSummary> = summaries
             .iter()
-            .filter(|s| s.strategy == strategy)
+            .map(|per_threshold| &per_threshold[t])
             .collect();
-        curves.push((
-            strategy.name().to_string(),
-            declared_by_scan(&runs, scenario.scans),
-        ));
-        strategies.insert(strategy.name().to_string(), strategy_stats(&runs));
+        let mut stats = StatsByStrategy::new();
+        let mut curves = Vec::new();
+        for &strategy in &args.strategies {
+            let runs: Vec<&RunSummary> = judged
+                .iter()
+                .copied()
+                .filter(|s| s.strategy == strategy)
+                .collect();
+            curves.push((
+                strategy.name().to_string(),
+                declared_by_scan(&runs, scenario.scans),
+            ));
+            stats.insert(strategy.name().to_string(), strategy_stats(&runs, radius));
+        }
+        let (figure, title) = if t == 0 {
+            ("declared_fraction.png".to_string(), String::new())
+        } else {
+            (
+                format!("declared_fraction_q{threshold}.png"),
+                format!(", declared at q > {threshold}"),
+            )
+        };
+        plots::declared_fraction(
+            &curves,
+            scenario.scans,
+            &format!("{}: {} runs per strategy{title}", scenario.name, args.runs),
+            &args.out.join(figure),
+        )?;
+        if t == 0 {
+            strategies = stats;
+        } else {
+            by_threshold.insert(threshold.to_string(), stats);
+        }
     }
     let report = SweepReport {
         scenario: scenario.name.clone(),
@@ -307,16 +366,13 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         scans: scenario.scans,
         elapsed_s: started.elapsed().as_secs_f64(),
         threads: rayon::current_num_threads(),
+        declaration_threshold: thresholds[0],
         strategies,
+        by_threshold,
     };
     write_json(&args.out.join("sweep.json"), &report)?;
-    write_file(&args.out.join("runs.csv"), &runs_csv(&summaries))?;
-    plots::declared_fraction(
-        &curves,
-        scenario.scans,
-        &format!("{}: {} runs per strategy", scenario.name, args.runs),
-        &args.out.join("declared_fraction.png"),
-    )?;
+    let all: Vec<&RunSummary> = summaries.iter().flatten().collect();
+    write_file(&args.out.join("runs.csv"), &runs_csv(&all))?;
     print!("{}", sweep_table(&report));
     Ok(())
 }
@@ -332,7 +388,7 @@ fn quantile(sorted: &[f64], p: f64) -> Option<f64> {
     value.is_finite().then_some(value)
 }
 
-fn strategy_stats(runs: &[&RunSummary]) -> StrategyStats {
+fn strategy_stats(runs: &[&RunSummary], on_target_radius_m: Option<f64>) -> StrategyStats {
     let mut scans: Vec<f64> = runs
         .iter()
         .map(|r| r.declared_scan.map_or(f64::INFINITY, |k| k as f64))
@@ -350,6 +406,12 @@ fn strategy_stats(runs: &[&RunSummary]) -> StrategyStats {
         declared_scan_q1: quantile(&scans, 0.25),
         declared_scan_q3: quantile(&scans, 0.75),
         position_error_median_m: quantile(&errors, 0.5),
+        declared_on_target_fraction: on_target_radius_m.map(|radius| {
+            runs.iter()
+                .filter(|r| r.declaration_error_m.is_some_and(|e| e <= radius))
+                .count() as f64
+                / runs.len().max(1) as f64
+        }),
         declared_runs: declared,
         false_declarations: runs
             .iter()
@@ -371,14 +433,18 @@ fn declared_by_scan(runs: &[&RunSummary], scans: u64) -> Vec<f64> {
         .collect()
 }
 
-fn runs_csv(summaries: &[RunSummary]) -> String {
-    let mut csv = String::from("strategy,seed,declared_scan,declared_by,declaration_correct,final_presence,position_error_after_declaration_m\n");
+fn runs_csv(summaries: &[&RunSummary]) -> String {
+    let mut csv = String::from(
+        "strategy,seed,declaration_threshold,declared_scan,declared_by,declaration_correct,final_presence,\
+         position_error_after_declaration_m,declaration_error_m\n",
+    );
     for s in summaries {
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{:.6},{}",
+            "{},{},{},{},{},{},{:.6},{},{}",
             s.strategy,
             s.seed,
+            s.declaration_threshold,
             s.declared_scan.map_or(String::new(), |k| k.to_string()),
             s.declared_by.map_or(String::new(), |a| a.to_string()),
             s.declaration_correct
@@ -386,33 +452,41 @@ fn runs_csv(summaries: &[RunSummary]) -> String {
             s.final_presence,
             s.position_error_after_declaration_m
                 .map_or(String::new(), |e| format!("{e:.2}")),
+            s.declaration_error_m
+                .map_or(String::new(), |e| format!("{e:.2}")),
         );
     }
     csv
 }
 
 fn sweep_table(report: &SweepReport) -> String {
+    let mut text = format!(
+        "{} runs per strategy of {} ({:.0} s on {} threads)\n",
+        report.runs, report.scenario, report.elapsed_s, report.threads
+    );
+    let thresholds =
+        std::iter::once((report.declaration_threshold.to_string(), &report.strategies))
+            .chain(report.by_threshold.iter().map(|(t, s)| (t.clone(), s)));
+    for (threshold, strategies) in thresholds {
+        text += &stats_table(&threshold, strategies);
+    }
+    text
+}
+
+fn stats_table(threshold: &str, strategies: &StatsByStrategy) -> String {
     let fmt = |v: Option<f64>| v.map_or("never".to_string(), |v| format!("{v:.1}"));
     let mut table = format!(
-        "{} runs per strategy of {} ({:.0} s on {} threads)\n{:<12} {:>9} {:>8} {:>8} {:>8} {:>12} {:>6}\n",
-        report.runs,
-        report.scenario,
-        report.elapsed_s,
-        report.threads,
-        "strategy",
-        "declared",
-        "q1",
-        "median",
-        "q3",
-        "error med m",
-        "false"
+        "declared at q > {threshold}\n{:<12} {:>9} {:>10} {:>8} {:>8} {:>8} {:>12} {:>6}\n",
+        "strategy", "declared", "on target", "q1", "median", "q3", "error med m", "false"
     );
-    for (name, s) in &report.strategies {
+    for (name, s) in strategies {
         let _ = writeln!(
             table,
-            "{:<12} {:>8.0}% {:>8} {:>8} {:>8} {:>12} {:>6}",
+            "{:<12} {:>8.0}% {:>10} {:>8} {:>8} {:>8} {:>12} {:>6}",
             name,
             100.0 * s.declared_fraction,
+            s.declared_on_target_fraction
+                .map_or("-".to_string(), |f| format!("{:.0}%", 100.0 * f)),
             fmt(s.declared_scan_q1),
             fmt(s.declared_scan_median),
             fmt(s.declared_scan_q3),

@@ -70,6 +70,10 @@ pub struct RunSummary {
     /// Mean distance from the declaring replica's estimate to the target over the scans
     /// from the declaration on where the target is present.
     pub position_error_after_declaration_m: Option<f64>,
+    /// Distance from the declaring replica's estimate to the target at the declaration
+    /// scan (`None` if never declared or declared while absent): tells a declaration on the
+    /// target from one on clutter or a ghost.
+    pub declaration_error_m: Option<f64>,
     pub declaration_threshold: f64,
 }
 
@@ -200,6 +204,11 @@ pub fn summarize(
             .collect();
         (!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64)
     });
+    let declaration_error = first.and_then(|(scan, i)| {
+        let r = records.iter().find(|r| r.scan == scan)?;
+        r.truth
+            .map(|x| (r.auvs[i].estimate.mean_position() - position(&x)).norm())
+    });
     let last = records.last();
     let final_presence_per_auv: Vec<f64> = last.map_or_else(Vec::new, |r| {
         r.auvs.iter().map(|a| a.estimate.presence).collect()
@@ -217,6 +226,137 @@ pub fn summarize(
         final_presence: final_presence_per_auv.first().copied().unwrap_or(f64::NAN),
         final_presence_per_auv,
         position_error_after_declaration_m: position_error,
+        declaration_error_m: declaration_error,
         declaration_threshold: threshold,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filter::ScanEstimate;
+    use nalgebra::Matrix4;
+
+    fn short_scenario(overrides: &[(&str, &str)]) -> Scenario {
+        let mut all = vec![
+            ("scans", "15"),
+            ("filter.particles", "2000"),
+            ("filter.births", "300"),
+            ("planner.planning_particles", "200"),
+        ];
+        all.extend_from_slice(overrides);
+        let all: Vec<(String, String)> = all
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        Scenario::from_toml(include_str!("../../launch/scenarios/collab13.toml"), &all).unwrap()
+    }
+
+    fn run_once(scenario: &Scenario, strategy: Strategy, seed: u64) -> RunOutcome {
+        let mission = Arc::new(Mission::from_scenario(scenario).unwrap());
+        run(scenario, mission, strategy, seed, |_| {}).unwrap()
+    }
+
+    #[test]
+    fn same_seed_same_records_and_replicas_agree_on_a_perfect_network() {
+        let scenario = short_scenario(&[]);
+        for strategy in Strategy::ALL {
+            let a = run_once(&scenario, strategy, 4);
+            let b = run_once(&scenario, strategy, 4);
+            assert_eq!(a.records, b.records, "{strategy}");
+            assert_eq!(a.records.len(), 15);
+            for record in &a.records {
+                let first = &record.auvs[0].estimate;
+                for other in &record.auvs[1..] {
+                    assert_eq!(
+                        other.estimate, *first,
+                        "{strategy} scan {}: replicas differ",
+                        record.scan
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_target_sets_no_contact_before_it_appears_and_ncnet_holds_station() {
+        let scenario = short_scenario(&[
+            ("truth.appears_at_scan", "10"),
+            ("detection.model", "constant"),
+            ("detection.probability", "1.0"),
+        ]);
+        let out = run_once(&scenario, Strategy::Ncnet, 2);
+        for record in &out.records {
+            assert_eq!(record.truth.is_some(), record.scan >= 10);
+            for auv in &record.auvs {
+                assert_eq!(
+                    auv.target_contact.is_some(),
+                    record.scan >= 10,
+                    "P_D = 1 detects exactly when present"
+                );
+                assert_eq!(
+                    auv.pose.position,
+                    scenario.auvs[auv.auv as usize].start(),
+                    "NC-NET with no path holds station"
+                );
+            }
+        }
+    }
+
+    fn record(scan: u64, truth: Option<State>, presences: &[f64], x: f64) -> ScanRecord {
+        ScanRecord {
+            scan,
+            truth,
+            auvs: presences
+                .iter()
+                .enumerate()
+                .map(|(i, &presence)| AuvScanRecord {
+                    auv: i as u32,
+                    pose: Pose {
+                        position: Vec2::zeros(),
+                        heading_rad: 0.0,
+                    },
+                    contacts: Vec::new(),
+                    target_contact: None,
+                    estimate: ScanEstimate {
+                        scan,
+                        presence,
+                        predicted_presence: presence,
+                        mean: State::new(x, 0.0, 0.0, 0.0),
+                        covariance: Matrix4::zeros(),
+                        effective_sample_size: 1.0,
+                        log_likelihood_ratio: 0.0,
+                    },
+                    plan_cost: None,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn summary_takes_the_first_replica_to_declare_and_its_error_afterwards() {
+        let target = Some(State::new(100.0, 0.0, 0.0, 0.0));
+        let records = vec![
+            record(1, target, &[0.2, 0.3], 0.0),
+            record(2, target, &[0.4, 0.6], 40.0),
+            record(3, target, &[0.7, 0.9], 80.0),
+            record(4, None, &[0.8, 0.9], 500.0),
+        ];
+        let s = summarize("t", Strategy::Cnet, 9, 0.5, &records);
+        assert_eq!(s.declared_scan, Some(2));
+        assert_eq!(s.declared_by, Some(1));
+        assert_eq!(s.declaration_correct, Some(true));
+        // Errors at scans 2 and 3 (the target is absent at 4): 60 and 20 m.
+        assert_eq!(s.position_error_after_declaration_m, Some(40.0));
+        assert_eq!(s.declaration_error_m, Some(60.0));
+        assert_eq!(s.final_presence, 0.8);
+        let never = summarize("t", Strategy::Ncnet, 9, 0.95, &records);
+        assert_eq!(
+            (
+                never.declared_scan,
+                never.position_error_after_declaration_m
+            ),
+            (None, None)
+        );
     }
 }

@@ -124,6 +124,10 @@ pub struct ReportConfig {
     /// Scans at which particle snapshots are kept for the figures.
     #[serde(default)]
     pub snapshot_scans: Vec<u64>,
+    /// A declaration counts as on the target when the declaring replica's estimate is
+    /// within this distance of it; without it, sweeps do not count on-target declarations.
+    #[serde(default)]
+    pub on_target_radius_m: Option<f64>,
 }
 
 fn default_threshold() -> f64 {
@@ -135,6 +139,7 @@ impl Default for ReportConfig {
         Self {
             declaration_threshold: DEFAULT_DECLARATION_THRESHOLD,
             snapshot_scans: Vec::new(),
+            on_target_radius_m: None,
         }
     }
 }

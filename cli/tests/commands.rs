@@ -1,0 +1,209 @@
+//! End-to-end runs of the `auvnet` binary on the default scenario, shortened.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn auvnet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_auvnet"))
+}
+
+fn scenario() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("auvnet-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// A short, light version of the default scenario.
+const SHORT: [&str; 6] = [
+    "--set",
+    "scans=12",
+    "--set",
+    "filter.particles=2000",
+    "--set",
+    "planner.planning_particles=200",
+];
+
+#[test]
+fn run_writes_the_summary_the_records_and_the_figures() {
+    let out = scratch("run");
+    let status = auvnet()
+        .arg("run")
+        .arg(scenario())
+        .args(SHORT)
+        .args(["--strategy", "cnet", "--seed", "3", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    for key in [
+        "strategy",
+        "seed",
+        "declared_scan",
+        "final_presence",
+        "position_error_after_declaration_m",
+    ] {
+        assert!(summary.get(key).is_some(), "summary.json lacks {key}");
+    }
+    assert_eq!(summary["strategy"], "cnet");
+    assert_eq!(summary["seed"], 3);
+    let scans = std::fs::read_to_string(out.join("scans.csv")).unwrap();
+    let header = scans.lines().next().unwrap();
+    assert!(header.starts_with(
+        "scan,auv,presence,est_x,est_y,auv_x,auv_y,auv_heading,target_present,true_x,true_y"
+    ));
+    assert_eq!(
+        scans.lines().count(),
+        1 + 12 * 2,
+        "one row per scan per AUV"
+    );
+    for figure in ["presence.png", "trajectories.png", "posterior_k001.png"] {
+        let bytes = std::fs::read(out.join(figure)).unwrap();
+        assert!(
+            bytes.starts_with(b"\x89PNG") && bytes.len() > 5000,
+            "{figure}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn sweep_writes_sweep_json_with_every_strategy() {
+    let out = scratch("sweep");
+    let output = auvnet()
+        .arg("sweep")
+        .arg(scenario())
+        .args(SHORT)
+        .args(["--runs", "2", "--strategies", "cmnet,ncnet", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let sweep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(sweep["runs"], 2);
+    for strategy in ["cmnet", "ncnet"] {
+        let stats = &sweep["strategies"][strategy];
+        for key in [
+            "declared_fraction",
+            "declared_scan_median",
+            "declared_scan_q1",
+            "declared_scan_q3",
+            "position_error_median_m",
+        ] {
+            assert!(stats.get(key).is_some(), "{strategy} lacks {key}");
+        }
+    }
+    let table = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        table.contains("cmnet") && table.contains("ncnet"),
+        "{table}"
+    );
+    assert!(out.join("declared_fraction.png").exists());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_bad_scenario_setting_fails_at_start_with_the_path_and_the_field() {
+    let output = auvnet()
+        .arg("run")
+        .arg(scenario())
+        .args(["--set", "target.survival_probability=2", "--out"])
+        .arg(scratch("bad"))
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("collab13.toml"), "{stderr}");
+    assert!(
+        stderr.contains("target.survival_probability: must be a probability in [0, 1], got 2"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn benchmarks_print_the_keys_scripts_read() {
+    let run = |args: &[&str]| -> serde_json::Value {
+        let output = auvnet().args(args).output().unwrap();
+        assert!(
+            output.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        serde_json::from_slice(&output.stdout).unwrap()
+    };
+    let filter = run(&[
+        "bench",
+        "filter",
+        "--particles",
+        "1000",
+        "--births",
+        "100",
+        "--scans",
+        "60",
+        "--repeat",
+        "1",
+    ]);
+    for key in [
+        "particle_scans_per_s",
+        "pos_rmse_last50_m",
+        "presence_mean_last50",
+        "particles",
+        "births",
+        "scans",
+        "threads",
+    ] {
+        assert!(filter.get(key).is_some(), "bench filter lacks {key}");
+    }
+    assert!(
+        filter["pos_rmse_last50_m"].as_f64().unwrap() < 50.0,
+        "{filter}"
+    );
+    let planner = run(&[
+        "bench",
+        "planner",
+        "--particles",
+        "2000",
+        "--planning-particles",
+        "100",
+        "--repeat",
+        "2",
+        "--warmup-scans",
+        "2",
+    ]);
+    assert!(planner["decision_ms"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn pdmap_writes_png_and_csv() {
+    let out = scratch("pdmap");
+    let png = out.join("map.png");
+    let status = auvnet()
+        .arg("pdmap")
+        .arg(scenario())
+        .args([
+            "--receiver",
+            "6500,6500",
+            "--heading",
+            "180",
+            "--track",
+            "--out",
+        ])
+        .arg(&png)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    let csv = std::fs::read_to_string(out.join("map.csv")).unwrap();
+    assert!(csv.starts_with("x_m,y_m,pd\n"));
+    let _ = std::fs::remove_dir_all(&out);
+}
