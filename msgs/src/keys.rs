@@ -1,0 +1,406 @@
+//! Every Zenoh key expression of auvnet, built and parsed here and nowhere else.
+//!
+//! ```text
+//! auvnet/<run>/ping                      source -> all           Ping
+//! auvnet/<run>/auv/<id>/nav              AUV -> world, recorder  Nav
+//! auvnet/<run>/auv/<id>/contacts         world -> AUV <id>       Contacts
+//! auvnet/<run>/auv/<id>/report           AUV -> channel          ContactReport
+//! auvnet/<run>/link/<from>/<to>/report   channel -> AUV <to>     ContactReport
+//! auvnet/<run>/truth                     world -> recorder       Truth
+//! auvnet/<run>/auv/<id>/summary          AUV -> recorder         FilterSummary
+//! auvnet/<run>/auv/<id>/plan             AUV -> recorder         Plan
+//! auvnet/<run>/link/stats                channel -> recorder     LinkStats
+//! auvnet/<run>/alive/<node>              liveliness token of each node
+//! ```
+//!
+//! AUV ids are canonical decimal u32 (`7`, never `07`), so a key has one spelling and
+//! [`Topic::parse`] inverts [`Topic::key`] exactly. Reports go through the channel on a
+//! key per directed link, so that the place where lossy links go in decides per link and
+//! each AUV subscribes to its own inbox, `link/*/<id>/report`.
+
+use thiserror::Error;
+
+use crate::names::{NameError, NodeName, RunId};
+use crate::types::MsgKind;
+
+/// The first chunk of every key.
+pub const ROOT: &str = "auvnet";
+
+/// One concrete key of a run.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum Topic {
+    Ping,
+    Nav { auv: u32 },
+    Contacts { auv: u32 },
+    Report { auv: u32 },
+    LinkReport { from: u32, to: u32 },
+    Truth,
+    Summary { auv: u32 },
+    Plan { auv: u32 },
+    LinkStats,
+    Alive { node: NodeName },
+}
+
+/// Why a key is not one of auvnet's.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum KeyError {
+    #[error("key {key:?} is not under {ROOT}/")]
+    NotAuvnet { key: String },
+    #[error("key {key:?}: bad run id: {source}")]
+    BadRun { key: String, source: NameError },
+    #[error("key {key:?}: bad node name: {source}")]
+    BadNode { key: String, source: NameError },
+    #[error("key {key:?}: {chunk:?} is not an AUV id in canonical decimal")]
+    BadId { key: String, chunk: String },
+    #[error("key {key:?} names no auvnet topic")]
+    UnknownTopic { key: String },
+}
+
+impl Topic {
+    /// The key expression of this topic in run `run`.
+    pub fn key(&self, run: &RunId) -> String {
+        let rest = match self {
+            Topic::Ping => "ping".to_owned(),
+            Topic::Nav { auv } => format!("auv/{auv}/nav"),
+            Topic::Contacts { auv } => format!("auv/{auv}/contacts"),
+            Topic::Report { auv } => format!("auv/{auv}/report"),
+            Topic::LinkReport { from, to } => format!("link/{from}/{to}/report"),
+            Topic::Truth => "truth".to_owned(),
+            Topic::Summary { auv } => format!("auv/{auv}/summary"),
+            Topic::Plan { auv } => format!("auv/{auv}/plan"),
+            Topic::LinkStats => "link/stats".to_owned(),
+            Topic::Alive { node } => format!("alive/{node}"),
+        };
+        format!("{ROOT}/{run}/{rest}")
+    }
+
+    /// The run and topic of a concrete key, as a subscriber to a wildcard receives it.
+    pub fn parse(key: &str) -> Result<(RunId, Topic), KeyError> {
+        let err_key = || key.to_owned();
+        let mut chunks = key.split('/');
+        if chunks.next() != Some(ROOT) {
+            return Err(KeyError::NotAuvnet { key: err_key() });
+        }
+        let run =
+            RunId::new(chunks.next().unwrap_or_default()).map_err(|source| KeyError::BadRun {
+                key: err_key(),
+                source,
+            })?;
+        let rest: Vec<&str> = chunks.collect();
+        let id = |chunk: &str| -> Result<u32, KeyError> {
+            match chunk.parse::<u32>() {
+                Ok(id) if id.to_string() == chunk => Ok(id),
+                _ => Err(KeyError::BadId {
+                    key: err_key(),
+                    chunk: chunk.to_owned(),
+                }),
+            }
+        };
+        let topic = match rest.as_slice() {
+            ["ping"] => Topic::Ping,
+            ["truth"] => Topic::Truth,
+            ["link", "stats"] => Topic::LinkStats,
+            ["auv", auv, what] => {
+                let auv = id(auv)?;
+                match *what {
+                    "nav" => Topic::Nav { auv },
+                    "contacts" => Topic::Contacts { auv },
+                    "report" => Topic::Report { auv },
+                    "summary" => Topic::Summary { auv },
+                    "plan" => Topic::Plan { auv },
+                    _ => return Err(KeyError::UnknownTopic { key: err_key() }),
+                }
+            }
+            ["link", from, to, "report"] => Topic::LinkReport {
+                from: id(from)?,
+                to: id(to)?,
+            },
+            ["alive", node] => Topic::Alive {
+                node: NodeName::new(*node).map_err(|source| KeyError::BadNode {
+                    key: err_key(),
+                    source,
+                })?,
+            },
+            _ => return Err(KeyError::UnknownTopic { key: err_key() }),
+        };
+        Ok((run, topic))
+    }
+
+    /// The body published on this topic; none for a liveliness token.
+    pub fn message_kind(&self) -> Option<MsgKind> {
+        match self {
+            Topic::Ping => Some(MsgKind::Ping),
+            Topic::Nav { .. } => Some(MsgKind::Nav),
+            Topic::Contacts { .. } => Some(MsgKind::Contacts),
+            Topic::Report { .. } | Topic::LinkReport { .. } => Some(MsgKind::ContactReport),
+            Topic::Truth => Some(MsgKind::Truth),
+            Topic::Summary { .. } => Some(MsgKind::FilterSummary),
+            Topic::Plan { .. } => Some(MsgKind::Plan),
+            Topic::LinkStats => Some(MsgKind::LinkStats),
+            Topic::Alive { .. } => None,
+        }
+    }
+}
+
+/// A wildcard subscription of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Pattern {
+    /// `auv/*/nav`: every AUV's navigation (world, recorder).
+    AllNav,
+    /// `auv/*/contacts`.
+    AllContacts,
+    /// `auv/*/report`: every AUV's outgoing report (channel).
+    AllReports,
+    /// `link/*/<to>/report`: AUV `to`'s inbox.
+    LinkReportsTo { to: u32 },
+    /// `link/<from>/*/report`.
+    LinkReportsFrom { from: u32 },
+    /// `link/*/*/report`.
+    AllLinkReports,
+    /// `auv/*/summary`: every replica's summary (recorder).
+    AllSummaries,
+    /// `auv/*/plan`.
+    AllPlans,
+    /// `alive/*`: every node's liveliness token (launcher, membership).
+    AllAlive,
+    /// `**`: everything of the run.
+    Everything,
+}
+
+impl Pattern {
+    pub fn key_expr(&self, run: &RunId) -> String {
+        let rest = match self {
+            Pattern::AllNav => "auv/*/nav".to_owned(),
+            Pattern::AllContacts => "auv/*/contacts".to_owned(),
+            Pattern::AllReports => "auv/*/report".to_owned(),
+            Pattern::LinkReportsTo { to } => format!("link/*/{to}/report"),
+            Pattern::LinkReportsFrom { from } => format!("link/{from}/*/report"),
+            Pattern::AllLinkReports => "link/*/*/report".to_owned(),
+            Pattern::AllSummaries => "auv/*/summary".to_owned(),
+            Pattern::AllPlans => "auv/*/plan".to_owned(),
+            Pattern::AllAlive => "alive/*".to_owned(),
+            Pattern::Everything => "**".to_owned(),
+        };
+        format!("{ROOT}/{run}/{rest}")
+    }
+
+    /// Whether this pattern's key expression matches `topic`'s key.
+    pub fn matches(&self, topic: &Topic) -> bool {
+        match (self, topic) {
+            (Pattern::AllNav, Topic::Nav { .. })
+            | (Pattern::AllContacts, Topic::Contacts { .. })
+            | (Pattern::AllReports, Topic::Report { .. })
+            | (Pattern::AllLinkReports, Topic::LinkReport { .. })
+            | (Pattern::AllSummaries, Topic::Summary { .. })
+            | (Pattern::AllPlans, Topic::Plan { .. })
+            | (Pattern::AllAlive, Topic::Alive { .. })
+            | (Pattern::Everything, _) => true,
+            (Pattern::LinkReportsTo { to }, Topic::LinkReport { to: t, .. }) => to == t,
+            (Pattern::LinkReportsFrom { from }, Topic::LinkReport { from: f, .. }) => from == f,
+            _ => false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use proptest::prelude::*;
+
+    use super::*;
+
+    fn run() -> RunId {
+        RunId::new("collab13-cnet-s1").unwrap()
+    }
+
+    #[test]
+    fn the_documented_keys() {
+        let run = run();
+        let cases = [
+            (Topic::Ping, "auvnet/collab13-cnet-s1/ping"),
+            (Topic::Nav { auv: 3 }, "auvnet/collab13-cnet-s1/auv/3/nav"),
+            (
+                Topic::Contacts { auv: 0 },
+                "auvnet/collab13-cnet-s1/auv/0/contacts",
+            ),
+            (
+                Topic::Report { auv: 12 },
+                "auvnet/collab13-cnet-s1/auv/12/report",
+            ),
+            (
+                Topic::LinkReport { from: 1, to: 2 },
+                "auvnet/collab13-cnet-s1/link/1/2/report",
+            ),
+            (Topic::Truth, "auvnet/collab13-cnet-s1/truth"),
+            (
+                Topic::Summary { auv: 1 },
+                "auvnet/collab13-cnet-s1/auv/1/summary",
+            ),
+            (Topic::Plan { auv: 1 }, "auvnet/collab13-cnet-s1/auv/1/plan"),
+            (Topic::LinkStats, "auvnet/collab13-cnet-s1/link/stats"),
+            (
+                Topic::Alive {
+                    node: NodeName::auv(4),
+                },
+                "auvnet/collab13-cnet-s1/alive/auv-4",
+            ),
+        ];
+        for (topic, key) in cases {
+            assert_eq!(topic.key(&run), key);
+            assert_eq!(Topic::parse(key), Ok((run.clone(), topic)));
+        }
+        assert_eq!(
+            Pattern::AllReports.key_expr(&run),
+            "auvnet/collab13-cnet-s1/auv/*/report"
+        );
+        assert_eq!(
+            Pattern::LinkReportsTo { to: 5 }.key_expr(&run),
+            "auvnet/collab13-cnet-s1/link/*/5/report"
+        );
+        assert_eq!(
+            Pattern::AllAlive.key_expr(&run),
+            "auvnet/collab13-cnet-s1/alive/*"
+        );
+        assert_eq!(
+            Pattern::Everything.key_expr(&run),
+            "auvnet/collab13-cnet-s1/**"
+        );
+    }
+
+    #[test]
+    fn rejects_foreign_and_malformed_keys() {
+        let bad_run = |key: &str| matches!(Topic::parse(key), Err(KeyError::BadRun { .. }));
+        let bad_id = |key: &str| matches!(Topic::parse(key), Err(KeyError::BadId { .. }));
+        let unknown = |key: &str| matches!(Topic::parse(key), Err(KeyError::UnknownTopic { .. }));
+        for key in [
+            "",
+            "auvnet",
+            "other/r/ping",
+            "AUVNET/r/ping",
+            "/auvnet/r/ping",
+        ] {
+            assert!(
+                matches!(
+                    Topic::parse(key),
+                    Err(KeyError::NotAuvnet { .. } | KeyError::BadRun { .. })
+                ),
+                "{key:?}"
+            );
+        }
+        for key in [
+            "auvnet//ping",
+            "auvnet/r*/ping",
+            "auvnet/$r/ping",
+            "auvnet/r?/ping",
+        ] {
+            assert!(bad_run(key), "{key:?}");
+        }
+        for key in [
+            "auvnet/r/auv/07/nav",
+            "auvnet/r/auv/+7/nav",
+            "auvnet/r/auv/-1/nav",
+            "auvnet/r/auv/4294967296/nav",
+            "auvnet/r/auv/*/nav",
+            "auvnet/r/auv//nav",
+            "auvnet/r/link/1/x/report",
+        ] {
+            assert!(bad_id(key), "{key:?}");
+        }
+        for key in [
+            "auvnet/r",
+            "auvnet/r/",
+            "auvnet/r/ping/",
+            "auvnet/r/pong",
+            "auvnet/r/auv/1/sonar",
+            "auvnet/r/auv/1",
+            "auvnet/r/link/1/2",
+            "auvnet/r/link/1/2/report/x",
+            "auvnet/r/alive",
+            "auvnet/r/alive/a/b",
+        ] {
+            assert!(unknown(key), "{key:?}");
+        }
+        for key in ["auvnet/r/alive/", "auvnet/r/alive/*", "auvnet/r/alive/a#b"] {
+            assert!(
+                matches!(Topic::parse(key), Err(KeyError::BadNode { .. })),
+                "{key:?}"
+            );
+        }
+    }
+
+    fn topic() -> impl Strategy<Value = Topic> {
+        let id = any::<u32>();
+        prop_oneof![
+            Just(Topic::Ping),
+            Just(Topic::Truth),
+            Just(Topic::LinkStats),
+            id.prop_map(|auv| Topic::Nav { auv }),
+            id.prop_map(|auv| Topic::Contacts { auv }),
+            id.prop_map(|auv| Topic::Report { auv }),
+            id.prop_map(|auv| Topic::Summary { auv }),
+            id.prop_map(|auv| Topic::Plan { auv }),
+            (id, id).prop_map(|(from, to)| Topic::LinkReport { from, to }),
+            "[A-Za-z0-9_.-]{1,64}".prop_map(|n| Topic::Alive {
+                node: NodeName::new(n).unwrap()
+            }),
+        ]
+    }
+
+    fn pattern() -> impl Strategy<Value = Pattern> {
+        prop_oneof![
+            Just(Pattern::AllNav),
+            Just(Pattern::AllContacts),
+            Just(Pattern::AllReports),
+            Just(Pattern::AllLinkReports),
+            Just(Pattern::AllSummaries),
+            Just(Pattern::AllPlans),
+            Just(Pattern::AllAlive),
+            Just(Pattern::Everything),
+            (0u32..4).prop_map(|to| Pattern::LinkReportsTo { to }),
+            (0u32..4).prop_map(|from| Pattern::LinkReportsFrom { from }),
+        ]
+    }
+
+    /// Zenoh's chunk matching for the two wildcards auvnet uses: `*` is one chunk, `**`
+    /// any number of them.
+    fn glob(pattern: &[&str], key: &[&str]) -> bool {
+        match (pattern.first(), key.first()) {
+            (None, None) => true,
+            (Some(&"**"), _) => {
+                glob(&pattern[1..], key) || (!key.is_empty() && glob(pattern, &key[1..]))
+            }
+            (Some(&"*"), Some(_)) => glob(&pattern[1..], &key[1..]),
+            (Some(p), Some(k)) => p == k && glob(&pattern[1..], &key[1..]),
+            _ => false,
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn keys_round_trip(topic in topic(), run in "[A-Za-z0-9_.-]{1,64}") {
+            let run = RunId::new(run).unwrap();
+            let key = topic.key(&run);
+            prop_assert_eq!(Topic::parse(&key), Ok((run, topic)));
+        }
+
+        #[test]
+        fn patterns_match_what_they_say(topic in topic(), pattern in pattern(), small in 0u32..4) {
+            // Small ids too, so that the per-link patterns do match now and then.
+            let topic = match topic {
+                Topic::LinkReport { from, .. } => Topic::LinkReport { from: from % 4, to: small },
+                other => other,
+            };
+            let run = run();
+            let expr = pattern.key_expr(&run);
+            let key = topic.key(&run);
+            let expr: Vec<&str> = expr.split('/').collect();
+            let key: Vec<&str> = key.split('/').collect();
+            prop_assert_eq!(glob(&expr, &key), pattern.matches(&topic));
+        }
+
+        #[test]
+        fn parse_never_panics(key in "[a-z0-9/*$#?.-]{0,40}") {
+            let _ = Topic::parse(&key);
+            let _ = Topic::parse(&format!("auvnet/r/{key}"));
+        }
+    }
+}

@@ -1,0 +1,28 @@
+//! auvnet's wire format, shared by every node: the message types and their envelope
+//! ([`types`]), the validated run ids and node names ([`names`]), the Zenoh key
+//! expressions ([`keys`]), the bincode codec between processes with its limits and
+//! counters ([`codec`]), and the bit-packed contact report for acoustic modems
+//! ([`compact`]).
+//!
+//! It depends on neither Zenoh nor the science: the nodes own the sessions and convert
+//! between these types and the science's, so either side can change without the other.
+
+pub mod codec;
+pub mod compact;
+pub mod keys;
+pub mod names;
+pub mod types;
+
+#[cfg(test)]
+mod strategies;
+
+pub use codec::{
+    decode, decode_any, encode, encode_any, DecodeError, DecodeErrorKind, DecodeStats, EncodeError,
+    MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_MESSAGE_BYTES, MAX_PLAN_POSES, SCHEMA_VERSION,
+};
+pub use keys::{KeyError, Pattern, Topic};
+pub use names::{NameError, NodeName, RunId};
+pub use types::{
+    BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterSummary, Header,
+    LinkCounts, LinkStats, Message, MsgKind, Nav, Ping, Plan, Pose, Position, TargetContact, Truth,
+};

@@ -1,0 +1,289 @@
+//! The wire types: every message body the nodes exchange, and the envelope each travels in.
+//!
+//! These are plain old data, independent of `auvnet-science` on purpose: the wire format
+//! must not change when the science's internals do, so the nodes convert at the edge. The
+//! conventions are the science's all the same (metres, seconds, radians, headings
+//! counter-clockwise from +x, target states `[x, vx, y, vy]`, bistatic ranges), so that the
+//! conversion is field by field and exact: every float is an f64 and bincode carries its
+//! bits unchanged, which the multi-process run needs to reproduce the in-process run.
+//!
+//! The scan and the simulated time of a message live in its [`Header`], once for every
+//! message type, so that deadline and recording logic can read them without knowing the
+//! body. Only [`ContactReport`] also carries a scan of its own: it is the unit that crosses
+//! acoustic links in a frame without an envelope (see [`crate::compact`]), and a relay may
+//! forward it at a later scan than the one its contacts belong to.
+//!
+//! Every variable-length field has a bound (see [`crate::codec`]), checked on encode and on
+//! decode before anything is allocated for it.
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::bounded;
+use crate::names::{NodeName, RunId};
+
+/// A point in the horizontal plane, metres east (x) and north (y).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Position {
+    pub x_m: f64,
+    pub y_m: f64,
+}
+
+/// Where an AUV is and where its array points.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: Position,
+    /// Radians counter-clockwise from +x.
+    pub heading_rad: f64,
+}
+
+/// One sonar contact: bistatic range (source to target to receiver) and bearing relative
+/// to the array axis ([0, pi] for a towed line array).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Contact {
+    pub range_m: f64,
+    pub bearing_rad: f64,
+}
+
+/// The source pinged (source -> everybody). The header's scan and simulated time are the
+/// ping's.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Ping {
+    pub source: Position,
+}
+
+/// An AUV's navigation at the header's time (AUV -> world, recorder).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Nav {
+    pub auv: u32,
+    pub pose: Pose,
+    pub speed_mps: f64,
+}
+
+/// What AUV `auv`'s array heard at the header's ping (world -> that AUV).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Contacts {
+    pub auv: u32,
+    #[serde(with = "bounded::contacts")]
+    pub contacts: Vec<Contact>,
+}
+
+/// What an AUV shares with its peers (AUV -> channel -> AUVs): its contacts at scan `scan`
+/// and the pose it heard them from, which the peers' likelihood needs.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ContactReport {
+    /// The scan the contacts belong to (the header's scan is when the message was sent).
+    pub scan: u64,
+    /// The sending AUV.
+    pub auv: u32,
+    pub pose: Pose,
+    #[serde(with = "bounded::contacts")]
+    pub contacts: Vec<Contact>,
+}
+
+/// Which of an AUV's contacts came from the target (ground truth, for the records only).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct TargetContact {
+    pub auv: u32,
+    /// Index into that AUV's [`Contacts::contacts`] of the same scan.
+    pub contact: u32,
+}
+
+/// The ground truth at the header's scan (world -> recorder).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Truth {
+    /// `[x, vx, y, vy]` when the target is present, `None` when it is not.
+    pub target: Option<[f64; 4]>,
+    /// The AUVs that have a contact from the target this scan; the others have none. The
+    /// recorder needs it for the records' `target_detected` and contacts' `from_target`.
+    #[serde(with = "bounded::target_contacts")]
+    pub target_contacts: Vec<TargetContact>,
+}
+
+/// One replica's filter output after fusing the header's scan (AUV -> recorder).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct FilterSummary {
+    pub auv: u32,
+    /// q_k, the posterior probability that the target is present.
+    pub presence: f64,
+    /// The predicted presence before this scan's data.
+    pub predicted_presence: f64,
+    /// Posterior mean `[x, vx, y, vy]` given presence.
+    pub mean: [f64; 4],
+    /// Posterior covariance given presence, `covariance[row][column]`. All 16 entries
+    /// rather than the 10 of the upper triangle: the wire then carries exactly what the
+    /// filter computed, symmetric to the bit or not, for the equivalence test; the 48
+    /// bytes it costs per scan and AUV go to the recorder over loopback.
+    pub covariance: [[f64; 4]; 4],
+    /// 1 / sum w^2 after the update, before resampling.
+    pub effective_sample_size: f64,
+    /// ln I, the log of the measurement likelihood ratio of presence against absence.
+    pub log_likelihood_ratio: f64,
+}
+
+/// An AUV's planning decision at the header's scan (AUV -> recorder).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Plan {
+    pub auv: u32,
+    /// The chosen arc: a speed and a heading change per scan.
+    pub speed_mps: f64,
+    pub heading_change_rad: f64,
+    /// The poses at the next scans along the arc.
+    #[serde(with = "bounded::plan_poses")]
+    pub poses: Vec<Pose>,
+    /// The expected cost-to-go of the arc.
+    pub expected_cost: f64,
+    /// Whether every pose of the arc is admissible (false only when none was).
+    pub admissible: bool,
+}
+
+/// Messages the link model blocked, by reason (MOOS-IvP uFldNodeComms's where they mean
+/// the same).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct BlockCounts {
+    /// Beyond `comms_range`.
+    pub too_far: u64,
+    /// Lost to `drop_percentage` or the frame error rate.
+    pub dropped: u64,
+    /// Longer than `max_msg_length`.
+    pub too_long: u64,
+    /// Sooner than `min_msg_interval` after the previous one.
+    pub too_soon: u64,
+    /// Collided with another transmission (half-duplex, TDMA).
+    pub collided: u64,
+    /// Arrived after its scan's update and could not be used.
+    pub late: u64,
+}
+
+impl BlockCounts {
+    pub fn total(&self) -> u64 {
+        self.too_far + self.dropped + self.too_long + self.too_soon + self.collided + self.late
+    }
+}
+
+/// The counts of one directed link, since the start of the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LinkCounts {
+    pub from: u32,
+    pub to: u32,
+    pub sent: u64,
+    pub delivered: u64,
+    pub blocked: BlockCounts,
+}
+
+/// Every link's counts (channel -> recorder). Cumulative since the start of the run, so a
+/// lost or late stats message loses nothing: the next one has it all.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LinkStats {
+    #[serde(with = "bounded::links")]
+    pub links: Vec<LinkCounts>,
+}
+
+/// Which body an envelope carries: the second field on the wire, after the schema
+/// version, so that a message published on the wrong key is recognised as such instead of
+/// being decoded as something it is not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MsgKind {
+    Ping = 1,
+    Nav = 2,
+    Contacts = 3,
+    ContactReport = 4,
+    Truth = 5,
+    FilterSummary = 6,
+    Plan = 7,
+    LinkStats = 8,
+}
+
+impl MsgKind {
+    pub const ALL: [MsgKind; 8] = [
+        MsgKind::Ping,
+        MsgKind::Nav,
+        MsgKind::Contacts,
+        MsgKind::ContactReport,
+        MsgKind::Truth,
+        MsgKind::FilterSummary,
+        MsgKind::Plan,
+        MsgKind::LinkStats,
+    ];
+
+    /// The kind of wire tag `tag`, if it is one.
+    pub fn from_tag(tag: u8) -> Option<Self> {
+        Self::ALL.into_iter().find(|kind| *kind as u8 == tag)
+    }
+}
+
+/// A message body: a wire type with its kind tag.
+pub trait Message: Serialize + serde::de::DeserializeOwned {
+    const KIND: MsgKind;
+}
+
+macro_rules! messages {
+    ($($ty:ident),* $(,)?) => {
+        $(impl Message for $ty {
+            const KIND: MsgKind = MsgKind::$ty;
+        })*
+
+        /// Any message body, for a subscriber that takes several kinds on one key
+        /// expression (see [`crate::codec::decode_any`]).
+        #[derive(Debug, Clone, PartialEq)]
+        pub enum Body {
+            $($ty($ty),)*
+        }
+
+        impl Body {
+            pub fn kind(&self) -> MsgKind {
+                match self {
+                    $(Body::$ty(_) => MsgKind::$ty,)*
+                }
+            }
+        }
+
+        $(impl From<$ty> for Body {
+            fn from(body: $ty) -> Self {
+                Body::$ty(body)
+            }
+        })*
+    };
+}
+
+messages!(
+    Ping,
+    Nav,
+    Contacts,
+    ContactReport,
+    Truth,
+    FilterSummary,
+    Plan,
+    LinkStats
+);
+
+/// What every message carries besides its body.
+///
+/// On the wire a message is `schema version (u16) | kind (u8) | header | body`; the
+/// version and kind are the codec's (a decoded envelope always has the current version and
+/// the kind of its body type), so they are not fields here.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    pub run: RunId,
+    /// The node that published this message (a relay names itself, not the origin).
+    pub sender: NodeName,
+    /// Counts from 0 per sender per key, so receivers can see gaps and duplicates.
+    pub seq: u64,
+    /// The scan at which the message was published.
+    pub scan: u64,
+    /// Simulated time of publication, seconds since the start of the run.
+    pub sim_time_s: f64,
+}
+
+/// A message: header and body.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Envelope<T> {
+    pub header: Header,
+    pub body: T,
+}
+
+impl<T> Envelope<T> {
+    pub fn new(header: Header, body: T) -> Self {
+        Self { header, body }
+    }
+}
