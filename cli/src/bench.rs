@@ -244,10 +244,10 @@ pub struct PlannerBenchArgs {
 
 #[derive(Debug, Serialize)]
 struct PlannerBenchReport {
+    /// One decision (drawing and predicting the planning subsample, then scoring every
+    /// arc), median of --repeat.
     decision_ms: f64,
     decision_ms_min: f64,
-    /// Of the decision: drawing and predicting the subsample, then scoring every arc.
-    prediction_ms: f64,
     particles: usize,
     planning_particles: usize,
     speeds: usize,
@@ -261,7 +261,7 @@ struct PlannerBenchReport {
 
 pub fn planner(args: &PlannerBenchArgs) -> Result<()> {
     use auvnet_science::agent::{AuvAgent, ContactReport, Mission};
-    use auvnet_science::planner::{PlanningContext, PredictedDensity, Strategy};
+    use auvnet_science::planner::Strategy;
     use auvnet_science::scenario::Scenario;
     use auvnet_science::world::World;
     use std::sync::Arc;
@@ -299,30 +299,10 @@ pub fn planner(args: &PlannerBenchArgs) -> Result<()> {
     let horizon = mission.planner.cnet_horizon_scans;
     let scan = args.warmup_scans + 1;
     let mut decisions = Vec::with_capacity(args.repeat);
-    let mut predictions = Vec::with_capacity(args.repeat);
     for _ in 0..args.repeat {
         let start = Instant::now();
-        let density = PredictedDensity::new(
-            agent.filter().posterior(),
-            &mission.target,
-            mission.planner.planning_particles,
-            horizon,
-            args.seed,
-            scan,
-        );
-        let predicted = start.elapsed();
-        let context = PlanningContext {
-            config: &mission.planner,
-            arcs: &mission.arcs,
-            density: &density,
-            detection: &mission.detection,
-            source: mission.source,
-            terrain: &mission.terrain,
-            period_s: mission.period_s(),
-        };
-        std::hint::black_box(context.plan(agent.pose(), &[]));
+        std::hint::black_box(agent.plan(scan, horizon, &[]));
         decisions.push(start.elapsed().as_secs_f64() * 1e3);
-        predictions.push(predicted.as_secs_f64() * 1e3);
     }
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
@@ -333,7 +313,6 @@ pub fn planner(args: &PlannerBenchArgs) -> Result<()> {
     let report = PlannerBenchReport {
         decision_ms,
         decision_ms_min: decisions[0],
-        prediction_ms: median(&mut predictions),
         particles: agent.filter().particles().len(),
         planning_particles: mission.planner.planning_particles,
         speeds: mission.planner.speeds_mps.len(),

@@ -249,6 +249,10 @@ struct StrategyStats {
     /// runs (absent without a radius).
     #[serde(skip_serializing_if = "Option::is_none")]
     declared_on_target_fraction: Option<f64>,
+    /// Median over all runs of the first scan at which any AUV heard the target.
+    first_detection_scan_median: Option<f64>,
+    /// Mean number of scans at which two or more AUVs heard the target.
+    multiple_detection_scans_mean: f64,
     declared_runs: usize,
     /// Declarations made while the target was absent.
     false_declarations: usize,
@@ -412,6 +416,19 @@ fn strategy_stats(runs: &[&RunSummary], on_target_radius_m: Option<f64>) -> Stra
                 .count() as f64
                 / runs.len().max(1) as f64
         }),
+        first_detection_scan_median: {
+            let mut first: Vec<f64> = runs
+                .iter()
+                .map(|r| r.first_detection_scan.map_or(f64::INFINITY, |k| k as f64))
+                .collect();
+            first.sort_by(f64::total_cmp);
+            quantile(&first, 0.5)
+        },
+        multiple_detection_scans_mean: runs
+            .iter()
+            .map(|r| r.multiple_detection_scans as f64)
+            .sum::<f64>()
+            / runs.len().max(1) as f64,
         declared_runs: declared,
         false_declarations: runs
             .iter()

@@ -186,7 +186,10 @@ impl AuvAgent {
         }
     }
 
-    fn plan(&self, scan: u64, horizon: usize, reports: &[&ContactReport]) -> Plan {
+    /// The plan this AUV would choose at `scan` over `horizon` scans from its current
+    /// posterior and pose; `reports` (in AUV order) give the poses of the AUVs planned
+    /// before it under coordinated planning.
+    pub fn plan(&self, scan: u64, horizon: usize, reports: &[&ContactReport]) -> Plan {
         let mission = &*self.mission;
         let density = PredictedDensity::new(
             self.filter.posterior(),

@@ -64,6 +64,10 @@ pub struct RunSummary {
     pub declared_by: Option<u32>,
     /// Whether the target was present at the declaration scan.
     pub declaration_correct: Option<bool>,
+    /// The first scan at which any AUV had a contact from the target.
+    pub first_detection_scan: Option<u64>,
+    /// Scans at which two or more AUVs had a contact from the target.
+    pub multiple_detection_scans: usize,
     /// Presence of AUV 0's replica at the last scan.
     pub final_presence: f64,
     pub final_presence_per_auv: Vec<f64>,
@@ -209,6 +213,9 @@ pub fn summarize(
         r.truth
             .map(|x| (r.auvs[i].estimate.mean_position() - position(&x)).norm())
     });
+    let detections = |r: &ScanRecord| r.auvs.iter().filter(|a| a.target_contact.is_some()).count();
+    let first_detection_scan = records.iter().find(|r| detections(r) > 0).map(|r| r.scan);
+    let multiple_detection_scans = records.iter().filter(|r| detections(r) > 1).count();
     let last = records.last();
     let final_presence_per_auv: Vec<f64> = last.map_or_else(Vec::new, |r| {
         r.auvs.iter().map(|a| a.estimate.presence).collect()
@@ -223,6 +230,8 @@ pub fn summarize(
         declared_by: first.map(|(_, i)| i as u32),
         declaration_correct: first
             .map(|(s, _)| records.iter().any(|r| r.scan == s && r.truth.is_some())),
+        first_detection_scan,
+        multiple_detection_scans,
         final_presence: final_presence_per_auv.first().copied().unwrap_or(f64::NAN),
         final_presence_per_auv,
         position_error_after_declaration_m: position_error,
@@ -336,12 +345,15 @@ mod tests {
     #[test]
     fn summary_takes_the_first_replica_to_declare_and_its_error_afterwards() {
         let target = Some(State::new(100.0, 0.0, 0.0, 0.0));
-        let records = vec![
+        let mut records = vec![
             record(1, target, &[0.2, 0.3], 0.0),
             record(2, target, &[0.4, 0.6], 40.0),
             record(3, target, &[0.7, 0.9], 80.0),
             record(4, None, &[0.8, 0.9], 500.0),
         ];
+        records[1].auvs[1].target_contact = Some(0);
+        records[2].auvs[0].target_contact = Some(0);
+        records[2].auvs[1].target_contact = Some(0);
         let s = summarize("t", Strategy::Cnet, 9, 0.5, &records);
         assert_eq!(s.declared_scan, Some(2));
         assert_eq!(s.declared_by, Some(1));
@@ -349,6 +361,10 @@ mod tests {
         // Errors at scans 2 and 3 (the target is absent at 4): 60 and 20 m.
         assert_eq!(s.position_error_after_declaration_m, Some(40.0));
         assert_eq!(s.declaration_error_m, Some(60.0));
+        assert_eq!(
+            (s.first_detection_scan, s.multiple_detection_scans),
+            (Some(2), 1)
+        );
         assert_eq!(s.final_presence, 0.8);
         let never = summarize("t", Strategy::Ncnet, 9, 0.95, &records);
         assert_eq!(

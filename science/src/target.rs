@@ -171,26 +171,35 @@ impl ProcessNoise {
     }
 }
 
+/// The target model of SPEC.md's proposals, for tests across the crate.
+#[cfg(test)]
+pub(crate) fn spec_proposal_model() -> TargetModel {
+    TargetModel {
+        scan_period_s: 60.0,
+        process_noise: 5e-4,
+        birth_probability: 0.01,
+        survival_probability: 0.99,
+        initial_presence: 0.5,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rng::{stream, Purpose};
 
     fn model() -> TargetModel {
-        TargetModel {
-            scan_period_s: 60.0,
-            process_noise: 5e-4,
-            birth_probability: 0.01,
-            survival_probability: 0.99,
-            initial_presence: 0.5,
-        }
+        spec_proposal_model()
     }
 
-    #[test]
-    fn sampled_noise_has_the_covariance_q() {
-        let m = model();
-        let sampler = m.sampler();
-        let mut rng = stream(1, 0, Purpose::FilterPredict);
+    /// Checks that `sampler` draws around F x with covariance `expected`, from 200k draws.
+    fn assert_sampled_covariance(
+        m: &TargetModel,
+        sampler: &MotionSampler,
+        seed: u64,
+        expected: nalgebra::Matrix4<f64>,
+    ) {
+        let mut rng = stream(seed, 0, Purpose::FilterPredict);
         let x = State::new(100.0, 1.0, -50.0, 0.5);
         let mean = m.propagate(&x);
         let n = 200_000;
@@ -200,49 +209,34 @@ mod tests {
             cov += d * d.transpose();
         }
         cov /= n as f64;
-        let q = m.process_covariance();
         for i in 0..4 {
             for j in 0..4 {
-                let scale = (q[(i, i)] * q[(j, j)]).sqrt();
+                let scale = (expected[(i, i)] * expected[(j, j)]).sqrt();
                 // 200k samples: the standard error of a covariance entry is about
                 // scale * sqrt(2 / n) = 0.3% of scale; allow 2%.
                 assert!(
-                    (cov[(i, j)] - q[(i, j)]).abs() < 0.02 * scale,
-                    "entry ({i},{j}): sampled {} vs Q {}",
+                    (cov[(i, j)] - expected[(i, j)]).abs() < 0.02 * scale,
+                    "entry ({i},{j}): sampled {} vs {}",
                     cov[(i, j)],
-                    q[(i, j)]
+                    expected[(i, j)]
                 );
             }
         }
     }
 
     #[test]
+    fn sampled_noise_has_the_covariance_q() {
+        let m = model();
+        assert_sampled_covariance(&m, &m.sampler(), 1, m.process_covariance());
+    }
+
+    #[test]
     fn jittered_sampler_adds_the_propagated_jitter_covariance() {
         let m = model();
         let jitter = 0.5;
-        let sampler = m.jittered_sampler(jitter);
-        let mut rng = stream(2, 0, Purpose::FilterPredict);
-        let x = State::new(0.0, 1.0, 0.0, -1.0);
-        let mean = m.propagate(&x);
-        let n = 200_000;
-        let mut cov = nalgebra::Matrix4::zeros();
-        for _ in 0..n {
-            let d = sampler.sample(&x, &mut rng) - mean;
-            cov += d * d.transpose();
-        }
-        cov /= n as f64;
-        let f = m.transition();
-        let q = m.process_covariance();
+        let (f, q) = (m.transition(), m.process_covariance());
         let expected = q + jitter * jitter * f * q * f.transpose();
-        for i in 0..4 {
-            for j in 0..4 {
-                let scale = (expected[(i, i)] * expected[(j, j)]).sqrt();
-                assert!(
-                    (cov[(i, j)] - expected[(i, j)]).abs() < 0.02 * scale,
-                    "entry ({i},{j})"
-                );
-            }
-        }
+        assert_sampled_covariance(&m, &m.jittered_sampler(jitter), 2, expected);
     }
 
     #[test]

@@ -7,13 +7,7 @@ use crate::sensor::{ClutterModel, SensorNoise};
 use std::f64::consts::FRAC_PI_2;
 
 fn target_model() -> TargetModel {
-    TargetModel {
-        scan_period_s: 60.0,
-        process_noise: 5e-4,
-        birth_probability: 0.01,
-        survival_probability: 0.99,
-        initial_presence: 0.5,
-    }
+    crate::target::spec_proposal_model()
 }
 
 fn sensor(clutter: f64) -> SensorModel {

@@ -16,13 +16,7 @@ fn config() -> PlannerConfig {
 }
 
 fn target_model() -> TargetModel {
-    TargetModel {
-        scan_period_s: 60.0,
-        process_noise: 5e-4,
-        birth_probability: 0.01,
-        survival_probability: 0.99,
-        initial_presence: 0.5,
-    }
+    crate::target::spec_proposal_model()
 }
 
 fn detection() -> RangeDetection {
