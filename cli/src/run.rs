@@ -8,8 +8,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use auvnet_science::agent::Mission;
-use auvnet_science::engine::{self, RunSummary, ScanRecord};
+use auvnet_science::engine::{self, RunSummary};
 use auvnet_science::planner::Strategy;
+use auvnet_science::records;
 use auvnet_science::scenario::Scenario;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -81,8 +82,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
 
     let out = &args.out;
     write_json(&out.join("summary.json"), &outcome.summary)?;
-    write_file(&out.join("scans.csv"), &scans_csv(&outcome.records))?;
-    write_file(&out.join("contacts.csv"), &contacts_csv(&outcome.records))?;
+    write_file(
+        &out.join("scans.csv"),
+        &records::scans_csv(&outcome.records),
+    )?;
+    write_file(
+        &out.join("contacts.csv"),
+        &records::contacts_csv(&outcome.records),
+    )?;
     write_file(
         &out.join("scenario.toml"),
         &toml::to_string(&scenario).context("serialising the effective scenario")?,
@@ -144,67 +151,6 @@ fn write_file(path: &Path, text: &str) -> Result<()> {
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     write_file(path, &(serde_json::to_string_pretty(value)? + "\n"))
-}
-
-/// One row per scan per AUV replica.
-fn scans_csv(records: &[ScanRecord]) -> String {
-    let mut csv = String::from(
-        "scan,auv,presence,est_x,est_y,auv_x,auv_y,auv_heading,target_present,true_x,true_y,\
-         predicted_presence,est_vx,est_vy,est_sd_x,est_sd_y,effective_sample_size,contacts,target_detected,plan_cost\n",
-    );
-    for record in records {
-        let truth = record.truth;
-        for a in &record.auvs {
-            let e = &a.estimate;
-            let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.3}"));
-            let _ = writeln!(
-                csv,
-                "{},{},{:.6},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{:.6},{:.4},{:.4},{:.2},{:.2},{:.1},{},{},{}",
-                record.scan,
-                a.auv,
-                e.presence,
-                e.mean[0],
-                e.mean[2],
-                a.pose.position.x,
-                a.pose.position.y,
-                a.pose.heading_rad.to_degrees(),
-                u8::from(truth.is_some()),
-                opt(truth.map(|x| x[0])),
-                opt(truth.map(|x| x[2])),
-                e.predicted_presence,
-                e.mean[1],
-                e.mean[3],
-                e.covariance[(0, 0)].max(0.0).sqrt(),
-                e.covariance[(2, 2)].max(0.0).sqrt(),
-                e.effective_sample_size,
-                a.contacts.len(),
-                u8::from(a.target_contact.is_some()),
-                opt(a.plan_cost),
-            );
-        }
-    }
-    csv
-}
-
-/// One row per contact.
-fn contacts_csv(records: &[ScanRecord]) -> String {
-    let mut csv = String::from("scan,auv,range_m,bearing_deg,from_target\n");
-    for record in records {
-        for a in &record.auvs {
-            for (i, c) in a.contacts.iter().enumerate() {
-                let _ = writeln!(
-                    csv,
-                    "{},{},{:.2},{:.3},{}",
-                    record.scan,
-                    a.auv,
-                    c.range_m,
-                    c.bearing_rad.to_degrees(),
-                    u8::from(a.target_contact == Some(i))
-                );
-            }
-        }
-    }
-    csv
 }
 
 #[derive(Debug, Args)]

@@ -16,6 +16,7 @@ pub mod engine;
 pub mod filter;
 pub mod geometry;
 pub mod planner;
+pub mod records;
 pub mod rng;
 pub mod scenario;
 pub mod sensor;

@@ -137,6 +137,79 @@ fn along_waypoints(waypoints: &[Vec2], speed_mps: f64, elapsed_s: f64) -> State 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::target::position;
+
+    fn scenario(overrides: &[(&str, &str)]) -> Scenario {
+        let overrides: Vec<(String, String)> = overrides
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        Scenario::from_toml(
+            include_str!("../../launch/scenarios/collab13.toml"),
+            &overrides,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn an_ncv_target_appears_and_leaves_on_its_scans_the_same_for_the_same_seed() {
+        let s = scenario(&[
+            ("truth.appears_at_scan", "5"),
+            ("truth.leaves_after_scan", "40"),
+            (
+                "truth.track",
+                "{ kind = \"ncv\", initial_state = [2000.0, 1.0, 3000.0, 0.5] }",
+            ),
+        ]);
+        let (a, b, c) = (World::new(&s, 7), World::new(&s, 7), World::new(&s, 8));
+        for scan in 1..=s.scans {
+            assert_eq!(
+                a.truth(scan).is_some(),
+                (5..=40).contains(&scan),
+                "scan {scan}"
+            );
+            assert_eq!(a.truth(scan), b.truth(scan));
+        }
+        assert_eq!(
+            a.truth(5),
+            Some(State::new(2000.0, 1.0, 3000.0, 0.5)),
+            "starts at the initial state"
+        );
+        assert_ne!(
+            a.truth(20),
+            c.truth(20),
+            "the motion noise follows the seed"
+        );
+        let drift = (position(&a.truth(40).unwrap())
+            - Vec2::new(2000.0 + 35.0 * 60.0, 3000.0 + 35.0 * 30.0))
+        .norm();
+        // 35 scans of q = 5e-4, T = 60 s: position noise std sqrt(q T^3 n^3 / 3) ~ 1.4 km per axis.
+        assert!(drift < 8000.0, "drift {drift}");
+        assert_eq!(a.truth(0), None);
+        assert_eq!(a.truth(s.scans + 1), None);
+    }
+
+    #[test]
+    fn contacts_depend_on_the_pose_and_the_seed_only() {
+        let s = scenario(&[]);
+        let world = World::new(&s, 3);
+        let detection = s.detection_model().unwrap();
+        let pose = Pose {
+            position: Vec2::new(6500.0, 6500.0),
+            heading_rad: 1.0,
+        };
+        let first = world.contacts(3, 10, 1, pose, &detection);
+        assert_eq!(first, world.contacts(3, 10, 1, pose, &detection));
+        assert_ne!(
+            first,
+            world.contacts(3, 10, 0, pose, &detection),
+            "each AUV has its own stream"
+        );
+        assert!(first
+            .contacts
+            .iter()
+            .all(|c| (0.0..=std::f64::consts::PI).contains(&c.bearing_rad)));
+    }
 
     #[test]
     fn waypoint_track_moves_at_its_speed_and_stops_at_the_end() {
