@@ -147,7 +147,10 @@ impl AuvAgent {
     /// then choose the next pose and move there.
     pub fn step(&mut self, scan: u64, reports: &[ContactReport]) -> AgentStep {
         let mut ordered: Vec<&ContactReport> = reports.iter().filter(|r| r.scan == scan).collect();
+        // One report per AUV (the first of any duplicates): a report fused twice would
+        // count its likelihood twice.
         ordered.sort_by_key(|r| r.auv);
+        ordered.dedup_by_key(|r| r.auv);
         let data: Vec<ReceiverScan> = ordered
             .iter()
             .map(|r| ReceiverScan {
@@ -219,7 +222,12 @@ impl AuvAgent {
             let plan = context.plan(report.pose, &others);
             earlier.push(plan);
         }
+        // From its own report's pose, as every other replica plans it.
+        let own = reports
+            .iter()
+            .find(|r| r.auv == self.id)
+            .map_or(self.pose, |r| r.pose);
         let others: Vec<&[Pose]> = earlier.iter().map(|p| p.poses.as_slice()).collect();
-        context.plan(self.pose, &others)
+        context.plan(own, &others)
     }
 }

@@ -22,6 +22,21 @@ impl<D: DetectionModel + ?Sized> DetectionModel for &D {
     }
 }
 
+/// A model's P_D made safe to use: clamped to [0, 1], and 0 where it is not a number, so
+/// that one bad evaluation cannot poison a whole posterior. Debug builds stop on it instead.
+#[inline]
+pub fn sanitized_probability(pd: f64) -> f64 {
+    debug_assert!(
+        (0.0..=1.0).contains(&pd),
+        "a detection model gave P_D = {pd}"
+    );
+    if pd.is_nan() {
+        0.0
+    } else {
+        pd.clamp(0.0, 1.0)
+    }
+}
+
 /// The same P_D everywhere.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

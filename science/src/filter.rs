@@ -11,7 +11,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{non_negative, positive, probability, ConfigError};
-use crate::detection::DetectionModel;
+use crate::detection::{sanitized_probability, DetectionModel};
 use crate::geometry::{Area, Vec2};
 use crate::rng::{stream, Purpose, StreamRng};
 use crate::sensor::{ArrayKind, Contact, ContactLikelihood, Receiver, SensorModel, Side};
@@ -420,7 +420,8 @@ impl BernoulliFilter {
                 *w *= inv;
             }
         } else {
-            // The data rule out every particle: keep the predicted shape, presence goes to 0.
+            // The data rule out every particle: presence goes to 0, and the spatial density
+            // (which then carries no weight into the next prediction) is reset to uniform.
             let n = self.weights.len() as f64;
             self.weights.iter_mut().for_each(|w| *w = 1.0 / n);
         }
@@ -501,12 +502,11 @@ fn likelihood_ratio<D: DetectionModel + ?Sized>(
     let mut product = 1.0;
     let mut log_scale = 0.0;
     for (d, term) in data.iter().zip(terms) {
-        let pd = detection.detection_probability(x, &d.receiver, d.source);
+        let pd = sanitized_probability(detection.detection_probability(x, &d.receiver, d.source));
         if pd <= 0.0 {
             continue;
         }
-        let sum = term.ratio_sum(p);
-        product *= 1.0 - pd + pd * sum;
+        product *= term.likelihood_ratio(p, pd);
         if !(1e-200..=1e200).contains(&product) {
             log_scale += product.ln();
             product = 1.0;

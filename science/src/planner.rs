@@ -8,7 +8,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{positive, ConfigError};
-use crate::detection::DetectionModel;
+use crate::detection::{sanitized_probability, DetectionModel};
 use crate::filter::Posterior;
 use crate::geometry::{wrap_angle, Vec2};
 use crate::rng::{stream, Purpose};
@@ -67,6 +67,20 @@ impl PlannerConfig {
             return Err(ConfigError::new("planning_particles", "must be at least 1"));
         }
         Ok(())
+    }
+
+    /// Scans to close a full circle at the largest heading change (the horizon over which
+    /// arcs must stay admissible); 1 when no arc turns.
+    pub fn turn_circle_scans(&self) -> usize {
+        let max_turn = self
+            .heading_changes_deg
+            .iter()
+            .fold(0.0f64, |m, dh| m.max(dh.abs()));
+        if max_turn > 0.0 {
+            (360.0 / max_turn).ceil() as usize
+        } else {
+            1
+        }
     }
 
     /// Every arc of V x H, speeds outermost, in the order of the scenario lists: the order
@@ -304,11 +318,11 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
                             .iter()
                             .map(|poses| {
                                 let pose = poses[n.min(poses.len() - 1)];
-                                1.0 - self.detection.detection_probability(
+                                1.0 - sanitized_probability(self.detection.detection_probability(
                                     x,
                                     &pose.receiver(),
                                     self.source,
-                                )
+                                ))
                             })
                             .product()
                     })
@@ -316,41 +330,45 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
             })
             .collect();
 
+        // An arc counts as admissible only if it stays so for long enough to close its
+        // tightest turning circle as well as the horizon: then the AUV can always loop where
+        // it is, and a short horizon (CM-NET) cannot steer it into a corner with no way out.
+        let safety = horizon.max(self.config.turn_circle_scans());
         let mut best: Option<Plan> = None;
-        let mut fallback: Option<(usize, Plan)> = None;
+        // Without an admissible arc: the one admissible longest, then the one whose first
+        // pose is nearest the area (an AUV outside heads back in).
+        let mut fallback: Option<((usize, f64), Plan)> = None;
         for arc in self.arcs {
-            let poses = arc.poses(from, self.period_s, horizon);
+            let mut poses = arc.poses(from, self.period_s, safety);
             let admissible_steps = poses
                 .iter()
                 .take_while(|p| self.terrain.admissible(p.position))
                 .count();
-            if admissible_steps < horizon {
-                // Keep the arc that stays admissible longest, in case none is admissible.
-                if fallback
-                    .as_ref()
-                    .is_none_or(|(steps, _)| admissible_steps > *steps)
-                {
-                    let cost = self.cost(&poses, &others_miss);
-                    fallback = Some((
-                        admissible_steps,
-                        Plan {
-                            arc: *arc,
-                            poses,
-                            cost,
-                            admissible: false,
-                        },
-                    ));
+            let outside_m = self.terrain.distance_outside(poses[0].position);
+            poses.truncate(horizon);
+            // A model that gives NaN must not make its arc win every comparison.
+            let cost = Some(self.cost(&poses, &others_miss))
+                .filter(|c| !c.is_nan())
+                .unwrap_or(f64::INFINITY);
+            let admissible = admissible_steps == safety;
+            let plan = Plan {
+                arc: *arc,
+                poses,
+                cost,
+                admissible,
+            };
+            if admissible {
+                if best.as_ref().is_none_or(|b| cost < b.cost) {
+                    best = Some(plan);
                 }
-                continue;
-            }
-            let cost = self.cost(&poses, &others_miss);
-            if best.as_ref().is_none_or(|b| cost < b.cost) {
-                best = Some(Plan {
-                    arc: *arc,
-                    poses,
-                    cost,
-                    admissible: true,
+            } else if best.is_none() {
+                let key = (admissible_steps, outside_m);
+                let better = fallback.as_ref().is_none_or(|((steps, distance), _)| {
+                    key.0 > *steps || (key.0 == *steps && key.1 < *distance)
                 });
+                if better {
+                    fallback = Some((key, plan));
+                }
             }
         }
         best.or(fallback.map(|(_, plan)| plan))
@@ -369,10 +387,11 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
                     .iter()
                     .zip(&others_miss[n])
                     .map(|(x, others)| {
-                        (1.0 - self
-                            .detection
-                            .detection_probability(x, &receiver, self.source))
-                            * others
+                        (1.0 - sanitized_probability(self.detection.detection_probability(
+                            x,
+                            &receiver,
+                            self.source,
+                        ))) * others
                     })
                     .sum();
                 self.density.presence(n) * miss / states.len() as f64

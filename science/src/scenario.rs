@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig};
-use crate::config::{positive, probability, ConfigError};
+use crate::config::{non_negative, positive, probability, ConfigError};
 use crate::declaration::DEFAULT_DECLARATION_THRESHOLD;
 use crate::detection::{ConstantDetection, DetectionModel, RangeDetection};
 use crate::filter::FilterConfig;
@@ -239,11 +239,8 @@ impl Scenario {
         if let Some(bathymetry) = &self.bathymetry {
             bathymetry.validate().map_err(|e| e.within("bathymetry"))?;
         }
-        positive(
-            "min_water_depth_m",
-            self.navigation.min_water_depth_m.max(f64::MIN_POSITIVE),
-        )
-        .map_err(|e| e.within("navigation"))?;
+        non_negative("min_water_depth_m", self.navigation.min_water_depth_m)
+            .map_err(|e| e.within("navigation"))?;
         positive(
             "default_water_depth_m",
             self.navigation.default_water_depth_m,
@@ -260,6 +257,12 @@ impl Scenario {
             positive("speed_mps", auv.speed_mps).map_err(within)?;
             if !auv.heading_deg.is_finite() {
                 return Err(within(ConfigError::new("heading_deg", "must be finite")));
+            }
+            if let Some(j) = auv.path().iter().position(|p| !terrain.admissible(*p)) {
+                return Err(within(ConfigError::new(
+                    format!("ncnet_path_m[{j}]"),
+                    "must lie inside the area in water deeper than navigation.min_water_depth_m",
+                )));
             }
             if !terrain.admissible(auv.start()) {
                 return Err(within(ConfigError::new(
@@ -326,6 +329,9 @@ impl Scenario {
 
 impl TruthConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.appears_at_scan == Some(0) {
+            return Err(ConfigError::new("appears_at_scan", "scans count from 1"));
+        }
         if let (Some(appears), Some(leaves)) = (self.appears_at_scan, self.leaves_after_scan) {
             if leaves < appears {
                 return Err(ConfigError::new(

@@ -360,6 +360,8 @@ pub struct ContactLikelihood {
     range_gate_m: f64,
     max_exponent: f64,
     scale: f64,
+    /// b_max: a target farther than this (bistatic) cannot give a contact at all.
+    range_max_m: f64,
 }
 
 impl ContactLikelihood {
@@ -392,6 +394,7 @@ impl ContactLikelihood {
             range_gate_m: gate_sigmas * sigma_b,
             max_exponent: 0.5 * gate_sigmas * gate_sigmas,
             scale,
+            range_max_m: space.range_max_m,
         }
     }
 
@@ -399,12 +402,28 @@ impl ContactLikelihood {
         self.ranges.is_empty()
     }
 
+    /// l_s(x) = 1 - P_D + P_D sum_j f_t(z_j | x) / (lambda c), for a target at `target` with
+    /// detection probability `pd`. Beyond b_max the receiver processes nothing, so such a
+    /// target can give no contact: P_D is 0 there, as in [`Receiver::draw_contacts`].
+    #[inline]
+    pub fn likelihood_ratio(&self, target: Vec2, pd: f64) -> f64 {
+        let (b, d) = self.bistatic(target);
+        if b > self.range_max_m {
+            return 1.0;
+        }
+        1.0 - pd + pd * self.sum_at(b, d)
+    }
+
     /// sum_j f_t(z_j | x) / (lambda c(z_j)) for a target at `target`.
     #[inline]
     pub fn ratio_sum(&self, target: Vec2) -> f64 {
-        if self.ranges.is_empty() {
-            return 0.0;
-        }
+        let (b, d) = self.bistatic(target);
+        self.sum_at(b, d)
+    }
+
+    /// The bistatic range of `target` and its offset from the receiver.
+    #[inline]
+    fn bistatic(&self, target: Vec2) -> (f64, Vec2) {
         let d = target - self.receiver;
         let to_receiver = d.norm();
         let b = if self.monostatic {
@@ -412,6 +431,14 @@ impl ContactLikelihood {
         } else {
             to_receiver + (target - self.source).norm()
         };
+        (b, d)
+    }
+
+    #[inline]
+    fn sum_at(&self, b: f64, d: Vec2) -> f64 {
+        if self.ranges.is_empty() {
+            return 0.0;
+        }
         let mut theta = f64::NAN;
         let mut sum = 0.0;
         for (&range, &bearing) in self.ranges.iter().zip(&self.bearings) {

@@ -248,13 +248,19 @@ mod tests {
 
     #[test]
     fn presence_chain_reaches_its_stationary_value() {
-        let m = model();
+        let m = TargetModel {
+            birth_probability: 0.05,
+            survival_probability: 0.9,
+            ..model()
+        };
+        assert!((m.predict_presence(0.2) - (0.05 * 0.8 + 0.9 * 0.2)).abs() < 1e-15);
         let mut q = 0.9;
         for _ in 0..5000 {
             q = m.predict_presence(q);
         }
+        // p_b / (1 - p_s + p_b) = 0.05 / 0.15.
+        assert!((m.stationary_presence() - 1.0 / 3.0).abs() < 1e-12);
         assert!((q - m.stationary_presence()).abs() < 1e-12);
-        assert!((m.stationary_presence() - 0.5).abs() < 1e-12);
     }
 
     #[test]

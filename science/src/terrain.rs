@@ -114,6 +114,14 @@ impl Terrain {
         }
     }
 
+    /// How far `p` is outside the area, metres; 0 inside.
+    pub fn distance_outside(&self, p: Vec2) -> f64 {
+        let a = &self.area;
+        let dx = (a.x_min_m - p.x).max(p.x - a.x_max_m).max(0.0);
+        let dy = (a.y_min_m - p.y).max(p.y - a.y_max_m).max(0.0);
+        dx.hypot(dy)
+    }
+
     /// Inside the area and in water at least the minimum towing depth.
     pub fn admissible(&self, p: Vec2) -> bool {
         self.area.contains(p) && self.depth_at(p) >= self.min_water_depth_m
@@ -152,6 +160,14 @@ mod tests {
         assert!(terrain.admissible(Vec2::new(1500.0, 500.0)));
         assert!(!terrain.admissible(Vec2::new(200.0, 500.0)));
         assert!(!terrain.admissible(Vec2::new(1500.0, 1500.0)));
+    }
+
+    #[test]
+    fn distance_outside_is_zero_inside_and_euclidean_outside() {
+        let terrain = Terrain::new(Area::new(0.0, 10.0, 0.0, 10.0).unwrap(), 100.0, None, 30.0);
+        assert_eq!(terrain.distance_outside(Vec2::new(5.0, 5.0)), 0.0);
+        assert_eq!(terrain.distance_outside(Vec2::new(-3.0, 5.0)), 3.0);
+        assert_eq!(terrain.distance_outside(Vec2::new(13.0, 14.0)), 5.0);
     }
 
     #[test]

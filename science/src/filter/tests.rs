@@ -114,8 +114,11 @@ impl Scenario {
     }
 
     fn run(&self, seed: u64, scans: u64) -> Outcome {
-        let mut filter =
-            BernoulliFilter::new(target_model(), self.sensor, config(), area(), seed).unwrap();
+        self.run_with(target_model(), seed, scans)
+    }
+
+    fn run_with(&self, model: TargetModel, seed: u64, scans: u64) -> Outcome {
+        let mut filter = BernoulliFilter::new(model, self.sensor, config(), area(), seed).unwrap();
         let mut estimates = Vec::new();
         let mut truth = Vec::new();
         for scan in 1..=scans {
@@ -236,9 +239,17 @@ fn with_a_target_presence_exceeds_095_within_10_scans_and_the_estimate_converges
 
 #[test]
 fn with_zero_detection_probability_only_the_markov_chain_moves_presence() {
-    let model = target_model();
-    let with_data = crossing_pair(Some(walking_target()), 0.0, 10.0).run(5, 300);
-    let without_target = crossing_pair(None, 0.0, 10.0).run(6, 300);
+    // Not SPEC's p_b + p_s = 1 with q_0 = 0.5: that q_0 is the chain's fixed point, and a
+    // swapped p_b and p_s or a missing prediction would pass unseen.
+    let model = TargetModel {
+        birth_probability: 0.05,
+        survival_probability: 0.9,
+        initial_presence: 0.2,
+        ..target_model()
+    };
+    let with_data = crossing_pair(Some(walking_target()), 0.0, 10.0).run_with(model, 5, 300);
+    let without_target = crossing_pair(None, 0.0, 10.0).run_with(model, 6, 300);
+    assert!((with_data.estimates[0].presence - (0.05 * 0.8 + 0.9 * 0.2)).abs() < 1e-15);
     let mut q = model.initial_presence;
     for (a, b) in with_data.estimates.iter().zip(&without_target.estimates) {
         q = model.predict_presence(q);

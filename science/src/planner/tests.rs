@@ -212,18 +212,74 @@ fn coordinated_planning_spreads_the_fleet() {
         heading_rad: FRAC_PI_2,
     };
     let first = context.plan(north, &[]);
-    let alone = context.plan(north, &[]);
     let second = context.plan(north, &[&first.poses]);
     let east_side = |plan: &Plan| plan.poses.last().unwrap().position.x > 0.0;
-    assert_eq!(
-        east_side(&first),
-        east_side(&alone),
-        "planning is deterministic"
+    // A replica that predicts the density itself, from the same posterior and seed, makes
+    // the same plan: what lets every replica compute the others' plans.
+    let again = PredictedDensity::new(
+        posterior(&particles, &weights),
+        &target_model(),
+        400,
+        15,
+        1,
+        1,
     );
+    let replica = PlanningContext {
+        density: &again,
+        ..context
+    };
+    assert_eq!(replica.plan(north, &[]), first);
     assert_ne!(
         east_side(&first),
         east_side(&second),
         "the second AUV goes the other way"
+    );
+}
+
+#[test]
+fn a_myopic_planner_pulled_outwards_never_leaves_the_area() {
+    // The mass lies beyond the west edge. With L = 1 only the next pose is scored, so the
+    // planner would sail to the edge and find every arc leaving; arcs must stay admissible
+    // for a whole turning circle, so it turns in time, for as long as it is pulled.
+    let area = Area::new(0.0, 10_000.0, 0.0, 10_000.0).unwrap();
+    let terrain = Terrain::new(area, 100.0, None, 30.0);
+    let density = cloud(Vec2::new(-6000.0, 5000.0), 1);
+    let mut pose = Pose {
+        position: Vec2::new(1500.0, 5000.0),
+        heading_rad: PI,
+    };
+    for scan in 0..80 {
+        let plan = plan_with(&density, &terrain, pose, Vec2::new(7000.0, 6000.0));
+        assert!(
+            plan.admissible,
+            "scan {scan}: no admissible arc at {:?}",
+            pose
+        );
+        pose = plan.poses[0];
+        assert!(
+            area.contains(pose.position),
+            "scan {scan}: left the area at {:?}",
+            pose.position
+        );
+    }
+}
+
+#[test]
+fn an_auv_outside_the_area_heads_back_in() {
+    let area = Area::new(0.0, 10_000.0, 0.0, 10_000.0).unwrap();
+    let terrain = Terrain::new(area, 100.0, None, 30.0);
+    let density = cloud(Vec2::new(5000.0, 5000.0), 15);
+    let mut pose = Pose {
+        position: Vec2::new(-800.0, 5000.0),
+        heading_rad: PI,
+    };
+    for _ in 0..40 {
+        pose = plan_with(&density, &terrain, pose, Vec2::new(7000.0, 6000.0)).poses[0];
+    }
+    assert!(
+        area.contains(pose.position),
+        "still outside at {:?}",
+        pose.position
     );
 }
 
