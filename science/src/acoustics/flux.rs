@@ -210,20 +210,12 @@ impl FluxModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::acoustics::environment::{BottomConfig, EnvironmentConfig};
+    use crate::acoustics::fixtures::shelf_environment;
 
     fn shelf(attenuation: f64, absorption: bool) -> FluxModel {
-        let env = EnvironmentConfig::isovelocity(
-            100.0,
-            1500.0,
-            BottomConfig {
-                sound_speed_m_s: 1650.0,
-                density_g_cm3: 1.9,
-                attenuation_db_per_wavelength: attenuation,
-            },
-            absorption,
-        );
-        FluxModel::new(&Waveguide::new(&env, 3000.0).unwrap())
+        FluxModel::new(
+            &Waveguide::new(&shelf_environment(attenuation, absorption), 3000.0).unwrap(),
+        )
     }
 
     /// A brute-force midpoint rule over [0, pi/2], independent of the panel layout.

@@ -100,3 +100,54 @@ impl DetectionModel for AcousticModel {
         )
     }
 }
+
+/// The shelf of SPEC section 4 (100 m of 1500 m/s water over sand, a 3 kHz sonar), shared
+/// by the acoustic tests.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use super::*;
+
+    pub fn sand(attenuation_db_per_wavelength: f64) -> BottomConfig {
+        BottomConfig {
+            sound_speed_m_s: 1650.0,
+            density_g_cm3: 1.9,
+            attenuation_db_per_wavelength,
+        }
+    }
+
+    pub fn shelf_environment(
+        attenuation_db_per_wavelength: f64,
+        volume_absorption: bool,
+    ) -> EnvironmentConfig {
+        EnvironmentConfig::isovelocity(
+            100.0,
+            1500.0,
+            sand(attenuation_db_per_wavelength),
+            volume_absorption,
+        )
+    }
+
+    /// Depths for the modes model (source 30 m, receiver 50 m, target 40 m); none for flux,
+    /// which does not use them.
+    pub fn shelf_sonar(propagation: PropagationKind, detector: Detector) -> SonarConfig {
+        let depth = |d: f64| (propagation == PropagationKind::Modes).then_some(d);
+        SonarConfig {
+            frequency_hz: 3000.0,
+            source_level_db: 205.0,
+            bandwidth_hz: 500.0,
+            pulse_length_s: 0.5,
+            target_strength_db: 15.0,
+            lambert_db: -27.0,
+            noise_level_db: 55.0,
+            array_gain_db: 10.0,
+            receiver_beam_width_deg: 5.0,
+            false_alarm_probability: 1e-4,
+            direct_blast_guard_s: 0.1,
+            detector,
+            propagation,
+            source_depth_m: depth(30.0),
+            receiver_depth_m: depth(50.0),
+            target_depth_m: depth(40.0),
+        }
+    }
+}

@@ -87,21 +87,12 @@ impl Propagation for PropagationModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::acoustics::environment::{BottomConfig, EnvironmentConfig};
+    use crate::acoustics::fixtures::shelf_environment;
 
     #[test]
     fn both_models_agree_on_the_shelf_at_3_khz() {
         // The incoherent mode sum and the flux integral describe the same energy.
-        let env = EnvironmentConfig::isovelocity(
-            100.0,
-            1500.0,
-            BottomConfig {
-                sound_speed_m_s: 1650.0,
-                density_g_cm3: 1.9,
-                attenuation_db_per_wavelength: 0.8,
-            },
-            false,
-        );
+        let env = shelf_environment(0.8, false);
         let guide = Waveguide::new(&env, 3000.0).unwrap();
         let flux = PropagationModel::new(PropagationKind::Flux, &guide).unwrap();
         let modes = PropagationModel::new(PropagationKind::Modes, &guide).unwrap();

@@ -491,41 +491,15 @@ impl DetectionModel for SonarModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::acoustics::environment::BottomConfig;
+    use crate::acoustics::fixtures::{shelf_environment, shelf_sonar};
     use proptest::prelude::*;
 
     fn environment() -> EnvironmentConfig {
-        EnvironmentConfig::isovelocity(
-            100.0,
-            1500.0,
-            BottomConfig {
-                sound_speed_m_s: 1650.0,
-                density_g_cm3: 1.9,
-                attenuation_db_per_wavelength: 0.8,
-            },
-            true,
-        )
+        shelf_environment(0.8, true)
     }
 
     fn sonar() -> SonarConfig {
-        SonarConfig {
-            frequency_hz: 3000.0,
-            source_level_db: 205.0,
-            bandwidth_hz: 500.0,
-            pulse_length_s: 0.5,
-            target_strength_db: 15.0,
-            lambert_db: -27.0,
-            noise_level_db: 55.0,
-            array_gain_db: 10.0,
-            receiver_beam_width_deg: 5.0,
-            false_alarm_probability: 1e-4,
-            direct_blast_guard_s: 0.1,
-            detector: Detector::Swerling1,
-            propagation: PropagationKind::Flux,
-            source_depth_m: None,
-            receiver_depth_m: None,
-            target_depth_m: None,
-        }
+        shelf_sonar(PropagationKind::Flux, Detector::Swerling1)
     }
 
     fn modes_sonar() -> SonarConfig {
