@@ -104,16 +104,20 @@ pub fn presence(records: &[ScanRecord], threshold: f64, title: &str, path: &Path
     let auvs = records.first().map_or(0, |r| r.auvs.len());
     for i in 0..auvs {
         let colour = series_colour(i);
+        // Replicas that agree draw on top of each other: earlier ones wider, so all show.
+        let width = 2 + 2 * (auvs - 1 - i) as u32;
         chart
             .draw_series(LineSeries::new(
                 records
                     .iter()
                     .map(|r| (r.scan as f64, r.auvs[i].estimate.presence)),
-                colour.stroke_width(2),
+                colour.stroke_width(width),
             ))
             .map_err(&err)?
             .label(format!("AUV {i} replica"))
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(width))
+            });
     }
     legend(&mut chart, SeriesLabelPosition::UpperRight).map_err(&err)?;
     root.present().map_err(&err)?;
