@@ -1,0 +1,156 @@
+//! The AUV node: one AUV's `auvnet_science::agent::AuvAgent`, unchanged, fed by Zenoh.
+//! It reports its pose, receives its contacts from the world, shares them through the
+//! channel, fuses its own and its peers' reports of each scan ([`crate::inbox::Inbox`]),
+//! plans, and publishes its filter summary, plan and next pose. It waits for its peers'
+//! reports of a scan at most half the scan deadline after its own.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
+use auvnet_science::agent::{AuvAgent, ContactReport};
+use tokio::sync::watch;
+use zenoh::Session;
+
+use crate::convert::{
+    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_to_wire, report_from_wire,
+    report_to_wire,
+};
+use crate::inbox::Inbox;
+use crate::net::{
+    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
+    NodeError, Outbox,
+};
+
+/// The AUV node's configuration: the run and which AUV it is.
+#[derive(Debug, Clone)]
+pub struct AuvConfig {
+    pub node: NodeConfig,
+    pub auv: u32,
+}
+
+/// What the AUV did.
+#[derive(Debug, Clone, Default)]
+pub struct AuvReport {
+    /// The last scan fused.
+    pub scans: u64,
+    /// Scans fused without a peer's report, per peer.
+    pub misses: BTreeMap<u32, u64>,
+    pub decode: DecodeStats,
+    /// Samples dropped because the node's queue was full.
+    pub overflowed: u64,
+    pub rejected: u64,
+}
+
+/// Runs AUV `config.auv` until it has fused the last scan and the recorder is gone, or
+/// shutdown.
+pub async fn run(
+    config: AuvConfig,
+    session: Session,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<AuvReport, NodeError> {
+    let node = &config.node;
+    let id = config.auv;
+    let run = &node.run;
+    let me = NodeName::auv(id);
+    let mission = node.mission()?;
+    let mut agent = AuvAgent::new(id, mission.clone(), node.strategy, node.seed)?;
+    let speed = mission.fleet[id as usize].speed_mps;
+    let keys = [
+        Topic::Contacts { auv: id }.key(run),
+        Pattern::LinkReportsTo { to: id }.key_expr(run),
+    ];
+    let mut inbound = Inbound::declare(&session, run, &keys, &me).await?;
+    let mut out = Outbox::new(session.clone(), node, me);
+    let mut members = Membership::new(node.members());
+    // Half the source's deadline: an AUV waiting for a silent peer must still be done
+    // before the source gives up on the scan, or it would be charged a miss itself.
+    let mut inbox = Inbox::new(id, node.fleet(), node.scan_deadline / 2);
+    let mut report = AuvReport::default();
+    let scans = node.scenario.scans;
+    loop {
+        while let Some(ready) = inbox.poll(Instant::now()) {
+            let step = agent.step(ready.scan, &ready.reports);
+            out.put(
+                &Topic::Summary { auv: id },
+                ready.scan,
+                estimate_to_wire(id, &step.estimate),
+            )
+            .await?;
+            let mut next_speed = speed;
+            if let Some(plan) = &step.plan {
+                next_speed = plan.arc.speed_mps;
+                out.put(&Topic::Plan { auv: id }, ready.scan, plan_to_wire(id, plan))
+                    .await?;
+            }
+            let nav = wire::Nav {
+                auv: id,
+                pose: pose_to_wire(step.next_pose),
+                speed_mps: next_speed,
+            };
+            out.put(&Topic::Nav { auv: id }, ready.scan, nav).await?;
+            report.scans = ready.scan;
+            tracing::debug!(
+                scan = ready.scan,
+                presence = step.estimate.presence,
+                "fused"
+            );
+        }
+        if report.scans == scans && !members.is_alive(&NodeName::recorder()) {
+            break;
+        }
+        tokio::select! {
+            _ = shutdown_requested(&mut shutdown) => break,
+            _ = sleep_until(inbox.due()) => {}
+            event = inbound.next() => match event {
+                None => break,
+                Some(Event::Sample { topic: topic @ Topic::Contacts { .. }, bytes }) => {
+                    let Some(m) = decode_counted::<wire::Contacts>(&bytes, &topic, &mut report.decode) else {
+                        continue;
+                    };
+                    let scan = m.header.scan;
+                    if m.body.auv != id || scan != report.scans + 1 {
+                        report.rejected += 1;
+                        continue;
+                    }
+                    let own = ContactReport {
+                        auv: id,
+                        scan,
+                        pose: agent.pose(),
+                        contacts: contacts_from_wire(&m.body.contacts),
+                    };
+                    if inbox.on_report(own.clone(), Instant::now()) {
+                        out.put(&Topic::Report { auv: id }, scan, report_to_wire(&own)).await?;
+                    }
+                }
+                Some(Event::Sample { topic: topic @ Topic::LinkReport { from, .. }, bytes }) => {
+                    let Some(m) = decode_counted::<wire::ContactReport>(&bytes, &topic, &mut report.decode) else {
+                        continue;
+                    };
+                    if m.body.auv != from || from == id {
+                        report.rejected += 1;
+                        continue;
+                    }
+                    inbox.on_report(report_from_wire(&m.body), Instant::now());
+                }
+                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => report.rejected += 1,
+                Some(Event::Member { node: who, alive }) => {
+                    if !alive {
+                        tracing::info!(node = %who, "gone");
+                        if let Some(auv) = who.auv_id() {
+                            inbox.on_gone(auv);
+                        }
+                    }
+                    if members.on_member(who, alive) {
+                        let nav = wire::Nav { auv: id, pose: pose_to_wire(agent.pose()), speed_mps: speed };
+                        out.put(&Topic::Nav { auv: id }, 0, nav).await?;
+                        tracing::info!("every node is up: ready");
+                    }
+                }
+            },
+        }
+    }
+    report.misses = inbox.misses().clone();
+    report.overflowed = inbound.overflowed();
+    Ok(report)
+}

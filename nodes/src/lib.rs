@@ -1,0 +1,41 @@
+//! auvnet's distributed runtime: one process per node over Zenoh.
+//!
+//! Every node is a deterministic core (a state machine driven by decoded messages and a
+//! clock passed in) inside a thin Zenoh shell that subscribes, decodes with the `msgs`
+//! codec, feeds the core and publishes what it asks for:
+//!
+//! | node | core | shell |
+//! |---|---|---|
+//! | source | [`schedule`]: lockstep pings with a per-scan deadline | [`source`] |
+//! | world | [`sensing`]: pairs pings with reported poses | [`world`] |
+//! | auv | [`inbox`] + `auvnet_science::agent::AuvAgent` | [`auv`] |
+//! | channel | [`routing`]: a perfect link, counted per directed link | [`channel`] |
+//! | recorder | [`recording`]: the engine's `ScanRecord`s | [`recorder`] |
+//!
+//! [`convert`] maps the science's types to the wire's and back; [`net`] holds what the
+//! shells share (Zenoh configuration from the command line, the scenario arguments,
+//! publishing with sequence numbers, decoding with counters, membership by liveliness).
+//!
+//! The scan protocol: every node declares its subscribers, then its liveliness token, and
+//! waits until it sees the tokens of the whole run (source, world, channel, recorder and
+//! every AUV). Each AUV then publishes its navigation "done with scan 0" (its start pose).
+//! The source pings scan k when every live AUV is done with scan k - 1 (or the deadline
+//! passed); the world draws each AUV's contacts of scan k from the pose it reported; each
+//! AUV shares its report through the channel, fuses its own and its peers' reports, plans,
+//! and publishes its summary, plan and navigation "done with scan k". The recorder writes
+//! the files when every scan is complete, and the other nodes stop when its token goes.
+
+pub mod auv;
+pub mod channel;
+pub mod convert;
+pub mod inbox;
+pub mod net;
+pub mod recorder;
+pub mod recording;
+pub mod routing;
+pub mod schedule;
+pub mod sensing;
+pub mod source;
+pub mod world;
+
+pub use net::{NodeArgs, NodeConfig, NodeError, ZenohArgs};

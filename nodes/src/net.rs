@@ -1,0 +1,560 @@
+//! What the node shells share: the Zenoh configuration from the command line, the run's
+//! arguments, an outbox that stamps envelopes with per-key sequence numbers, an inbox that
+//! merges subscriptions and liveliness into one stream of events, decoding with counters,
+//! and the wait for the run's membership.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use auvnet_msgs::{
+    encode, DecodeStats, EncodeError, Envelope, Header, KeyError, Message, NameError, NodeName,
+    Pattern, RunId, Topic,
+};
+use auvnet_science::agent::Mission;
+use auvnet_science::planner::Strategy;
+use auvnet_science::scenario::{Scenario, ScenarioError};
+use auvnet_science::ConfigError;
+use tokio::sync::{mpsc, watch};
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+/// Why a node could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum NodeError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("zenoh configuration {key}: {reason}")]
+    ZenohConfig { key: String, reason: String },
+    #[error("reading scenario {path}: {source}")]
+    ReadScenario {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("scenario {path}: {source}")]
+    Scenario {
+        path: PathBuf,
+        source: ScenarioError,
+    },
+    #[error("--set {0}: expected KEY=VALUE")]
+    BadSet(String),
+    #[error("{0}")]
+    Config(#[from] ConfigError),
+    #[error("name: {0}")]
+    Name(#[from] NameError),
+    #[error("key: {0}")]
+    Key(#[from] KeyError),
+    #[error("encoding: {0}")]
+    Encode(#[from] EncodeError),
+    #[error("writing {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Output(String),
+}
+
+pub(crate) fn zerr(e: impl std::fmt::Display) -> NodeError {
+    NodeError::Zenoh(e.to_string())
+}
+
+/// The Zenoh flags every node takes.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ZenohArgs {
+    /// A Zenoh configuration file (JSON5); the flags below override it.
+    #[arg(short = 'c', long = "config")]
+    pub config: Option<PathBuf>,
+    /// peer or client.
+    #[arg(short = 'm', long = "mode")]
+    pub mode: Option<String>,
+    /// Endpoints to connect to, e.g. tcp/127.0.0.1:7447.
+    #[arg(short = 'e', long = "connect")]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. tcp/127.0.0.1:0.
+    #[arg(short = 'l', long = "listen")]
+    pub listen: Vec<String>,
+    /// Turn multicast scouting off (advised on loopback).
+    #[arg(long = "no-multicast-scouting")]
+    pub no_multicast_scouting: bool,
+}
+
+impl ZenohArgs {
+    pub fn to_config(&self) -> Result<zenoh::Config, NodeError> {
+        let mut config = match &self.config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| NodeError::ZenohConfig {
+                key: path.display().to_string(),
+                reason: e.to_string(),
+            })?,
+            None => zenoh::Config::default(),
+        };
+        let mut set = |key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| NodeError::ZenohConfig {
+                    key: key.to_owned(),
+                    reason: e.to_string(),
+                })
+        };
+        if let Some(mode) = &self.mode {
+            set("mode", json_string(mode))?;
+        }
+        if !self.connect.is_empty() {
+            set("connect/endpoints", json_list(&self.connect))?;
+        }
+        if !self.listen.is_empty() {
+            set("listen/endpoints", json_list(&self.listen))?;
+        }
+        if self.no_multicast_scouting {
+            set("scouting/multicast/enabled", "false".to_owned())?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a session with this configuration.
+    pub async fn open(&self) -> Result<Session, NodeError> {
+        zenoh::open(self.to_config()?).await.map_err(zerr)
+    }
+}
+
+fn json_string(s: &str) -> String {
+    serde_json::Value::String(s.to_owned()).to_string()
+}
+
+fn json_list(items: &[String]) -> String {
+    serde_json::Value::from(items.to_vec()).to_string()
+}
+
+/// The run's arguments every node takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NodeArgs {
+    /// The scenario file.
+    #[arg(long)]
+    pub scenario: PathBuf,
+    /// Scenario overrides, as for `auvnet run`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// The run id, the second chunk of every key.
+    #[arg(long, default_value = "run")]
+    pub run: String,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// cnet, cmnet, ncnet or coordinated.
+    #[arg(long, default_value = "cnet")]
+    pub strategy: Strategy,
+    /// Wall-clock deadline per scan, milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    pub scan_deadline_ms: u64,
+}
+
+/// A run as every node sees it.
+#[derive(Debug, Clone)]
+pub struct NodeConfig {
+    pub scenario: Scenario,
+    pub run: RunId,
+    pub seed: u64,
+    pub strategy: Strategy,
+    pub scan_deadline: Duration,
+}
+
+impl NodeConfig {
+    pub fn load(args: &NodeArgs) -> Result<Self, NodeError> {
+        let overrides = args
+            .sets
+            .iter()
+            .map(|s| match s.split_once('=') {
+                Some((k, v)) if !k.trim().is_empty() => {
+                    Ok((k.trim().to_owned(), v.trim().to_owned()))
+                }
+                _ => Err(NodeError::BadSet(s.clone())),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let text =
+            std::fs::read_to_string(&args.scenario).map_err(|source| NodeError::ReadScenario {
+                path: args.scenario.clone(),
+                source,
+            })?;
+        let scenario =
+            Scenario::from_toml(&text, &overrides).map_err(|source| NodeError::Scenario {
+                path: args.scenario.clone(),
+                source,
+            })?;
+        Ok(Self {
+            scenario,
+            run: RunId::new(args.run.clone())?,
+            seed: args.seed,
+            strategy: args.strategy,
+            scan_deadline: Duration::from_millis(args.scan_deadline_ms),
+        })
+    }
+
+    pub fn fleet(&self) -> Vec<u32> {
+        (0..self.scenario.auvs.len() as u32).collect()
+    }
+
+    pub fn mission(&self) -> Result<Arc<Mission>, NodeError> {
+        Ok(Arc::new(Mission::from_scenario(&self.scenario)?))
+    }
+
+    /// Every node of the run.
+    pub fn members(&self) -> BTreeSet<NodeName> {
+        let mut all: BTreeSet<NodeName> = [
+            NodeName::source(),
+            NodeName::world(),
+            NodeName::channel(),
+            NodeName::recorder(),
+        ]
+        .into_iter()
+        .collect();
+        all.extend(self.fleet().into_iter().map(NodeName::auv));
+        all
+    }
+
+    pub fn sim_time_s(&self, scan: u64) -> f64 {
+        scan as f64 * self.scenario.target.scan_period_s
+    }
+}
+
+/// Publishes envelopes from one node, numbering them per key.
+pub struct Outbox {
+    session: Session,
+    run: RunId,
+    sender: NodeName,
+    seq: HashMap<String, u64>,
+    sim_period_s: f64,
+}
+
+impl Outbox {
+    pub fn new(session: Session, config: &NodeConfig, sender: NodeName) -> Self {
+        Self {
+            session,
+            run: config.run.clone(),
+            sender,
+            seq: HashMap::new(),
+            sim_period_s: config.scenario.target.scan_period_s,
+        }
+    }
+
+    pub async fn put<T: Message>(
+        &mut self,
+        topic: &Topic,
+        scan: u64,
+        body: T,
+    ) -> Result<(), NodeError> {
+        let key = topic.key(&self.run);
+        let seq = self.seq.entry(key.clone()).or_insert(0);
+        let header = Header {
+            run: self.run.clone(),
+            sender: self.sender.clone(),
+            seq: *seq,
+            scan,
+            sim_time_s: scan as f64 * self.sim_period_s,
+        };
+        *seq += 1;
+        let bytes = encode(&Envelope::new(header, body))?;
+        self.session.put(key, bytes).await.map_err(zerr)
+    }
+}
+
+/// One event of a node's loop.
+#[derive(Debug)]
+pub enum Event {
+    /// A message arrived on `topic`.
+    Sample { topic: Topic, bytes: Vec<u8> },
+    /// A node's liveliness token appeared (`alive`) or went away.
+    Member { node: NodeName, alive: bool },
+    /// A key the node cannot parse (counted as malformed).
+    BadKey(String),
+}
+
+/// A node's subscriptions and liveliness, merged into one stream of events. Samples wait
+/// in a queue of [`SAMPLE_QUEUE`]; when it is full (a flood), new ones are dropped and
+/// counted rather than buffered without bound or blocking Zenoh's receive thread.
+/// Liveliness changes have their own queue and are never dropped. Dropping it undeclares
+/// everything.
+pub struct Inbound {
+    samples: mpsc::Receiver<Event>,
+    membership: mpsc::UnboundedReceiver<Event>,
+    overflowed: Arc<AtomicU64>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    _members: zenoh::pubsub::Subscriber<()>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+}
+
+/// Samples a node may have waiting: far more than a lockstep scan of a large fleet
+/// produces.
+pub const SAMPLE_QUEUE: usize = 4096;
+
+fn topic_of(key: &str, run: &RunId) -> Option<Topic> {
+    match Topic::parse(key) {
+        Ok((r, topic)) if &r == run => Some(topic),
+        _ => None,
+    }
+}
+
+impl Inbound {
+    /// Subscribes to the key expressions `keys` and the run's liveliness, then declares
+    /// `me`'s token: a peer that sees the token has seen the subscribers first.
+    pub async fn declare(
+        session: &Session,
+        run: &RunId,
+        keys: &[String],
+        me: &NodeName,
+    ) -> Result<Self, NodeError> {
+        let (tx, samples) = mpsc::channel(SAMPLE_QUEUE);
+        let (member_tx, membership) = mpsc::unbounded_channel();
+        let overflowed = Arc::new(AtomicU64::new(0));
+        let mut subscribers = Vec::new();
+        for key in keys {
+            let tx = tx.clone();
+            let run = run.clone();
+            let overflowed = overflowed.clone();
+            let sub = session
+                .declare_subscriber(key.clone())
+                .callback(move |sample| {
+                    let key = sample.key_expr().as_str();
+                    let event = match topic_of(key, &run) {
+                        Some(topic) => Event::Sample {
+                            topic,
+                            bytes: sample.payload().to_bytes().into_owned(),
+                        },
+                        None => Event::BadKey(key.to_owned()),
+                    };
+                    if tx.try_send(event).is_err() {
+                        overflowed.fetch_add(1, Ordering::Relaxed);
+                    }
+                })
+                .await
+                .map_err(zerr)?;
+            subscribers.push(sub);
+        }
+        let member_run = run.clone();
+        let members = session
+            .liveliness()
+            .declare_subscriber(Pattern::AllAlive.key_expr(run))
+            .history(true)
+            .callback(move |sample| {
+                if let Some(Topic::Alive { node }) =
+                    topic_of(sample.key_expr().as_str(), &member_run)
+                {
+                    let alive = sample.kind() == SampleKind::Put;
+                    let _ = member_tx.send(Event::Member { node, alive });
+                }
+            })
+            .await
+            .map_err(zerr)?;
+        let token = session
+            .liveliness()
+            .declare_token(Topic::Alive { node: me.clone() }.key(run))
+            .await
+            .map_err(zerr)?;
+        Ok(Self {
+            samples,
+            membership,
+            overflowed,
+            _subscribers: subscribers,
+            _members: members,
+            token: Some(token),
+        })
+    }
+
+    /// The next event, liveliness first; `None` once every source of events is gone.
+    pub async fn next(&mut self) -> Option<Event> {
+        tokio::select! {
+            biased;
+            Some(event) = self.membership.recv() => Some(event),
+            Some(event) = self.samples.recv() => Some(event),
+            else => None,
+        }
+    }
+
+    /// Samples dropped because the queue was full.
+    pub fn overflowed(&self) -> u64 {
+        self.overflowed.load(Ordering::Relaxed)
+    }
+
+    /// Takes this node's token down (the others see it gone).
+    pub fn withdraw(&mut self) {
+        self.token = None;
+    }
+}
+
+/// Decodes a sample of `T`, counting the outcome; failures are logged and give `None`.
+pub fn decode_counted<T: Message>(
+    bytes: &[u8],
+    topic: &Topic,
+    stats: &mut DecodeStats,
+) -> Option<Envelope<T>> {
+    let outcome = auvnet_msgs::decode::<T>(bytes);
+    stats.record(&outcome);
+    match outcome {
+        Ok(envelope) => Some(envelope),
+        Err(error) => {
+            tracing::warn!(?topic, %error, "dropped an undecodable message");
+            None
+        }
+    }
+}
+
+/// Tracks which members of the run are alive; `ready` once all have been seen.
+#[derive(Debug, Clone)]
+pub struct Membership {
+    expected: BTreeSet<NodeName>,
+    alive: BTreeSet<NodeName>,
+    complete: bool,
+}
+
+impl Membership {
+    pub fn new(expected: BTreeSet<NodeName>) -> Self {
+        Self {
+            expected,
+            alive: BTreeSet::new(),
+            complete: false,
+        }
+    }
+
+    /// Records a liveliness change; returns true the first time everybody is there.
+    pub fn on_member(&mut self, node: NodeName, alive: bool) -> bool {
+        if alive {
+            self.alive.insert(node);
+        } else {
+            self.alive.remove(&node);
+        }
+        if !self.complete && self.expected.is_subset(&self.alive) {
+            self.complete = true;
+            return true;
+        }
+        false
+    }
+
+    pub fn complete(&self) -> bool {
+        self.complete
+    }
+
+    pub fn is_alive(&self, node: &NodeName) -> bool {
+        self.alive.contains(node)
+    }
+}
+
+/// Logs to stderr, each line prefixed with the node's name; `RUST_LOG` filters (default
+/// `info`).
+pub fn init_tracing(node: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(false)
+        .fmt_fields(tracing_subscriber::fmt::format::DefaultFields::new())
+        .event_format(Prefixed(node.to_owned()))
+        .try_init();
+}
+
+struct Prefixed(String);
+
+impl<S, N> tracing_subscriber::fmt::FormatEvent<S, N> for Prefixed
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+    N: for<'a> tracing_subscriber::fmt::FormatFields<'a> + 'static,
+{
+    fn format_event(
+        &self,
+        ctx: &tracing_subscriber::fmt::FmtContext<'_, S, N>,
+        mut writer: tracing_subscriber::fmt::format::Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        write!(writer, "[{}] {} ", self.0, event.metadata().level())?;
+        ctx.field_format().format_fields(writer.by_ref(), event)?;
+        writeln!(writer)
+    }
+}
+
+/// A shutdown signal that turns `true` on Ctrl-C (or SIGTERM on Unix).
+pub fn shutdown_on_signal() -> watch::Receiver<bool> {
+    let (tx, rx) = watch::channel(false);
+    tokio::spawn(async move {
+        let ctrl_c = tokio::signal::ctrl_c();
+        #[cfg(unix)]
+        {
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            let term = async {
+                match term.as_mut() {
+                    Some(t) => {
+                        t.recv().await;
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                _ = ctrl_c => {}
+                _ = term => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = ctrl_c.await;
+        let _ = tx.send(true);
+    });
+    rx
+}
+
+/// Sleeps until `due`, or forever when there is none.
+pub async fn sleep_until(due: Option<std::time::Instant>) {
+    match due {
+        Some(due) => tokio::time::sleep_until(tokio::time::Instant::from_std(due)).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Waits for the shutdown signal (a `true` on the watch, or the sender dropped).
+pub async fn shutdown_requested(shutdown: &mut watch::Receiver<bool>) {
+    while !*shutdown.borrow() {
+        if shutdown.changed().await.is_err() {
+            return;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_become_zenoh_configuration() {
+        let args = ZenohArgs {
+            mode: Some("peer".into()),
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            no_multicast_scouting: true,
+            ..ZenohArgs::default()
+        };
+        let config = args.to_config().unwrap();
+        assert_eq!(config.get_json("mode").unwrap(), "\"peer\"");
+        assert!(config
+            .get_json("connect/endpoints")
+            .unwrap()
+            .contains("tcp/127.0.0.1:7447"));
+        assert_eq!(
+            config.get_json("scouting/multicast/enabled").unwrap(),
+            "false"
+        );
+        let bad = ZenohArgs {
+            mode: Some("boat".into()),
+            ..ZenohArgs::default()
+        };
+        assert!(bad.to_config().is_err());
+    }
+
+    #[test]
+    fn membership_completes_once_with_everybody() {
+        let a = NodeName::auv(0);
+        let mut m = Membership::new([a.clone(), NodeName::source()].into_iter().collect());
+        assert!(!m.on_member(a.clone(), true));
+        assert!(m.on_member(NodeName::source(), true));
+        assert!(!m.on_member(a.clone(), false));
+        assert!(m.complete() && !m.is_alive(&a));
+    }
+}

@@ -1,0 +1,289 @@
+//! The recorder's accumulation of what the nodes publish into the in-process engine's
+//! [`ScanRecord`]s, so that `records::scans_csv`, `records::contacts_csv` and
+//! `engine::summarize` give the same files as `auvnet run`.
+//!
+//! A scan's record is complete when it has the truth and, for every AUV of the fleet, the
+//! pose it pinged from (its navigation "done with scan k - 1"), its contacts, its replica's
+//! summary and, for planning strategies, its plan. Complete records are released in scan
+//! order; messages for released scans, scans beyond the run, or unknown AUVs are counted
+//! and dropped.
+
+use std::collections::BTreeMap;
+
+use auvnet_science::engine::{AuvScanRecord, ScanRecord};
+use auvnet_science::filter::ScanEstimate;
+use auvnet_science::planner::Pose;
+use auvnet_science::sensor::Contact;
+use auvnet_science::target::State;
+
+#[derive(Debug, Clone, Default)]
+struct AuvPart {
+    pose: Option<Pose>,
+    contacts: Option<Vec<Contact>>,
+    estimate: Option<ScanEstimate>,
+    plan_cost: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct ScanPart {
+    /// The truth and which contact of each AUV came from the target.
+    truth: Option<(Option<State>, BTreeMap<u32, usize>)>,
+    auvs: BTreeMap<u32, AuvPart>,
+}
+
+/// Accumulates the records of a run of `scans` scans.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    scans: u64,
+    fleet: Vec<u32>,
+    plans: bool,
+    pending: BTreeMap<u64, ScanPart>,
+    /// The next scan to release.
+    next: u64,
+    records: Vec<ScanRecord>,
+    dropped: u64,
+}
+
+impl Recording {
+    /// `plans`: whether the strategy plans (then a plan per AUV and scan is awaited).
+    pub fn new(scans: u64, fleet: impl IntoIterator<Item = u32>, plans: bool) -> Self {
+        let mut fleet: Vec<u32> = fleet.into_iter().collect();
+        fleet.sort_unstable();
+        fleet.dedup();
+        Self {
+            scans,
+            fleet,
+            plans,
+            pending: BTreeMap::new(),
+            next: 1,
+            records: Vec::new(),
+            dropped: 0,
+        }
+    }
+
+    fn part(&mut self, scan: u64, auv: Option<u32>) -> Option<&mut ScanPart> {
+        let known = auv.is_none_or(|a| self.fleet.binary_search(&a).is_ok());
+        if scan < self.next || scan > self.scans || !known {
+            self.dropped += 1;
+            return None;
+        }
+        Some(self.pending.entry(scan).or_default())
+    }
+
+    fn auv(&mut self, scan: u64, auv: u32) -> Option<&mut AuvPart> {
+        self.part(scan, Some(auv))
+            .map(|p| p.auvs.entry(auv).or_default())
+    }
+
+    /// The truth at `scan`; `target_contacts` are (AUV, index of its contact).
+    pub fn on_truth(
+        &mut self,
+        scan: u64,
+        target: Option<State>,
+        target_contacts: impl IntoIterator<Item = (u32, usize)>,
+    ) {
+        if let Some(part) = self.part(scan, None) {
+            part.truth = Some((target, target_contacts.into_iter().collect()));
+        }
+        self.release();
+    }
+
+    /// AUV `auv` is done with scan `done` and will ping scan `done + 1` from `pose`.
+    pub fn on_nav(&mut self, auv: u32, done: u64, pose: Pose) {
+        if done == self.scans {
+            // The pose after the last scan belongs to no record; not an error.
+            return;
+        }
+        if let Some(part) = self.auv(done + 1, auv) {
+            part.pose = Some(pose);
+        }
+        self.release();
+    }
+
+    pub fn on_contacts(&mut self, auv: u32, scan: u64, contacts: Vec<Contact>) {
+        if let Some(part) = self.auv(scan, auv) {
+            part.contacts = Some(contacts);
+        }
+        self.release();
+    }
+
+    pub fn on_summary(&mut self, auv: u32, estimate: ScanEstimate) {
+        if let Some(part) = self.auv(estimate.scan, auv) {
+            part.estimate = Some(estimate);
+        }
+        self.release();
+    }
+
+    pub fn on_plan(&mut self, auv: u32, scan: u64, cost: f64) {
+        if let Some(part) = self.auv(scan, auv) {
+            part.plan_cost = Some(cost);
+        }
+        self.release();
+    }
+
+    fn release(&mut self) {
+        while let Some(part) = self.pending.get(&self.next) {
+            let Some(record) = self.complete(self.next, part) else {
+                return;
+            };
+            self.pending.remove(&self.next);
+            self.records.push(record);
+            self.next += 1;
+        }
+    }
+
+    fn complete(&self, scan: u64, part: &ScanPart) -> Option<ScanRecord> {
+        let (truth, target_contacts) = part.truth.as_ref()?;
+        let auvs = self
+            .fleet
+            .iter()
+            .map(|&auv| {
+                let a = part.auvs.get(&auv)?;
+                if self.plans && a.plan_cost.is_none() {
+                    return None;
+                }
+                Some(AuvScanRecord {
+                    auv,
+                    pose: a.pose?,
+                    contacts: a.contacts.clone()?,
+                    target_contact: target_contacts.get(&auv).copied(),
+                    estimate: a.estimate.clone()?,
+                    plan_cost: a.plan_cost,
+                })
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(ScanRecord {
+            scan,
+            truth: *truth,
+            auvs,
+        })
+    }
+
+    /// The records released so far, in scan order.
+    pub fn records(&self) -> &[ScanRecord] {
+        &self.records
+    }
+
+    /// Whether every scan of the run has been released.
+    pub fn is_complete(&self) -> bool {
+        self.records.len() as u64 == self.scans
+    }
+
+    /// Scans that have data but are not complete (for the log at shutdown).
+    pub fn incomplete_scans(&self) -> Vec<u64> {
+        self.pending.keys().copied().collect()
+    }
+
+    /// Messages dropped as out of the run, already released, or from unknown AUVs.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use auvnet_science::agent::Mission;
+    use auvnet_science::engine;
+    use auvnet_science::planner::Strategy;
+    use auvnet_science::records::{contacts_csv, scans_csv};
+    use auvnet_science::scenario::Scenario;
+
+    fn scenario() -> Scenario {
+        let overrides: Vec<(String, String)> = [
+            ("scans", "6"),
+            ("filter.particles", "500"),
+            ("filter.births", "100"),
+            ("planner.planning_particles", "100"),
+        ]
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+        Scenario::from_toml(
+            include_str!("../../launch/scenarios/collab13.toml"),
+            &overrides,
+        )
+        .unwrap()
+    }
+
+    /// Feeds an engine run's records to a recording piece by piece, in a scrambled order,
+    /// and checks that the same files come out.
+    #[test]
+    fn records_fed_piecewise_and_out_of_order_give_the_engines_files() {
+        let scenario = scenario();
+        let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
+        for strategy in [Strategy::Cnet, Strategy::Ncnet] {
+            let out = engine::run(&scenario, mission.clone(), strategy, 3, |_| {}).unwrap();
+            let fleet: Vec<u32> = (0..scenario.auvs.len() as u32).collect();
+            let plans = strategy.horizon(&scenario.planner).is_some();
+            let mut rec = Recording::new(scenario.scans, fleet, plans);
+            // Latest scans first, and within a scan the truth last.
+            for r in out.records.iter().rev() {
+                for a in r.auvs.iter().rev() {
+                    rec.on_summary(a.auv, a.estimate.clone());
+                    if let Some(cost) = a.plan_cost {
+                        rec.on_plan(a.auv, r.scan, cost);
+                    }
+                    rec.on_contacts(a.auv, r.scan, a.contacts.clone());
+                    rec.on_nav(a.auv, r.scan - 1, a.pose);
+                }
+                assert!(rec.records().is_empty() || r.scan == 1);
+                let hits = r
+                    .auvs
+                    .iter()
+                    .filter_map(|a| a.target_contact.map(|i| (a.auv, i)));
+                rec.on_truth(r.scan, r.truth, hits.collect::<Vec<_>>());
+            }
+            assert!(rec.is_complete());
+            assert_eq!(rec.records(), out.records.as_slice());
+            assert_eq!(scans_csv(rec.records()), scans_csv(&out.records));
+            assert_eq!(contacts_csv(rec.records()), contacts_csv(&out.records));
+            let summary = engine::summarize(
+                &scenario.name,
+                strategy,
+                3,
+                mission.declaration_threshold,
+                rec.records(),
+            );
+            assert_eq!(summary, out.summary);
+            assert_eq!(rec.dropped(), 0);
+        }
+    }
+
+    #[test]
+    fn a_scan_waits_for_every_piece_and_stale_or_foreign_pieces_are_dropped() {
+        let pose = Pose {
+            position: auvnet_science::Vec2::new(1.0, 2.0),
+            heading_rad: 0.5,
+        };
+        let estimate = |scan| ScanEstimate {
+            scan,
+            presence: 0.5,
+            predicted_presence: 0.5,
+            mean: State::zeros(),
+            covariance: nalgebra::Matrix4::zeros(),
+            effective_sample_size: 1.0,
+            log_likelihood_ratio: 0.0,
+        };
+        let mut rec = Recording::new(2, [0], true);
+        rec.on_truth(1, None, []);
+        rec.on_nav(0, 0, pose);
+        rec.on_contacts(0, 1, Vec::new());
+        rec.on_summary(0, estimate(1));
+        assert!(rec.records().is_empty(), "the plan is still missing");
+        rec.on_plan(0, 1, 7.0);
+        assert_eq!(rec.records().len(), 1);
+        assert_eq!(rec.records()[0].auvs[0].plan_cost, Some(7.0));
+        rec.on_summary(0, estimate(1)); // already released
+        rec.on_contacts(3, 2, Vec::new()); // not in the fleet
+        rec.on_contacts(0, 9, Vec::new()); // beyond the run
+        assert_eq!(rec.dropped(), 3);
+        assert_eq!(rec.incomplete_scans(), Vec::<u64>::new());
+        rec.on_contacts(0, 2, Vec::new());
+        assert_eq!(rec.incomplete_scans(), vec![2]);
+        rec.on_nav(0, 2, pose); // after the last scan: ignored, not counted
+        assert_eq!(rec.dropped(), 3);
+    }
+}

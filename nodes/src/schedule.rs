@@ -1,0 +1,227 @@
+//! The source's lockstep scan schedule, as a state machine without a clock of its own.
+//!
+//! An AUV reports "done with scan k" (its navigation for the next ping; scan 0 means ready
+//! before the first ping). The source pings scan k + 1 as soon as every live AUV is done
+//! with scan k, or when the per-scan wall-clock deadline after ping k expires. Every AUV
+//! of the fleet not done with scan k when scan k + 1 is pinged is charged a miss, live and
+//! late or gone (an AUV whose liveliness token went away is no longer waited for). The first ping waits, without a deadline, for
+//! every AUV of the fleet to be ready: the membership at start is the whole fleet. After
+//! the last scan the schedule finishes the same way (all done or the deadline).
+//!
+//! Time is passed in by the caller as an [`Instant`], so tests drive it by hand.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::{Duration, Instant};
+
+/// What the source should do now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Action {
+    /// Nothing yet; poll again at the given instant at the latest (None: only on an event).
+    Wait(Option<Instant>),
+    /// Ping this scan now.
+    Ping(u64),
+    /// The last scan is done (or its deadline passed): the run is over.
+    Finished,
+}
+
+/// The lockstep schedule of a run of `scans` scans.
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    scans: u64,
+    deadline: Duration,
+    fleet: BTreeSet<u32>,
+    live: BTreeSet<u32>,
+    /// The highest scan each AUV has reported done.
+    done: BTreeMap<u32, u64>,
+    /// The last scan pinged (0 before the first ping), and when.
+    pinged: u64,
+    pinged_at: Option<Instant>,
+    misses: BTreeMap<u32, u64>,
+    finished: bool,
+}
+
+impl Schedule {
+    pub fn new(scans: u64, deadline: Duration, fleet: impl IntoIterator<Item = u32>) -> Self {
+        let fleet: BTreeSet<u32> = fleet.into_iter().collect();
+        Self {
+            scans,
+            deadline,
+            live: fleet.clone(),
+            misses: fleet.iter().map(|&a| (a, 0)).collect(),
+            fleet,
+            done: BTreeMap::new(),
+            pinged: 0,
+            pinged_at: None,
+            finished: false,
+        }
+    }
+
+    /// AUV `auv` has finished scan `scan` (0: ready for the first ping). Unknown AUVs are
+    /// ignored; a report of an AUV seen as gone brings it back.
+    pub fn on_done(&mut self, auv: u32, scan: u64) {
+        if !self.fleet.contains(&auv) {
+            return;
+        }
+        self.live.insert(auv);
+        let entry = self.done.entry(auv).or_insert(scan);
+        *entry = (*entry).max(scan);
+    }
+
+    /// AUV `auv`'s liveliness token went away: nobody waits for it any more.
+    pub fn on_gone(&mut self, auv: u32) {
+        self.live.remove(&auv);
+    }
+
+    /// The last scan pinged, 0 before the first.
+    pub fn pinged(&self) -> u64 {
+        self.pinged
+    }
+
+    /// Misses per AUV: scans whose deadline passed before it reported done.
+    pub fn misses(&self) -> &BTreeMap<u32, u64> {
+        &self.misses
+    }
+
+    pub fn live(&self) -> &BTreeSet<u32> {
+        &self.live
+    }
+
+    fn all_done(&self, set: &BTreeSet<u32>, scan: u64) -> bool {
+        set.iter()
+            .all(|a| self.done.get(a).is_some_and(|&d| d >= scan))
+    }
+
+    /// What to do at `now`. A `Ping` or `Finished` is returned once: the schedule records
+    /// that it happened.
+    pub fn poll(&mut self, now: Instant) -> Action {
+        if self.finished {
+            return Action::Finished;
+        }
+        let k = self.pinged;
+        let ready = if k == 0 {
+            // Before the first ping, the whole fleet must be there.
+            self.all_done(&self.fleet.clone(), 0)
+        } else {
+            self.all_done(&self.live.clone(), k)
+        };
+        let due = self.pinged_at.map(|at| at + self.deadline);
+        let expired = due.is_some_and(|due| now >= due);
+        if !ready && !expired {
+            return Action::Wait(due);
+        }
+        // Every AUV of the fleet not done with scan k missed it, whether it was late or
+        // is gone (a dead AUV misses every scan after its death).
+        if k > 0 {
+            for &auv in &self.fleet {
+                if self.done.get(&auv).is_none_or(|&d| d < k) {
+                    *self.misses.entry(auv).or_insert(0) += 1;
+                }
+            }
+        }
+        if k >= self.scans {
+            self.finished = true;
+            return Action::Finished;
+        }
+        self.pinged = k + 1;
+        self.pinged_at = Some(now);
+        Action::Ping(k + 1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DEADLINE: Duration = Duration::from_secs(2);
+
+    #[test]
+    fn the_first_ping_waits_for_the_whole_fleet_without_a_deadline() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(3, DEADLINE, [0, 1]);
+        assert_eq!(s.poll(t0), Action::Wait(None));
+        s.on_done(0, 0);
+        assert_eq!(s.poll(t0 + Duration::from_secs(100)), Action::Wait(None));
+        s.on_done(1, 0);
+        assert_eq!(s.poll(t0 + Duration::from_secs(101)), Action::Ping(1));
+        assert_eq!(s.misses().values().sum::<u64>(), 0);
+    }
+
+    #[test]
+    fn lockstep_pings_the_next_scan_when_everybody_is_done_then_finishes() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(2, DEADLINE, [0, 1]);
+        s.on_done(1, 0);
+        s.on_done(0, 0);
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
+        s.on_done(0, 1);
+        assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
+        // A stale or duplicate report changes nothing.
+        s.on_done(1, 0);
+        s.on_done(0, 1);
+        assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
+        s.on_done(1, 1);
+        assert_eq!(s.poll(t0), Action::Ping(2));
+        s.on_done(0, 2);
+        s.on_done(1, 2);
+        assert_eq!(s.poll(t0), Action::Finished);
+        assert_eq!(s.poll(t0), Action::Finished);
+        assert_eq!(s.misses().values().sum::<u64>(), 0);
+    }
+
+    #[test]
+    fn a_silent_auv_is_charged_a_miss_per_expired_deadline_and_the_others_proceed() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(3, DEADLINE, [0, 1, 2]);
+        for a in 0..3 {
+            s.on_done(a, 0);
+        }
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        s.on_done(0, 1);
+        s.on_done(2, 1);
+        let just_before = t0 + DEADLINE - Duration::from_millis(1);
+        assert_eq!(s.poll(just_before), Action::Wait(Some(t0 + DEADLINE)));
+        let t1 = t0 + DEADLINE;
+        assert_eq!(s.poll(t1), Action::Ping(2));
+        assert_eq!(s.misses()[&1], 1);
+        s.on_done(0, 2);
+        s.on_done(2, 2);
+        let t2 = t1 + DEADLINE;
+        assert_eq!(s.poll(t2), Action::Ping(3));
+        assert_eq!(s.misses()[&1], 2);
+        assert_eq!((s.misses()[&0], s.misses()[&2]), (0, 0));
+    }
+
+    #[test]
+    fn a_gone_auv_is_not_waited_for_but_charged_until_it_comes_back() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(4, DEADLINE, [0, 1]);
+        s.on_done(0, 0);
+        s.on_done(1, 0);
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        s.on_gone(1);
+        s.on_done(0, 1);
+        assert_eq!(s.poll(t0), Action::Ping(2));
+        assert_eq!(s.misses()[&1], 1);
+        s.on_done(0, 2);
+        assert_eq!(s.poll(t0), Action::Ping(3));
+        assert_eq!(s.misses()[&1], 2);
+        // It comes back late: it is waited for again.
+        s.on_done(1, 2);
+        s.on_done(0, 3);
+        assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
+        s.on_done(1, 3);
+        assert_eq!(s.poll(t0), Action::Ping(4));
+        assert_eq!((s.misses()[&0], s.misses()[&1]), (0, 2));
+    }
+
+    #[test]
+    fn unknown_auvs_are_ignored() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(1, DEADLINE, [0]);
+        s.on_done(9, 0);
+        assert_eq!(s.poll(t0), Action::Wait(None));
+        s.on_done(0, 0);
+        assert_eq!(s.poll(t0), Action::Ping(1));
+    }
+}

@@ -1,0 +1,104 @@
+//! The source node: owns the scan schedule and simulated time, and pings.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use auvnet_msgs::{DecodeStats, Nav, NodeName, Pattern, Ping, Topic};
+use tokio::sync::watch;
+use zenoh::Session;
+
+use crate::convert::position_to_wire;
+use crate::net::{
+    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
+    NodeError, Outbox,
+};
+use crate::schedule::{Action, Schedule};
+
+/// What the source did.
+#[derive(Debug, Clone, Default)]
+pub struct SourceReport {
+    pub pinged: u64,
+    pub finished: bool,
+    pub misses: BTreeMap<u32, u64>,
+    pub decode: DecodeStats,
+    /// Samples dropped because the node's queue was full.
+    pub overflowed: u64,
+    /// Messages whose body disagrees with their key.
+    pub rejected: u64,
+}
+
+/// Runs the source until the schedule is finished and the recorder is gone, or shutdown.
+pub async fn run(
+    config: NodeConfig,
+    session: Session,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<SourceReport, NodeError> {
+    let me = NodeName::source();
+    let keys = [Pattern::AllNav.key_expr(&config.run)];
+    let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
+    let mut out = Outbox::new(session.clone(), &config, me);
+    let mut members = Membership::new(config.members());
+    let mut schedule = Schedule::new(config.scenario.scans, config.scan_deadline, config.fleet());
+    let ping = Ping {
+        source: position_to_wire(config.scenario.source_position()),
+    };
+    let mut report = SourceReport::default();
+    let mut due = None;
+    loop {
+        if members.complete() && !report.finished {
+            loop {
+                match schedule.poll(Instant::now()) {
+                    Action::Ping(scan) => {
+                        tracing::debug!(scan, "ping");
+                        out.put(&Topic::Ping, scan, ping).await?;
+                        report.pinged = scan;
+                    }
+                    Action::Finished => {
+                        report.finished = true;
+                        tracing::info!(scans = report.pinged, misses = ?schedule.misses(), "schedule finished");
+                        due = None;
+                        break;
+                    }
+                    Action::Wait(at) => {
+                        due = at;
+                        break;
+                    }
+                }
+            }
+        }
+        if report.finished && !members.is_alive(&NodeName::recorder()) {
+            break;
+        }
+        tokio::select! {
+            _ = shutdown_requested(&mut shutdown) => break,
+            _ = sleep_until(due) => {}
+            event = inbound.next() => match event {
+                None => break,
+                Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
+                    if let Some(nav) = decode_counted::<Nav>(&bytes, &topic, &mut report.decode) {
+                        if nav.body.auv == auv {
+                            schedule.on_done(auv, nav.header.scan);
+                        } else {
+                            report.rejected += 1;
+                        }
+                    }
+                }
+                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => report.rejected += 1,
+                Some(Event::Member { node, alive }) => {
+                    if !alive {
+                        tracing::info!(%node, "gone");
+                        if let Some(auv) = node.auv_id() {
+                            schedule.on_gone(auv);
+                        }
+                    }
+                    if members.on_member(node, alive) {
+                        tracing::info!("every node is up");
+                    }
+                }
+            },
+        }
+    }
+    report.misses = schedule.misses().clone();
+    report.overflowed = inbound.overflowed();
+    Ok(report)
+}

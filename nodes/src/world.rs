@@ -1,0 +1,118 @@
+//! The world node: the ground truth, and each AUV's contacts at each ping, drawn with
+//! `auvnet_science::world::World::contacts` from the pose the AUV reported.
+
+use std::collections::BTreeMap;
+
+use auvnet_msgs::{self as wire, DecodeStats, Nav, NodeName, Pattern, Ping, TargetContact, Topic};
+use auvnet_science::world::World;
+use tokio::sync::watch;
+use zenoh::Session;
+
+use crate::convert::{contacts_to_wire, pose_from_wire, state_to_wire};
+use crate::net::{
+    decode_counted, shutdown_requested, Event, Inbound, Membership, NodeConfig, NodeError, Outbox,
+};
+use crate::sensing::{Sensing, WorldTask};
+
+/// What the world did.
+#[derive(Debug, Clone, Default)]
+pub struct WorldReport {
+    pub contacts_sent: u64,
+    pub truths_sent: u64,
+    pub decode: DecodeStats,
+    /// Samples dropped because the node's queue was full.
+    pub overflowed: u64,
+    pub rejected: u64,
+}
+
+/// Runs the world until the truth of every scan is out and the recorder is gone, or
+/// shutdown.
+pub async fn run(
+    config: NodeConfig,
+    session: Session,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<WorldReport, NodeError> {
+    let me = NodeName::world();
+    let mission = config.mission()?;
+    let world = World::new(&config.scenario, config.seed);
+    let keys = [
+        Topic::Ping.key(&config.run),
+        Pattern::AllNav.key_expr(&config.run),
+    ];
+    let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
+    let mut out = Outbox::new(session.clone(), &config, me);
+    let mut members = Membership::new(config.members());
+    let mut sensing = Sensing::new(config.scenario.scans, config.fleet());
+    let mut hits: BTreeMap<u64, Vec<TargetContact>> = BTreeMap::new();
+    let mut report = WorldReport::default();
+    loop {
+        let done = report.truths_sent == config.scenario.scans;
+        if done && members.complete() && !members.is_alive(&NodeName::recorder()) {
+            break;
+        }
+        let tasks = tokio::select! {
+            _ = shutdown_requested(&mut shutdown) => break,
+            event = inbound.next() => match event {
+                None => break,
+                Some(Event::Sample { topic: Topic::Ping, bytes }) => {
+                    match decode_counted::<Ping>(&bytes, &Topic::Ping, &mut report.decode) {
+                        Some(ping) => sensing.on_ping(ping.header.scan),
+                        None => Vec::new(),
+                    }
+                }
+                Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
+                    match decode_counted::<Nav>(&bytes, &topic, &mut report.decode) {
+                        Some(nav) if nav.body.auv == auv => {
+                            sensing.on_nav(auv, nav.header.scan, pose_from_wire(nav.body.pose))
+                        }
+                        Some(_) => {
+                            report.rejected += 1;
+                            Vec::new()
+                        }
+                        None => Vec::new(),
+                    }
+                }
+                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
+                    report.rejected += 1;
+                    Vec::new()
+                }
+                Some(Event::Member { node, alive }) => {
+                    members.on_member(node.clone(), alive);
+                    match node.auv_id() {
+                        Some(auv) if !alive => sensing.on_gone(auv),
+                        _ => Vec::new(),
+                    }
+                }
+            },
+        };
+        for task in tasks {
+            match task {
+                WorldTask::Contacts { auv, scan, pose } => {
+                    let drawn = world.contacts(config.seed, scan, auv, pose, &mission.detection);
+                    if let Some(index) = drawn.target_index {
+                        hits.entry(scan).or_default().push(TargetContact {
+                            auv,
+                            contact: index as u32,
+                        });
+                    }
+                    let body = wire::Contacts {
+                        auv,
+                        contacts: contacts_to_wire(&drawn.contacts),
+                    };
+                    out.put(&Topic::Contacts { auv }, scan, body).await?;
+                    report.contacts_sent += 1;
+                }
+                WorldTask::Truth { scan } => {
+                    let body = wire::Truth {
+                        target: world.truth(scan).as_ref().map(state_to_wire),
+                        target_contacts: hits.remove(&scan).unwrap_or_default(),
+                    };
+                    out.put(&Topic::Truth, scan, body).await?;
+                    report.truths_sent += 1;
+                }
+            }
+        }
+    }
+    report.overflowed = inbound.overflowed();
+    Ok(report)
+}

@@ -1,0 +1,523 @@
+//! Multi-process test: the five node kinds as real processes on loopback (the recorder
+//! listens on a free port, the others connect to it, multicast scouting off) run a 2-AUV,
+//! 5-scan, 1000-particle version of collab13, and the recorder's files must be identical
+//! to an in-process `engine::run` of the same scenario and seed.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use auvnet_science::agent::Mission;
+use auvnet_science::engine;
+use auvnet_science::planner::Strategy;
+use auvnet_science::records::{contacts_csv, scans_csv};
+use auvnet_science::scenario::Scenario;
+
+const HARD_TIMEOUT: Duration = Duration::from_secs(180);
+
+const SETS: [(&str, &str); 2] = [("scans", "5"), ("filter.particles", "1000")];
+
+fn scenario_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Kills every child still running when dropped, so a failing test leaves no process.
+struct Fleet(Vec<(String, Child)>);
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.0 {
+            if child.try_wait().ok().flatten().is_none() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+    }
+}
+
+fn spawn(
+    name: &str,
+    bin: &str,
+    extra: &[String],
+    zenoh: &[String],
+    strategy: Strategy,
+    run: &str,
+    logs: &Path,
+) -> (String, Child) {
+    let mut cmd = Command::new(bin);
+    cmd.args(zenoh)
+        .arg("--no-multicast-scouting")
+        .args(["-m", "peer"])
+        .arg("--scenario")
+        .arg(scenario_path())
+        .args(["--run", run, "--seed", "3", "--strategy"])
+        .arg(strategy.to_string());
+    if !extra.iter().any(|a| a == "--scan-deadline-ms") {
+        cmd.args(["--scan-deadline-ms", "30000"]);
+    }
+    for (k, v) in SETS {
+        cmd.arg("--set").arg(format!("{k}={v}"));
+    }
+    cmd.args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(logs.join(format!("{name}.log"))).unwrap());
+    (name.to_owned(), cmd.spawn().unwrap())
+}
+
+/// The recorder (listening), source, world and channel, and the AUVs `auvs`; returns the
+/// fleet, the output folder and the arguments to start more AUVs with. `sets` are more
+/// scenario overrides, after (so over) the common ones.
+fn start(
+    strategy: Strategy,
+    dir: &Path,
+    auvs: &[u32],
+    sets: &[String],
+) -> (Fleet, PathBuf, Vec<String>) {
+    let port = free_port();
+    let seed_endpoint = format!("tcp/127.0.0.1:{port}");
+    let listen_seed = vec!["-l".to_owned(), seed_endpoint.clone()];
+    let connect = vec![
+        "-l".to_owned(),
+        "tcp/127.0.0.1:0".to_owned(),
+        "-e".to_owned(),
+        seed_endpoint,
+    ];
+    let run = format!("test-{strategy}");
+    let out = dir.join("out");
+    let mut out_arg = vec!["--out".to_owned(), out.display().to_string()];
+    out_arg.extend_from_slice(sets);
+    let mut fleet = Fleet(Vec::new());
+    fleet.0.push(spawn(
+        "recorder",
+        env!("CARGO_BIN_EXE_auvnet-recorder"),
+        &out_arg,
+        &listen_seed,
+        strategy,
+        &run,
+        dir,
+    ));
+    for (name, bin) in [
+        ("source", env!("CARGO_BIN_EXE_auvnet-source")),
+        ("world", env!("CARGO_BIN_EXE_auvnet-world")),
+        ("channel", env!("CARGO_BIN_EXE_auvnet-channel")),
+    ] {
+        fleet
+            .0
+            .push(spawn(name, bin, sets, &connect, strategy, &run, dir));
+    }
+    for &auv in auvs {
+        let mut extra = vec!["--auv".to_owned(), auv.to_string()];
+        extra.extend_from_slice(sets);
+        fleet.0.push(spawn(
+            &format!("auv-{auv}"),
+            env!("CARGO_BIN_EXE_auvnet-auv"),
+            &extra,
+            &connect,
+            strategy,
+            &run,
+            dir,
+        ));
+    }
+    (fleet, out, connect)
+}
+
+fn spawn_auv(fleet: &mut Fleet, auv: u32, connect: &[String], strategy: Strategy, dir: &Path) {
+    fleet.0.push(spawn(
+        &format!("auv-{auv}"),
+        env!("CARGO_BIN_EXE_auvnet-auv"),
+        &["--auv".to_owned(), auv.to_string()],
+        connect,
+        strategy,
+        &format!("test-{strategy}"),
+        dir,
+    ));
+}
+
+/// Waits for every node to exit successfully, within the hard timeout.
+fn wait(mut fleet: Fleet, strategy: Strategy, dir: &Path) {
+    let started = Instant::now();
+    let mut pending: Vec<usize> = (0..fleet.0.len()).collect();
+    while !pending.is_empty() {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "{strategy}: nodes still running after {HARD_TIMEOUT:?}; logs in {}",
+            dir.display()
+        );
+        pending.retain(|&i| {
+            let (name, child) = &mut fleet.0[i];
+            match child.try_wait().unwrap() {
+                Some(status) => {
+                    assert!(
+                        status.success(),
+                        "{strategy}: {name} exited with {status}; logs in {}",
+                        dir.display()
+                    );
+                    false
+                }
+                None => true,
+            }
+        });
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn run_fleet(strategy: Strategy, dir: &Path) -> PathBuf {
+    let (fleet, out, _) = start(strategy, dir, &[0, 1], &[]);
+    wait(fleet, strategy, dir);
+    out
+}
+
+#[test]
+fn a_fleet_of_processes_writes_the_same_files_as_the_in_process_run() {
+    let sets: Vec<(String, String)> = SETS
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    let text = std::fs::read_to_string(scenario_path()).unwrap();
+    let scenario = Scenario::from_toml(&text, &sets).unwrap();
+    let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
+    for strategy in [Strategy::Cnet, Strategy::Ncnet] {
+        let dir = std::env::temp_dir().join(format!(
+            "auvnet-nodes-fleet-{}-{strategy}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = run_fleet(strategy, &dir);
+        let expected = engine::run(&scenario, mission.clone(), strategy, 3, |_| {}).unwrap();
+        let read = |f: &str| std::fs::read_to_string(out.join(f)).unwrap();
+        assert_eq!(
+            read("scans.csv"),
+            scans_csv(&expected.records),
+            "{strategy}"
+        );
+        assert_eq!(
+            read("contacts.csv"),
+            contacts_csv(&expected.records),
+            "{strategy}"
+        );
+        let summary = serde_json::to_string_pretty(&expected.summary).unwrap() + "\n";
+        assert_eq!(read("summary.json"), summary, "{strategy}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+/// Garbage on every key a node subscribes to, published while the nodes wait for the last
+/// AUV: every node logs and counts it, and the run still comes out identical.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nodes_fed_garbage_keep_running_and_count_it() {
+    use auvnet_msgs::{encode, Envelope, Header, NodeName, Ping, Position, RunId, Topic};
+
+    let strategy = Strategy::Cmnet;
+    let dir = std::env::temp_dir().join(format!("auvnet-nodes-garbage-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut fleet, out, connect) = start(strategy, &dir, &[0], &[]);
+
+    let run = RunId::new(format!("test-{strategy}")).unwrap();
+    let mut config = zenoh::Config::default();
+    config.insert_json5("mode", "\"peer\"").unwrap();
+    config
+        .insert_json5("connect/endpoints", &format!("[\"{}\"]", connect[3]))
+        .unwrap();
+    config
+        .insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]")
+        .unwrap();
+    config
+        .insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    let session = zenoh::open(config).await.unwrap();
+    let alive = session
+        .liveliness()
+        .declare_subscriber(format!("auvnet/{run}/alive/**"))
+        .history(true)
+        .await
+        .unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    let waiting = ["source", "world", "channel", "recorder", "auv-0"];
+    while !waiting.iter().all(|n| seen.contains(*n)) {
+        let sample = tokio::time::timeout(Duration::from_secs(60), alive.recv_async())
+            .await
+            .expect("the nodes came up")
+            .unwrap();
+        let key = sample.key_expr().as_str().to_owned();
+        seen.insert(key.rsplit('/').next().unwrap().to_owned());
+    }
+
+    let header = Header {
+        run: run.clone(),
+        sender: NodeName::launcher(),
+        seq: 0,
+        scan: 0,
+        sim_time_s: 0.0,
+    };
+    let ping = encode(&Envelope::new(
+        header.clone(),
+        Ping {
+            source: Position::default(),
+        },
+    ))
+    .unwrap();
+    let mut wrong_version = ping.clone();
+    wrong_version[0] = 99;
+    let nav = encode(&Envelope::new(
+        header,
+        auvnet_msgs::Nav {
+            auv: 0,
+            ..Default::default()
+        },
+    ))
+    .unwrap();
+    let garbage: Vec<Vec<u8>> = vec![
+        vec![0xde, 0xad, 0xbe, 0xef, 0xff, 0xff, 0xff, 0xff, 0xff],
+        Vec::new(),
+        vec![0; auvnet_msgs::MAX_MESSAGE_BYTES + 1],
+        wrong_version,
+        ping[..ping.len() - 1].to_vec(),
+    ];
+    let topics = [
+        Topic::Nav { auv: 0 },
+        Topic::Ping,
+        Topic::Report { auv: 0 },
+        Topic::LinkReport { from: 1, to: 0 },
+        Topic::Contacts { auv: 0 },
+        Topic::Truth,
+        Topic::Summary { auv: 0 },
+    ];
+    for topic in &topics {
+        for bytes in &garbage {
+            session.put(topic.key(&run), bytes.clone()).await.unwrap();
+        }
+        // A well-formed message of the wrong kind for the key.
+        let wrong_kind = if *topic == Topic::Ping { &nav } else { &ping };
+        session
+            .put(topic.key(&run), wrong_kind.clone())
+            .await
+            .unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    spawn_auv(&mut fleet, 1, &connect, strategy, &dir);
+    let wait_dir = dir.clone();
+    tokio::task::spawn_blocking(move || wait(fleet, strategy, &wait_dir))
+        .await
+        .unwrap();
+    session.close().await.unwrap();
+
+    // Topics each node subscribes to among those fed: each got one of every garbage.
+    for (node, topics) in [
+        ("source", 1),
+        ("world", 2),
+        ("channel", 1),
+        ("recorder", 4),
+        ("auv-0", 2),
+    ] {
+        let log = std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap();
+        assert!(
+            log.contains("dropped an undecodable message"),
+            "{node} did not log the garbage:\n{log}"
+        );
+        let stopped = log
+            .lines()
+            .find(|l| l.contains("stopped"))
+            .unwrap_or_else(|| panic!("{node} has no final report:\n{log}"));
+        let count = |counter: &str| -> u64 {
+            let at = stopped.find(&format!("{counter}: ")).unwrap() + counter.len() + 2;
+            let digits: String = stopped[at..]
+                .chars()
+                .take_while(char::is_ascii_digit)
+                .collect();
+            digits.parse().unwrap()
+        };
+        let failures: u64 = [
+            "oversized",
+            "truncated",
+            "trailing_bytes",
+            "wrong_version",
+            "wrong_kind",
+            "malformed",
+        ]
+        .into_iter()
+        .map(count)
+        .sum();
+        // Six bad messages per topic, each refused once.
+        assert_eq!(failures, 6 * topics, "{node}: {stopped}");
+        assert_eq!(count("oversized"), topics, "{node}: {stopped}");
+        assert!(count("wrong_kind") >= topics, "{node}: {stopped}");
+        assert!(!log.contains("panicked"), "{node}:\n{log}");
+    }
+    let text = std::fs::read_to_string(scenario_path()).unwrap();
+    let sets: Vec<(String, String)> = SETS
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    let scenario = Scenario::from_toml(&text, &sets).unwrap();
+    let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
+    let expected = engine::run(&scenario, mission, strategy, 3, |_| {}).unwrap();
+    let scans = std::fs::read_to_string(out.join("scans.csv")).unwrap();
+    assert_eq!(scans, scans_csv(&expected.records));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Long enough that the kill lands mid-run.
+const KILL_SCANS: u64 = 40;
+
+fn log_of(dir: &Path, node: &str) -> String {
+    std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap_or_default()
+}
+
+fn wait_for_log(dir: &Path, node: &str, needle: &str, timeout: Duration) {
+    let started = Instant::now();
+    while !log_of(dir, node).contains(needle) {
+        assert!(
+            started.elapsed() < timeout,
+            "{node} never logged {needle:?}:\n{}",
+            log_of(dir, node)
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// SIGKILL of one AUV mid-run: the source and the other AUV finish every scan without it,
+/// each counting its misses; the recorder cannot complete the records (listed in the
+/// report) and, stopped by SIGTERM, exits non-zero saying so.
+#[test]
+fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() {
+    let strategy = Strategy::Coordinated;
+    let dir = std::env::temp_dir().join(format!("auvnet-nodes-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let sets = ["--set".to_owned(), format!("scans={KILL_SCANS}")];
+    let (mut fleet, _out, _) = start(strategy, &dir, &[0, 1], &sets);
+    wait_for_log(&dir, "auv-1", "every node is up", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(20));
+    let victim = fleet.0.iter_mut().find(|(n, _)| n == "auv-1").unwrap();
+    victim.1.kill().unwrap(); // SIGKILL
+    victim.1.wait().unwrap();
+    wait_for_log(&dir, "source", "schedule finished", Duration::from_secs(60));
+    // The AUV may be in its last scan's fusion when the schedule finishes.
+    std::thread::sleep(Duration::from_millis(500));
+    for (name, child) in &fleet.0 {
+        if name != "auv-1" {
+            let _ = Command::new("kill")
+                .args(["-TERM", &child.id().to_string()])
+                .status();
+        }
+    }
+    let started = Instant::now();
+    for (name, child) in &mut fleet.0 {
+        if name == "auv-1" {
+            continue;
+        }
+        let status = loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                break status;
+            }
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "{name} ignored SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert_eq!(status.success(), name != "recorder", "{name}: {status}");
+    }
+    let source = log_of(&dir, "source");
+    let finished = source
+        .lines()
+        .find(|l| l.contains("schedule finished"))
+        .unwrap();
+    assert!(
+        finished.contains(&format!("scans={KILL_SCANS}")),
+        "{finished}"
+    );
+    assert!(
+        !finished.contains("1: 0}"),
+        "auv 1's misses not counted: {finished}"
+    );
+    let auv0 = log_of(&dir, "auv-0");
+    let stopped = auv0.lines().find(|l| l.contains("stopped")).unwrap();
+    assert!(
+        stopped.contains(&format!("scans: {KILL_SCANS},")),
+        "{stopped}"
+    );
+    assert!(!stopped.contains("misses: {1: 0}"), "{stopped}");
+    let recorder = log_of(&dir, "recorder");
+    assert!(recorder.contains("incomplete"), "{recorder}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGSTOP of one AUV mid-run (its liveliness token stays up for Zenoh's 10 s lease): the
+/// wall-clock deadline per scan lets the source and the other AUV go on without it, each
+/// counting its misses, and nothing stalls.
+#[test]
+fn a_stalled_auv_does_not_stall_the_fleet_past_the_scan_deadline() {
+    const SCANS: u64 = 8;
+    const DEADLINE_MS: u64 = 600;
+    let strategy = Strategy::Cmnet;
+    let dir = std::env::temp_dir().join(format!("auvnet-nodes-stall-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    // Later flags win: a short deadline, and more scans.
+    let sets = [
+        "--set".to_owned(),
+        format!("scans={SCANS}"),
+        "--scan-deadline-ms".to_owned(),
+        DEADLINE_MS.to_string(),
+    ];
+    let (mut fleet, _out, _) = start(strategy, &dir, &[0, 1], &sets);
+    wait_for_log(&dir, "auv-1", "every node is up", Duration::from_secs(60));
+    let victim = fleet.0.iter().find(|(n, _)| n == "auv-1").unwrap().1.id();
+    let stop = |signal: &str| {
+        Command::new("kill")
+            .args([signal, &victim.to_string()])
+            .status()
+            .unwrap()
+    };
+    assert!(stop("-STOP").success());
+    let stalled = Instant::now();
+    wait_for_log(&dir, "source", "schedule finished", Duration::from_secs(30));
+    // At most one deadline per scan, well inside the 10 s lease.
+    assert!(stalled.elapsed() < Duration::from_millis(DEADLINE_MS * SCANS + 3000));
+    std::thread::sleep(Duration::from_millis(700));
+    let _ = stop("-CONT");
+    for (_, child) in &fleet.0 {
+        let _ = Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status();
+    }
+    let started = Instant::now();
+    for (name, child) in &mut fleet.0 {
+        while child.try_wait().unwrap().is_none() {
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "{name} ignored SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let source = log_of(&dir, "source");
+    let finished = source
+        .lines()
+        .find(|l| l.contains("schedule finished"))
+        .unwrap();
+    assert!(finished.contains(&format!("scans={SCANS}")), "{finished}");
+    assert!(finished.contains("0: 0,"), "{finished}");
+    assert!(
+        !finished.contains("1: 0}"),
+        "auv 1's misses not counted: {finished}"
+    );
+    let auv0 = log_of(&dir, "auv-0");
+    let stopped = auv0.lines().find(|l| l.contains("stopped")).unwrap();
+    assert!(stopped.contains(&format!("scans: {SCANS},")), "{stopped}");
+    assert!(!stopped.contains("misses: {1: 0}"), "{stopped}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
