@@ -68,7 +68,7 @@ pub struct RunSummary {
     pub first_detection_scan: Option<u64>,
     /// Scans at which two or more AUVs had a contact from the target.
     pub multiple_detection_scans: usize,
-    /// Presence of AUV 0's replica at the last scan.
+    /// Presence of the lowest-numbered AUV's replica at the last scan it reported.
     pub final_presence: f64,
     pub final_presence_per_auv: Vec<f64>,
     /// Mean distance from the declaring replica's estimate to the target over the scans
@@ -181,53 +181,65 @@ pub fn summarize(
     threshold: f64,
     records: &[ScanRecord],
 ) -> RunSummary {
-    let auvs = records.first().map_or(0, |r| r.auvs.len());
-    let per_auv: Vec<Option<u64>> = (0..auvs)
-        .map(|i| {
-            declaration_scan(
-                records
-                    .iter()
-                    .map(|r| (r.scan, r.auvs[i].estimate.presence)),
-                threshold,
-            )
-        })
-        .collect();
-    let first = per_auv
+    // Replicas are looked up by AUV id, and one may be missing from some scans (a node
+    // that died mid-run in the distributed runtime).
+    let ids: std::collections::BTreeSet<u32> = records
         .iter()
-        .enumerate()
-        .filter_map(|(i, s)| s.map(|s| (s, i)))
+        .flat_map(|r| r.auvs.iter().map(|a| a.auv))
+        .collect();
+    fn replica(r: &ScanRecord, id: u32) -> Option<&ScanEstimate> {
+        r.auvs.iter().find(|a| a.auv == id).map(|a| &a.estimate)
+    }
+    let first = ids
+        .iter()
+        .filter_map(|&id| {
+            let series = records
+                .iter()
+                .filter_map(|r| replica(r, id).map(|e| (r.scan, e.presence)));
+            declaration_scan(series, threshold).map(|scan| (scan, id))
+        })
         .min();
-    let position_error = first.and_then(|(scan, i)| {
+    let error_at = |r: &ScanRecord, id: u32| {
+        let estimate = replica(r, id)?;
+        r.truth
+            .map(|x| (estimate.mean_position() - position(&x)).norm())
+    };
+    let position_error = first.and_then(|(scan, id)| {
         let errors: Vec<f64> = records
             .iter()
             .filter(|r| r.scan >= scan)
-            .filter_map(|r| {
-                r.truth
-                    .map(|x| (r.auvs[i].estimate.mean_position() - position(&x)).norm())
-            })
+            .filter_map(|r| error_at(r, id))
             .collect();
         (!errors.is_empty()).then(|| errors.iter().sum::<f64>() / errors.len() as f64)
     });
-    let declaration_error = first.and_then(|(scan, i)| {
-        let r = records.iter().find(|r| r.scan == scan)?;
-        r.truth
-            .map(|x| (r.auvs[i].estimate.mean_position() - position(&x)).norm())
+    let declaration_error = first.and_then(|(scan, id)| {
+        records
+            .iter()
+            .find(|r| r.scan == scan)
+            .and_then(|r| error_at(r, id))
     });
     let detections = |r: &ScanRecord| r.auvs.iter().filter(|a| a.target_contact.is_some()).count();
     let first_detection_scan = records.iter().find(|r| detections(r) > 0).map(|r| r.scan);
     let multiple_detection_scans = records.iter().filter(|r| detections(r) > 1).count();
-    let last = records.last();
-    let final_presence_per_auv: Vec<f64> = last.map_or_else(Vec::new, |r| {
-        r.auvs.iter().map(|a| a.estimate.presence).collect()
-    });
+    // Each replica's presence at the last scan it reported.
+    let final_presence_per_auv: Vec<f64> = ids
+        .iter()
+        .filter_map(|&id| {
+            records
+                .iter()
+                .rev()
+                .find_map(|r| replica(r, id))
+                .map(|e| e.presence)
+        })
+        .collect();
     RunSummary {
         scenario: scenario.to_string(),
         strategy,
         seed,
         scans: records.len() as u64,
-        auvs,
+        auvs: ids.len(),
         declared_scan: first.map(|(s, _)| s),
-        declared_by: first.map(|(_, i)| i as u32),
+        declared_by: first.map(|(_, id)| id),
         declaration_correct: first
             .map(|(s, _)| records.iter().any(|r| r.scan == s && r.truth.is_some())),
         first_detection_scan,
@@ -366,6 +378,16 @@ mod tests {
             (Some(2), 1)
         );
         assert_eq!(s.final_presence, 0.8);
+        // A replica missing from later scans (its node died) is judged on what it reported.
+        let mut partial = records.clone();
+        partial[3].auvs.remove(1);
+        partial[2].auvs.remove(0);
+        let p = summarize("t", Strategy::Cnet, 9, 0.5, &partial);
+        assert_eq!(
+            (p.auvs, p.declared_scan, p.declared_by),
+            (2, Some(2), Some(1))
+        );
+        assert_eq!(p.final_presence_per_auv, vec![0.8, 0.9]);
         let never = summarize("t", Strategy::Ncnet, 9, 0.95, &records);
         assert_eq!(
             (
