@@ -46,9 +46,9 @@ pub enum Topic {
 pub enum KeyError {
     #[error("key {key:?} is not under {ROOT}/")]
     NotAuvnet { key: String },
-    #[error("key {key:?}: bad run id: {source}")]
+    #[error("key {key:?}: bad run id")]
     BadRun { key: String, source: NameError },
-    #[error("key {key:?}: bad node name: {source}")]
+    #[error("key {key:?}: bad node name")]
     BadNode { key: String, source: NameError },
     #[error("key {key:?}: {chunk:?} is not an AUV id in canonical decimal")]
     BadId { key: String, chunk: String },

@@ -28,12 +28,12 @@ pub enum NodeError {
     Zenoh(String),
     #[error("zenoh configuration {key}: {reason}")]
     ZenohConfig { key: String, reason: String },
-    #[error("reading scenario {path}: {source}")]
+    #[error("reading scenario {path}")]
     ReadScenario {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("scenario {path}: {source}")]
+    #[error("scenario {path}")]
     Scenario {
         path: PathBuf,
         source: ScenarioError,
@@ -48,7 +48,7 @@ pub enum NodeError {
     Key(#[from] KeyError),
     #[error("encoding: {0}")]
     Encode(#[from] EncodeError),
-    #[error("writing {path}: {source}")]
+    #[error("writing {path}")]
     Write {
         path: PathBuf,
         source: std::io::Error,
@@ -435,6 +435,42 @@ impl Membership {
 
     pub fn is_alive(&self, node: &NodeName) -> bool {
         self.alive.contains(node)
+    }
+}
+
+/// The body of every node binary: logging under the node's name, the configuration, a
+/// Zenoh session from the flags, `run` until it ends or a signal stops it, the session
+/// closed, and any error printed in full (`{:#}`) with a non-zero exit code.
+pub async fn node_main<C, R, Fut>(
+    name: &str,
+    zenoh: &ZenohArgs,
+    config: impl FnOnce() -> anyhow::Result<C>,
+    run: impl FnOnce(C, Session, watch::Receiver<bool>) -> Fut,
+) -> std::process::ExitCode
+where
+    Fut: std::future::Future<Output = anyhow::Result<R>>,
+    R: std::fmt::Debug,
+{
+    init_tracing(name);
+    let outcome = async {
+        let config = config()?;
+        let session = zenoh.open().await?;
+        let result = run(config, session.clone(), shutdown_on_signal()).await;
+        let closed = session
+            .close()
+            .await
+            .map_err(|e| anyhow::anyhow!("closing the session: {e}"));
+        let report = result?;
+        tracing::info!(?report, "stopped");
+        closed
+    }
+    .await;
+    match outcome {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("[{name}] error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
     }
 }
 

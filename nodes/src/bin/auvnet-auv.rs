@@ -3,7 +3,9 @@
 use clap::Parser;
 
 use auvnet_nodes::auv::AuvConfig;
-use auvnet_nodes::net::{init_tracing, shutdown_on_signal};
+use std::process::ExitCode;
+
+use auvnet_nodes::net::node_main;
 use auvnet_nodes::{NodeArgs, NodeConfig, ZenohArgs};
 
 #[derive(Debug, Parser)]
@@ -22,19 +24,21 @@ struct Args {
 }
 
 #[tokio::main]
-async fn main() -> anyhow::Result<()> {
+async fn main() -> ExitCode {
     let args = Args::parse();
-    init_tracing(&format!("auv-{}", args.auv));
-    let config = AuvConfig {
-        node: NodeConfig::load(&args.node)?,
-        auv: args.auv,
-    };
-    let session = args.zenoh.open().await?;
-    let report = auvnet_nodes::auv::run(config, session.clone(), shutdown_on_signal()).await?;
-    tracing::info!(?report, "stopped");
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
-    Ok(())
+    node_main(
+        &format!("auv-{}", args.auv),
+        &args.zenoh,
+        || {
+            Ok(AuvConfig {
+                node: NodeConfig::load(&args.node)?,
+                auv: args.auv,
+            })
+        },
+        |config, session, shutdown| async move {
+            let report = auvnet_nodes::auv::run(config, session, shutdown).await?;
+            Ok(report)
+        },
+    )
+    .await
 }

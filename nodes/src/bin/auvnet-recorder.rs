@@ -5,7 +5,9 @@ use std::path::PathBuf;
 
 use clap::Parser;
 
-use auvnet_nodes::net::{init_tracing, shutdown_on_signal};
+use std::process::ExitCode;
+
+use auvnet_nodes::net::node_main;
 use auvnet_nodes::recorder::RecorderConfig;
 use auvnet_nodes::{NodeArgs, NodeConfig, ZenohArgs};
 
@@ -25,25 +27,27 @@ struct Args {
 }
 
 #[tokio::main]
-async fn main() -> anyhow::Result<()> {
+async fn main() -> ExitCode {
     let args = Args::parse();
-    init_tracing("recorder");
-    let config = RecorderConfig {
-        node: NodeConfig::load(&args.node)?,
-        out: args.out,
-    };
-    let session = args.zenoh.open().await?;
-    let report = auvnet_nodes::recorder::run(config, session.clone(), shutdown_on_signal()).await?;
-    tracing::info!(?report, "stopped");
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
-    anyhow::ensure!(
-        report.complete,
-        "the run stopped after {} scans; incomplete scans {:?}",
-        report.scans,
-        report.incomplete_scans
-    );
-    Ok(())
+    node_main(
+        "recorder",
+        &args.zenoh,
+        || {
+            Ok(RecorderConfig {
+                node: NodeConfig::load(&args.node)?,
+                out: args.out.clone(),
+            })
+        },
+        |config, session, shutdown| async move {
+            let report = auvnet_nodes::recorder::run(config, session, shutdown).await?;
+            anyhow::ensure!(
+                report.complete,
+                "the run stopped after {} scans; incomplete scans {:?}",
+                report.scans,
+                report.incomplete_scans
+            );
+            Ok(report)
+        },
+    )
+    .await
 }

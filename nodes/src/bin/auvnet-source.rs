@@ -2,7 +2,9 @@
 
 use clap::Parser;
 
-use auvnet_nodes::net::{init_tracing, shutdown_on_signal};
+use std::process::ExitCode;
+
+use auvnet_nodes::net::node_main;
 use auvnet_nodes::{NodeArgs, NodeConfig, ZenohArgs};
 
 #[derive(Debug, Parser)]
@@ -18,16 +20,16 @@ struct Args {
 }
 
 #[tokio::main]
-async fn main() -> anyhow::Result<()> {
+async fn main() -> ExitCode {
     let args = Args::parse();
-    init_tracing("source");
-    let config = NodeConfig::load(&args.node)?;
-    let session = args.zenoh.open().await?;
-    let report = auvnet_nodes::source::run(config, session.clone(), shutdown_on_signal()).await?;
-    tracing::info!(?report, "stopped");
-    session
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
-    Ok(())
+    node_main(
+        "source",
+        &args.zenoh,
+        || Ok(NodeConfig::load(&args.node)?),
+        |config, session, shutdown| async move {
+            let report = auvnet_nodes::source::run(config, session, shutdown).await?;
+            Ok(report)
+        },
+    )
+    .await
 }
