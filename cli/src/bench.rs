@@ -217,9 +217,6 @@ pub fn filter(args: &FilterBenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// The default scenario, built in so that the benchmarks run from any directory.
-const DEFAULT_SCENARIO: &str = include_str!("../../launch/scenarios/collab13.toml");
-
 #[derive(Debug, Args)]
 pub struct PlannerBenchArgs {
     /// Scenario file; the built-in collab13 when absent.
@@ -279,7 +276,7 @@ pub fn planner(args: &PlannerBenchArgs) -> Result<()> {
                 .map(|(k, v)| format!("{k}={v}"))
                 .collect::<Vec<_>>(),
         )?,
-        None => Scenario::from_toml(DEFAULT_SCENARIO, &overrides)
+        None => Scenario::from_toml(auvnet_science::scenario::DEFAULT_SCENARIO_TOML, &overrides)
             .context("the built-in collab13 scenario")?,
     };
     let mission = Arc::new(Mission::from_scenario(&scenario)?);

@@ -192,19 +192,12 @@ mod tests {
     use auvnet_science::scenario::Scenario;
 
     fn scenario() -> Scenario {
-        let overrides: Vec<(String, String)> = [
+        Scenario::default_collab13(&[
             ("scans", "6"),
             ("filter.particles", "500"),
             ("filter.births", "100"),
             ("planner.planning_particles", "100"),
-        ]
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect();
-        Scenario::from_toml(
-            include_str!("../../launch/scenarios/collab13.toml"),
-            &overrides,
-        )
+        ])
         .unwrap()
     }
 

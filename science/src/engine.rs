@@ -266,11 +266,7 @@ mod tests {
             ("planner.planning_particles", "200"),
         ];
         all.extend_from_slice(overrides);
-        let all: Vec<(String, String)> = all
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
-        Scenario::from_toml(include_str!("../../launch/scenarios/collab13.toml"), &all).unwrap()
+        Scenario::default_collab13(&all).unwrap()
     }
 
     fn run_once(scenario: &Scenario, strategy: Strategy, seed: u64) -> RunOutcome {

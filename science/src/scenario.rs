@@ -170,7 +170,20 @@ impl AuvConfig {
     }
 }
 
+/// The default scenario, `launch/scenarios/collab13.toml`, built in so that benchmarks and
+/// tests need no file path.
+pub const DEFAULT_SCENARIO_TOML: &str = include_str!("../../launch/scenarios/collab13.toml");
+
 impl Scenario {
+    /// The built-in default scenario with `overrides` (dotted keys, TOML values) applied.
+    pub fn default_collab13(overrides: &[(&str, &str)]) -> Result<Self, ScenarioError> {
+        let overrides: Vec<(String, String)> = overrides
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        Self::from_toml(DEFAULT_SCENARIO_TOML, &overrides)
+    }
+
     /// Parses a scenario from TOML text, applies `overrides` (dotted keys such as
     /// `filter.particles` or `auv.1.speed_mps`, values in TOML syntax, bare words as
     /// strings), and validates the result.

@@ -140,15 +140,7 @@ mod tests {
     use crate::target::position;
 
     fn scenario(overrides: &[(&str, &str)]) -> Scenario {
-        let overrides: Vec<(String, String)> = overrides
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
-        Scenario::from_toml(
-            include_str!("../../launch/scenarios/collab13.toml"),
-            &overrides,
-        )
-        .unwrap()
+        Scenario::default_collab13(overrides).unwrap()
     }
 
     #[test]

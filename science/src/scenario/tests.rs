@@ -2,14 +2,8 @@
 
 use super::*;
 
-const COLLAB13: &str = include_str!("../../../launch/scenarios/collab13.toml");
-
 fn load(overrides: &[(&str, &str)]) -> Result<Scenario, ScenarioError> {
-    let overrides: Vec<(String, String)> = overrides
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect();
-    Scenario::from_toml(COLLAB13, &overrides)
+    Scenario::default_collab13(overrides)
 }
 
 #[test]
