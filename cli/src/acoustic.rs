@@ -22,7 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
-use crate::plots::register_font;
+use auvnet_report::figures::register_font;
 
 // ---------------------------------------------------------------------------------------
 // auvnet tl

@@ -7,8 +7,8 @@ use clap::{Parser, Subcommand};
 
 mod acoustic;
 mod bench;
+mod launch;
 mod pdmap;
-mod plots;
 mod run;
 
 #[derive(Debug, Parser)]
@@ -31,6 +31,9 @@ enum Command {
     Tl(acoustic::TlArgs),
     /// One in-process run of a scenario: records, summary and figures in a folder.
     Run(run::RunArgs),
+    /// The same run as a fleet of processes over Zenoh (source, world, channel, recorder,
+    /// one per AUV) on this machine: the same records, summary and figures, plus node logs.
+    Launch(launch::LaunchArgs),
     /// Monte Carlo runs over seeds and strategies on every core, with a table and a figure.
     Sweep(run::SweepArgs),
     /// The P_D map of a scenario for one receiver pose, as PNG and CSV.
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Pd(args)) => acoustic::bench_pd(&args),
         Command::Tl(args) => acoustic::tl(&args),
         Command::Run(args) => run::run(&args),
+        Command::Launch(args) => launch::launch(&args),
         Command::Sweep(args) => run::sweep(&args),
         Command::Pdmap(args) => pdmap::pdmap(&args),
     };

@@ -10,14 +10,13 @@ use anyhow::{bail, Context, Result};
 use auvnet_science::agent::Mission;
 use auvnet_science::engine::{self, RunSummary};
 use auvnet_science::planner::Strategy;
-use auvnet_science::records;
 use auvnet_science::scenario::Scenario;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::plots;
+use auvnet_report::{figures, write_file, write_json, RunFiles};
 
 /// A scenario file and the settings that override it.
 #[derive(Debug, Args)]
@@ -28,11 +27,24 @@ pub struct ScenarioArgs {
     /// auv.1.speed_mps=3. Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// The fleet size (the same as --set fleet.size=N): AUVs beyond the listed ones are
+    /// placed by the scenario's [fleet] rule.
+    #[arg(long)]
+    pub auvs: Option<usize>,
 }
 
 impl ScenarioArgs {
     pub fn load(&self) -> Result<Scenario> {
-        load_scenario(&self.scenario, &self.sets)
+        load_scenario(&self.scenario, &self.all_sets())
+    }
+
+    /// The --set overrides, with --auvs last so that it wins.
+    pub fn all_sets(&self) -> Vec<String> {
+        let mut sets = self.sets.clone();
+        if let Some(n) = self.auvs {
+            sets.push(format!("fleet.size={n}"));
+        }
+        sets
     }
 }
 
@@ -80,44 +92,19 @@ pub fn run(args: &RunArgs) -> Result<()> {
     })?;
     progress.finish_and_clear();
 
+    auvnet_report::write_run(
+        &args.out,
+        &RunFiles {
+            scenario: &scenario,
+            strategy: args.strategy,
+            seed: args.seed,
+            records: &outcome.records,
+            snapshots: &outcome.snapshots,
+            summary: &outcome.summary,
+            links_csv: None,
+        },
+    )?;
     let out = &args.out;
-    write_json(&out.join("summary.json"), &outcome.summary)?;
-    write_file(
-        &out.join("scans.csv"),
-        &records::scans_csv(&outcome.records),
-    )?;
-    write_file(
-        &out.join("contacts.csv"),
-        &records::contacts_csv(&outcome.records),
-    )?;
-    write_file(
-        &out.join("scenario.toml"),
-        &toml::to_string(&scenario).context("serialising the effective scenario")?,
-    )?;
-    let title = |what: &str| {
-        format!(
-            "{what}: {} {}, seed {}",
-            scenario.name, args.strategy, args.seed
-        )
-    };
-    plots::presence(
-        &outcome.records,
-        mission.declaration_threshold,
-        &title("Presence"),
-        &out.join("presence.png"),
-    )?;
-    plots::trajectories(
-        &outcome.records,
-        &scenario.area,
-        mission.source,
-        &title("Trajectories"),
-        &out.join("trajectories.png"),
-    )?;
-    for snapshot in outcome.snapshots.iter().filter(|s| s.auv == 0) {
-        let record = outcome.records.iter().find(|r| r.scan == snapshot.scan);
-        let path = out.join(format!("posterior_k{:03}.png", snapshot.scan));
-        plots::snapshot(snapshot, record, &scenario.area, mission.source, &path)?;
-    }
     let s = &outcome.summary;
     eprintln!(
         "{} {} seed {}: declared at scan {}, final presence {:.3}, error after declaration {} ({:.1} s) -> {}",
@@ -143,14 +130,6 @@ fn progress_bar(length: u64, unit: &str) -> ProgressBar {
         bar.set_style(style);
     }
     bar
-}
-
-fn write_file(path: &Path, text: &str) -> Result<()> {
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
-}
-
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    write_file(path, &(serde_json::to_string_pretty(value)? + "\n"))
 }
 
 #[derive(Debug, Args)]
@@ -297,7 +276,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                 format!(", declared at q > {threshold}"),
             )
         };
-        plots::declared_fraction(
+        figures::declared_fraction(
             &curves,
             scenario.scans,
             &format!("{}: {} runs per strategy{title}", scenario.name, args.runs),

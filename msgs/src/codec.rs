@@ -27,7 +27,7 @@ use thiserror::Error;
 
 use crate::types::{
     Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkStats, Message, MsgKind,
-    Nav, Ping, Plan, Truth,
+    Nav, Ping, Plan, RunEnd, Snapshot, Truth,
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
@@ -49,6 +49,9 @@ pub const MAX_FLEET: usize = 64;
 
 /// Poses in one [`Plan`]: the planning horizon, a handful of scans in practice.
 pub const MAX_PLAN_POSES: usize = 256;
+
+/// Particle positions in one [`Snapshot`]: enough to show the shape of a posterior (64 KiB).
+pub const MAX_SNAPSHOT_POSITIONS: usize = 4096;
 
 /// Directed links in one [`LinkStats`]: every ordered pair of a full fleet.
 pub const MAX_LINKS: usize = MAX_FLEET * (MAX_FLEET - 1);
@@ -233,6 +236,8 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
         MsgKind::FilterSummary => wrap::<FilterSummary>(bytes),
         MsgKind::Plan => wrap::<Plan>(bytes),
         MsgKind::LinkStats => wrap::<LinkStats>(bytes),
+        MsgKind::Snapshot => wrap::<Snapshot>(bytes),
+        MsgKind::RunEnd => wrap::<RunEnd>(bytes),
     }
 }
 
@@ -248,6 +253,8 @@ pub fn encode_any(envelope: &Envelope<Body>) -> Result<Vec<u8>, EncodeError> {
         Body::FilterSummary(body) => encode_parts(header, body),
         Body::Plan(body) => encode_parts(header, body),
         Body::LinkStats(body) => encode_parts(header, body),
+        Body::Snapshot(body) => encode_parts(header, body),
+        Body::RunEnd(body) => encode_parts(header, body),
     }
 }
 

@@ -10,6 +10,8 @@
 //! auvnet/<run>/auv/<id>/summary          AUV -> recorder         FilterSummary
 //! auvnet/<run>/auv/<id>/plan             AUV -> recorder         Plan
 //! auvnet/<run>/link/stats                channel -> recorder     LinkStats
+//! auvnet/<run>/auv/<id>/snapshot         AUV -> recorder         Snapshot
+//! auvnet/<run>/end                       source -> all           RunEnd
 //! auvnet/<run>/alive/<node>              liveliness token of each node
 //! ```
 //!
@@ -38,6 +40,8 @@ pub enum Topic {
     Summary { auv: u32 },
     Plan { auv: u32 },
     LinkStats,
+    Snapshot { auv: u32 },
+    End,
     Alive { node: NodeName },
 }
 
@@ -69,6 +73,8 @@ impl Topic {
             Topic::Summary { auv } => format!("auv/{auv}/summary"),
             Topic::Plan { auv } => format!("auv/{auv}/plan"),
             Topic::LinkStats => "link/stats".to_owned(),
+            Topic::Snapshot { auv } => format!("auv/{auv}/snapshot"),
+            Topic::End => "end".to_owned(),
             Topic::Alive { node } => format!("alive/{node}"),
         };
         format!("{ROOT}/{run}/{rest}")
@@ -100,6 +106,7 @@ impl Topic {
             ["ping"] => Topic::Ping,
             ["truth"] => Topic::Truth,
             ["link", "stats"] => Topic::LinkStats,
+            ["end"] => Topic::End,
             ["auv", auv, what] => {
                 let auv = id(auv)?;
                 match *what {
@@ -108,6 +115,7 @@ impl Topic {
                     "report" => Topic::Report { auv },
                     "summary" => Topic::Summary { auv },
                     "plan" => Topic::Plan { auv },
+                    "snapshot" => Topic::Snapshot { auv },
                     _ => return Err(KeyError::UnknownTopic { key: err_key() }),
                 }
             }
@@ -137,6 +145,8 @@ impl Topic {
             Topic::Summary { .. } => Some(MsgKind::FilterSummary),
             Topic::Plan { .. } => Some(MsgKind::Plan),
             Topic::LinkStats => Some(MsgKind::LinkStats),
+            Topic::Snapshot { .. } => Some(MsgKind::Snapshot),
+            Topic::End => Some(MsgKind::RunEnd),
             Topic::Alive { .. } => None,
         }
     }
@@ -161,6 +171,8 @@ pub enum Pattern {
     AllSummaries,
     /// `auv/*/plan`.
     AllPlans,
+    /// `auv/*/snapshot`.
+    AllSnapshots,
     /// `alive/*`: every node's liveliness token (launcher, membership).
     AllAlive,
     /// `**`: everything of the run.
@@ -178,6 +190,7 @@ impl Pattern {
             Pattern::AllLinkReports => "link/*/*/report".to_owned(),
             Pattern::AllSummaries => "auv/*/summary".to_owned(),
             Pattern::AllPlans => "auv/*/plan".to_owned(),
+            Pattern::AllSnapshots => "auv/*/snapshot".to_owned(),
             Pattern::AllAlive => "alive/*".to_owned(),
             Pattern::Everything => "**".to_owned(),
         };
@@ -193,6 +206,7 @@ impl Pattern {
             | (Pattern::AllLinkReports, Topic::LinkReport { .. })
             | (Pattern::AllSummaries, Topic::Summary { .. })
             | (Pattern::AllPlans, Topic::Plan { .. })
+            | (Pattern::AllSnapshots, Topic::Snapshot { .. })
             | (Pattern::AllAlive, Topic::Alive { .. })
             | (Pattern::Everything, _) => true,
             (Pattern::LinkReportsTo { to }, Topic::LinkReport { to: t, .. }) => to == t,
@@ -237,6 +251,11 @@ mod tests {
             ),
             (Topic::Plan { auv: 1 }, "auvnet/collab13-cnet-s1/auv/1/plan"),
             (Topic::LinkStats, "auvnet/collab13-cnet-s1/link/stats"),
+            (Topic::End, "auvnet/collab13-cnet-s1/end"),
+            (
+                Topic::Snapshot { auv: 3 },
+                "auvnet/collab13-cnet-s1/auv/3/snapshot",
+            ),
             (
                 Topic::Alive {
                     node: NodeName::auv(4),
@@ -333,6 +352,8 @@ mod tests {
             Just(Topic::Ping),
             Just(Topic::Truth),
             Just(Topic::LinkStats),
+            Just(Topic::End),
+            id.prop_map(|auv| Topic::Snapshot { auv }),
             id.prop_map(|auv| Topic::Nav { auv }),
             id.prop_map(|auv| Topic::Contacts { auv }),
             id.prop_map(|auv| Topic::Report { auv }),

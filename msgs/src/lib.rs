@@ -18,11 +18,13 @@ mod strategies;
 
 pub use codec::{
     decode, decode_any, encode, encode_any, DecodeError, DecodeErrorKind, DecodeStats, EncodeError,
-    MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_MESSAGE_BYTES, MAX_PLAN_POSES, SCHEMA_VERSION,
+    MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_MESSAGE_BYTES, MAX_PLAN_POSES, MAX_SNAPSHOT_POSITIONS,
+    SCHEMA_VERSION,
 };
 pub use keys::{KeyError, Pattern, Topic};
 pub use names::{NameError, NodeName, RunId};
 pub use types::{
-    BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterSummary, Header,
-    LinkCounts, LinkStats, Message, MsgKind, Nav, Ping, Plan, Pose, Position, TargetContact, Truth,
+    AuvMisses, BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterSummary,
+    Header, LinkCounts, LinkStats, Message, MsgKind, Nav, Ping, Plan, Pose, Position, RunEnd,
+    Snapshot, TargetContact, Truth,
 };

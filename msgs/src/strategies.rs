@@ -155,6 +155,21 @@ pub fn link_stats() -> impl Strategy<Value = LinkStats> {
     vec(link, 0..30).prop_map(|links| LinkStats { links })
 }
 
+pub fn snapshot() -> impl Strategy<Value = Snapshot> {
+    (any::<u32>(), float(), vec(position(), 0..40)).prop_map(|(auv, presence, positions)| {
+        Snapshot {
+            auv,
+            presence,
+            positions,
+        }
+    })
+}
+
+pub fn run_end() -> impl Strategy<Value = RunEnd> {
+    let miss = (any::<u32>(), any::<u64>()).prop_map(|(auv, misses)| AuvMisses { auv, misses });
+    vec(miss, 0..20).prop_map(|misses| RunEnd { misses })
+}
+
 pub fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         ping().prop_map(Body::from),
@@ -165,5 +180,7 @@ pub fn body() -> impl Strategy<Value = Body> {
         filter_summary().prop_map(Body::from),
         plan().prop_map(Body::from),
         link_stats().prop_map(Body::from),
+        snapshot().prop_map(Body::from),
+        run_end().prop_map(Body::from),
     ]
 }

@@ -178,6 +178,32 @@ pub struct LinkStats {
     pub links: Vec<LinkCounts>,
 }
 
+/// A sample of one replica's particle positions at the header's scan, for the posterior
+/// figures (AUV -> recorder, at the scenario's snapshot scans only).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Snapshot {
+    pub auv: u32,
+    pub presence: f64,
+    #[serde(with = "bounded::snapshot_positions")]
+    pub positions: Vec<Position>,
+}
+
+/// One AUV's missed scans.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct AuvMisses {
+    pub auv: u32,
+    pub misses: u64,
+}
+
+/// The schedule is over (source -> everybody): the header's scan is the last one pinged.
+/// The recorder then completes the records with the AUVs that took part, so that a dead
+/// AUV does not keep the run from being written.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct RunEnd {
+    #[serde(with = "bounded::auv_misses")]
+    pub misses: Vec<AuvMisses>,
+}
+
 /// Which body an envelope carries: the second field on the wire, after the schema
 /// version, so that a message published on the wrong key is recognised as such instead of
 /// being decoded as something it is not.
@@ -192,10 +218,12 @@ pub enum MsgKind {
     FilterSummary = 6,
     Plan = 7,
     LinkStats = 8,
+    Snapshot = 9,
+    RunEnd = 10,
 }
 
 impl MsgKind {
-    pub const ALL: [MsgKind; 8] = [
+    pub const ALL: [MsgKind; 10] = [
         MsgKind::Ping,
         MsgKind::Nav,
         MsgKind::Contacts,
@@ -204,6 +232,8 @@ impl MsgKind {
         MsgKind::FilterSummary,
         MsgKind::Plan,
         MsgKind::LinkStats,
+        MsgKind::Snapshot,
+        MsgKind::RunEnd,
     ];
 
     /// The kind of wire tag `tag`, if it is one.
@@ -254,7 +284,9 @@ messages!(
     Truth,
     FilterSummary,
     Plan,
-    LinkStats
+    LinkStats,
+    Snapshot,
+    RunEnd
 );
 
 /// What every message carries besides its body.

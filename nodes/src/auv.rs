@@ -9,12 +9,13 @@ use std::time::Instant;
 
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
 use auvnet_science::agent::{AuvAgent, ContactReport};
+use auvnet_science::engine;
 use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::convert::{
-    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_to_wire, report_from_wire,
-    report_to_wire,
+    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_to_wire, position_to_wire,
+    report_from_wire, report_to_wire,
 };
 use crate::inbox::Inbox;
 use crate::net::{
@@ -88,6 +89,22 @@ pub async fn run(
                 pose: pose_to_wire(step.next_pose),
                 speed_mps: next_speed,
             };
+            if node.scenario.report.snapshot_scans.contains(&ready.scan) {
+                // Taken after the move: the particles are those of the fused scan, which
+                // planning and moving do not touch.
+                let snap = engine::snapshot(ready.scan, &agent, None);
+                let body = wire::Snapshot {
+                    auv: id,
+                    presence: snap.presence,
+                    positions: snap
+                        .positions
+                        .iter()
+                        .map(|&p| position_to_wire(p))
+                        .collect(),
+                };
+                out.put(&Topic::Snapshot { auv: id }, ready.scan, body)
+                    .await?;
+            }
             out.put(&Topic::Nav { auv: id }, ready.scan, nav).await?;
             report.scans = ready.scan;
             tracing::debug!(

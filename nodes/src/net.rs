@@ -55,6 +55,8 @@ pub enum NodeError {
     },
     #[error("{0}")]
     Output(String),
+    #[error("writing the run's files")]
+    Report(#[from] auvnet_report::ReportError),
 }
 
 pub(crate) fn zerr(e: impl std::fmt::Display) -> NodeError {
@@ -147,21 +149,23 @@ pub struct NodeArgs {
     /// Wall-clock deadline per scan, milliseconds.
     #[arg(long, default_value_t = 10_000)]
     pub scan_deadline_ms: u64,
+    /// Ping in real time: one scan period of the scenario per ping, divided by --warp. A
+    /// node that falls behind misses its slot.
+    #[arg(long)]
+    pub realtime: bool,
+    /// With --realtime: how many times faster than the scenario's clock to run.
+    #[arg(long, default_value_t = 1.0, requires = "realtime")]
+    pub warp: f64,
+    /// Overrides the fleet size (`fleet.size`): AUVs beyond the listed ones are placed by
+    /// the scenario's [fleet] rule.
+    #[arg(long)]
+    pub auvs: Option<usize>,
 }
 
-/// A run as every node sees it.
-#[derive(Debug, Clone)]
-pub struct NodeConfig {
-    pub scenario: Scenario,
-    pub run: RunId,
-    pub seed: u64,
-    pub strategy: Strategy,
-    pub scan_deadline: Duration,
-}
-
-impl NodeConfig {
-    pub fn load(args: &NodeArgs) -> Result<Self, NodeError> {
-        let overrides = args
+impl NodeArgs {
+    /// The scenario overrides, `--auvs` included (last, so it wins over a --set).
+    pub fn overrides(&self) -> Result<Vec<(String, String)>, NodeError> {
+        let mut overrides = self
             .sets
             .iter()
             .map(|s| match s.split_once('=') {
@@ -171,6 +175,29 @@ impl NodeConfig {
                 _ => Err(NodeError::BadSet(s.clone())),
             })
             .collect::<Result<Vec<_>, _>>()?;
+        if let Some(n) = self.auvs {
+            overrides.push(("fleet.size".to_owned(), n.to_string()));
+        }
+        Ok(overrides)
+    }
+}
+
+/// A run as every node sees it.
+#[derive(Debug, Clone)]
+pub struct NodeConfig {
+    pub scenario: Scenario,
+    pub run: RunId,
+    pub seed: u64,
+    pub strategy: Strategy,
+    /// The wall-clock deadline of a scan; in real time, the ping period.
+    pub scan_deadline: Duration,
+    /// Whether pings follow the clock (one `scan_deadline` apart).
+    pub realtime: bool,
+}
+
+impl NodeConfig {
+    pub fn load(args: &NodeArgs) -> Result<Self, NodeError> {
+        let overrides = args.overrides()?;
         let text =
             std::fs::read_to_string(&args.scenario).map_err(|source| NodeError::ReadScenario {
                 path: args.scenario.clone(),
@@ -182,11 +209,22 @@ impl NodeConfig {
                 source,
             })?;
         Ok(Self {
-            scenario,
             run: RunId::new(args.run.clone())?,
             seed: args.seed,
             strategy: args.strategy,
-            scan_deadline: Duration::from_millis(args.scan_deadline_ms),
+            scan_deadline: if args.realtime {
+                if !(args.warp.is_finite() && args.warp > 0.0) {
+                    return Err(NodeError::Output(format!(
+                        "--warp {}: must be a positive number",
+                        args.warp
+                    )));
+                }
+                Duration::from_secs_f64(scenario.target.scan_period_s / args.warp)
+            } else {
+                Duration::from_millis(args.scan_deadline_ms)
+            },
+            realtime: args.realtime,
+            scenario,
         })
     }
 

@@ -1,18 +1,27 @@
-//! The recorder node: collects truth, navigation, contacts, filter summaries and plans into
-//! the engine's per-scan records ([`crate::recording::Recording`]) and writes the same
-//! `summary.json`, `scans.csv`, `contacts.csv` and `scenario.toml` as `auvnet run`.
+//! The recorder node: collects truth, navigation, contacts, filter summaries, plans and
+//! particle snapshots into the engine's per-scan records ([`crate::recording::Recording`])
+//! and writes the same files and figures as `auvnet run`, through `auvnet_report`.
+//!
+//! It writes when every scan is whole, or when the source says the schedule is over
+//! ([`wire::RunEnd`]): then, after a short grace for messages still in flight, with the rows
+//! the live AUVs sent (a dead AUV's rows are missing from its last scans, and counted).
 
-use std::path::{Path, PathBuf};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
+use auvnet_report::{write_run, RunFiles};
 use auvnet_science::engine::summarize;
-use auvnet_science::records::{contacts_csv, scans_csv};
 use tokio::sync::watch;
 use zenoh::Session;
 
-use crate::convert::{contacts_from_wire, estimate_from_wire, pose_from_wire, state_from_wire};
+use crate::convert::{
+    contacts_from_wire, estimate_from_wire, pose_from_wire, position_from_wire, state_from_wire,
+};
 use crate::net::{
-    decode_counted, shutdown_requested, Event, Inbound, Membership, NodeConfig, NodeError,
+    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
+    NodeError,
 };
 use crate::recording::Recording;
 
@@ -35,10 +44,18 @@ pub struct RecorderReport {
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
     pub rejected: u64,
+    /// Per AUV, scans written without its row (it was dead or late at the end).
+    pub missing: BTreeMap<u32, u64>,
 }
 
-/// Runs the recorder until every scan is recorded (then writes the files) or shutdown
-/// (then writes nothing and reports the incomplete scans).
+/// How long after the end of the schedule the recorder still takes messages: the AUVs'
+/// last summaries are published before the navigation the source waited for, but travel
+/// on other links.
+const END_GRACE: Duration = Duration::from_millis(300);
+
+/// Runs the recorder until every scan is recorded, or the schedule is over, and then
+/// writes the files; at shutdown before either it writes nothing and reports the
+/// incomplete scans.
 pub async fn run(
     config: RecorderConfig,
     session: Session,
@@ -49,21 +66,36 @@ pub async fn run(
     let me = NodeName::recorder();
     let keys = [
         Topic::Truth.key(run),
+        Topic::End.key(run),
         Pattern::AllNav.key_expr(run),
         Pattern::AllContacts.key_expr(run),
         Pattern::AllSummaries.key_expr(run),
         Pattern::AllPlans.key_expr(run),
+        Pattern::AllSnapshots.key_expr(run),
     ];
     let mut inbound = Inbound::declare(&session, run, &keys, &me).await?;
     let mut members = Membership::new(node.members());
     let plans = node.strategy.horizon(&node.scenario.planner).is_some();
-    let mut recording = Recording::new(node.scenario.scans, node.fleet(), plans);
+    let mut recording = Recording::new(
+        node.scenario.scans,
+        node.fleet(),
+        plans,
+        &node.scenario.report.snapshot_scans,
+    );
     let mut report = RecorderReport::default();
     let mut decode = DecodeStats::default();
     let stats = &mut decode;
+    let mut end_due: Option<Instant> = None;
+    let mut ended = false;
     while !recording.is_complete() {
+        if end_due.is_some_and(|due| Instant::now() >= due) {
+            recording.finish();
+            ended = true;
+            break;
+        }
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
+            _ = sleep_until(end_due) => {}
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic, bytes }) => match topic {
@@ -71,6 +103,11 @@ pub async fn run(
                         if let Some(m) = decode_counted::<wire::Truth>(&bytes, &topic, stats) {
                             let hits = m.body.target_contacts.iter().map(|t| (t.auv, t.contact as usize));
                             recording.on_truth(m.header.scan, m.body.target.map(state_from_wire), hits);
+                        }
+                    }
+                    Topic::End => {
+                        if decode_counted::<wire::RunEnd>(&bytes, &topic, stats).is_some() && end_due.is_none() {
+                            end_due = Some(Instant::now() + END_GRACE);
                         }
                     }
                     Topic::Nav { auv } => {
@@ -109,6 +146,16 @@ pub async fn run(
                             }
                         }
                     }
+                    Topic::Snapshot { auv } => {
+                        if let Some(m) = decode_counted::<wire::Snapshot>(&bytes, &topic, stats) {
+                            if m.body.auv == auv {
+                                let positions = m.body.positions.iter().map(|&p| position_from_wire(p)).collect();
+                                recording.on_snapshot(auv, m.header.scan, m.body.presence, positions);
+                            } else {
+                                report.rejected += 1;
+                            }
+                        }
+                    }
                     _ => report.rejected += 1,
                 },
                 Some(Event::BadKey(_)) => report.rejected += 1,
@@ -125,13 +172,20 @@ pub async fn run(
     report.scans = recording.records().len() as u64;
     report.incomplete_scans = recording.incomplete_scans();
     report.dropped = recording.dropped();
+    report.missing = recording.missing().clone();
     if recording.is_complete() {
         write_outputs(&config, &recording)?;
         report.complete = true;
-        tracing::info!(scans = report.scans, out = %config.out.display(), "records written");
+        if report.missing.is_empty() {
+            tracing::info!(scans = report.scans, out = %config.out.display(), "records written");
+        } else {
+            tracing::warn!(scans = report.scans, missing = ?report.missing, out = %config.out.display(),
+                "records written without the rows of AUVs that were gone or late");
+        }
     } else {
         tracing::warn!(
             scans = report.scans,
+            ended,
             incomplete = ?report.incomplete_scans,
             "stopped before the run was complete: nothing written"
         );
@@ -141,35 +195,27 @@ pub async fn run(
     Ok(report)
 }
 
-fn write(path: &Path, text: &str) -> Result<(), NodeError> {
-    std::fs::write(path, text).map_err(|source| NodeError::Write {
-        path: path.to_owned(),
-        source,
-    })
-}
-
 fn write_outputs(config: &RecorderConfig, recording: &Recording) -> Result<(), NodeError> {
     let node = &config.node;
-    let out = &config.out;
-    std::fs::create_dir_all(out).map_err(|source| NodeError::Write {
-        path: out.clone(),
-        source,
-    })?;
     let records = recording.records();
-    let threshold = node.scenario.report.declaration_threshold;
     let summary = summarize(
         &node.scenario.name,
         node.strategy,
         node.seed,
-        threshold,
+        node.scenario.report.declaration_threshold,
         records,
     );
-    let json =
-        serde_json::to_string_pretty(&summary).map_err(|e| NodeError::Output(e.to_string()))?;
-    write(&out.join("summary.json"), &(json + "\n"))?;
-    write(&out.join("scans.csv"), &scans_csv(records))?;
-    write(&out.join("contacts.csv"), &contacts_csv(records))?;
-    let toml = toml::to_string(&node.scenario).map_err(|e| NodeError::Output(e.to_string()))?;
-    write(&out.join("scenario.toml"), &toml)?;
+    write_run(
+        &config.out,
+        &RunFiles {
+            scenario: &node.scenario,
+            strategy: node.strategy,
+            seed: node.seed,
+            records,
+            snapshots: recording.snapshots(),
+            summary: &summary,
+            links_csv: None,
+        },
+    )?;
     Ok(())
 }

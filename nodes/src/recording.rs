@@ -4,17 +4,23 @@
 //!
 //! A scan's record is complete when it has the truth and, for every AUV of the fleet, the
 //! pose it pinged from (its navigation "done with scan k - 1"), its contacts, its replica's
-//! summary and, for planning strategies, its plan. Complete records are released in scan
-//! order; messages for released scans, scans beyond the run, or unknown AUVs are counted
-//! and dropped.
+//! summary, for planning strategies its plan, and at snapshot scans its particles.
+//! Complete records are released in scan order; messages for released scans, scans beyond
+//! the run, or unknown AUVs are counted and dropped.
+//!
+//! When the schedule is over ([`Recording::finish`]) nothing more will come: every scan
+//! still pending is released with the AUVs whose part of it is whole, so that an AUV that
+//! died or fell behind leaves a gap in its own rows instead of keeping the run from being
+//! written.
 
 use std::collections::BTreeMap;
 
-use auvnet_science::engine::{AuvScanRecord, ScanRecord};
+use auvnet_science::engine::{AuvScanRecord, ScanRecord, Snapshot};
 use auvnet_science::filter::ScanEstimate;
+use auvnet_science::geometry::Vec2;
 use auvnet_science::planner::Pose;
 use auvnet_science::sensor::Contact;
-use auvnet_science::target::State;
+use auvnet_science::target::{position, State};
 
 #[derive(Debug, Clone, Default)]
 struct AuvPart {
@@ -22,6 +28,8 @@ struct AuvPart {
     contacts: Option<Vec<Contact>>,
     estimate: Option<ScanEstimate>,
     plan_cost: Option<f64>,
+    /// Presence and particle positions, at snapshot scans.
+    snapshot: Option<(f64, Vec<Vec2>)>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -37,16 +45,26 @@ pub struct Recording {
     scans: u64,
     fleet: Vec<u32>,
     plans: bool,
+    snapshot_scans: Vec<u64>,
     pending: BTreeMap<u64, ScanPart>,
     /// The next scan to release.
     next: u64,
     records: Vec<ScanRecord>,
+    snapshots: Vec<Snapshot>,
     dropped: u64,
+    /// AUV rows left out of released scans because they were incomplete at the finish.
+    missing: BTreeMap<u32, u64>,
 }
 
 impl Recording {
-    /// `plans`: whether the strategy plans (then a plan per AUV and scan is awaited).
-    pub fn new(scans: u64, fleet: impl IntoIterator<Item = u32>, plans: bool) -> Self {
+    /// `plans`: whether the strategy plans (then a plan per AUV and scan is awaited);
+    /// `snapshot_scans`: where particles are awaited too.
+    pub fn new(
+        scans: u64,
+        fleet: impl IntoIterator<Item = u32>,
+        plans: bool,
+        snapshot_scans: &[u64],
+    ) -> Self {
         let mut fleet: Vec<u32> = fleet.into_iter().collect();
         fleet.sort_unstable();
         fleet.dedup();
@@ -54,10 +72,13 @@ impl Recording {
             scans,
             fleet,
             plans,
+            snapshot_scans: snapshot_scans.to_vec(),
             pending: BTreeMap::new(),
             next: 1,
             records: Vec::new(),
+            snapshots: Vec::new(),
             dropped: 0,
+            missing: BTreeMap::new(),
         }
     }
 
@@ -121,42 +142,99 @@ impl Recording {
         self.release();
     }
 
+    /// A sample of AUV `auv`'s particles after fusing `scan`.
+    pub fn on_snapshot(&mut self, auv: u32, scan: u64, presence: f64, positions: Vec<Vec2>) {
+        if let Some(part) = self.auv(scan, auv) {
+            part.snapshot = Some((presence, positions));
+        }
+        self.release();
+    }
+
     fn release(&mut self) {
         while let Some(part) = self.pending.get(&self.next) {
-            let Some(record) = self.complete(self.next, part) else {
+            let Some(auvs) = self
+                .fleet
+                .iter()
+                .map(|&auv| self.row(self.next, part, auv))
+                .collect::<Option<Vec<_>>>()
+            else {
                 return;
             };
-            self.pending.remove(&self.next);
-            self.records.push(record);
-            self.next += 1;
+            let part = self.pending.remove(&self.next).expect("looked up above");
+            self.push(self.next, part, auvs);
         }
     }
 
-    fn complete(&self, scan: u64, part: &ScanPart) -> Option<ScanRecord> {
-        let (truth, target_contacts) = part.truth.as_ref()?;
-        let auvs = self
-            .fleet
-            .iter()
-            .map(|&auv| {
-                let a = part.auvs.get(&auv)?;
-                if self.plans && a.plan_cost.is_none() {
-                    return None;
+    /// The schedule is over: releases every pending scan that has its truth, with the AUV
+    /// rows that are whole; the others are counted in [`Recording::missing`]. Returns
+    /// whether every scan of the run now has a record.
+    pub fn finish(&mut self) -> bool {
+        self.release();
+        while let Some(part) = self.pending.remove(&self.next) {
+            if part.truth.is_none() {
+                // The world never got this far: the run ends here.
+                self.pending.insert(self.next, part);
+                break;
+            }
+            let mut auvs = Vec::new();
+            for &auv in &self.fleet {
+                match self.row(self.next, &part, auv) {
+                    Some(row) => auvs.push(row),
+                    None => *self.missing.entry(auv).or_insert(0) += 1,
                 }
-                Some(AuvScanRecord {
-                    auv,
-                    pose: a.pose?,
-                    contacts: a.contacts.clone()?,
-                    target_contact: target_contacts.get(&auv).copied(),
-                    estimate: a.estimate.clone()?,
-                    plan_cost: a.plan_cost,
-                })
-            })
-            .collect::<Option<Vec<_>>>()?;
-        Some(ScanRecord {
-            scan,
-            truth: *truth,
-            auvs,
+            }
+            self.push(self.next, part, auvs);
+        }
+        self.is_complete()
+    }
+
+    fn push(&mut self, scan: u64, mut part: ScanPart, auvs: Vec<AuvScanRecord>) {
+        let truth = part.truth.as_ref().and_then(|(t, _)| *t);
+        for row in &auvs {
+            if let Some((presence, positions)) =
+                part.auvs.get_mut(&row.auv).and_then(|a| a.snapshot.take())
+            {
+                self.snapshots.push(Snapshot {
+                    scan,
+                    auv: row.auv,
+                    presence,
+                    positions,
+                    truth: truth.as_ref().map(position),
+                });
+            }
+        }
+        self.records.push(ScanRecord { scan, truth, auvs });
+        self.next = scan + 1;
+    }
+
+    /// AUV `auv`'s row of `scan`, if every piece of it is there.
+    fn row(&self, scan: u64, part: &ScanPart, auv: u32) -> Option<AuvScanRecord> {
+        let (_, target_contacts) = part.truth.as_ref()?;
+        let a = part.auvs.get(&auv)?;
+        if self.plans && a.plan_cost.is_none() {
+            return None;
+        }
+        if self.snapshot_scans.contains(&scan) && a.snapshot.is_none() {
+            return None;
+        }
+        Some(AuvScanRecord {
+            auv,
+            pose: a.pose?,
+            contacts: a.contacts.clone()?,
+            target_contact: target_contacts.get(&auv).copied(),
+            estimate: a.estimate.clone()?,
+            plan_cost: a.plan_cost,
         })
+    }
+
+    /// The particle snapshots of the released scans.
+    pub fn snapshots(&self) -> &[Snapshot] {
+        &self.snapshots
+    }
+
+    /// Per AUV, the released scans that lack its row.
+    pub fn missing(&self) -> &BTreeMap<u32, u64> {
+        &self.missing
     }
 
     /// The records released so far, in scan order.
@@ -211,7 +289,7 @@ mod tests {
             let out = engine::run(&scenario, mission.clone(), strategy, 3, |_| {}).unwrap();
             let fleet: Vec<u32> = (0..scenario.auvs.len() as u32).collect();
             let plans = strategy.horizon(&scenario.planner).is_some();
-            let mut rec = Recording::new(scenario.scans, fleet, plans);
+            let mut rec = Recording::new(scenario.scans, fleet, plans, &[]);
             // Latest scans first, and within a scan the truth last.
             for r in out.records.iter().rev() {
                 for a in r.auvs.iter().rev() {
@@ -260,7 +338,7 @@ mod tests {
             effective_sample_size: 1.0,
             log_likelihood_ratio: 0.0,
         };
-        let mut rec = Recording::new(2, [0], true);
+        let mut rec = Recording::new(2, [0], true, &[]);
         rec.on_truth(1, None, []);
         rec.on_nav(0, 0, pose);
         rec.on_contacts(0, 1, Vec::new());
@@ -278,5 +356,54 @@ mod tests {
         assert_eq!(rec.incomplete_scans(), vec![2]);
         rec.on_nav(0, 2, pose); // after the last scan: ignored, not counted
         assert_eq!(rec.dropped(), 3);
+    }
+
+    /// AUV 1 dies after its summary of scan 2: at the finish, scans 1 and 2 are whole, scan 3
+    /// is released with AUV 0's row only, and its snapshot of scan 3 comes with it.
+    #[test]
+    fn finish_releases_what_the_live_auvs_sent_and_counts_the_rest() {
+        let pose = Pose {
+            position: auvnet_science::Vec2::new(1.0, 2.0),
+            heading_rad: 0.5,
+        };
+        let estimate = |scan| ScanEstimate {
+            scan,
+            presence: 0.25,
+            predicted_presence: 0.5,
+            mean: State::zeros(),
+            covariance: nalgebra::Matrix4::zeros(),
+            effective_sample_size: 1.0,
+            log_likelihood_ratio: 0.0,
+        };
+        let mut rec = Recording::new(3, [0, 1], false, &[3]);
+        for scan in 1..=3 {
+            rec.on_truth(scan, None, []);
+            for auv in [0, 1] {
+                if auv == 1 && scan == 3 {
+                    continue;
+                }
+                rec.on_nav(auv, scan - 1, pose);
+                rec.on_contacts(auv, scan, Vec::new());
+                rec.on_summary(auv, estimate(scan));
+            }
+        }
+        rec.on_snapshot(0, 3, 0.25, vec![auvnet_science::Vec2::new(5.0, 6.0)]);
+        assert_eq!(rec.records().len(), 2, "scan 3 waits for AUV 1");
+        assert!(rec.finish());
+        assert_eq!(rec.records().len(), 3);
+        assert_eq!(rec.records()[2].auvs.len(), 1);
+        assert_eq!(rec.records()[2].auvs[0].auv, 0);
+        assert_eq!(rec.missing().get(&1), Some(&1));
+        assert_eq!(rec.snapshots().len(), 1);
+        assert_eq!(rec.snapshots()[0].scan, 3);
+        // A scan the world never got to stays unreleased: the run is not complete.
+        let mut short = Recording::new(2, [0], false, &[]);
+        short.on_truth(1, None, []);
+        short.on_nav(0, 0, pose);
+        short.on_contacts(0, 1, Vec::new());
+        short.on_summary(0, estimate(1));
+        short.on_nav(0, 1, pose);
+        assert!(!short.finish());
+        assert_eq!(short.records().len(), 1);
     }
 }

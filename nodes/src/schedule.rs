@@ -8,6 +8,11 @@
 //! every AUV of the fleet to be ready: the membership at start is the whole fleet. After
 //! the last scan the schedule finishes the same way (all done or the deadline).
 //!
+//! In real time ([`Schedule::realtime`]) the pings follow the clock instead: ping k + 1 goes
+//! out one period after ping k whoever is done, and an AUV not done by then misses its slot
+//! (it is charged the miss and catches up with the data as it comes). The last scan ends
+//! when everybody is done with it or its period is over.
+//!
 //! Time is passed in by the caller as an [`Instant`], so tests drive it by hand.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -24,11 +29,21 @@ pub enum Action {
     Finished,
 }
 
-/// The lockstep schedule of a run of `scans` scans.
+/// When the next ping goes out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pacing {
+    /// When every live AUV is done, or at the deadline after the ping.
+    Lockstep { deadline: Duration },
+    /// A fixed wall-clock period from the first ping.
+    Realtime { period: Duration },
+}
+
+/// The scan schedule of a run of `scans` scans.
 #[derive(Debug, Clone)]
 pub struct Schedule {
     scans: u64,
-    deadline: Duration,
+    pacing: Pacing,
+    first_ping_at: Option<Instant>,
     fleet: BTreeSet<u32>,
     live: BTreeSet<u32>,
     /// The highest scan each AUV has reported done.
@@ -41,11 +56,22 @@ pub struct Schedule {
 }
 
 impl Schedule {
+    /// Lockstep: each ping as soon as every live AUV is done, or `deadline` after the last.
     pub fn new(scans: u64, deadline: Duration, fleet: impl IntoIterator<Item = u32>) -> Self {
+        Self::paced(scans, Pacing::Lockstep { deadline }, fleet)
+    }
+
+    /// Real time: a ping every `period` of wall-clock time from the first.
+    pub fn realtime(scans: u64, period: Duration, fleet: impl IntoIterator<Item = u32>) -> Self {
+        Self::paced(scans, Pacing::Realtime { period }, fleet)
+    }
+
+    fn paced(scans: u64, pacing: Pacing, fleet: impl IntoIterator<Item = u32>) -> Self {
         let fleet: BTreeSet<u32> = fleet.into_iter().collect();
         Self {
             scans,
-            deadline,
+            pacing,
+            first_ping_at: None,
             live: fleet.clone(),
             misses: fleet.iter().map(|&a| (a, 0)).collect(),
             fleet,
@@ -102,9 +128,18 @@ impl Schedule {
             // Before the first ping, the whole fleet must be there.
             self.all_done(&self.fleet.clone(), 0)
         } else {
-            self.all_done(&self.live.clone(), k)
+            let everybody = self.all_done(&self.live.clone(), k);
+            match self.pacing {
+                Pacing::Lockstep { .. } => everybody,
+                Pacing::Realtime { .. } => everybody && k >= self.scans,
+            }
         };
-        let due = self.pinged_at.map(|at| at + self.deadline);
+        let due = match self.pacing {
+            Pacing::Lockstep { deadline } => self.pinged_at.map(|at| at + deadline),
+            Pacing::Realtime { period } => self
+                .first_ping_at
+                .map(|at| at + period * u32::try_from(k).unwrap_or(u32::MAX)),
+        };
         let expired = due.is_some_and(|due| now >= due);
         if !ready && !expired {
             return Action::Wait(due);
@@ -124,6 +159,7 @@ impl Schedule {
         }
         self.pinged = k + 1;
         self.pinged_at = Some(now);
+        self.first_ping_at.get_or_insert(now);
         Action::Ping(k + 1)
     }
 }
@@ -213,6 +249,36 @@ mod tests {
         s.on_done(1, 3);
         assert_eq!(s.poll(t0), Action::Ping(4));
         assert_eq!((s.misses()[&0], s.misses()[&1]), (0, 2));
+    }
+
+    #[test]
+    fn realtime_pings_follow_the_clock_and_a_slow_auv_misses_its_slot() {
+        const PERIOD: Duration = Duration::from_millis(500);
+        let t0 = Instant::now();
+        let mut s = Schedule::realtime(3, PERIOD, [0, 1]);
+        s.on_done(0, 0);
+        assert_eq!(
+            s.poll(t0),
+            Action::Wait(None),
+            "the first ping waits for everybody"
+        );
+        s.on_done(1, 0);
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        // Everybody done early: the next ping still waits for its slot.
+        s.on_done(0, 1);
+        s.on_done(1, 1);
+        assert_eq!(s.poll(t0 + PERIOD / 2), Action::Wait(Some(t0 + PERIOD)));
+        assert_eq!(s.poll(t0 + PERIOD), Action::Ping(2));
+        // AUV 1 is slow with scan 2: ping 3 goes out on time and it is charged.
+        s.on_done(0, 2);
+        // Polled late: the slot is still counted from the first ping, not the last.
+        assert_eq!(s.poll(t0 + PERIOD * 2 + PERIOD / 4), Action::Ping(3));
+        assert_eq!(s.misses()[&1], 1);
+        s.on_done(1, 2);
+        s.on_done(0, 3);
+        s.on_done(1, 3);
+        assert_eq!(s.poll(t0 + PERIOD * 2 + PERIOD / 2), Action::Finished);
+        assert_eq!((s.misses()[&0], s.misses()[&1]), (0, 1));
     }
 
     #[test]

@@ -1,9 +1,11 @@
-//! The source node: owns the scan schedule and simulated time, and pings.
+//! The source node: owns the scan schedule and simulated time, and pings. When the
+//! schedule is over it says so ([`RunEnd`], repeated until the recorder is gone, so that a
+//! recorder that missed one still hears it).
 
 use std::collections::BTreeMap;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use auvnet_msgs::{DecodeStats, Nav, NodeName, Pattern, Ping, Topic};
+use auvnet_msgs::{AuvMisses, DecodeStats, Nav, NodeName, Pattern, Ping, RunEnd, Topic};
 use tokio::sync::watch;
 use zenoh::Session;
 
@@ -27,6 +29,9 @@ pub struct SourceReport {
     pub rejected: u64,
 }
 
+/// How often the end of the schedule is repeated while the recorder is still there.
+const END_REPEAT: Duration = Duration::from_millis(500);
+
 /// Runs the source until the schedule is finished and the recorder is gone, or shutdown.
 pub async fn run(
     config: NodeConfig,
@@ -38,7 +43,11 @@ pub async fn run(
     let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
     let mut members = Membership::new(config.members());
-    let mut schedule = Schedule::new(config.scenario.scans, config.scan_deadline, config.fleet());
+    let mut schedule = if config.realtime {
+        Schedule::realtime(config.scenario.scans, config.scan_deadline, config.fleet())
+    } else {
+        Schedule::new(config.scenario.scans, config.scan_deadline, config.fleet())
+    };
     let ping = Ping {
         source: position_to_wire(config.scenario.source_position()),
     };
@@ -66,8 +75,18 @@ pub async fn run(
                 }
             }
         }
-        if report.finished && !members.is_alive(&NodeName::recorder()) {
-            break;
+        if report.finished {
+            if !members.is_alive(&NodeName::recorder()) {
+                break;
+            }
+            let misses = schedule
+                .misses()
+                .iter()
+                .map(|(&auv, &misses)| AuvMisses { auv, misses })
+                .collect();
+            out.put(&Topic::End, report.pinged, RunEnd { misses })
+                .await?;
+            due = Some(Instant::now() + END_REPEAT);
         }
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,

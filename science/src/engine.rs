@@ -161,7 +161,9 @@ pub fn run(
     })
 }
 
-fn snapshot(scan: u64, agent: &AuvAgent, truth: Option<State>) -> Snapshot {
+/// Agent `agent`'s particles at `scan` (a sample of them, every replica sampling the same
+/// way), with the truth if known.
+pub fn snapshot(scan: u64, agent: &AuvAgent, truth: Option<State>) -> Snapshot {
     let particles = agent.filter().particles();
     let stride = particles.len().div_ceil(SNAPSHOT_PARTICLES).max(1);
     Snapshot {

@@ -53,8 +53,25 @@ pub struct Scenario {
     pub navigation: NavigationConfig,
     #[serde(default)]
     pub report: ReportConfig,
+    /// How the fleet is resized (`fleet.size`, or `--auvs N`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fleet: Option<FleetConfig>,
     #[serde(rename = "auv")]
     pub auvs: Vec<AuvConfig>,
+}
+
+/// The fleet's size and the rule that places AUVs beyond the ones listed: extra AUV `j`
+/// of `m` starts on a ring of `ring_radius_m` around the source at the angle
+/// 2π (j + ½) / m counter-clockwise from east, heading outwards at `speed_mps`; as an
+/// NC-NET AUV it holds that station. A size below the listed AUVs keeps the first ones.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FleetConfig {
+    /// None: the AUVs listed.
+    #[serde(default)]
+    pub size: Option<usize>,
+    pub ring_radius_m: f64,
+    pub speed_mps: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -195,13 +212,49 @@ impl Scenario {
         for (key, value) in overrides {
             apply_override(&mut document, key, value)?;
         }
-        let scenario: Scenario =
+        let mut scenario: Scenario =
             serde_path_to_error::deserialize(document).map_err(|e| ScenarioError::Field {
                 path: e.path().to_string(),
                 reason: e.into_inner().message().trim().to_string(),
             })?;
+        scenario.resize_fleet()?;
         scenario.validate()?;
         Ok(scenario)
+    }
+
+    /// Applies `fleet.size`: keeps the first AUVs, or adds AUVs by the fleet's ring rule.
+    /// Idempotent, so that the effective scenario written out loads to itself.
+    fn resize_fleet(&mut self) -> Result<(), ConfigError> {
+        let Some(fleet) = self.fleet else {
+            return Ok(());
+        };
+        let within = |e: ConfigError| e.within("fleet");
+        positive("ring_radius_m", fleet.ring_radius_m).map_err(within)?;
+        positive("speed_mps", fleet.speed_mps).map_err(within)?;
+        let Some(size) = fleet.size else {
+            return Ok(());
+        };
+        if size == 0 {
+            return Err(within(ConfigError::new("size", "needs at least one AUV")));
+        }
+        let listed = self.auvs.len();
+        if size <= listed {
+            self.auvs.truncate(size);
+            return Ok(());
+        }
+        let extra = size - listed;
+        let source = self.source_position();
+        for j in 0..extra {
+            let angle = std::f64::consts::TAU * (j as f64 + 0.5) / extra as f64;
+            let start = source + Vec2::new(angle.cos(), angle.sin()) * fleet.ring_radius_m;
+            self.auvs.push(AuvConfig {
+                start_m: [start.x, start.y],
+                heading_deg: angle.to_degrees(),
+                speed_mps: fleet.speed_mps,
+                ncnet_path_m: Vec::new(),
+            });
+        }
+        Ok(())
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {

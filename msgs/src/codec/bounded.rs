@@ -16,8 +16,8 @@ use serde::de::{Deserializer, SeqAccess, Visitor};
 use serde::ser::{Error as _, Serializer};
 use serde::{Deserialize, Serialize};
 
-use super::{MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PLAN_POSES};
-use crate::types::{Contact, LinkCounts, Pose, TargetContact};
+use super::{MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PLAN_POSES, MAX_SNAPSHOT_POSITIONS};
+use crate::types::{AuvMisses, Contact, LinkCounts, Pose, Position, TargetContact};
 
 pub(crate) const MARKER: &str = "auvnet-msgs bound: ";
 
@@ -109,3 +109,5 @@ bound!(contacts, Contact, MAX_CONTACTS);
 bound!(target_contacts, TargetContact, MAX_FLEET);
 bound!(plan_poses, Pose, MAX_PLAN_POSES);
 bound!(links, LinkCounts, MAX_LINKS);
+bound!(snapshot_positions, Position, MAX_SNAPSHOT_POSITIONS);
+bound!(auv_misses, AuvMisses, MAX_FLEET);

@@ -82,6 +82,8 @@ fn decode_everything(bytes: &[u8], stats: &mut DecodeStats) {
     stats.record(&decode::<FilterSummary>(bytes));
     stats.record(&decode::<Plan>(bytes));
     stats.record(&decode::<LinkStats>(bytes));
+    stats.record(&decode::<Snapshot>(bytes));
+    stats.record(&decode::<RunEnd>(bytes));
     stats.record(&decode_any(bytes));
 }
 
@@ -113,6 +115,8 @@ round_trips!(
     filter_summary_round_trips: FilterSummary from filter_summary,
     plan_round_trips: Plan from plan,
     link_stats_round_trip: LinkStats from link_stats,
+    snapshot_round_trips: Snapshot from snapshot,
+    run_end_round_trips: RunEnd from run_end,
 );
 
 proptest! {
@@ -127,19 +131,19 @@ proptest! {
     fn random_bytes_never_panic_nor_allocate_much(bytes in vec(any::<u8>(), 0..4096)) {
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 9);
+        prop_assert_eq!(stats.decoded + stats.failures(), 11);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
     /// Random bytes behind a valid version and kind, so that the header and body decoders
     /// see them rather than the version check.
     #[test]
-    fn random_bodies_never_panic(kind in 0u8..=9, rest in vec(any::<u8>(), 0..4096)) {
+    fn random_bodies_never_panic(kind in 0u8..=11, rest in vec(any::<u8>(), 0..4096)) {
         let mut bytes = vec![SCHEMA_VERSION as u8, kind];
         bytes.extend(rest);
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 9);
+        prop_assert_eq!(stats.decoded + stats.failures(), 11);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
@@ -218,7 +222,7 @@ fn wrong_and_unknown_kinds() {
             expected: MsgKind::Nav
         })
     );
-    for tag in [0u8, 9, 200, 255] {
+    for tag in [0u8, 11, 200, 255] {
         let bytes = raw((SCHEMA_VERSION, tag, header(), Ping::default()));
         assert_eq!(decode_any(&bytes), Err(DecodeError::UnknownKind(tag)));
         assert_eq!(

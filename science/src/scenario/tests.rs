@@ -81,3 +81,27 @@ fn override_values_parse_as_toml_or_as_words() {
         Some(2)
     );
 }
+
+#[test]
+fn fleet_size_keeps_the_listed_auvs_and_rings_the_extras_around_the_source() {
+    let listed = load(&[]).unwrap();
+    let one = load(&[("fleet.size", "1")]).unwrap();
+    assert_eq!(one.auvs, listed.auvs[..1]);
+    let six = load(&[("fleet.size", "6")]).unwrap();
+    assert_eq!(six.auvs.len(), 6);
+    assert_eq!(six.auvs[..2], listed.auvs[..]);
+    let source = six.source_position();
+    for (j, auv) in six.auvs[2..].iter().enumerate() {
+        let offset = auv.start() - source;
+        assert!((offset.norm() - 1000.0).abs() < 1e-9);
+        let angle = std::f64::consts::TAU * (j as f64 + 0.5) / 4.0;
+        assert!((offset.y.atan2(offset.x).rem_euclid(std::f64::consts::TAU) - angle).abs() < 1e-9);
+        assert!((auv.heading_deg - angle.to_degrees()).abs() < 1e-9);
+        assert_eq!(auv.speed_mps, 2.0);
+    }
+    // The effective scenario, written out and read back, is the same fleet.
+    let text = toml::to_string(&six).unwrap();
+    assert_eq!(Scenario::from_toml(&text, &[]).unwrap(), six);
+    let err = load(&[("fleet.size", "0")]).unwrap_err().to_string();
+    assert_eq!(err, "fleet.size: needs at least one AUV");
+}

@@ -388,8 +388,8 @@ fn wait_for_log(dir: &Path, node: &str, needle: &str, timeout: Duration) {
 }
 
 /// SIGKILL of one AUV mid-run: the source and the other AUV finish every scan without it,
-/// each counting its misses; the recorder cannot complete the records (listed in the
-/// report) and, stopped by SIGTERM, exits non-zero saying so.
+/// each counting its misses; at the end of the schedule the recorder writes the run
+/// without the dead AUV's missing rows, saying so, and every live node exits cleanly.
 #[test]
 fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() {
     let strategy = Strategy::Coordinated;
@@ -397,7 +397,7 @@ fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() 
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let sets = ["--set".to_owned(), format!("scans={KILL_SCANS}")];
-    let (mut fleet, _out, _) = start(strategy, &dir, &[0, 1], &sets);
+    let (mut fleet, out, _) = start(strategy, &dir, &[0, 1], &sets);
     wait_for_log(&dir, "auv-1", "every node is up", Duration::from_secs(60));
     std::thread::sleep(Duration::from_millis(20));
     let victim = fleet.0.iter_mut().find(|(n, _)| n == "auv-1").unwrap();
@@ -428,7 +428,7 @@ fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() 
             );
             std::thread::sleep(Duration::from_millis(20));
         };
-        assert_eq!(status.success(), name != "recorder", "{name}: {status}");
+        assert!(status.success(), "{name}: {status}");
     }
     let source = log_of(&dir, "source");
     let finished = source
@@ -451,7 +451,8 @@ fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() 
     );
     assert!(!stopped.contains("misses: {1: 0}"), "{stopped}");
     let recorder = log_of(&dir, "recorder");
-    assert!(recorder.contains("incomplete"), "{recorder}");
+    assert!(recorder.contains("without the rows"), "{recorder}");
+    assert!(out.join("summary.json").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::sync::OnceLock;
 
-use anyhow::{anyhow, Result};
+use crate::{ReportError, Result};
 use auvnet_science::engine::{ScanRecord, Snapshot};
 use auvnet_science::{Area, Vec2};
 use plotters::coord::types::RangedCoordf64;
@@ -22,14 +22,17 @@ pub fn register_font() -> Result<()> {
             .map_err(|_| "the embedded DejaVu Sans font did not load".to_string())
     })
     .clone()
-    .map_err(|e| anyhow!(e))
+    .map_err(ReportError::Font)
 }
 
 /// Turns a plotters drawing error into an error naming the figure.
 pub fn drawing_error<E: std::error::Error + Send + Sync>(
     figure: &str,
-) -> impl Fn(DrawingAreaErrorKind<E>) -> anyhow::Error + '_ {
-    move |error| anyhow!("drawing {figure}: {error}")
+) -> impl Fn(DrawingAreaErrorKind<E>) -> ReportError + '_ {
+    move |error| ReportError::Drawing {
+        figure: figure.to_owned(),
+        message: error.to_string(),
+    }
 }
 
 /// Colours for the AUVs, strategies and other series, in order.

@@ -1,0 +1,428 @@
+//! `auvnet launch`: the fleet of processes. Spawns the source, world, channel, recorder and
+//! one process per AUV (the node binaries beside this one), in Zenoh peer mode on loopback
+//! with multicast scouting off: the recorder listens on a free port, everybody else listens
+//! on any port and connects to it, and gossip makes the full mesh. Each node's log lines
+//! reach stderr prefixed with its name. The launch ends when the recorder has written the
+//! run (then every other node leaves on its own), on Ctrl-C or SIGTERM (forwarded to every
+//! node), or when the source or recorder fails; it exits non-zero if any node failed.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use auvnet_science::planner::Strategy;
+use clap::Args;
+use serde::Serialize;
+
+use crate::run::ScenarioArgs;
+
+#[derive(Debug, Args)]
+pub struct LaunchArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// cnet, cmnet, ncnet or coordinated.
+    #[arg(long, default_value = "cnet")]
+    pub strategy: Strategy,
+    /// Seed of the truth, the contacts and every replica.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Folder for the records, figures and node logs (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The run id in every key (default: launch-<pid>), so that fleets on one network
+    /// don't hear each other.
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Wall-clock deadline per scan, milliseconds: an AUV not done by then is charged a
+    /// miss and the others go on.
+    #[arg(long, default_value_t = 10_000)]
+    pub scan_deadline_ms: u64,
+    /// Ping in real time (the scenario's scan period, divided by --warp).
+    #[arg(long)]
+    pub realtime: bool,
+    /// With --realtime: how many times faster than the scenario's clock.
+    #[arg(long, default_value_t = 1.0, requires = "realtime")]
+    pub warp: f64,
+    /// Gives up (stopping every node, exit non-zero) after this many seconds.
+    #[arg(long)]
+    pub timeout_s: Option<f64>,
+}
+
+/// What `launch.json` says about one node.
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeOutcome {
+    pub name: String,
+    /// The exit code; None if killed by a signal.
+    pub exit_code: Option<i32>,
+    pub success: bool,
+}
+
+/// What a launch did, written to `DIR/launch.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LaunchOutcome {
+    pub auvs: usize,
+    pub scans: u64,
+    pub wall_s: f64,
+    pub interrupted: bool,
+    pub nodes: Vec<NodeOutcome>,
+}
+
+impl LaunchOutcome {
+    pub fn failed(&self) -> Vec<&NodeOutcome> {
+        self.nodes.iter().filter(|n| !n.success).collect()
+    }
+}
+
+/// How long the other nodes get to leave after the recorder is done, or after a stop.
+const LEAVE_GRACE: Duration = Duration::from_secs(15);
+
+pub fn launch(args: &LaunchArgs) -> Result<()> {
+    let outcome = launch_fleet(args, true)?;
+    let failed = outcome.failed();
+    if outcome.interrupted {
+        bail!("interrupted; every node stopped");
+    }
+    if !failed.is_empty() {
+        let names: Vec<String> = failed
+            .iter()
+            .map(|n| match n.exit_code {
+                Some(code) => format!("{} (exit {code})", n.name),
+                None => format!("{} (killed)", n.name),
+            })
+            .collect();
+        bail!(
+            "{} failed; logs in {}",
+            names.join(", "),
+            args.out.join("logs").display()
+        );
+    }
+    eprintln!(
+        "{} AUVs, {} scans in {:.1} s -> {}",
+        outcome.auvs,
+        outcome.scans,
+        outcome.wall_s,
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Runs the fleet; `echo` forwards the nodes' logs to stderr (they always go to
+/// `DIR/logs/<node>.log`).
+pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
+    // Fails here, with the file and field, rather than in every node.
+    let scenario = args.scenario.load()?;
+    let bin_dir = node_bin_dir()?;
+    let logs = args.out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let run = args
+        .run
+        .clone()
+        .unwrap_or_else(|| format!("launch-{}", std::process::id()));
+    let port = free_port()?;
+    let seed_endpoint = format!("tcp/127.0.0.1:{port}");
+
+    let mut common: Vec<String> = vec![
+        "-m".into(),
+        "peer".into(),
+        "--no-multicast-scouting".into(),
+        "--scenario".into(),
+        args.scenario.scenario.display().to_string(),
+        "--run".into(),
+        run,
+        "--seed".into(),
+        args.seed.to_string(),
+        "--strategy".into(),
+        args.strategy.to_string(),
+        "--scan-deadline-ms".into(),
+        args.scan_deadline_ms.to_string(),
+    ];
+    for set in args.scenario.all_sets() {
+        common.push("--set".into());
+        common.push(set);
+    }
+    if args.realtime {
+        common.extend(["--realtime".into(), "--warp".into(), args.warp.to_string()]);
+    }
+    let listen = vec!["-l".to_owned(), seed_endpoint.clone()];
+    let connect = vec![
+        "-l".to_owned(),
+        "tcp/127.0.0.1:0".to_owned(),
+        "-e".to_owned(),
+        seed_endpoint,
+    ];
+
+    let mut specs: Vec<(String, String, Vec<String>)> = vec![(
+        "recorder".into(),
+        "auvnet-recorder".into(),
+        [listen, vec!["--out".into(), args.out.display().to_string()]].concat(),
+    )];
+    for kind in ["source", "world", "channel"] {
+        specs.push((kind.into(), format!("auvnet-{kind}"), connect.clone()));
+    }
+    for auv in 0..scenario.auvs.len() {
+        specs.push((
+            format!("auv-{auv}"),
+            "auvnet-auv".into(),
+            [connect.clone(), vec!["--auv".into(), auv.to_string()]].concat(),
+        ));
+    }
+
+    let stop = stop_on_signal();
+    let started = Instant::now();
+    let mut fleet = Fleet::default();
+    for (name, bin, extra) in specs {
+        let mut command = Command::new(bin_dir.join(&bin));
+        command
+            .args(&common)
+            .args(&extra)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = command
+            .spawn()
+            .with_context(|| format!("starting {}", bin_dir.join(&bin).display()))?;
+        let log = logs.join(format!("{name}.log"));
+        let file =
+            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let file = Arc::new(std::sync::Mutex::new(file));
+        let mut pumps = Vec::new();
+        if let Some(out) = child.stdout.take() {
+            pumps.push(pump(name.clone(), out, file.clone(), echo));
+        }
+        if let Some(err) = child.stderr.take() {
+            pumps.push(pump(name.clone(), err, file, echo));
+        }
+        fleet.nodes.push(Node {
+            name,
+            child,
+            status: None,
+            pumps,
+        });
+    }
+
+    let timeout = args.timeout_s.map(Duration::from_secs_f64);
+    let mut interrupted = false;
+    let mut leaving_since: Option<Instant> = None;
+    loop {
+        fleet.reap()?;
+        if fleet.all_exited() {
+            break;
+        }
+        let core_failed = fleet
+            .nodes
+            .iter()
+            .any(|n| (n.name == "source" || n.name == "recorder") && n.failed());
+        let recorder_done = fleet.exited("recorder");
+        if stop.load(Ordering::SeqCst) && !interrupted {
+            interrupted = true;
+            tracing::warn!("stopping every node");
+            fleet.terminate();
+            leaving_since = Some(Instant::now());
+        } else if timeout.is_some_and(|t| started.elapsed() > t) && leaving_since.is_none() {
+            eprintln!(
+                "[launch] timed out after {:?}: stopping every node",
+                timeout.unwrap()
+            );
+            fleet.terminate();
+            leaving_since = Some(Instant::now());
+        } else if core_failed && leaving_since.is_none() {
+            eprintln!("[launch] the source or the recorder failed: stopping every node");
+            fleet.terminate();
+            leaving_since = Some(Instant::now());
+        } else if recorder_done && leaving_since.is_none() {
+            // The others leave when they see the recorder's token go.
+            leaving_since = Some(Instant::now());
+        }
+        if leaving_since.is_some_and(|t| t.elapsed() > LEAVE_GRACE) {
+            for node in fleet.nodes.iter_mut().filter(|n| n.status.is_none()) {
+                eprintln!("[launch] {} did not leave: killing it", node.name);
+                let _ = node.child.kill();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let nodes: Vec<NodeOutcome> = fleet
+        .nodes
+        .iter_mut()
+        .map(|n| {
+            for pump in n.pumps.drain(..) {
+                let _ = pump.join();
+            }
+            let status = n.status.expect("every node exited");
+            NodeOutcome {
+                name: n.name.clone(),
+                exit_code: status.code(),
+                success: status.success(),
+            }
+        })
+        .collect();
+    let outcome = LaunchOutcome {
+        auvs: scenario.auvs.len(),
+        scans: scenario.scans,
+        wall_s,
+        interrupted,
+        nodes,
+    };
+    auvnet_report::write_json(&args.out.join("launch.json"), &outcome)?;
+    Ok(outcome)
+}
+
+struct Node {
+    name: String,
+    child: Child,
+    status: Option<ExitStatus>,
+    pumps: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Node {
+    fn failed(&self) -> bool {
+        self.status.is_some_and(|s| !s.success())
+    }
+}
+
+/// The running nodes; whatever is still running when this is dropped (an error of the
+/// launcher's own) is killed, so that no node outlives it.
+#[derive(Default)]
+struct Fleet {
+    nodes: Vec<Node>,
+}
+
+impl Fleet {
+    fn reap(&mut self) -> Result<()> {
+        for node in self.nodes.iter_mut().filter(|n| n.status.is_none()) {
+            if let Some(status) = node.child.try_wait()? {
+                if !status.success() {
+                    eprintln!("[launch] {} exited with {status}", node.name);
+                }
+                node.status = Some(status);
+            }
+        }
+        Ok(())
+    }
+
+    fn all_exited(&self) -> bool {
+        self.nodes.iter().all(|n| n.status.is_some())
+    }
+
+    fn exited(&self, name: &str) -> bool {
+        self.nodes
+            .iter()
+            .any(|n| n.name == name && n.status.is_some())
+    }
+
+    /// SIGTERM to every running node: each stops cleanly and closes its session.
+    fn terminate(&mut self) {
+        for node in self.nodes.iter().filter(|n| n.status.is_none()) {
+            let _ = Command::new("kill")
+                .args(["-TERM", &node.child.id().to_string()])
+                .status();
+        }
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        for node in self.nodes.iter_mut().filter(|n| n.status.is_none()) {
+            let _ = node.child.kill();
+            let _ = node.child.wait();
+        }
+    }
+}
+
+/// Copies a node's output to its log file and, with `echo`, to stderr, line by line,
+/// adding the node's name to lines that don't start with it (a panic, Zenoh's own output).
+fn pump(
+    name: String,
+    stream: impl Read + Send + 'static,
+    file: Arc<std::sync::Mutex<std::fs::File>>,
+    echo: bool,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        use std::io::Write;
+        let prefix = format!("[{name}]");
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            let line = if line.starts_with(&prefix) {
+                line
+            } else {
+                format!("{prefix} {line}")
+            };
+            if let Ok(mut f) = file.lock() {
+                let _ = writeln!(f, "{line}");
+            }
+            if echo {
+                eprintln!("{line}");
+            }
+        }
+    })
+}
+
+/// The folder of the node binaries: the one this executable is in.
+fn node_bin_dir() -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the auvnet executable")?;
+    let dir = exe
+        .parent()
+        .map(Path::to_path_buf)
+        .context("the auvnet executable has no folder")?;
+    for bin in [
+        "auvnet-source",
+        "auvnet-world",
+        "auvnet-channel",
+        "auvnet-recorder",
+        "auvnet-auv",
+    ] {
+        let path = dir.join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
+        if !path.is_file() {
+            bail!(
+                "{} not found beside {}: build the workspace (cargo build --release)",
+                path.display(),
+                exe.display()
+            );
+        }
+    }
+    Ok(dir)
+}
+
+fn free_port() -> Result<u16> {
+    // Bound and released: the recorder binds it again at once. Another process taking it
+    // in between makes the recorder fail to listen, which the launch reports.
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
+    Ok(listener.local_addr()?.port())
+}
+
+/// A flag that turns true on Ctrl-C or SIGTERM.
+fn stop_on_signal() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let set = flag.clone();
+    std::thread::spawn(move || {
+        let Ok(runtime) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        else {
+            return;
+        };
+        runtime.block_on(async {
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            let term = async {
+                match term.as_mut() {
+                    Some(t) => {
+                        t.recv().await;
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term => {}
+            }
+        });
+        set.store(true, Ordering::SeqCst);
+    });
+    flag
+}

@@ -1,0 +1,120 @@
+//! What a run leaves in its output folder: `summary.json`, `scans.csv`, `contacts.csv`,
+//! the effective `scenario.toml` and the figures. `auvnet run` (one process) and the
+//! distributed recorder both write through [`write_run`], so that the two give the same
+//! files for the same records.
+
+use std::path::{Path, PathBuf};
+
+use auvnet_science::engine::{RunSummary, ScanRecord, Snapshot};
+use auvnet_science::planner::Strategy;
+use auvnet_science::records;
+use auvnet_science::scenario::Scenario;
+use serde::Serialize;
+
+pub mod figures;
+
+/// Why a run's files could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("writing {path}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("drawing {figure}: {message}")]
+    Drawing { figure: String, message: String },
+    #[error("{0}")]
+    Font(String),
+    #[error("serialising {what}: {message}")]
+    Serialise { what: &'static str, message: String },
+}
+
+pub type Result<T, E = ReportError> = std::result::Result<T, E>;
+
+/// Everything a run's output folder is made of.
+#[derive(Debug, Clone, Copy)]
+pub struct RunFiles<'a> {
+    pub scenario: &'a Scenario,
+    pub strategy: Strategy,
+    pub seed: u64,
+    pub records: &'a [ScanRecord],
+    pub snapshots: &'a [Snapshot],
+    pub summary: &'a RunSummary,
+    /// `links.csv`, when the run had a link model to count.
+    pub links_csv: Option<&'a str>,
+}
+
+/// Writes `text` to `path`, naming the path on failure.
+pub fn write_file(path: &Path, text: &str) -> Result<()> {
+    std::fs::write(path, text).map_err(|source| ReportError::Write {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// Writes `value` as pretty JSON with a final newline.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| ReportError::Serialise {
+        what: "JSON",
+        message: e.to_string(),
+    })?;
+    write_file(path, &(text + "\n"))
+}
+
+/// Writes every file of a run into `out` (created if missing).
+pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
+    std::fs::create_dir_all(out).map_err(|source| ReportError::Write {
+        path: out.to_owned(),
+        source,
+    })?;
+    let scenario = run.scenario;
+    write_json(&out.join("summary.json"), run.summary)?;
+    write_file(&out.join("scans.csv"), &records::scans_csv(run.records))?;
+    write_file(
+        &out.join("contacts.csv"),
+        &records::contacts_csv(run.records),
+    )?;
+    if let Some(links) = run.links_csv {
+        write_file(&out.join("links.csv"), links)?;
+    }
+    let toml = toml::to_string(scenario).map_err(|e| ReportError::Serialise {
+        what: "the effective scenario",
+        message: e.to_string(),
+    })?;
+    write_file(&out.join("scenario.toml"), &toml)?;
+    let title = |what: &str| {
+        format!(
+            "{what}: {} {}, seed {}",
+            scenario.name, run.strategy, run.seed
+        )
+    };
+    let source = scenario.source_position();
+    figures::presence(
+        run.records,
+        scenario.report.declaration_threshold,
+        &title("Presence"),
+        &out.join("presence.png"),
+    )?;
+    figures::trajectories(
+        run.records,
+        &scenario.area,
+        source,
+        &title("Trajectories"),
+        &out.join("trajectories.png"),
+    )?;
+    // One replica's posterior per snapshot scan: the lowest-numbered one that has it (a
+    // dead AUV leaves none).
+    let mut drawn = std::collections::BTreeSet::new();
+    let mut snapshots: Vec<&Snapshot> = run.snapshots.iter().collect();
+    snapshots.sort_by_key(|s| (s.scan, s.auv));
+    for snapshot in snapshots {
+        if !drawn.insert(snapshot.scan) {
+            continue;
+        }
+        let record = run.records.iter().find(|r| r.scan == snapshot.scan);
+        let path = out.join(format!("posterior_k{:03}.png", snapshot.scan));
+        figures::snapshot(snapshot, record, &scenario.area, source, &path)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,354 @@
+//! Multi-process tests of `auvnet launch`, the fleet launcher: the same files as the
+//! in-process `auvnet run` (records, summary and figures, for every replica of a 3-AUV
+//! fleet), real time, a killed AUV, Ctrl-C, a bad scenario, and a fleet split over two
+//! network namespaces joined by a veth pair. Every launch runs on loopback (or the veth)
+//! with a hard timeout, so a wedged node fails the test instead of hanging it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const HARD_TIMEOUT: Duration = Duration::from_secs(180);
+
+fn auvnet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_auvnet"))
+}
+
+fn scenario_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("auvnet-launch-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Small runs: 1000 particles, and a snapshot scan inside the run.
+const SETS: [&str; 4] = [
+    "filter.particles=1000",
+    "filter.births=200",
+    "planner.planning_particles=200",
+    "report.snapshot_scans=[4]",
+];
+
+fn with_sets(cmd: &mut Command, scans: u64) -> &mut Command {
+    cmd.arg(scenario_path());
+    for set in SETS {
+        cmd.args(["--set", set]);
+    }
+    cmd.args(["--set", &format!("scans={scans}")])
+}
+
+/// Waits for `child` within the hard timeout, killing it (and failing) past it.
+fn wait_with_timeout(mut child: Child, what: &str) -> Output {
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > HARD_TIMEOUT {
+            let _ = child.kill();
+            panic!("{what}: still running after {HARD_TIMEOUT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn spawn_launch(out: &Path, scans: u64, extra: &[&str]) -> Child {
+    let mut cmd = auvnet();
+    cmd.arg("launch");
+    with_sets(&mut cmd, scans)
+        .arg("--out")
+        .arg(out)
+        .args(["--timeout-s", "170"])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn run_in_process(out: &Path, scans: u64, extra: &[&str]) {
+    let mut cmd = auvnet();
+    cmd.arg("run");
+    let status = with_sets(&mut cmd, scans)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "auvnet run {extra:?}");
+}
+
+fn read(dir: &Path, file: &str) -> Vec<u8> {
+    std::fs::read(dir.join(file)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(file).display()))
+}
+
+fn assert_same_files(launched: &Path, ran: &Path, what: &str) {
+    for file in [
+        "scans.csv",
+        "contacts.csv",
+        "summary.json",
+        "scenario.toml",
+        "presence.png",
+        "trajectories.png",
+        "posterior_k004.png",
+    ] {
+        assert!(
+            read(launched, file) == read(ran, file),
+            "{what}: {file} differs between launch ({}) and run ({})",
+            launched.display(),
+            ran.display()
+        );
+    }
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// A fleet of 3 (one AUV placed by the scenario's ring rule) completes a short run, and
+/// every replica's per-scan presence and estimate, the summary and the figures are
+/// byte-identical to the in-process run's.
+#[test]
+fn a_launched_fleet_of_three_writes_the_same_files_as_the_in_process_run() {
+    let dir = scratch("equivalence");
+    for strategy in ["cnet", "coordinated"] {
+        let args = ["--strategy", strategy, "--seed", "3", "--auvs", "3"];
+        let launched = dir.join(format!("launch-{strategy}"));
+        let output = wait_with_timeout(spawn_launch(&launched, 6, &args), "launch");
+        assert!(output.status.success(), "{strategy}: {}", stderr(&output));
+        let ran = dir.join(format!("run-{strategy}"));
+        run_in_process(&ran, 6, &args);
+        assert_same_files(&launched, &ran, strategy);
+        let scans = String::from_utf8(read(&launched, "scans.csv")).unwrap();
+        assert_eq!(scans.lines().count(), 1 + 6 * 3, "a row per scan and AUV");
+        let launch: serde_json::Value =
+            serde_json::from_slice(&read(&launched, "launch.json")).unwrap();
+        let nodes = launch["nodes"].as_array().unwrap();
+        assert_eq!(nodes.len(), 4 + 3);
+        assert!(nodes.iter().all(|n| n["success"] == true), "{launch}");
+        // Every node's lines reach the launcher's stderr under its name.
+        let log = stderr(&output);
+        for node in [
+            "source", "world", "channel", "recorder", "auv-0", "auv-1", "auv-2",
+        ] {
+            assert!(log.contains(&format!("[{node}] ")), "no [{node}] lines");
+            assert!(launched.join("logs").join(format!("{node}.log")).is_file());
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--realtime --warp X` paces the pings by the clock (60 s scans at warp 300: 0.2 s
+/// apart), and a fleet that keeps up computes exactly what lockstep computes.
+#[test]
+fn realtime_pings_follow_the_clock_and_give_the_lockstep_result() {
+    let dir = scratch("realtime");
+    let scans = 8;
+    let launched = dir.join("launch");
+    let output = wait_with_timeout(
+        spawn_launch(&launched, scans, &["--realtime", "--warp", "300"]),
+        "launch",
+    );
+    assert!(output.status.success(), "{}", stderr(&output));
+    let launch: serde_json::Value =
+        serde_json::from_slice(&read(&launched, "launch.json")).unwrap();
+    let wall = launch["wall_s"].as_f64().unwrap();
+    let period = 60.0 / 300.0;
+    assert!(
+        wall >= (scans - 1) as f64 * period,
+        "{scans} pings {period} s apart took {wall} s"
+    );
+    let ran = dir.join("run");
+    run_in_process(&ran, scans, &[]);
+    let log = stderr(&output);
+    let finished = log
+        .lines()
+        .find(|l| l.contains("schedule finished"))
+        .expect("the source's last line");
+    assert!(finished.contains("misses={0: 0, 1: 0}"), "{finished}");
+    assert_eq!(read(&launched, "scans.csv"), read(&ran, "scans.csv"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The pid of the process whose command line has every one of `needles`, from /proc.
+fn find_process(needles: &[&str]) -> Option<u32> {
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        if needles
+            .iter()
+            .all(|n| args.windows(2).any(|w| format!("{} {}", w[0], w[1]) == *n))
+        {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+fn wait_for(dir: &Path, node: &str, needle: &str) {
+    let log = dir.join("logs").join(format!("{node}.log"));
+    let started = Instant::now();
+    loop {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        if text.contains(needle) {
+            return;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "{node} never logged {needle:?}: {text}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// SIGKILL of one AUV mid-run: the others finish every scan with its misses counted, the
+/// recorder still writes the run (without the dead AUV's last rows), and the launch exits
+/// non-zero naming the dead node.
+#[test]
+fn a_killed_auv_leaves_the_run_written_without_it_and_the_launch_failing() {
+    let dir = scratch("kill");
+    let scans = 30;
+    let run_id = format!("kill-{}", std::process::id());
+    let out = dir.join("out");
+    let child = spawn_launch(
+        &out,
+        scans,
+        &["--run", &run_id, "--scan-deadline-ms", "2000"],
+    );
+    wait_for(&out, "auv-1", "every node is up");
+    std::thread::sleep(Duration::from_millis(100));
+    let victim = find_process(&[&format!("--run {run_id}"), "--auv 1"]).expect("auv-1's process");
+    assert!(Command::new("kill")
+        .args(["-KILL", &victim.to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let output = wait_with_timeout(child, "launch");
+    let log = stderr(&output);
+    assert!(!output.status.success(), "a dead node must fail the launch");
+    assert!(log.contains("auv-1 (killed)"), "{log}");
+    let finished = log
+        .lines()
+        .find(|l| l.contains("schedule finished"))
+        .unwrap();
+    assert!(finished.contains(&format!("scans={scans}")), "{finished}");
+    assert!(!finished.contains("1: 0}"), "auv 1's misses: {finished}");
+    let rows = String::from_utf8(read(&out, "scans.csv")).unwrap();
+    let count = |auv: &str| {
+        rows.lines()
+            .skip(1)
+            .filter(|l| l.split(',').nth(1) == Some(auv))
+            .count()
+    };
+    assert_eq!(count("0"), scans as usize, "auv 0 has every scan");
+    assert!(count("1") < scans as usize, "auv 1 died: {}", count("1"));
+    let summary: serde_json::Value = serde_json::from_slice(&read(&out, "summary.json")).unwrap();
+    assert_eq!(summary["scans"], scans);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGTERM (what Ctrl-C sends the whole group) to the launcher mid-run: every node stops
+/// cleanly, nothing is left running, and the launch exits non-zero.
+#[test]
+fn stopping_the_launcher_stops_every_node() {
+    let dir = scratch("stop");
+    let run_id = format!("stop-{}", std::process::id());
+    let out = dir.join("out");
+    let child = spawn_launch(&out, 100, &["--run", &run_id]);
+    wait_for(&out, "auv-0", "every node is up");
+    assert!(Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let started = Instant::now();
+    let output = wait_with_timeout(child, "launch");
+    assert!(started.elapsed() < Duration::from_secs(30));
+    assert!(!output.status.success());
+    assert!(
+        stderr(&output).contains("interrupted"),
+        "{}",
+        stderr(&output)
+    );
+    assert_eq!(find_process(&[&format!("--run {run_id}")]), None);
+    assert!(
+        !out.join("summary.json").exists(),
+        "an interrupted run writes no summary"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A bad setting fails at start, naming the file and the field, and starts no node.
+#[test]
+fn a_bad_scenario_fails_the_launch_before_any_node_starts() {
+    let dir = scratch("bad");
+    let out = dir.join("out");
+    let output = wait_with_timeout(
+        spawn_launch(&out, 5, &["--set", "target.survival_probability=2"]),
+        "launch",
+    );
+    assert!(!output.status.success());
+    let log = stderr(&output);
+    assert!(
+        log.contains("collab13.toml") && log.contains("target.survival_probability"),
+        "{log}"
+    );
+    assert!(!out.join("logs").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Deployment beyond one machine: `tests/netns.sh` puts the source, world, channel and
+/// recorder in one network namespace and the AUVs in another, joined by a veth pair, with
+/// Zenoh over TCP between them; the run must equal the in-process one. Skips (saying so)
+/// where unprivileged user and network namespaces cannot be made.
+#[test]
+fn a_fleet_split_over_two_network_namespaces_completes_the_run() {
+    let probe = Command::new("unshare")
+        .args([
+            "-Urn", "ip", "link", "add", "probe0", "type", "veth", "peer", "name", "probe1",
+        ])
+        .stderr(Stdio::null())
+        .status();
+    if !probe.is_ok_and(|s| s.success()) {
+        eprintln!(
+            "SKIPPED: cannot create a user and network namespace with a veth pair here \
+             (unshare -Urn, iproute2); the two-namespace deployment was not tested"
+        );
+        return;
+    }
+    let dir = scratch("netns");
+    let bin_dir = Path::new(env!("CARGO_BIN_EXE_auvnet")).parent().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/netns.sh");
+    let out = dir.join("out");
+    let mut cmd = Command::new("bash");
+    cmd.arg(&script).arg(bin_dir).arg(&out).arg(scenario_path());
+    for set in SETS {
+        cmd.args(["--set", set]);
+    }
+    let child = cmd
+        .args(["--set", "scans=5"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let output = wait_with_timeout(child, "netns.sh");
+    assert!(output.status.success(), "{}", stderr(&output));
+    let ran = dir.join("run");
+    run_in_process(&ran, 5, &[]);
+    assert_eq!(read(&out, "scans.csv"), read(&ran, "scans.csv"));
+    assert_eq!(read(&out, "summary.json"), read(&ran, "summary.json"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
