@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use auvnet_science::planner::Strategy;
 use clap::Args;
 use serde::Serialize;
@@ -425,4 +425,127 @@ fn stop_on_signal() -> Arc<AtomicBool> {
         set.store(true, Ordering::SeqCst);
     });
     flag
+}
+
+#[derive(Debug, Args)]
+pub struct FleetBenchArgs {
+    /// The scenario (default: the built-in collab13's file).
+    #[arg(long, default_value = "launch/scenarios/collab13.toml")]
+    pub scenario: PathBuf,
+    /// Fleet sizes to time, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "2,4,8,16")]
+    pub auvs: Vec<usize>,
+    #[arg(long, default_value = "cnet")]
+    pub strategy: Strategy,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// More scenario overrides, as for `auvnet run`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Where the runs are written (default: a folder under the system's temp dir, removed
+    /// afterwards).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+struct FleetTiming {
+    auvs: usize,
+    scans: u64,
+    /// Wall time of `auvnet launch`: processes started, sessions opened, missions built,
+    /// every scan, the files and figures written, every node gone.
+    launch_s: f64,
+    /// Wall time of `auvnet run` of the same scenario and seed, in this process (one
+    /// thread), files and figures included.
+    run_s: f64,
+    ratio: f64,
+    launch_per_scan_ms: f64,
+    run_per_scan_ms: f64,
+    /// Whether the two wrote the same scans.csv.
+    identical: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct FleetBench {
+    strategy: Strategy,
+    seed: u64,
+    cores: usize,
+    fleets: Vec<FleetTiming>,
+}
+
+/// `auvnet bench fleet`: the launch and the in-process run of the same scenario for each
+/// fleet size, timed end to end.
+pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
+    let (root, temporary) = match &args.out {
+        Some(dir) => (dir.clone(), false),
+        None => (
+            std::env::temp_dir().join(format!("auvnet-bench-fleet-{}", std::process::id())),
+            true,
+        ),
+    };
+    let mut fleets = Vec::new();
+    for &auvs in &args.auvs {
+        let scenario = ScenarioArgs {
+            scenario: args.scenario.clone(),
+            sets: args.sets.clone(),
+            auvs: Some(auvs),
+        };
+        let scans = scenario.load()?.scans;
+        let launched = root.join(format!("launch-{auvs}"));
+        let outcome = launch_fleet(
+            &LaunchArgs {
+                scenario: ScenarioArgs {
+                    scenario: args.scenario.clone(),
+                    sets: args.sets.clone(),
+                    auvs: Some(auvs),
+                },
+                strategy: args.strategy,
+                seed: args.seed,
+                out: launched.clone(),
+                run: None,
+                scan_deadline_ms: 60_000,
+                realtime: false,
+                warp: 1.0,
+                timeout_s: Some(1800.0),
+            },
+            false,
+        )?;
+        let failed = outcome.failed();
+        ensure!(
+            failed.is_empty() && !outcome.interrupted,
+            "the {auvs}-AUV launch failed ({:?}); logs in {}",
+            failed.iter().map(|n| &n.name).collect::<Vec<_>>(),
+            launched.join("logs").display()
+        );
+        let ran = root.join(format!("run-{auvs}"));
+        let started = Instant::now();
+        crate::run::run(&crate::run::RunArgs {
+            scenario,
+            strategy: args.strategy,
+            seed: args.seed,
+            out: ran.clone(),
+        })?;
+        let run_s = started.elapsed().as_secs_f64();
+        let read = |dir: &Path| std::fs::read(dir.join("scans.csv")).ok();
+        let identical = read(&launched).is_some() && read(&launched) == read(&ran);
+        fleets.push(FleetTiming {
+            auvs,
+            scans,
+            launch_s: outcome.wall_s,
+            run_s,
+            ratio: outcome.wall_s / run_s,
+            launch_per_scan_ms: 1e3 * outcome.wall_s / scans as f64,
+            run_per_scan_ms: 1e3 * run_s / scans as f64,
+            identical,
+        });
+    }
+    if temporary {
+        let _ = std::fs::remove_dir_all(&root);
+    }
+    crate::print_json(&FleetBench {
+        strategy: args.strategy,
+        seed: args.seed,
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        fleets,
+    })
 }

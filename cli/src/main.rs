@@ -48,6 +48,8 @@ enum BenchCommand {
     Planner(bench::PlannerBenchArgs),
     /// Tabulated detection probability: nanoseconds per evaluation and error against the exact path.
     Pd(acoustic::BenchPdArgs),
+    /// `auvnet launch` against `auvnet run` for fleets of 2, 4, 8 and 16 AUVs.
+    Fleet(launch::FleetBenchArgs),
 }
 
 /// Prints one JSON object on stdout. A reader that closes the pipe early (`| head`) is not
@@ -73,6 +75,7 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Filter(args)) => bench::filter(&args),
         Command::Bench(BenchCommand::Planner(args)) => bench::planner(&args),
         Command::Bench(BenchCommand::Pd(args)) => acoustic::bench_pd(&args),
+        Command::Bench(BenchCommand::Fleet(args)) => launch::bench_fleet(&args),
         Command::Tl(args) => acoustic::tl(&args),
         Command::Run(args) => run::run(&args),
         Command::Launch(args) => launch::launch(&args),
