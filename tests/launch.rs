@@ -142,6 +142,43 @@ fn a_launched_fleet_of_three_writes_the_same_files_as_the_in_process_run() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Lossy and slow links (30% drops, an acoustic channel whose delay puts every report a
+/// scan late, folded in out of sequence): the launch and the in-process run still agree,
+/// records and link counts alike.
+#[test]
+fn a_launched_fleet_under_loss_and_delay_writes_the_same_files_as_the_in_process_run() {
+    let dir = scratch("lossy");
+    let args = [
+        "--strategy",
+        "coordinated",
+        "--auvs",
+        "3",
+        "--set",
+        "link.drop_percentage=30",
+        "--set",
+        "link.update_deadline_s=0.5",
+        "--set",
+        "link.acoustic.bit_rate_bps=1000",
+    ];
+    let launched = dir.join("launch");
+    let output = wait_with_timeout(spawn_launch(&launched, 8, &args), "launch");
+    assert!(output.status.success(), "{}", stderr(&output));
+    let ran = dir.join("run");
+    run_in_process(&ran, 8, &args);
+    for file in ["scans.csv", "summary.json", "links.csv"] {
+        assert!(read(&launched, file) == read(&ran, file), "{file} differs");
+    }
+    let links = String::from_utf8(read(&ran, "links.csv")).unwrap();
+    assert_eq!(links.lines().count(), 1 + 6, "a row per directed link");
+    let dropped: u64 = links
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(5).unwrap().parse::<u64>().unwrap())
+        .sum();
+    assert!(dropped > 0, "{links}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `--realtime --warp X` paces the pings by the clock (60 s scans at warp 300: 0.2 s
 /// apart), and a fleet that keeps up computes exactly what lockstep computes.
 #[test]

@@ -101,7 +101,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             records: &outcome.records,
             snapshots: &outcome.snapshots,
             summary: &outcome.summary,
-            links_csv: None,
+            links_csv: Some(&auvnet_science::link::links_csv(&outcome.links)),
         },
     )?;
     let out = &args.out;
@@ -153,7 +153,12 @@ pub struct SweepArgs {
     /// (from the same runs).
     #[arg(long, value_delimiter = ',')]
     pub thresholds: Vec<f64>,
-    /// Folder for sweep.json, runs.csv and the figure.
+    /// Runs the sweep once per value of one numeric setting, e.g.
+    /// link.drop_percentage=0,20,40: sweep.json gets a `points` list and the figures
+    /// `vary_*.png` show the statistics against the setting.
+    #[arg(long, value_name = "KEY=V1,V2,...")]
+    pub vary: Option<String>,
+    /// Folder for sweep.json, runs.csv and the figures.
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -178,6 +183,11 @@ struct StrategyStats {
     first_detection_scan_median: Option<f64>,
     /// Mean number of scans at which two or more AUVs heard the target.
     multiple_detection_scans_mean: f64,
+    /// Median over all runs of their replica divergence (the largest difference in
+    /// presence between two replicas, averaged over the scans).
+    replica_divergence_median: Option<f64>,
+    /// Median over the runs of their median distance between replicas' posterior means.
+    replica_position_divergence_median_m: Option<f64>,
     declared_runs: usize,
     /// Declarations made while the target was absent.
     false_declarations: usize,
@@ -200,6 +210,37 @@ struct SweepReport {
     /// The same runs judged with the extra thresholds of --thresholds.
     #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     by_threshold: std::collections::BTreeMap<String, StatsByStrategy>,
+    /// With --vary: the same statistics for each value of the varied setting
+    /// (`strategies` above is the scenario as given).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    points: Vec<PointReport>,
+}
+
+#[derive(Debug, Serialize)]
+struct PointReport {
+    key: String,
+    /// The value as given: a number when it reads as one.
+    value: serde_json::Value,
+    strategies: StatsByStrategy,
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    by_threshold: std::collections::BTreeMap<String, StatsByStrategy>,
+}
+
+/// `KEY=V1,V2,...` of --vary.
+fn parse_vary(text: &str) -> Result<(String, Vec<String>)> {
+    let Some((key, values)) = text.split_once('=') else {
+        bail!("--vary {text}: expected KEY=V1,V2,...");
+    };
+    let key = key.trim();
+    let values: Vec<String> = values
+        .split(',')
+        .map(|v| v.trim().to_string())
+        .filter(|v| !v.is_empty())
+        .collect();
+    if key.is_empty() || values.is_empty() {
+        bail!("--vary {text}: expected KEY=V1,V2,...");
+    }
+    Ok((key.to_string(), values))
 }
 
 pub fn sweep(args: &SweepArgs) -> Result<()> {
@@ -209,13 +250,38 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if args.strategies.is_empty() {
         bail!("--strategies needs at least one strategy");
     }
-    let scenario = args.scenario.load()?;
+    let base = args.scenario.load()?;
     let started = Instant::now();
-    let mission = Arc::new(Mission::from_scenario(&scenario).context("building the mission")?);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
-    let mut thresholds = vec![scenario.report.declaration_threshold];
+    // The scenarios to run: one per value of --vary (each failing at start, naming the
+    // value, if bad), and the scenario as given unless one of them is it.
+    let vary = args.vary.as_deref().map(parse_vary).transpose()?;
+    let mut scenarios: Vec<(Option<String>, Scenario)> = Vec::new();
+    if let Some((key, values)) = &vary {
+        for value in values {
+            let mut sets = args.scenario.all_sets();
+            sets.push(format!("{key}={value}"));
+            let scenario = load_scenario(&args.scenario.scenario, &sets)
+                .with_context(|| format!("--vary {key}={value}"))?;
+            scenarios.push((Some(value.clone()), scenario));
+        }
+    }
+    let base_index = match scenarios.iter().position(|(_, s)| *s == base) {
+        Some(i) => i,
+        None => {
+            scenarios.push((None, base.clone()));
+            scenarios.len() - 1
+        }
+    };
+    let missions = scenarios
+        .iter()
+        .map(|(_, s)| Mission::from_scenario(s).map(Arc::new))
+        .collect::<Result<Vec<_>, _>>()
+        .context("building the mission")?;
+
+    let mut thresholds = vec![base.report.declaration_threshold];
     for &t in &args.thresholds {
         if !(0.0..1.0).contains(&t) {
             bail!("--thresholds: {t} is not a probability in [0, 1)");
@@ -224,17 +290,20 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             thresholds.push(t);
         }
     }
-    let jobs: Vec<(Strategy, u64)> = args
-        .strategies
-        .iter()
-        .flat_map(|&s| (args.seed..args.seed + args.runs).map(move |seed| (s, seed)))
+    let jobs: Vec<(usize, Strategy, u64)> = (0..scenarios.len())
+        .flat_map(|i| {
+            args.strategies.iter().flat_map(move |&s| {
+                (args.seed..args.seed + args.runs).map(move |seed| (i, s, seed))
+            })
+        })
         .collect();
     let progress = progress_bar(jobs.len() as u64, "runs");
     // One summary per threshold for every run, all from the same records.
     let summaries: Vec<Vec<RunSummary>> = jobs
         .par_iter()
-        .map(|&(strategy, seed)| {
-            let outcome = engine::run(&scenario, mission.clone(), strategy, seed, |_| {});
+        .map(|&(i, strategy, seed)| {
+            let scenario = &scenarios[i].1;
+            let outcome = engine::run(scenario, missions[i].clone(), strategy, seed, |_| {});
             progress.inc(1);
             outcome.map(|o| {
                 thresholds
@@ -246,28 +315,39 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         .collect::<Result<_, _>>()?;
     progress.finish_and_clear();
 
-    let radius = scenario.report.on_target_radius_m;
-    let mut by_threshold = std::collections::BTreeMap::new();
-    let mut strategies = StatsByStrategy::new();
-    for (t, &threshold) in thresholds.iter().enumerate() {
-        let judged: Vec<&RunSummary> = summaries
+    let radius = base.report.on_target_radius_m;
+    // Per scenario, per threshold: the statistics of every strategy.
+    let stats_of = |index: usize, t: usize| -> StatsByStrategy {
+        args.strategies
             .iter()
-            .map(|per_threshold| &per_threshold[t])
+            .map(|&strategy| {
+                let runs: Vec<&RunSummary> = jobs
+                    .iter()
+                    .zip(&summaries)
+                    .filter(|((i, s, _), _)| *i == index && *s == strategy)
+                    .map(|(_, per_threshold)| &per_threshold[t])
+                    .collect();
+                (strategy.name().to_string(), strategy_stats(&runs, radius))
+            })
+            .collect()
+    };
+    for (t, &threshold) in thresholds.iter().enumerate() {
+        let curves: Vec<(String, Vec<f64>)> = args
+            .strategies
+            .iter()
+            .map(|&strategy| {
+                let runs: Vec<&RunSummary> = jobs
+                    .iter()
+                    .zip(&summaries)
+                    .filter(|((i, s, _), _)| *i == base_index && *s == strategy)
+                    .map(|(_, per_threshold)| &per_threshold[t])
+                    .collect();
+                (
+                    strategy.name().to_string(),
+                    declared_by_scan(&runs, base.scans),
+                )
+            })
             .collect();
-        let mut stats = StatsByStrategy::new();
-        let mut curves = Vec::new();
-        for &strategy in &args.strategies {
-            let runs: Vec<&RunSummary> = judged
-                .iter()
-                .copied()
-                .filter(|s| s.strategy == strategy)
-                .collect();
-            curves.push((
-                strategy.name().to_string(),
-                declared_by_scan(&runs, scenario.scans),
-            ));
-            stats.insert(strategy.name().to_string(), strategy_stats(&runs, radius));
-        }
         let (figure, title) = if t == 0 {
             ("declared_fraction.png".to_string(), String::new())
         } else {
@@ -278,31 +358,124 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         };
         figures::declared_fraction(
             &curves,
-            scenario.scans,
-            &format!("{}: {} runs per strategy{title}", scenario.name, args.runs),
+            base.scans,
+            &format!("{}: {} runs per strategy{title}", base.name, args.runs),
             &args.out.join(figure),
         )?;
-        if t == 0 {
-            strategies = stats;
-        } else {
-            by_threshold.insert(threshold.to_string(), stats);
-        }
+    }
+    let by_threshold_of = |index: usize| {
+        thresholds
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(t, threshold)| (threshold.to_string(), stats_of(index, t)))
+            .collect()
+    };
+    let points: Vec<PointReport> = match &vary {
+        None => Vec::new(),
+        Some((key, _)) => scenarios
+            .iter()
+            .enumerate()
+            .filter_map(|(i, (value, _))| value.as_ref().map(|v| (i, v)))
+            .map(|(i, value)| PointReport {
+                key: key.clone(),
+                value: value
+                    .parse::<f64>()
+                    .ok()
+                    .and_then(|v| serde_json::Number::from_f64(v).map(serde_json::Value::Number))
+                    .unwrap_or_else(|| serde_json::Value::String(value.clone())),
+                strategies: stats_of(i, 0),
+                by_threshold: by_threshold_of(i),
+            })
+            .collect(),
+    };
+    if let Some((key, _)) = &vary {
+        vary_figures(
+            key,
+            &points,
+            &args.strategies,
+            &base.name,
+            args.runs,
+            &args.out,
+        )?;
     }
     let report = SweepReport {
-        scenario: scenario.name.clone(),
+        scenario: base.name.clone(),
         runs: args.runs,
         first_seed: args.seed,
-        scans: scenario.scans,
+        scans: base.scans,
         elapsed_s: started.elapsed().as_secs_f64(),
         threads: rayon::current_num_threads(),
         declaration_threshold: thresholds[0],
-        strategies,
-        by_threshold,
+        strategies: stats_of(base_index, 0),
+        by_threshold: by_threshold_of(base_index),
+        points,
     };
     write_json(&args.out.join("sweep.json"), &report)?;
-    let all: Vec<&RunSummary> = summaries.iter().flatten().collect();
+    let values: Vec<Option<&str>> = scenarios.iter().map(|(v, _)| v.as_deref()).collect();
+    let all: Vec<(Option<&str>, &RunSummary)> = jobs
+        .iter()
+        .zip(&summaries)
+        .flat_map(|((i, _, _), per_threshold)| per_threshold.iter().map(|s| (values[*i], s)))
+        .collect();
     write_file(&args.out.join("runs.csv"), &runs_csv(&all))?;
     print!("{}", sweep_table(&report));
+    Ok(())
+}
+
+/// `vary_declared_scan.png`, `vary_position_error.png` and `vary_divergence.png`: the
+/// statistics of each point against the varied setting (numeric values only).
+fn vary_figures(
+    key: &str,
+    points: &[PointReport],
+    strategies: &[Strategy],
+    scenario: &str,
+    runs: u64,
+    out: &Path,
+) -> Result<()> {
+    let numeric: Vec<(f64, &PointReport)> = points
+        .iter()
+        .filter_map(|p| p.value.as_f64().map(|v| (v, p)))
+        .collect();
+    if numeric.len() < points.len() {
+        eprintln!("--vary {key}: values that are not numbers are left out of the figures");
+    }
+    type Statistic = fn(&StrategyStats) -> Option<f64>;
+    let figures: [(&str, &str, Statistic); 3] = [
+        ("vary_declared_scan.png", "declaration scan (median)", |s| {
+            s.declared_scan_median
+        }),
+        (
+            "vary_position_error.png",
+            "position error after declaration (median, m)",
+            |s| s.position_error_median_m,
+        ),
+        (
+            "vary_divergence.png",
+            "replica divergence in presence (median)",
+            |s| s.replica_divergence_median,
+        ),
+    ];
+    for (file, y_desc, stat) in figures {
+        let series: Vec<figures::Curve> = strategies
+            .iter()
+            .map(|strategy| {
+                let name = strategy.name().to_string();
+                let curve = numeric
+                    .iter()
+                    .map(|(v, p)| (*v, p.strategies.get(&name).and_then(stat)))
+                    .collect();
+                (name, curve)
+            })
+            .collect();
+        figures::against_setting(
+            &series,
+            key,
+            y_desc,
+            &format!("{scenario}: {runs} runs per strategy and value"),
+            &out.join(file),
+        )?;
+    }
     Ok(())
 }
 
@@ -354,6 +527,22 @@ fn strategy_stats(runs: &[&RunSummary], on_target_radius_m: Option<f64>) -> Stra
             .map(|r| r.multiple_detection_scans as f64)
             .sum::<f64>()
             / runs.len().max(1) as f64,
+        replica_divergence_median: {
+            let mut d: Vec<f64> = runs
+                .iter()
+                .map(|r| r.replica_presence_divergence_mean)
+                .collect();
+            d.sort_by(f64::total_cmp);
+            quantile(&d, 0.5)
+        },
+        replica_position_divergence_median_m: {
+            let mut d: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| r.replica_position_divergence_median_m)
+                .collect();
+            d.sort_by(f64::total_cmp);
+            quantile(&d, 0.5)
+        },
         declared_runs: declared,
         false_declarations: runs
             .iter()
@@ -375,15 +564,17 @@ fn declared_by_scan(runs: &[&RunSummary], scans: u64) -> Vec<f64> {
         .collect()
 }
 
-fn runs_csv(summaries: &[&RunSummary]) -> String {
+/// One row per run and threshold; `varied` is the --vary value of the run's point.
+fn runs_csv(summaries: &[(Option<&str>, &RunSummary)]) -> String {
     let mut csv = String::from(
-        "strategy,seed,declaration_threshold,declared_scan,declared_by,declaration_correct,final_presence,\
-         position_error_after_declaration_m,declaration_error_m\n",
+        "varied,strategy,seed,declaration_threshold,declared_scan,declared_by,declaration_correct,final_presence,\
+         position_error_after_declaration_m,declaration_error_m,replica_presence_divergence_mean\n",
     );
-    for s in summaries {
+    for (varied, s) in summaries {
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{:.6},{},{}",
+            "{},{},{},{},{},{},{},{:.6},{},{},{:.6}",
+            varied.unwrap_or_default(),
             s.strategy,
             s.seed,
             s.declaration_threshold,
@@ -396,6 +587,7 @@ fn runs_csv(summaries: &[&RunSummary]) -> String {
                 .map_or(String::new(), |e| format!("{e:.2}")),
             s.declaration_error_m
                 .map_or(String::new(), |e| format!("{e:.2}")),
+            s.replica_presence_divergence_mean,
         );
     }
     csv
@@ -412,19 +604,31 @@ fn sweep_table(report: &SweepReport) -> String {
     for (threshold, strategies) in thresholds {
         text += &stats_table(&threshold, strategies);
     }
+    for point in &report.points {
+        text += &format!("\n{} = {}: ", point.key, point.value);
+        text += &stats_table(&report.declaration_threshold.to_string(), &point.strategies);
+    }
     text
 }
 
 fn stats_table(threshold: &str, strategies: &StatsByStrategy) -> String {
     let fmt = |v: Option<f64>| v.map_or("never".to_string(), |v| format!("{v:.1}"));
     let mut table = format!(
-        "declared at q > {threshold}\n{:<12} {:>9} {:>10} {:>8} {:>8} {:>8} {:>12} {:>6}\n",
-        "strategy", "declared", "on target", "q1", "median", "q3", "error med m", "false"
+        "declared at q > {threshold}\n{:<12} {:>9} {:>10} {:>8} {:>8} {:>8} {:>12} {:>6} {:>10}\n",
+        "strategy",
+        "declared",
+        "on target",
+        "q1",
+        "median",
+        "q3",
+        "error med m",
+        "false",
+        "divergence"
     );
     for (name, s) in strategies {
         let _ = writeln!(
             table,
-            "{:<12} {:>8.0}% {:>10} {:>8} {:>8} {:>8} {:>12} {:>6}",
+            "{:<12} {:>8.0}% {:>10} {:>8} {:>8} {:>8} {:>12} {:>6} {:>10}",
             name,
             100.0 * s.declared_fraction,
             s.declared_on_target_fraction
@@ -434,7 +638,9 @@ fn stats_table(threshold: &str, strategies: &StatsByStrategy) -> String {
             fmt(s.declared_scan_q3),
             s.position_error_median_m
                 .map_or("-".to_string(), |e| format!("{e:.0}")),
-            s.false_declarations
+            s.false_declarations,
+            s.replica_divergence_median
+                .map_or("-".to_string(), |d| format!("{d:.3}")),
         );
     }
     table

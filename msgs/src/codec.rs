@@ -26,8 +26,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::types::{
-    Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkStats, Message, MsgKind,
-    Nav, Ping, Plan, RunEnd, Snapshot, Truth,
+    Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkClosed, LinkStats, Message,
+    MsgKind, Nav, Ping, Plan, RunEnd, Snapshot, Truth,
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
@@ -238,6 +238,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
         MsgKind::LinkStats => wrap::<LinkStats>(bytes),
         MsgKind::Snapshot => wrap::<Snapshot>(bytes),
         MsgKind::RunEnd => wrap::<RunEnd>(bytes),
+        MsgKind::LinkClosed => wrap::<LinkClosed>(bytes),
     }
 }
 
@@ -255,6 +256,7 @@ pub fn encode_any(envelope: &Envelope<Body>) -> Result<Vec<u8>, EncodeError> {
         Body::LinkStats(body) => encode_parts(header, body),
         Body::Snapshot(body) => encode_parts(header, body),
         Body::RunEnd(body) => encode_parts(header, body),
+        Body::LinkClosed(body) => encode_parts(header, body),
     }
 }
 

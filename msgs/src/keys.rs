@@ -9,6 +9,7 @@
 //! auvnet/<run>/truth                     world -> recorder       Truth
 //! auvnet/<run>/auv/<id>/summary          AUV -> recorder         FilterSummary
 //! auvnet/<run>/auv/<id>/plan             AUV -> recorder         Plan
+//! auvnet/<run>/link/<to>/closed          channel -> AUV <to>     LinkClosed
 //! auvnet/<run>/link/stats                channel -> recorder     LinkStats
 //! auvnet/<run>/auv/<id>/snapshot         AUV -> recorder         Snapshot
 //! auvnet/<run>/end                       source -> all           RunEnd
@@ -36,6 +37,7 @@ pub enum Topic {
     Contacts { auv: u32 },
     Report { auv: u32 },
     LinkReport { from: u32, to: u32 },
+    LinkClosed { to: u32 },
     Truth,
     Summary { auv: u32 },
     Plan { auv: u32 },
@@ -69,6 +71,7 @@ impl Topic {
             Topic::Contacts { auv } => format!("auv/{auv}/contacts"),
             Topic::Report { auv } => format!("auv/{auv}/report"),
             Topic::LinkReport { from, to } => format!("link/{from}/{to}/report"),
+            Topic::LinkClosed { to } => format!("link/{to}/closed"),
             Topic::Truth => "truth".to_owned(),
             Topic::Summary { auv } => format!("auv/{auv}/summary"),
             Topic::Plan { auv } => format!("auv/{auv}/plan"),
@@ -119,6 +122,7 @@ impl Topic {
                     _ => return Err(KeyError::UnknownTopic { key: err_key() }),
                 }
             }
+            ["link", to, "closed"] => Topic::LinkClosed { to: id(to)? },
             ["link", from, to, "report"] => Topic::LinkReport {
                 from: id(from)?,
                 to: id(to)?,
@@ -146,6 +150,7 @@ impl Topic {
             Topic::Plan { .. } => Some(MsgKind::Plan),
             Topic::LinkStats => Some(MsgKind::LinkStats),
             Topic::Snapshot { .. } => Some(MsgKind::Snapshot),
+            Topic::LinkClosed { .. } => Some(MsgKind::LinkClosed),
             Topic::End => Some(MsgKind::RunEnd),
             Topic::Alive { .. } => None,
         }
@@ -253,6 +258,10 @@ mod tests {
             (Topic::LinkStats, "auvnet/collab13-cnet-s1/link/stats"),
             (Topic::End, "auvnet/collab13-cnet-s1/end"),
             (
+                Topic::LinkClosed { to: 2 },
+                "auvnet/collab13-cnet-s1/link/2/closed",
+            ),
+            (
                 Topic::Snapshot { auv: 3 },
                 "auvnet/collab13-cnet-s1/auv/3/snapshot",
             ),
@@ -353,6 +362,7 @@ mod tests {
             Just(Topic::Truth),
             Just(Topic::LinkStats),
             Just(Topic::End),
+            id.prop_map(|to| Topic::LinkClosed { to }),
             id.prop_map(|auv| Topic::Snapshot { auv }),
             id.prop_map(|auv| Topic::Nav { auv }),
             id.prop_map(|auv| Topic::Contacts { auv }),

@@ -170,6 +170,11 @@ pub fn run_end() -> impl Strategy<Value = RunEnd> {
     vec(miss, 0..20).prop_map(|misses| RunEnd { misses })
 }
 
+pub fn link_closed() -> impl Strategy<Value = LinkClosed> {
+    let id = (any::<u32>(), any::<u64>()).prop_map(|(auv, scan)| ReportId { auv, scan });
+    (any::<u32>(), vec(id, 0..20)).prop_map(|(to, reports)| LinkClosed { to, reports })
+}
+
 pub fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         ping().prop_map(Body::from),
@@ -182,5 +187,6 @@ pub fn body() -> impl Strategy<Value = Body> {
         link_stats().prop_map(Body::from),
         snapshot().prop_map(Body::from),
         run_end().prop_map(Body::from),
+        link_closed().prop_map(Body::from),
     ]
 }

@@ -188,6 +188,23 @@ pub struct Snapshot {
     pub positions: Vec<Position>,
 }
 
+/// One report a receiver is to fuse: its sender and the scan its contacts belong to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ReportId {
+    pub auv: u32,
+    pub scan: u64,
+}
+
+/// The channel has decided the header's scan for AUV `to` (channel -> that AUV): these
+/// are every peer report it is to fuse at that scan, on time or late, each published on
+/// its link before this. A report not listed is not coming.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LinkClosed {
+    pub to: u32,
+    #[serde(with = "bounded::report_ids")]
+    pub reports: Vec<ReportId>,
+}
+
 /// One AUV's missed scans.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct AuvMisses {
@@ -220,10 +237,11 @@ pub enum MsgKind {
     LinkStats = 8,
     Snapshot = 9,
     RunEnd = 10,
+    LinkClosed = 11,
 }
 
 impl MsgKind {
-    pub const ALL: [MsgKind; 10] = [
+    pub const ALL: [MsgKind; 11] = [
         MsgKind::Ping,
         MsgKind::Nav,
         MsgKind::Contacts,
@@ -234,6 +252,7 @@ impl MsgKind {
         MsgKind::LinkStats,
         MsgKind::Snapshot,
         MsgKind::RunEnd,
+        MsgKind::LinkClosed,
     ];
 
     /// The kind of wire tag `tag`, if it is one.
@@ -286,7 +305,8 @@ messages!(
     Plan,
     LinkStats,
     Snapshot,
-    RunEnd
+    RunEnd,
+    LinkClosed
 );
 
 /// What every message carries besides its body.

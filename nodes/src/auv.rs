@@ -1,8 +1,9 @@
 //! The AUV node: one AUV's `auvnet_science::agent::AuvAgent`, unchanged, fed by Zenoh.
 //! It reports its pose, receives its contacts from the world, shares them through the
-//! channel, fuses its own and its peers' reports of each scan ([`crate::inbox::Inbox`]),
-//! plans, and publishes its filter summary, plan and next pose. It waits for its peers'
-//! reports of a scan at most half the scan deadline after its own.
+//! channel, fuses its own report of each scan and the peers' reports the channel delivers
+//! for it ([`crate::inbox::Inbox`]; a late one is folded in out of sequence by the agent),
+//! plans, and publishes its filter summary, plan and next pose. It waits for the channel's
+//! word on a scan at most half the scan deadline after its own report.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -35,8 +36,14 @@ pub struct AuvConfig {
 pub struct AuvReport {
     /// The last scan fused.
     pub scans: u64,
-    /// Scans fused without a peer's report, per peer.
+    /// Scans fused without a peer's report of that scan, per peer.
     pub misses: BTreeMap<u32, u64>,
+    /// Late reports folded in out of sequence.
+    pub replayed: u64,
+    /// Reports the agent could not use (older than its stored scans).
+    pub unusable: u64,
+    /// Scans fused at the deadline, before the channel's word.
+    pub unclosed: u64,
     pub decode: DecodeStats,
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
@@ -60,6 +67,7 @@ pub async fn run(
     let keys = [
         Topic::Contacts { auv: id }.key(run),
         Pattern::LinkReportsTo { to: id }.key_expr(run),
+        Topic::LinkClosed { to: id }.key(run),
     ];
     let mut inbound = Inbound::declare(&session, run, &keys, &me).await?;
     let mut out = Outbox::new(session.clone(), node, me);
@@ -72,6 +80,8 @@ pub async fn run(
     loop {
         while let Some(ready) = inbox.poll(Instant::now()) {
             let step = agent.step(ready.scan, &ready.reports);
+            report.replayed += step.replayed as u64;
+            report.unusable += step.unusable as u64;
             out.put(
                 &Topic::Summary { auv: id },
                 ready.scan,
@@ -136,7 +146,7 @@ pub async fn run(
                         pose: agent.pose(),
                         contacts: contacts_from_wire(&m.body.contacts),
                     };
-                    if inbox.on_report(own.clone(), Instant::now()) {
+                    if inbox.on_own(own.clone(), Instant::now()) {
                         out.put(&Topic::Report { auv: id }, scan, report_to_wire(&own)).await?;
                     }
                 }
@@ -148,15 +158,23 @@ pub async fn run(
                         report.rejected += 1;
                         continue;
                     }
-                    inbox.on_report(report_from_wire(&m.body), Instant::now());
+                    inbox.on_peer(m.header.scan, report_from_wire(&m.body));
+                }
+                Some(Event::Sample { topic: topic @ Topic::LinkClosed { to }, bytes }) => {
+                    let Some(m) = decode_counted::<wire::LinkClosed>(&bytes, &topic, &mut report.decode) else {
+                        continue;
+                    };
+                    if m.body.to != to || to != id {
+                        report.rejected += 1;
+                        continue;
+                    }
+                    inbox.on_closed(m.header.scan, m.body.reports.iter().map(|r| (r.auv, r.scan)).collect());
                 }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => report.rejected += 1,
                 Some(Event::Member { node: who, alive }) => {
                     if !alive {
                         tracing::info!(node = %who, "gone");
-                        if let Some(auv) = who.auv_id() {
-                            inbox.on_gone(auv);
-                        }
+
                     }
                     if members.on_member(who, alive) {
                         let nav = wire::Nav { auv: id, pose: pose_to_wire(agent.pose()), speed_mps: speed };
@@ -168,6 +186,7 @@ pub async fn run(
         }
     }
     report.misses = inbox.misses().clone();
+    report.unclosed = inbox.unclosed();
     report.overflowed = inbound.overflowed();
     Ok(report)
 }

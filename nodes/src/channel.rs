@@ -1,14 +1,21 @@
-//! The channel node: carries contact reports from each AUV to every other over a perfect
-//! link ([`crate::routing::Router`]), and publishes the links' cumulative counts.
+//! The channel node: carries contact reports between the AUVs through the scenario's link
+//! model ([`crate::routing::Router`]): each delivered report on its directed link's key,
+//! then each receiver's list of what to fuse at the scan, and the links' cumulative counts
+//! for the recorder.
 
-use auvnet_msgs::{ContactReport, DecodeStats, NodeName, Pattern, Topic};
+use std::time::Instant;
+
+use auvnet_msgs::{self as wire, ContactReport, DecodeStats, NodeName, Pattern, Topic};
+use auvnet_science::link::LinkModel;
 use tokio::sync::watch;
 use zenoh::Session;
 
+use crate::convert::{link_stats_to_wire, report_from_wire, report_to_wire};
 use crate::net::{
-    decode_counted, shutdown_requested, Event, Inbound, Membership, NodeConfig, NodeError, Outbox,
+    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
+    NodeError, Outbox,
 };
-use crate::routing::Router;
+use crate::routing::{Route, Router};
 
 /// What the channel did.
 #[derive(Debug, Clone, Default)]
@@ -18,7 +25,7 @@ pub struct ChannelReport {
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
     pub rejected: u64,
-    pub links: auvnet_msgs::LinkStats,
+    pub links: wire::LinkStats,
 }
 
 /// Runs the channel until the recorder is gone (after the run started), or shutdown.
@@ -32,14 +39,22 @@ pub async fn run(
     let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
     let mut members = Membership::new(config.members());
-    let mut router = Router::new(config.fleet());
+    let mission = config.mission()?;
+    let fleet = mission.fleet.len();
+    let link = LinkModel::new(mission.link.clone(), fleet, config.seed, mission.period_s())?;
+    let start = (0..fleet as u32)
+        .map(|a| mission.start_pose(a).position)
+        .collect();
+    // A quarter of the source's deadline: the AUVs wait half of it for the channel's word.
+    let mut router = Router::new(link, start, config.scan_deadline / 4);
     let mut report = ChannelReport::default();
     loop {
         if members.complete() && !members.is_alive(&NodeName::recorder()) {
             break;
         }
-        tokio::select! {
+        let routes = tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
+            _ = sleep_until(router.due()) => router.poll(Instant::now()),
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Report { auv }, bytes }) => {
@@ -50,21 +65,54 @@ pub async fn run(
                         report.rejected += 1;
                         continue;
                     }
-                    for d in router.route(auv, &env.body) {
-                        let link = Topic::LinkReport { from: d.from, to: d.to };
-                        out.put(&link, env.header.scan, d.report).await?;
-                        report.forwarded += 1;
-                    }
-                    out.put(&Topic::LinkStats, env.header.scan, router.stats()).await?;
+                    router.on_report(report_from_wire(&env.body), Instant::now())
                 }
-                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => report.rejected += 1,
+                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
+                    report.rejected += 1;
+                    continue;
+                }
                 Some(Event::Member { node, alive }) => {
+                    let gone = (!alive).then(|| node.auv_id()).flatten();
                     members.on_member(node, alive);
+                    match gone {
+                        Some(auv) => router.on_gone(auv, Instant::now()),
+                        None => continue,
+                    }
                 }
             },
+        };
+        let mut decided = false;
+        for route in routes {
+            match route {
+                Route::Deliver {
+                    to,
+                    fuse_at,
+                    report: r,
+                } => {
+                    let key = Topic::LinkReport { from: r.auv, to };
+                    out.put(&key, fuse_at, report_to_wire(&r)).await?;
+                    report.forwarded += 1;
+                }
+                Route::Closed { to, scan, reports } => {
+                    let body = wire::LinkClosed {
+                        to,
+                        reports: reports
+                            .into_iter()
+                            .map(|(auv, scan)| wire::ReportId { auv, scan })
+                            .collect(),
+                    };
+                    out.put(&Topic::LinkClosed { to }, scan, body).await?;
+                    decided = true;
+                }
+            }
+        }
+        if decided {
+            let stats = link_stats_to_wire(router.counts());
+            out.put(&Topic::LinkStats, 0, stats).await?;
         }
     }
-    report.links = router.stats();
+    report.links = link_stats_to_wire(router.counts());
+    report.rejected += router.rejected();
     report.overflowed = inbound.overflowed();
     Ok(report)
 }

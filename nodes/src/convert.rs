@@ -2,10 +2,13 @@
 //! field and exact (every float crosses as the same f64), so that a replica fed over the
 //! network computes what it computes in process.
 
+use std::collections::BTreeMap;
+
 use auvnet_msgs as wire;
 use auvnet_science::agent::ContactReport;
 use auvnet_science::filter::ScanEstimate;
 use auvnet_science::geometry::Vec2;
+use auvnet_science::link::{BlockReason, LinkCounts};
 use auvnet_science::planner::{Plan, Pose};
 use auvnet_science::sensor::Contact;
 use auvnet_science::target::State;
@@ -125,6 +128,55 @@ pub fn plan_to_wire(auv: u32, plan: &Plan) -> wire::Plan {
     }
 }
 
+/// Every directed link's counts on the wire, in (from, to) order.
+pub fn link_stats_to_wire(counts: &BTreeMap<(u32, u32), LinkCounts>) -> wire::LinkStats {
+    let links = counts
+        .iter()
+        .map(|(&(from, to), c)| wire::LinkCounts {
+            from,
+            to,
+            sent: c.sent,
+            delivered: c.delivered,
+            blocked: wire::BlockCounts {
+                too_far: c.blocked(BlockReason::TooFar),
+                dropped: c.blocked(BlockReason::Dropped),
+                too_long: c.blocked(BlockReason::TooLong),
+                too_soon: c.blocked(BlockReason::TooSoon),
+                collided: c.blocked(BlockReason::Collided),
+                late: c.blocked(BlockReason::Late),
+            },
+        })
+        .collect();
+    wire::LinkStats { links }
+}
+
+pub fn link_stats_from_wire(stats: &wire::LinkStats) -> BTreeMap<(u32, u32), LinkCounts> {
+    stats
+        .links
+        .iter()
+        .map(|l| {
+            let b = &l.blocked;
+            let mut blocked = [0; 6];
+            for (reason, n) in [
+                (BlockReason::TooFar, b.too_far),
+                (BlockReason::Dropped, b.dropped),
+                (BlockReason::TooLong, b.too_long),
+                (BlockReason::TooSoon, b.too_soon),
+                (BlockReason::Collided, b.collided),
+                (BlockReason::Late, b.late),
+            ] {
+                blocked[reason as usize] = n;
+            }
+            let counts = LinkCounts {
+                sent: l.sent,
+                delivered: l.delivered,
+                blocked,
+            };
+            ((l.from, l.to), counts)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -211,5 +263,40 @@ mod tests {
             bearing_rad: v[4],
         };
         assert_eq!(contact_from_wire(contact_to_wire(c)), c);
+    }
+
+    /// The link model's report size (header and per-contact bits) is the compact modem
+    /// frame's on the default scenario's region.
+    #[test]
+    fn the_link_report_size_is_the_compact_frames() {
+        use auvnet_msgs::compact::{Layout, Region};
+        use auvnet_science::link::LinkConfig;
+        let scenario = auvnet_science::scenario::Scenario::default_collab13(&[]).unwrap();
+        let a = scenario.area;
+        let layout = Layout::towed_array(Region {
+            x_min_m: a.x_min_m,
+            x_max_m: a.x_max_m,
+            y_min_m: a.y_min_m,
+            y_max_m: a.y_max_m,
+        })
+        .unwrap();
+        let link = LinkConfig::default();
+        for n in [0, 1, 5, 17, 40] {
+            let report = wire::ContactReport {
+                scan: 3,
+                auv: 1,
+                pose: wire::Pose::default(),
+                contacts: vec![
+                    wire::Contact {
+                        range_m: 1000.0,
+                        bearing_rad: 1.0
+                    };
+                    n
+                ],
+            };
+            let frame = layout.encode(&report, 4096).unwrap();
+            assert_eq!(frame.len() as u64, link.report_bytes(n), "{n} contacts");
+            assert_eq!(layout.frame_bytes(n) as u64, link.report_bytes(n));
+        }
     }
 }

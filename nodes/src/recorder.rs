@@ -13,11 +13,13 @@ use std::time::{Duration, Instant};
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
 use auvnet_report::{write_run, RunFiles};
 use auvnet_science::engine::summarize;
+use auvnet_science::link::links_csv;
 use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::convert::{
-    contacts_from_wire, estimate_from_wire, pose_from_wire, position_from_wire, state_from_wire,
+    contacts_from_wire, estimate_from_wire, link_stats_from_wire, pose_from_wire,
+    position_from_wire, state_from_wire,
 };
 use crate::net::{
     decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
@@ -72,6 +74,7 @@ pub async fn run(
         Pattern::AllSummaries.key_expr(run),
         Pattern::AllPlans.key_expr(run),
         Pattern::AllSnapshots.key_expr(run),
+        Topic::LinkStats.key(run),
     ];
     let mut inbound = Inbound::declare(&session, run, &keys, &me).await?;
     let mut members = Membership::new(node.members());
@@ -86,6 +89,8 @@ pub async fn run(
     let mut decode = DecodeStats::default();
     let stats = &mut decode;
     let mut end_due: Option<Instant> = None;
+    // The channel's latest cumulative link counts (by its sequence number).
+    let mut links: Option<(u64, wire::LinkStats)> = None;
     let mut ended = false;
     while !recording.is_complete() {
         if end_due.is_some_and(|due| Instant::now() >= due) {
@@ -103,6 +108,13 @@ pub async fn run(
                         if let Some(m) = decode_counted::<wire::Truth>(&bytes, &topic, stats) {
                             let hits = m.body.target_contacts.iter().map(|t| (t.auv, t.contact as usize));
                             recording.on_truth(m.header.scan, m.body.target.map(state_from_wire), hits);
+                        }
+                    }
+                    Topic::LinkStats => {
+                        if let Some(m) = decode_counted::<wire::LinkStats>(&bytes, &topic, stats) {
+                            if links.as_ref().is_none_or(|(seq, _)| m.header.seq > *seq) {
+                                links = Some((m.header.seq, m.body));
+                            }
                         }
                     }
                     Topic::End => {
@@ -174,7 +186,13 @@ pub async fn run(
     report.dropped = recording.dropped();
     report.missing = recording.missing().clone();
     if recording.is_complete() {
-        write_outputs(&config, &recording)?;
+        if links.is_none() {
+            tracing::warn!("no link counts from the channel: links.csv has no rows");
+        }
+        let links = links
+            .map(|(_, l)| link_stats_from_wire(&l))
+            .unwrap_or_default();
+        write_outputs(&config, &recording, &links_csv(&links))?;
         report.complete = true;
         if report.missing.is_empty() {
             tracing::info!(scans = report.scans, out = %config.out.display(), "records written");
@@ -195,7 +213,11 @@ pub async fn run(
     Ok(report)
 }
 
-fn write_outputs(config: &RecorderConfig, recording: &Recording) -> Result<(), NodeError> {
+fn write_outputs(
+    config: &RecorderConfig,
+    recording: &Recording,
+    links_csv: &str,
+) -> Result<(), NodeError> {
     let node = &config.node;
     let records = recording.records();
     let summary = summarize(
@@ -214,7 +236,7 @@ fn write_outputs(config: &RecorderConfig, recording: &Recording) -> Result<(), N
             records,
             snapshots: recording.snapshots(),
             summary: &summary,
-            links_csv: None,
+            links_csv: Some(links_csv),
         },
     )?;
     Ok(())

@@ -368,3 +368,78 @@ pub fn declared_fraction(
     root.present().map_err(&err)?;
     Ok(())
 }
+
+/// A named curve of (setting, statistic) points; `None` where the statistic is undefined.
+pub type Curve = (String, Vec<(f64, Option<f64>)>);
+
+/// One statistic against a varied setting, a curve per series (strategy); points where
+/// the statistic is undefined (`None`) break the curve and are left out.
+pub fn against_setting(
+    series: &[Curve],
+    x_desc: &str,
+    y_desc: &str,
+    title: &str,
+    path: &Path,
+) -> Result<()> {
+    register_font()?;
+    let err = drawing_error("the sweep figure");
+    let xs = series.iter().flat_map(|(_, p)| p.iter().map(|&(x, _)| x));
+    let ys = series
+        .iter()
+        .flat_map(|(_, p)| p.iter().filter_map(|&(_, y)| y));
+    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+        (a.min(x), b.max(x))
+    });
+    let y1 = ys.fold(0.0f64, f64::max);
+    let (x0, x1) = if x0 < x1 {
+        (x0, x1)
+    } else {
+        (x0 - 1.0, x0 + 1.0)
+    };
+    let pad = 0.04 * (x1 - x0);
+    let y1 = if y1 > 0.0 { 1.1 * y1 } else { 1.0 };
+    let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(&err)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(14)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0 - pad..x1 + pad, 0.0..y1)
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .axis_desc_style(("sans-serif", 17))
+        .label_style(("sans-serif", 14))
+        .light_line_style(RGBColor(240, 240, 240))
+        .draw()
+        .map_err(&err)?;
+    for (i, (name, points)) in series.iter().enumerate() {
+        let colour = series_colour(i);
+        for run in points
+            .split(|(_, y)| y.is_none())
+            .filter(|run| !run.is_empty())
+        {
+            chart
+                .draw_series(LineSeries::new(
+                    run.iter().map(|&(x, y)| (x, y.unwrap_or_default())),
+                    colour.stroke_width(2),
+                ))
+                .map_err(&err)?;
+        }
+        chart
+            .draw_series(
+                points
+                    .iter()
+                    .filter_map(|&(x, y)| y.map(|y| Circle::new((x, y), 4, colour.filled()))),
+            )
+            .map_err(&err)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
+    }
+    legend(&mut chart, SeriesLabelPosition::UpperLeft).map_err(&err)?;
+    root.present().map_err(&err)?;
+    Ok(())
+}

@@ -1,6 +1,14 @@
 //! One AUV's brain: its replica of the filter and its planner, as a state machine driven by
 //! contact reports (its own and its peers'), giving out its estimate, its plan and its next
 //! pose. The in-process engine and the distributed AUV node run this same code.
+//!
+//! Late reports (a peer's report of an earlier scan, delayed on an acoustic link) are
+//! folded in by out-of-sequence processing: the replica keeps, for the last
+//! `link.out_of_sequence_depth` scans, its filter as it was before each update and the
+//! reports it fused then; a late report is added to its scan and the filter re-run from
+//! there. Every filter draw is seeded by (seed, scan, purpose), so the re-run posterior is
+//! exactly the one an on-time delivery would have given. Older reports are counted and
+//! left out. What the replica said and did at the scans in between stays as it was.
 
 use std::sync::Arc;
 
@@ -9,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::ConfigError;
 use crate::filter::{BernoulliFilter, FilterConfig, ReceiverScan, ScanEstimate};
 use crate::geometry::{Area, Vec2};
+use crate::link::LinkConfig;
 use crate::planner::{
     follow_path, ArcChoice, Plan, PlannerConfig, PlanningContext, Pose, PredictedDensity, Strategy,
 };
@@ -40,6 +49,8 @@ pub struct Mission {
     pub fleet: Vec<AuvConfig>,
     pub declaration_threshold: f64,
     pub detection: ScenarioDetection,
+    /// The links between the AUVs (a perfect network by default).
+    pub link: LinkConfig,
 }
 
 impl Mission {
@@ -58,6 +69,7 @@ impl Mission {
             fleet: scenario.auvs.clone(),
             declaration_threshold: scenario.report.declaration_threshold,
             detection: scenario.detection_model()?,
+            link: scenario.link.clone().unwrap_or_default(),
         })
     }
 
@@ -83,6 +95,21 @@ pub struct AgentStep {
     pub plan: Option<Plan>,
     /// Where it will be at the next ping.
     pub next_pose: Pose,
+    /// Late reports folded in by re-running the filter from an earlier scan.
+    pub replayed: usize,
+    /// Reports it could not use: late beyond the stored scans, duplicates, or for a scan
+    /// still to come.
+    pub unusable: usize,
+}
+
+/// One fused scan, kept for out-of-sequence processing.
+#[derive(Debug, Clone)]
+struct Fused {
+    scan: u64,
+    /// The filter before this scan's update.
+    before: BernoulliFilter,
+    /// The reports fused at this scan, in AUV order.
+    reports: Vec<ContactReport>,
 }
 
 /// One AUV: filter replica, planner, pose.
@@ -96,6 +123,8 @@ pub struct AuvAgent {
     pose: Pose,
     /// NC-NET: the waypoint it heads for.
     path_next: usize,
+    /// The last scans fused, oldest first, at most the replay depth.
+    history: std::collections::VecDeque<Fused>,
 }
 
 impl AuvAgent {
@@ -128,6 +157,7 @@ impl AuvAgent {
             mission,
             filter,
             path_next: 0,
+            history: std::collections::VecDeque::new(),
         })
     }
 
@@ -143,22 +173,79 @@ impl AuvAgent {
         &self.filter
     }
 
-    /// One scan: fuse the reports of `scan` (in AUV order, whatever order they came in),
-    /// then choose the next pose and move there.
-    pub fn step(&mut self, scan: u64, reports: &[ContactReport]) -> AgentStep {
-        let mut ordered: Vec<&ContactReport> = reports.iter().filter(|r| r.scan == scan).collect();
-        // One report per AUV (the first of any duplicates): a report fused twice would
-        // count its likelihood twice.
-        ordered.sort_by_key(|r| r.auv);
-        ordered.dedup_by_key(|r| r.auv);
-        let data: Vec<ReceiverScan> = ordered
+    fn data(&self, reports: &[&ContactReport]) -> Vec<ReceiverScan> {
+        reports
             .iter()
             .map(|r| ReceiverScan {
                 receiver: r.pose.receiver(),
                 source: self.mission.source,
                 contacts: r.contacts.clone(),
             })
-            .collect();
+            .collect()
+    }
+
+    /// Adds late reports (of earlier scans) to the scans they belong to and re-runs the
+    /// filter from the earliest one. Returns (folded in, unusable).
+    fn fold_late(&mut self, late: &[&ContactReport]) -> (usize, usize) {
+        let (mut folded, mut unusable) = (0, 0);
+        let mut earliest: Option<usize> = None;
+        for report in late {
+            let Some(i) = self.history.iter().position(|f| f.scan == report.scan) else {
+                unusable += 1;
+                continue;
+            };
+            let fused = &mut self.history[i].reports;
+            match fused.binary_search_by_key(&report.auv, |r| r.auv) {
+                Ok(_) => unusable += 1,
+                Err(at) => {
+                    fused.insert(at, (*report).clone());
+                    folded += 1;
+                    earliest = Some(earliest.map_or(i, |e: usize| e.min(i)));
+                }
+            }
+        }
+        if let Some(start) = earliest {
+            let mut filter = self.history[start].before.clone();
+            for i in start..self.history.len() {
+                if i > start {
+                    self.history[i].before = filter.clone();
+                }
+                let reports: Vec<&ContactReport> = self.history[i].reports.iter().collect();
+                let data = self.data(&reports);
+                filter.step(self.history[i].scan, &data, &self.mission.detection);
+            }
+            self.filter = filter;
+        }
+        (folded, unusable)
+    }
+
+    /// One scan: fold in any late reports of earlier scans, fuse the reports of `scan`
+    /// (in AUV order, whatever order they came in), then choose the next pose and move
+    /// there.
+    pub fn step(&mut self, scan: u64, reports: &[ContactReport]) -> AgentStep {
+        let mut late: Vec<&ContactReport> = reports.iter().filter(|r| r.scan < scan).collect();
+        late.sort_by_key(|r| (r.scan, r.auv));
+        let early = reports.iter().filter(|r| r.scan > scan).count();
+        let (replayed, unusable) = self.fold_late(&late);
+        let mut ordered: Vec<&ContactReport> = reports.iter().filter(|r| r.scan == scan).collect();
+        // One report per AUV (the first of any duplicates): a report fused twice would
+        // count its likelihood twice.
+        ordered.sort_by_key(|r| r.auv);
+        let before_dedup = ordered.len();
+        ordered.dedup_by_key(|r| r.auv);
+        let duplicates = before_dedup - ordered.len();
+        let data = self.data(&ordered);
+        let depth = self.mission.link.replay_depth() as usize;
+        if depth > 0 {
+            self.history.push_back(Fused {
+                scan,
+                before: self.filter.clone(),
+                reports: ordered.iter().map(|r| (*r).clone()).collect(),
+            });
+            while self.history.len() > depth {
+                self.history.pop_front();
+            }
+        }
         let estimate = self.filter.step(scan, &data, &self.mission.detection);
 
         let (plan, next_pose) = match self.strategy.horizon(&self.mission.planner) {
@@ -186,6 +273,8 @@ impl AuvAgent {
             estimate,
             plan,
             next_pose,
+            replayed,
+            unusable: unusable + early + duplicates,
         }
     }
 
@@ -229,5 +318,100 @@ impl AuvAgent {
             .map_or(self.pose, |r| r.pose);
         let others: Vec<&[Pose]> = earlier.iter().map(|p| p.poses.as_slice()).collect();
         context.plan(own, &others)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::World;
+
+    /// The default scenario, small, with an acoustic link so that replicas keep scans to
+    /// re-run (the link itself is not used here: the tests hand reports over directly).
+    fn mission() -> (Scenario, Arc<Mission>) {
+        let scenario = Scenario::default_collab13(&[
+            ("scans", "8"),
+            ("filter.particles", "1000"),
+            ("filter.births", "200"),
+            ("link.acoustic.bit_rate_bps", "5000"),
+            ("link.out_of_sequence_depth", "2"),
+        ])
+        .unwrap();
+        let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
+        (scenario, mission)
+    }
+
+    /// Both AUVs' reports of every scan, NC-NET (their paths do not depend on the data).
+    fn reports(scenario: &Scenario, mission: &Arc<Mission>, seed: u64) -> Vec<[ContactReport; 2]> {
+        let world = World::new(scenario, seed);
+        let mut movers: Vec<AuvAgent> = (0..2)
+            .map(|id| AuvAgent::new(id, mission.clone(), Strategy::Ncnet, seed).unwrap())
+            .collect();
+        (1..=scenario.scans)
+            .map(|scan| {
+                let pair = [0, 1].map(|i| {
+                    let agent = &movers[i];
+                    let drawn =
+                        world.contacts(seed, scan, agent.id(), agent.pose(), &mission.detection);
+                    ContactReport {
+                        auv: agent.id(),
+                        scan,
+                        pose: agent.pose(),
+                        contacts: drawn.contacts,
+                    }
+                });
+                for m in &mut movers {
+                    m.step(scan, &pair);
+                }
+                pair
+            })
+            .collect()
+    }
+
+    /// AUV 1's report of scan 3 reaches AUV 0 at scan 5: folded in by re-running scans 3
+    /// and 4, the replica's posterior at scan 5 is exactly the one of an on-time delivery.
+    #[test]
+    fn a_late_report_folded_in_out_of_sequence_equals_its_on_time_delivery() {
+        let (scenario, mission) = mission();
+        let all = reports(&scenario, &mission, 11);
+        let mut on_time = AuvAgent::new(0, mission.clone(), Strategy::Ncnet, 11).unwrap();
+        let mut late = on_time.clone();
+        for (i, pair) in all.iter().enumerate() {
+            let scan = i as u64 + 1;
+            let a = on_time.step(scan, pair);
+            let heard: Vec<ContactReport> = match scan {
+                3 => vec![pair[0].clone()],
+                5 => vec![pair[0].clone(), pair[1].clone(), all[2][1].clone()],
+                _ => pair.to_vec(),
+            };
+            let b = late.step(scan, &heard);
+            match scan {
+                3 | 4 => assert_ne!(a.estimate, b.estimate, "scan {scan}: it is missing"),
+                _ => assert_eq!(a.estimate, b.estimate, "scan {scan}"),
+            }
+            assert_eq!(b.replayed, usize::from(scan == 5));
+            assert_eq!(b.unusable, 0);
+        }
+    }
+
+    /// A report older than the stored scans is left out and counted; a duplicate too.
+    #[test]
+    fn reports_older_than_the_replay_depth_are_unusable() {
+        let (scenario, mission) = mission();
+        let all = reports(&scenario, &mission, 12);
+        let mut agent = AuvAgent::new(0, mission.clone(), Strategy::Ncnet, 12).unwrap();
+        for (i, pair) in all.iter().enumerate().take(5) {
+            let scan = i as u64 + 1;
+            let mut heard = vec![pair[0].clone()];
+            if scan == 5 {
+                // Scan 2 is three scans back, beyond a depth of 2; scan 4's own report is
+                // already fused.
+                heard.push(all[1][1].clone());
+                heard.push(all[3][0].clone());
+            }
+            let step = agent.step(scan, &heard);
+            assert_eq!(step.unusable, if scan == 5 { 2 } else { 0 });
+            assert_eq!(step.replayed, 0);
+        }
     }
 }

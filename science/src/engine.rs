@@ -1,7 +1,12 @@
 //! The in-process engine: the whole scan loop of a run in one process (world, every AUV's
-//! agent, a perfect network between them), producing the per-scan records and the summary
+//! agent, the link model between them), producing the per-scan records and the summary
 //! that the distributed runtime must reproduce.
+//!
+//! Each scan, every AUV's report goes through [`LinkModel::scan`]: a report delivered in
+//! time is fused at its own scan, one delivered `n` scans late is handed to the receiver
+//! at scan + n (which folds it in out of sequence), and a blocked one never arrives.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
@@ -11,6 +16,7 @@ use crate::config::ConfigError;
 use crate::declaration::declaration_scan;
 use crate::filter::ScanEstimate;
 use crate::geometry::Vec2;
+use crate::link::{Fate, LinkCounts, LinkModel, Transmission};
 use crate::planner::{Pose, Strategy};
 use crate::scenario::Scenario;
 use crate::sensor::Contact;
@@ -79,6 +85,13 @@ pub struct RunSummary {
     /// target from one on clutter or a ghost.
     pub declaration_error_m: Option<f64>,
     pub declaration_threshold: f64,
+    /// Replica divergence: per scan the largest difference in presence between two
+    /// replicas, averaged over the scans, and its largest value.
+    pub replica_presence_divergence_mean: f64,
+    pub replica_presence_divergence_max: f64,
+    /// Per scan with the target present the largest distance between two replicas'
+    /// posterior means; the median over those scans (`None` for a single AUV).
+    pub replica_position_divergence_median_m: Option<f64>,
 }
 
 /// The records and summary of a run.
@@ -87,6 +100,25 @@ pub struct RunOutcome {
     pub records: Vec<ScanRecord>,
     pub snapshots: Vec<Snapshot>,
     pub summary: RunSummary,
+    /// Every directed link's counts.
+    pub links: BTreeMap<(u32, u32), LinkCounts>,
+}
+
+impl ScanRecord {
+    /// How far the replicas of this scan disagree: the largest difference in presence and
+    /// the largest distance between posterior means (both 0 for fewer than two).
+    pub fn divergence(&self) -> (f64, f64) {
+        let mut presence: f64 = 0.0;
+        let mut distance: f64 = 0.0;
+        for (i, a) in self.auvs.iter().enumerate() {
+            for b in &self.auvs[i + 1..] {
+                presence = presence.max((a.estimate.presence - b.estimate.presence).abs());
+                distance =
+                    distance.max((a.estimate.mean_position() - b.estimate.mean_position()).norm());
+            }
+        }
+        (presence, distance)
+    }
 }
 
 /// Particles kept per snapshot: enough to show the shape of the posterior.
@@ -102,9 +134,13 @@ pub fn run(
     mut on_scan: impl FnMut(&ScanRecord),
 ) -> Result<RunOutcome, ConfigError> {
     let world = World::new(scenario, seed);
-    let mut agents: Vec<AuvAgent> = (0..mission.fleet.len() as u32)
+    let fleet = mission.fleet.len();
+    let mut agents: Vec<AuvAgent> = (0..fleet as u32)
         .map(|id| AuvAgent::new(id, mission.clone(), strategy, seed))
         .collect::<Result<_, _>>()?;
+    let mut link = LinkModel::new(mission.link.clone(), fleet, seed, mission.period_s())?;
+    // Per receiver: the scan at which a peer's report is handed over -> the reports.
+    let mut in_flight: Vec<BTreeMap<u64, Vec<ContactReport>>> = vec![BTreeMap::new(); fleet];
     let mut records = Vec::with_capacity(scenario.scans as usize);
     let mut snapshots = Vec::new();
     for scan in 1..=scenario.scans {
@@ -122,12 +158,32 @@ pub fn run(
                 contacts: d.contacts.clone(),
             })
             .collect();
+        let transmissions: Vec<Transmission> = reports
+            .iter()
+            .map(|r| Transmission {
+                from: r.auv,
+                bytes: mission.link.report_bytes(r.contacts.len()),
+                position: r.pose.position,
+            })
+            .collect();
+        let receivers: Vec<Vec2> = reports.iter().map(|r| r.pose.position).collect();
+        for delivery in link.scan(scan, &transmissions, &receivers) {
+            if let Fate::Delivered { late_scans, .. } = delivery.fate {
+                in_flight[delivery.to as usize]
+                    .entry(scan + late_scans)
+                    .or_default()
+                    .push(reports[delivery.from as usize].clone());
+            }
+        }
         let truth = world.truth(scan);
         let auvs: Vec<AuvScanRecord> = agents
             .iter_mut()
             .zip(reports.iter().zip(&drawn))
-            .map(|(agent, (report, d))| {
-                let step = agent.step(scan, &reports);
+            .zip(&mut in_flight)
+            .map(|((agent, (report, d)), inbox)| {
+                let mut heard = vec![report.clone()];
+                heard.extend(inbox.remove(&scan).unwrap_or_default());
+                let step = agent.step(scan, &heard);
                 AuvScanRecord {
                     auv: agent.id(),
                     pose: report.pose,
@@ -158,6 +214,7 @@ pub fn run(
         records,
         snapshots,
         summary,
+        links: link.counts().clone(),
     })
 }
 
@@ -234,7 +291,28 @@ pub fn summarize(
                 .map(|e| e.presence)
         })
         .collect();
+    let divergence: Vec<(f64, f64)> = records.iter().map(ScanRecord::divergence).collect();
+    let presence_divergence = divergence.iter().map(|d| d.0);
+    let mut position_divergence: Vec<f64> = records
+        .iter()
+        .zip(&divergence)
+        .filter(|(r, _)| r.truth.is_some() && r.auvs.len() > 1)
+        .map(|(_, d)| d.1)
+        .collect();
+    position_divergence.sort_by(f64::total_cmp);
+    let median = |v: &[f64]| match v.len() {
+        0 => None,
+        n if n % 2 == 1 => Some(v[n / 2]),
+        n => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
+    };
     RunSummary {
+        replica_presence_divergence_mean: if records.is_empty() {
+            0.0
+        } else {
+            presence_divergence.clone().sum::<f64>() / records.len() as f64
+        },
+        replica_presence_divergence_max: presence_divergence.fold(0.0, f64::max),
+        replica_position_divergence_median_m: median(&position_divergence),
         scenario: scenario.to_string(),
         strategy,
         seed,
@@ -393,6 +471,71 @@ mod tests {
                 never.position_error_after_declaration_m
             ),
             (None, None)
+        );
+    }
+
+    #[test]
+    fn a_link_that_drops_nothing_gives_exactly_the_perfect_network() {
+        let perfect = short_scenario(&[]);
+        let zero = short_scenario(&[("link.drop_percentage", "0"), ("link.comms_range", "1e9")]);
+        for strategy in [Strategy::Cnet, Strategy::Coordinated] {
+            let a = run_once(&perfect, strategy, 5);
+            let b = run_once(&zero, strategy, 5);
+            assert_eq!(a.records, b.records, "{strategy}");
+            for (&(from, to), c) in &b.links {
+                assert_eq!((c.sent, c.delivered), (15, 15), "{from}->{to}");
+            }
+            assert!(b.records.iter().all(|r| r.divergence() == (0.0, 0.0)));
+            assert_eq!(b.summary.replica_presence_divergence_max, 0.0);
+        }
+    }
+
+    /// Every report dropped: each replica fuses its own contacts only, exactly as a fleet
+    /// of one would (NC-NET, so that its path does not depend on what it heard), and the
+    /// replicas drift apart.
+    #[test]
+    fn a_link_that_drops_everything_leaves_each_auv_alone() {
+        let lost = short_scenario(&[("link.drop_percentage", "100")]);
+        let out = run_once(&lost, Strategy::Ncnet, 6);
+        assert_eq!(out.records.len(), 15);
+        for c in out.links.values() {
+            assert_eq!((c.sent, c.delivered), (15, 0));
+            assert_eq!(c.blocked(crate::link::BlockReason::Dropped), 15);
+        }
+        let alone = run_once(&short_scenario(&[("fleet.size", "1")]), Strategy::Ncnet, 6);
+        for (a, b) in out.records.iter().zip(&alone.records) {
+            assert_eq!(a.auvs[0], b.auvs[0], "scan {}", a.scan);
+        }
+        assert!(out.summary.replica_presence_divergence_max > 0.0);
+    }
+
+    /// Reports delayed past the update deadline reach the peer a scan late and are folded
+    /// in out of sequence; with no depth to fold them in, they are counted late and lost.
+    #[test]
+    fn late_reports_are_folded_in_out_of_sequence_or_counted_late() {
+        let late = [
+            ("link.update_deadline_s", "0.5"),
+            ("link.acoustic.bit_rate_bps", "1000"),
+        ];
+        let folded = run_once(&short_scenario(&late), Strategy::Ncnet, 7);
+        for c in folded.links.values() {
+            assert_eq!((c.sent, c.delivered), (15, 15));
+        }
+        let mut no_depth = late.to_vec();
+        no_depth.push(("link.out_of_sequence_depth", "0"));
+        let dropped = run_once(&short_scenario(&no_depth), Strategy::Ncnet, 7);
+        for c in dropped.links.values() {
+            assert_eq!(c.blocked(crate::link::BlockReason::Late), 15);
+        }
+        // Folding the late reports in changes the posteriors from scan 2 on, and brings
+        // the replicas closer than dropping them does.
+        assert_ne!(
+            folded.records[5].auvs[0].estimate,
+            dropped.records[5].auvs[0].estimate
+        );
+        assert!(
+            folded.summary.replica_presence_divergence_mean
+                < dropped.summary.replica_presence_divergence_mean
         );
     }
 }

@@ -15,7 +15,7 @@ pub mod detection;
 pub mod engine;
 pub mod filter;
 pub mod geometry;
-
+pub mod link;
 pub mod planner;
 pub mod records;
 pub mod rng;

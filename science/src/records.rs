@@ -10,16 +10,18 @@ use crate::engine::ScanRecord;
 pub fn scans_csv(records: &[ScanRecord]) -> String {
     let mut csv = String::from(
         "scan,auv,presence,est_x,est_y,auv_x,auv_y,auv_heading,target_present,true_x,true_y,\
-         predicted_presence,est_vx,est_vy,est_sd_x,est_sd_y,effective_sample_size,contacts,target_detected,plan_cost\n",
+         predicted_presence,est_vx,est_vy,est_sd_x,est_sd_y,effective_sample_size,contacts,target_detected,plan_cost,\
+         replica_presence_divergence,replica_position_divergence_m\n",
     );
     for record in records {
         let truth = record.truth;
+        let (presence_divergence, position_divergence) = record.divergence();
         for a in &record.auvs {
             let e = &a.estimate;
             let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.3}"));
             let _ = writeln!(
                 csv,
-                "{},{},{:.6},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{:.6},{:.4},{:.4},{:.2},{:.2},{:.1},{},{},{}",
+                "{},{},{:.6},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{:.6},{:.4},{:.4},{:.2},{:.2},{:.1},{},{},{},{:.6},{:.2}",
                 record.scan,
                 a.auv,
                 e.presence,
@@ -40,6 +42,8 @@ pub fn scans_csv(records: &[ScanRecord]) -> String {
                 a.contacts.len(),
                 u8::from(a.target_contact.is_some()),
                 opt(a.plan_cost),
+                presence_divergence,
+                position_divergence,
             );
         }
     }

@@ -27,6 +27,8 @@ pub enum Purpose {
     TruthMotion,
     /// One receiver's contacts (detection draw, noise, clutter).
     Contacts { receiver: u32 },
+    /// One directed link's delivery draws (drop, frame error).
+    Link { from: u32, to: u32 },
 }
 
 impl Purpose {
@@ -39,6 +41,7 @@ impl Purpose {
             Purpose::PlannerPrediction => 8,
             Purpose::TruthMotion => 16,
             Purpose::Contacts { receiver } => (1 << 32) | u64::from(receiver),
+            Purpose::Link { from, to } => (2 << 32) | (u64::from(from) << 16) | u64::from(to),
         }
     }
 }

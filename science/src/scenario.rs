@@ -12,6 +12,7 @@ use crate::declaration::DEFAULT_DECLARATION_THRESHOLD;
 use crate::detection::{ConstantDetection, DetectionModel, RangeDetection};
 use crate::filter::FilterConfig;
 use crate::geometry::{Area, Vec2};
+use crate::link::LinkConfig;
 use crate::planner::PlannerConfig;
 use crate::sensor::{Receiver, SensorModel};
 use crate::target::{State, TargetModel};
@@ -53,6 +54,9 @@ pub struct Scenario {
     pub navigation: NavigationConfig,
     #[serde(default)]
     pub report: ReportConfig,
+    /// The links between the AUVs (SPEC section 7); absent: a perfect network.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub link: Option<LinkConfig>,
     /// How the fleet is resized (`fleet.size`, or `--auvs N`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fleet: Option<FleetConfig>,
@@ -316,6 +320,10 @@ impl Scenario {
             .map_err(|e| e.within("report"))?;
         if self.auvs.is_empty() {
             return Err(ConfigError::new("auv", "the fleet needs at least one AUV"));
+        }
+        if let Some(link) = &self.link {
+            // Its errors already name `link.<field>`.
+            link.validate(self.auvs.len())?;
         }
         let terrain = self.terrain();
         for (i, auv) in self.auvs.iter().enumerate() {

@@ -84,6 +84,7 @@ fn decode_everything(bytes: &[u8], stats: &mut DecodeStats) {
     stats.record(&decode::<LinkStats>(bytes));
     stats.record(&decode::<Snapshot>(bytes));
     stats.record(&decode::<RunEnd>(bytes));
+    stats.record(&decode::<LinkClosed>(bytes));
     stats.record(&decode_any(bytes));
 }
 
@@ -117,6 +118,7 @@ round_trips!(
     link_stats_round_trip: LinkStats from link_stats,
     snapshot_round_trips: Snapshot from snapshot,
     run_end_round_trips: RunEnd from run_end,
+    link_closed_round_trips: LinkClosed from link_closed,
 );
 
 proptest! {
@@ -131,19 +133,19 @@ proptest! {
     fn random_bytes_never_panic_nor_allocate_much(bytes in vec(any::<u8>(), 0..4096)) {
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 11);
+        prop_assert_eq!(stats.decoded + stats.failures(), 12);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
     /// Random bytes behind a valid version and kind, so that the header and body decoders
     /// see them rather than the version check.
     #[test]
-    fn random_bodies_never_panic(kind in 0u8..=11, rest in vec(any::<u8>(), 0..4096)) {
+    fn random_bodies_never_panic(kind in 0u8..=12, rest in vec(any::<u8>(), 0..4096)) {
         let mut bytes = vec![SCHEMA_VERSION as u8, kind];
         bytes.extend(rest);
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 11);
+        prop_assert_eq!(stats.decoded + stats.failures(), 12);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
@@ -222,7 +224,7 @@ fn wrong_and_unknown_kinds() {
             expected: MsgKind::Nav
         })
     );
-    for tag in [0u8, 11, 200, 255] {
+    for tag in [0u8, 12, 200, 255] {
         let bytes = raw((SCHEMA_VERSION, tag, header(), Ping::default()));
         assert_eq!(decode_any(&bytes), Err(DecodeError::UnknownKind(tag)));
         assert_eq!(
