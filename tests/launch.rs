@@ -293,6 +293,9 @@ fn a_killed_auv_leaves_the_run_written_without_it_and_the_launch_failing() {
     assert!(count("1") < scans as usize, "auv 1 died: {}", count("1"));
     let summary: serde_json::Value = serde_json::from_slice(&read(&out, "summary.json")).unwrap();
     assert_eq!(summary["scans"], scans);
+    for figure in ["presence.png", "trajectories.png", "posterior_k004.png"] {
+        assert!(out.join(figure).is_file(), "{figure} not drawn");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -4,7 +4,8 @@
 //! on any port and connects to it, and gossip makes the full mesh. Each node's log lines
 //! reach stderr prefixed with its name. The launch ends when the recorder has written the
 //! run (then every other node leaves on its own), on Ctrl-C or SIGTERM (forwarded to every
-//! node), or when the source or recorder fails; it exits non-zero if any node failed.
+//! node), or when the source, world, channel or recorder exits before the recorder is done
+//! (the run cannot complete without them); it exits non-zero if any node failed.
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -115,6 +116,15 @@ pub fn launch(args: &LaunchArgs) -> Result<()> {
 pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     // Fails here, with the file and field, rather than in every node.
     let scenario = args.scenario.load()?;
+    let timeout = match args.timeout_s {
+        Some(t) if !(t.is_finite() && t > 0.0) => {
+            bail!("--timeout-s {t}: must be a positive number of seconds")
+        }
+        t => t.map(Duration::from_secs_f64),
+    };
+    if args.realtime && !(args.warp.is_finite() && args.warp > 0.0) {
+        bail!("--warp {}: must be a positive number", args.warp);
+    }
     let bin_dir = node_bin_dir()?;
     let logs = args.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -175,6 +185,10 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let started = Instant::now();
     let mut fleet = Fleet::default();
     for (name, bin, extra) in specs {
+        let log = logs.join(format!("{name}.log"));
+        let file =
+            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let file = Arc::new(std::sync::Mutex::new(file));
         let mut command = Command::new(bin_dir.join(&bin));
         command
             .args(&common)
@@ -185,10 +199,6 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         let mut child = command
             .spawn()
             .with_context(|| format!("starting {}", bin_dir.join(&bin).display()))?;
-        let log = logs.join(format!("{name}.log"));
-        let file =
-            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
-        let file = Arc::new(std::sync::Mutex::new(file));
         let mut pumps = Vec::new();
         if let Some(out) = child.stdout.take() {
             pumps.push(pump(name.clone(), out, file.clone(), echo));
@@ -201,10 +211,10 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             child,
             status: None,
             pumps,
+            killed: false,
         });
     }
 
-    let timeout = args.timeout_s.map(Duration::from_secs_f64);
     let mut interrupted = false;
     let mut leaving_since: Option<Instant> = None;
     loop {
@@ -212,11 +222,11 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         if fleet.all_exited() {
             break;
         }
-        let core_failed = fleet
-            .nodes
-            .iter()
-            .any(|n| (n.name == "source" || n.name == "recorder") && n.failed());
         let recorder_done = fleet.exited("recorder");
+        let core_failed = fleet.nodes.iter().any(|n| {
+            let core = matches!(n.name.as_str(), "source" | "world" | "channel" | "recorder");
+            core && (n.failed() || (n.status.is_some() && !recorder_done))
+        });
         if stop.load(Ordering::SeqCst) && !interrupted {
             interrupted = true;
             tracing::warn!("stopping every node");
@@ -230,7 +240,9 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             fleet.terminate();
             leaving_since = Some(Instant::now());
         } else if core_failed && leaving_since.is_none() {
-            eprintln!("[launch] the source or the recorder failed: stopping every node");
+            eprintln!(
+                "[launch] a core node (source, world, channel, recorder) is gone: stopping every node"
+            );
             fleet.terminate();
             leaving_since = Some(Instant::now());
         } else if recorder_done && leaving_since.is_none() {
@@ -238,9 +250,14 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             leaving_since = Some(Instant::now());
         }
         if leaving_since.is_some_and(|t| t.elapsed() > LEAVE_GRACE) {
-            for node in fleet.nodes.iter_mut().filter(|n| n.status.is_none()) {
+            for node in fleet
+                .nodes
+                .iter_mut()
+                .filter(|n| n.status.is_none() && !n.killed)
+            {
                 eprintln!("[launch] {} did not leave: killing it", node.name);
                 let _ = node.child.kill();
+                node.killed = true;
             }
         }
         std::thread::sleep(Duration::from_millis(20));
@@ -277,6 +294,7 @@ struct Node {
     child: Child,
     status: Option<ExitStatus>,
     pumps: Vec<std::thread::JoinHandle<()>>,
+    killed: bool,
 }
 
 impl Node {

@@ -281,15 +281,23 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         .collect::<Result<Vec<_>, _>>()
         .context("building the mission")?;
 
-    let mut thresholds = vec![base.report.declaration_threshold];
     for &t in &args.thresholds {
         if !(0.0..1.0).contains(&t) {
             bail!("--thresholds: {t} is not a probability in [0, 1)");
         }
-        if !thresholds.contains(&t) {
-            thresholds.push(t);
-        }
     }
+    // Each scenario's own threshold first (a point may vary it), then the extra ones.
+    let thresholds_of = |scenario: &Scenario| {
+        let mut thresholds = vec![scenario.report.declaration_threshold];
+        for &t in &args.thresholds {
+            if !thresholds.contains(&t) {
+                thresholds.push(t);
+            }
+        }
+        thresholds
+    };
+    let thresholds = thresholds_of(&base);
+    let all_thresholds: Vec<Vec<f64>> = scenarios.iter().map(|(_, s)| thresholds_of(s)).collect();
     let jobs: Vec<(usize, Strategy, u64)> = (0..scenarios.len())
         .flat_map(|i| {
             args.strategies.iter().flat_map(move |&s| {
@@ -306,7 +314,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             let outcome = engine::run(scenario, missions[i].clone(), strategy, seed, |_| {});
             progress.inc(1);
             outcome.map(|o| {
-                thresholds
+                all_thresholds[i]
                     .iter()
                     .map(|&t| engine::summarize(&scenario.name, strategy, seed, t, &o.records))
                     .collect()
@@ -315,9 +323,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         .collect::<Result<_, _>>()?;
     progress.finish_and_clear();
 
-    let radius = base.report.on_target_radius_m;
     // Per scenario, per threshold: the statistics of every strategy.
     let stats_of = |index: usize, t: usize| -> StatsByStrategy {
+        let radius = scenarios[index].1.report.on_target_radius_m;
         args.strategies
             .iter()
             .map(|&strategy| {
@@ -364,7 +372,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         )?;
     }
     let by_threshold_of = |index: usize| {
-        thresholds
+        all_thresholds[index]
             .iter()
             .enumerate()
             .skip(1)

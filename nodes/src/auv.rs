@@ -15,8 +15,8 @@ use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::convert::{
-    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_to_wire, position_to_wire,
-    report_from_wire, report_to_wire,
+    contacts_from_wire, estimate_to_wire, finite_report, plan_to_wire, pose_to_wire,
+    position_to_wire, report_from_wire, report_to_wire,
 };
 use crate::inbox::Inbox;
 use crate::net::{
@@ -123,7 +123,14 @@ pub async fn run(
                 "fused"
             );
         }
-        if report.scans == scans && !members.is_alive(&NodeName::recorder()) {
+        // Done with the last scan, or behind when the recorder has written the run.
+        if members.complete() && !members.is_alive(&NodeName::recorder()) {
+            if report.scans < scans {
+                tracing::warn!(
+                    scans = report.scans,
+                    "the run was written before this AUV caught up"
+                );
+            }
             break;
         }
         tokio::select! {
@@ -154,7 +161,7 @@ pub async fn run(
                     let Some(m) = decode_counted::<wire::ContactReport>(&bytes, &topic, &mut report.decode) else {
                         continue;
                     };
-                    if m.body.auv != from || from == id {
+                    if m.body.auv != from || from == id || !finite_report(&m.body) {
                         report.rejected += 1;
                         continue;
                     }

@@ -10,7 +10,7 @@ use auvnet_science::link::LinkModel;
 use tokio::sync::watch;
 use zenoh::Session;
 
-use crate::convert::{link_stats_to_wire, report_from_wire, report_to_wire};
+use crate::convert::{finite_report, link_stats_to_wire, report_from_wire, report_to_wire};
 use crate::net::{
     decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
     NodeError, Outbox,
@@ -45,8 +45,8 @@ pub async fn run(
     let start = (0..fleet as u32)
         .map(|a| mission.start_pose(a).position)
         .collect();
-    // A quarter of the source's deadline: the AUVs wait half of it for the channel's word.
-    let mut router = Router::new(link, start, config.scan_deadline / 4);
+    // Less than the AUVs wait for the channel's word (half the source's deadline).
+    let mut router = Router::new(link, start, config.scan_deadline * 2 / 5);
     let mut report = ChannelReport::default();
     loop {
         if members.complete() && !members.is_alive(&NodeName::recorder()) {
@@ -62,6 +62,10 @@ pub async fn run(
                         continue;
                     };
                     if env.body.auv != auv {
+                        report.rejected += 1;
+                        continue;
+                    }
+                    if !finite_report(&env.body) {
                         report.rejected += 1;
                         continue;
                     }
@@ -108,7 +112,8 @@ pub async fn run(
         }
         if decided {
             let stats = link_stats_to_wire(router.counts());
-            out.put(&Topic::LinkStats, 0, stats).await?;
+            // Stamped with the last scan decided: the recorder waits for the last one.
+            out.put(&Topic::LinkStats, router.decided(), stats).await?;
         }
     }
     report.links = link_stats_to_wire(router.counts());

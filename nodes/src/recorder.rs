@@ -89,10 +89,14 @@ pub async fn run(
     let mut decode = DecodeStats::default();
     let stats = &mut decode;
     let mut end_due: Option<Instant> = None;
-    // The channel's latest cumulative link counts (by its sequence number).
+    // The channel's latest cumulative link counts, with the last scan they include.
     let mut links: Option<(u64, wire::LinkStats)> = None;
     let mut ended = false;
-    while !recording.is_complete() {
+    let scans = node.scenario.scans;
+    let links_final = |links: &Option<(u64, wire::LinkStats)>| {
+        links.as_ref().is_some_and(|(scan, _)| *scan >= scans)
+    };
+    while !(recording.is_complete() && links_final(&links)) {
         if end_due.is_some_and(|due| Instant::now() >= due) {
             recording.finish();
             ended = true;
@@ -112,8 +116,8 @@ pub async fn run(
                     }
                     Topic::LinkStats => {
                         if let Some(m) = decode_counted::<wire::LinkStats>(&bytes, &topic, stats) {
-                            if links.as_ref().is_none_or(|(seq, _)| m.header.seq > *seq) {
-                                links = Some((m.header.seq, m.body));
+                            if links.as_ref().is_none_or(|(scan, _)| m.header.scan >= *scan) {
+                                links = Some((m.header.scan, m.body));
                             }
                         }
                     }

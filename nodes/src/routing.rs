@@ -162,6 +162,11 @@ impl Router {
         }
     }
 
+    /// The last scan decided (0 before the first).
+    pub fn decided(&self) -> u64 {
+        self.next - 1
+    }
+
     /// Every directed link's counts.
     pub fn counts(&self) -> &BTreeMap<(u32, u32), LinkCounts> {
         self.link.counts()

@@ -2,7 +2,9 @@
 //! scan `k` are drawn when both the ping of `k` and `a`'s navigation "done with scan
 //! k - 1" (the pose it pings from) have arrived, in whichever order. The truth of scan `k`
 //! is published once every live AUV's contacts of `k` have been drawn, because it says
-//! which AUVs heard the target.
+//! which AUVs heard the target; or, if an AUV is behind, when the next ping goes out or the
+//! schedule ends without it. Contacts drawn for a scan whose truth is out already publish
+//! it again, with the late AUV's hit added, so that the recorder still gets a whole row.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -48,7 +50,33 @@ impl Sensing {
         if (1..=self.scans).contains(&scan) {
             self.pinged.insert(scan);
         }
-        self.tasks()
+        let mut tasks = self.tasks();
+        // The schedule moved on: the earlier scans' truths wait for nobody any more.
+        tasks.extend(self.flush(|s| s < scan));
+        tasks
+    }
+
+    /// The schedule is over: every pinged scan's truth goes out.
+    pub fn on_end(&mut self) -> Vec<WorldTask> {
+        let mut tasks = self.tasks();
+        tasks.extend(self.flush(|_| true));
+        tasks
+    }
+
+    fn flush(&mut self, due: impl Fn(u64) -> bool) -> Vec<WorldTask> {
+        let scans: Vec<u64> = self
+            .pinged
+            .iter()
+            .copied()
+            .filter(|&s| due(s) && !self.truth_sent.contains(&s))
+            .collect();
+        scans
+            .into_iter()
+            .map(|scan| {
+                self.truth_sent.insert(scan);
+                WorldTask::Truth { scan }
+            })
+            .collect()
     }
 
     /// AUV `auv` is done with scan `done` and pings scan `done + 1` from `pose`; the first
@@ -80,6 +108,9 @@ impl Sensing {
             let pose = self.poses.remove(&(auv, scan)).expect("listed above");
             if self.drawn.entry(scan).or_default().insert(auv) {
                 tasks.push(WorldTask::Contacts { auv, scan, pose });
+                if self.truth_sent.contains(&scan) {
+                    tasks.push(WorldTask::Truth { scan });
+                }
             }
         }
         for &scan in &self.pinged {
@@ -149,5 +180,31 @@ mod tests {
         assert!(s.on_ping(7).is_empty());
         assert!(s.on_nav(0, 2, pose(1.0)).is_empty());
         assert!(s.on_nav(5, 0, pose(1.0)).is_empty());
+    }
+
+    /// AUV 1 is behind: the truth of scan 1 goes out with the next ping, and again when
+    /// AUV 1's contacts of scan 1 are drawn at last; the last scan's at the end.
+    #[test]
+    fn the_truth_does_not_wait_for_an_auv_that_is_behind() {
+        let mut s = Sensing::new(2, [0, 1]);
+        s.on_ping(1);
+        assert_eq!(s.on_nav(0, 0, pose(1.0)).len(), 1);
+        s.on_nav(0, 1, pose(1.0));
+        let tasks = s.on_ping(2);
+        assert!(tasks.contains(&WorldTask::Truth { scan: 1 }), "{tasks:?}");
+        let late = s.on_nav(1, 0, pose(2.0));
+        assert_eq!(
+            late,
+            vec![
+                WorldTask::Contacts {
+                    auv: 1,
+                    scan: 1,
+                    pose: pose(2.0)
+                },
+                WorldTask::Truth { scan: 1 }
+            ]
+        );
+        assert_eq!(s.on_end(), vec![WorldTask::Truth { scan: 2 }]);
+        assert!(s.on_end().is_empty());
     }
 }

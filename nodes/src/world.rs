@@ -3,12 +3,14 @@
 
 use std::collections::BTreeMap;
 
-use auvnet_msgs::{self as wire, DecodeStats, Nav, NodeName, Pattern, Ping, TargetContact, Topic};
+use auvnet_msgs::{
+    self as wire, DecodeStats, Nav, NodeName, Pattern, Ping, RunEnd, TargetContact, Topic,
+};
 use auvnet_science::world::World;
 use tokio::sync::watch;
 use zenoh::Session;
 
-use crate::convert::{contacts_to_wire, pose_from_wire, state_to_wire};
+use crate::convert::{contacts_to_wire, finite_pose, pose_from_wire, state_to_wire};
 use crate::net::{
     decode_counted, shutdown_requested, Event, Inbound, Membership, NodeConfig, NodeError, Outbox,
 };
@@ -37,6 +39,7 @@ pub async fn run(
     let world = World::new(&config.scenario, config.seed);
     let keys = [
         Topic::Ping.key(&config.run),
+        Topic::End.key(&config.run),
         Pattern::AllNav.key_expr(&config.run),
     ];
     let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
@@ -46,8 +49,7 @@ pub async fn run(
     let mut hits: BTreeMap<u64, Vec<TargetContact>> = BTreeMap::new();
     let mut report = WorldReport::default();
     loop {
-        let done = report.truths_sent == config.scenario.scans;
-        if done && members.complete() && !members.is_alive(&NodeName::recorder()) {
+        if members.complete() && !members.is_alive(&NodeName::recorder()) {
             break;
         }
         let tasks = tokio::select! {
@@ -60,9 +62,15 @@ pub async fn run(
                         None => Vec::new(),
                     }
                 }
+                Some(Event::Sample { topic: Topic::End, bytes }) => {
+                    match decode_counted::<RunEnd>(&bytes, &Topic::End, &mut report.decode) {
+                        Some(_) => sensing.on_end(),
+                        None => Vec::new(),
+                    }
+                }
                 Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
                     match decode_counted::<Nav>(&bytes, &topic, &mut report.decode) {
-                        Some(nav) if nav.body.auv == auv => {
+                        Some(nav) if nav.body.auv == auv && finite_pose(&nav.body.pose) => {
                             sensing.on_nav(auv, nav.header.scan, pose_from_wire(nav.body.pose))
                         }
                         Some(_) => {
@@ -105,7 +113,8 @@ pub async fn run(
                 WorldTask::Truth { scan } => {
                     let body = wire::Truth {
                         target: world.truth(scan).as_ref().map(state_to_wire),
-                        target_contacts: hits.remove(&scan).unwrap_or_default(),
+                        // Cumulative: a truth published again carries every hit so far.
+                        target_contacts: hits.get(&scan).cloned().unwrap_or_default(),
                     };
                     out.put(&Topic::Truth, scan, body).await?;
                     report.truths_sent += 1;

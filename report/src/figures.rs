@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use crate::{ReportError, Result};
-use auvnet_science::engine::{ScanRecord, Snapshot};
+use auvnet_science::engine::{AuvScanRecord, ScanRecord, Snapshot};
 use auvnet_science::{Area, Vec2};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -48,6 +48,23 @@ pub fn series_colour(i: usize) -> RGBColor {
         RGBColor(227, 119, 194),
     ];
     COLOURS[i % COLOURS.len()]
+}
+
+/// Every AUV id in the records, in order: an AUV that died mid-run is missing from the
+/// later records, so the first record does not tell them all.
+fn auv_ids(records: &[ScanRecord]) -> Vec<u32> {
+    let ids: std::collections::BTreeSet<u32> = records
+        .iter()
+        .flat_map(|r| r.auvs.iter().map(|a| a.auv))
+        .collect();
+    ids.into_iter().collect()
+}
+
+/// AUV `id`'s rows, with their scans, where it has one.
+fn rows(records: &[ScanRecord], id: u32) -> impl Iterator<Item = (u64, &AuvScanRecord)> {
+    records
+        .iter()
+        .filter_map(move |r| r.auvs.iter().find(|a| a.auv == id).map(|a| (r.scan, a)))
 }
 
 fn km(m: f64) -> f64 {
@@ -104,20 +121,19 @@ pub fn presence(records: &[ScanRecord], threshold: f64, title: &str, path: &Path
         .map_err(&err)?
         .label(format!("declaration threshold {threshold}"))
         .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLACK));
-    let auvs = records.first().map_or(0, |r| r.auvs.len());
-    for i in 0..auvs {
+    let ids = auv_ids(records);
+    let auvs = ids.len();
+    for (i, &id) in ids.iter().enumerate() {
         let colour = series_colour(i);
         // Replicas that agree draw on top of each other: earlier ones wider, so all show.
         let width = 2 + 2 * (auvs - 1 - i) as u32;
         chart
             .draw_series(LineSeries::new(
-                records
-                    .iter()
-                    .map(|r| (r.scan as f64, r.auvs[i].estimate.presence)),
+                rows(records, id).map(|(scan, a)| (scan as f64, a.estimate.presence)),
                 colour.stroke_width(width),
             ))
             .map_err(&err)?
-            .label(format!("AUV {i} replica"))
+            .label(format!("AUV {id} replica"))
             .legend(move |(x, y)| {
                 PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(width))
             });
@@ -227,17 +243,15 @@ pub fn trajectories(
             .draw_series(std::iter::once(Cross::new(end, 7, BLACK.stroke_width(2))))
             .map_err(&err)?;
     }
-    let auvs = records.first().map_or(0, |r| r.auvs.len());
-    for i in 0..auvs {
+    for (i, &id) in auv_ids(records).iter().enumerate() {
         let colour = series_colour(i);
-        let track: Vec<(f64, f64)> = records
-            .iter()
-            .map(|r| (km(r.auvs[i].pose.position.x), km(r.auvs[i].pose.position.y)))
+        let track: Vec<(f64, f64)> = rows(records, id)
+            .map(|(_, a)| (km(a.pose.position.x), km(a.pose.position.y)))
             .collect();
         chart
             .draw_series(LineSeries::new(track.clone(), colour.stroke_width(2)))
             .map_err(&err)?
-            .label(format!("AUV {i}"))
+            .label(format!("AUV {id}"))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2)));
         chart
             .draw_series(
