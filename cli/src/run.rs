@@ -441,9 +441,26 @@ fn vary_figures(
     runs: u64,
     out: &Path,
 ) -> Result<()> {
-    let numeric: Vec<(f64, &PointReport)> = points
+    // The scenario's threshold, then each extra one (`_q<threshold>` in the file name).
+    let mut judged: Vec<(String, Vec<Option<&StatsByStrategy>>)> = vec![(
+        String::new(),
+        points.iter().map(|p| Some(&p.strategies)).collect(),
+    )];
+    let extra: std::collections::BTreeSet<&String> =
+        points.iter().flat_map(|p| p.by_threshold.keys()).collect();
+    for threshold in extra {
+        judged.push((
+            format!("_q{threshold}"),
+            points
+                .iter()
+                .map(|p| p.by_threshold.get(threshold))
+                .collect(),
+        ));
+    }
+    let numeric: Vec<(usize, f64)> = points
         .iter()
-        .filter_map(|p| p.value.as_f64().map(|v| (v, p)))
+        .enumerate()
+        .filter_map(|(i, p)| p.value.as_f64().map(|v| (i, v)))
         .collect();
     if numeric.len() < points.len() {
         eprintln!("--vary {key}: values that are not numbers are left out of the figures");
@@ -464,25 +481,33 @@ fn vary_figures(
             |s| s.replica_divergence_median,
         ),
     ];
-    for (file, y_desc, stat) in figures {
-        let series: Vec<figures::Curve> = strategies
-            .iter()
-            .map(|strategy| {
-                let name = strategy.name().to_string();
-                let curve = numeric
-                    .iter()
-                    .map(|(v, p)| (*v, p.strategies.get(&name).and_then(stat)))
-                    .collect();
-                (name, curve)
-            })
-            .collect();
-        figures::against_setting(
-            &series,
-            key,
-            y_desc,
-            &format!("{scenario}: {runs} runs per strategy and value"),
-            &out.join(file),
-        )?;
+    for (suffix, stats) in &judged {
+        for (file, y_desc, stat) in figures {
+            if !suffix.is_empty() && file == "vary_divergence.png" {
+                continue; // the same at every threshold
+            }
+            let series: Vec<figures::Curve> = strategies
+                .iter()
+                .map(|strategy| {
+                    let name = strategy.name().to_string();
+                    let curve = numeric
+                        .iter()
+                        .map(|&(i, v)| (v, stats[i].and_then(|s| s.get(&name)).and_then(stat)))
+                        .collect();
+                    (name, curve)
+                })
+                .collect();
+            let threshold = suffix
+                .strip_prefix("_q")
+                .map_or(String::new(), |t| format!(", declared at q > {t}"));
+            figures::against_setting(
+                &series,
+                key,
+                y_desc,
+                &format!("{scenario}: {runs} runs per strategy and value{threshold}"),
+                &out.join(file.replace(".png", &format!("{suffix}.png"))),
+            )?;
+        }
     }
     Ok(())
 }

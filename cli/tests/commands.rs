@@ -72,6 +72,69 @@ fn run_writes_the_summary_the_records_and_the_figures() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// `--vary`: a point per value, each with the statistics of every strategy and the replica
+/// divergence; a perfect network has none, a network that drops everything does; the base
+/// scenario (drop 0) is one of the points and its runs are reused for `strategies`.
+#[test]
+fn sweep_vary_writes_a_point_per_value_with_the_replica_divergence() {
+    let out = scratch("sweep-vary");
+    let output = auvnet()
+        .arg("sweep")
+        .arg(scenario())
+        .args(SHORT)
+        .args(["--runs", "2", "--strategies", "cnet", "--thresholds", "0.9"])
+        .args(["--vary", "link.drop_percentage=0,100", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let sweep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("sweep.json")).unwrap()).unwrap();
+    let points = sweep["points"].as_array().unwrap();
+    assert_eq!(points.len(), 2);
+    assert_eq!(points[0]["key"], "link.drop_percentage");
+    assert_eq!(points[0]["value"], 0.0);
+    assert_eq!(points[1]["value"], 100.0);
+    let divergence = |p: &serde_json::Value| {
+        p["strategies"]["cnet"]["replica_divergence_median"]
+            .as_f64()
+            .unwrap()
+    };
+    assert_eq!(divergence(&points[0]), 0.0);
+    assert!(divergence(&points[1]) > 0.0);
+    assert_eq!(sweep["strategies"], points[0]["strategies"]);
+    assert!(points[1]["by_threshold"]["0.9"]["cnet"].is_object());
+    for figure in [
+        "vary_declared_scan.png",
+        "vary_position_error.png",
+        "vary_divergence.png",
+        "vary_declared_scan_q0.9.png",
+    ] {
+        assert!(out.join(figure).exists(), "{figure}");
+    }
+    let runs = std::fs::read_to_string(out.join("runs.csv")).unwrap();
+    assert!(runs.starts_with("varied,"));
+    assert!(runs
+        .lines()
+        .skip(1)
+        .all(|l| l.starts_with("0,") || l.starts_with("100,")));
+    let bad = auvnet()
+        .arg("sweep")
+        .arg(scenario())
+        .args(["--runs", "1", "--vary", "link.drop_percentage=150", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let message = String::from_utf8_lossy(&bad.stderr);
+    assert!(message.contains("link.drop_percentage"), "{message}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 #[test]
 fn sweep_writes_sweep_json_with_every_strategy() {
     let out = scratch("sweep");
