@@ -293,6 +293,10 @@ async fn nodes_fed_garbage_keep_running_and_count_it() {
         Topic::Contacts { auv: 0 },
         Topic::Truth,
         Topic::Summary { auv: 0 },
+        Topic::End,
+        Topic::LinkClosed { to: 0 },
+        Topic::LinkStats,
+        Topic::Snapshot { auv: 0 },
     ];
     for topic in &topics {
         for bytes in &garbage {
@@ -316,10 +320,10 @@ async fn nodes_fed_garbage_keep_running_and_count_it() {
     // Topics each node subscribes to among those fed: each got one of every garbage.
     for (node, topics) in [
         ("source", 1),
-        ("world", 2),
+        ("world", 3),
         ("channel", 1),
-        ("recorder", 4),
-        ("auv-0", 2),
+        ("recorder", 7),
+        ("auv-0", 3),
     ] {
         let log = std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap();
         assert!(
