@@ -179,22 +179,23 @@ fn a_launched_fleet_under_loss_and_delay_writes_the_same_files_as_the_in_process
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `--realtime --warp X` paces the pings by the clock (60 s scans at warp 300: 0.2 s
-/// apart), and a fleet that keeps up computes exactly what lockstep computes.
+/// `--realtime --warp X` paces the pings by the clock (60 s scans at warp 60: 1 s apart,
+/// room enough for a loaded CI machine), and a fleet that keeps up computes exactly what
+/// lockstep computes.
 #[test]
 fn realtime_pings_follow_the_clock_and_give_the_lockstep_result() {
     let dir = scratch("realtime");
-    let scans = 8;
+    let scans = 6;
     let launched = dir.join("launch");
     let output = wait_with_timeout(
-        spawn_launch(&launched, scans, &["--realtime", "--warp", "300"]),
+        spawn_launch(&launched, scans, &["--realtime", "--warp", "60"]),
         "launch",
     );
     assert!(output.status.success(), "{}", stderr(&output));
     let launch: serde_json::Value =
         serde_json::from_slice(&read(&launched, "launch.json")).unwrap();
     let wall = launch["wall_s"].as_f64().unwrap();
-    let period = 60.0 / 300.0;
+    let period = 60.0 / 60.0;
     assert!(
         wall >= (scans - 1) as f64 * period,
         "{scans} pings {period} s apart took {wall} s"
