@@ -424,22 +424,7 @@ fn stop_on_signal() -> Arc<AtomicBool> {
         else {
             return;
         };
-        runtime.block_on(async {
-            let mut term =
-                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-            let term = async {
-                match term.as_mut() {
-                    Some(t) => {
-                        t.recv().await;
-                    }
-                    None => std::future::pending().await,
-                }
-            };
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term => {}
-            }
-        });
+        runtime.block_on(auvnet_nodes::net::stop_signal());
         set.store(true, Ordering::SeqCst);
     });
     flag
