@@ -216,6 +216,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     }
 
     let mut interrupted = false;
+    let mut stopping = false;
     let mut leaving_since: Option<Instant> = None;
     loop {
         fleet.reap()?;
@@ -227,9 +228,11 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             let core = matches!(n.name.as_str(), "source" | "world" | "channel" | "recorder");
             core && (n.failed() || (n.status.is_some() && !recorder_done))
         });
-        if stop.load(Ordering::SeqCst) && !interrupted {
-            interrupted = true;
-            tracing::warn!("stopping every node");
+        if stop.load(Ordering::SeqCst) && !stopping {
+            stopping = true;
+            // After the recorder has written the run, a stop only hurries the others out.
+            interrupted = !recorder_succeeded(&fleet);
+            eprintln!("[launch] stopping every node");
             fleet.terminate();
             leaving_since = Some(Instant::now());
         } else if timeout.is_some_and(|t| started.elapsed() > t) && leaving_since.is_none() {
@@ -287,6 +290,13 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     };
     auvnet_report::write_json(&args.out.join("launch.json"), &outcome)?;
     Ok(outcome)
+}
+
+fn recorder_succeeded(fleet: &Fleet) -> bool {
+    fleet
+        .nodes
+        .iter()
+        .any(|n| n.name == "recorder" && n.status.is_some_and(|s| s.success()))
 }
 
 struct Node {
