@@ -9,7 +9,7 @@
 //! | source | [`schedule`]: lockstep pings with a per-scan deadline | [`source`] |
 //! | world | [`sensing`]: pairs pings with reported poses | [`world`] |
 //! | auv | [`inbox`] + `auvnet_science::agent::AuvAgent` | [`auv`] |
-//! | channel | [`routing`]: a perfect link, counted per directed link | [`channel`] |
+//! | channel | [`routing`]: the scenario's link model, decided scan by scan | [`channel`] |
 //! | recorder | [`recording`]: the engine's `ScanRecord`s | [`recorder`] |
 //!
 //! [`convert`] maps the science's types to the wire's and back; [`net`] holds what the
@@ -21,9 +21,11 @@
 //! every AUV). Each AUV then publishes its navigation "done with scan 0" (its start pose).
 //! The source pings scan k when every live AUV is done with scan k - 1 (or the deadline
 //! passed); the world draws each AUV's contacts of scan k from the pose it reported; each
-//! AUV shares its report through the channel, fuses its own and its peers' reports, plans,
-//! and publishes its summary, plan and navigation "done with scan k". The recorder writes
-//! the files when every scan is complete, and the other nodes stop when its token goes.
+//! AUV sends its report to the channel, which decides the scan's deliveries with the link
+//! model and tells each AUV which reports to fuse at k; each AUV fuses its own and those,
+//! plans, and publishes its summary, plan and navigation "done with scan k". The recorder
+//! writes the files when every scan is complete (or, with an AUV dead or behind, when the
+//! source announces the end of the schedule), and the other nodes stop when its token goes.
 
 pub mod auv;
 pub mod channel;

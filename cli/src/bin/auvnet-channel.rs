@@ -1,4 +1,5 @@
-//! `auvnet-channel`: the channel node of auvnet's distributed runtime (the perfect link carrying contact reports between AUVs).
+//! `auvnet-channel`: the channel node of auvnet's distributed runtime. It carries contact
+//! reports between AUVs through the scenario's link model.
 
 use clap::Parser;
 
@@ -10,7 +11,7 @@ use auvnet_nodes::{NodeArgs, NodeConfig, ZenohArgs};
 #[derive(Debug, Parser)]
 #[command(
     version,
-    about = "auvnet channel node: the perfect link carrying contact reports between AUVs"
+    about = "auvnet channel node: carries contact reports between AUVs through the link model"
 )]
 struct Args {
     #[command(flatten)]
