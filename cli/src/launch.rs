@@ -507,11 +507,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
         let launched = root.join(format!("launch-{auvs}"));
         let outcome = launch_fleet(
             &LaunchArgs {
-                scenario: ScenarioArgs {
-                    scenario: args.scenario.clone(),
-                    sets: args.sets.clone(),
-                    auvs: Some(auvs),
-                },
+                scenario: scenario.clone(),
                 strategy: args.strategy,
                 seed: args.seed,
                 out: launched.clone(),

@@ -19,7 +19,7 @@ use serde::Serialize;
 use auvnet_report::{figures, write_file, write_json, RunFiles};
 
 /// A scenario file and the settings that override it.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct ScenarioArgs {
     /// The scenario file (TOML), e.g. launch/scenarios/collab13.toml.
     pub scenario: PathBuf,

@@ -143,6 +143,36 @@ pub fn presence(records: &[ScanRecord], threshold: f64, title: &str, path: &Path
     Ok(())
 }
 
+/// A chart of the sweep figures' style over `ranges`, with its mesh and axis labels
+/// drawn; `y_label_area` is the room the y tick labels need.
+fn line_chart<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, Shift>,
+    figure: &str,
+    title: &str,
+    ranges: (std::ops::Range<f64>, std::ops::Range<f64>),
+    (x_desc, y_desc): (&str, &str),
+    y_label_area: u32,
+) -> Result<AreaChart<'a, 'b>> {
+    let err = drawing_error(figure);
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(14)
+        .x_label_area_size(45)
+        .y_label_area_size(y_label_area)
+        .build_cartesian_2d(ranges.0, ranges.1)
+        .map_err(&err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .axis_desc_style(("sans-serif", 17))
+        .label_style(("sans-serif", 14))
+        .light_line_style(RGBColor(240, 240, 240))
+        .draw()
+        .map_err(&err)?;
+    Ok(chart)
+}
+
 /// Draws the series labels in a framed box.
 fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
     chart: &mut ChartContext<'a, DB, CT>,
@@ -348,22 +378,14 @@ pub fn declared_fraction(
     let err = drawing_error("the declared-fraction figure");
     let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(14)
-        .x_label_area_size(45)
-        .y_label_area_size(55)
-        .build_cartesian_2d(0.0..scans as f64, 0.0..1.0)
-        .map_err(&err)?;
-    chart
-        .configure_mesh()
-        .x_desc("scan k")
-        .y_desc("fraction of runs declared by k")
-        .axis_desc_style(("sans-serif", 17))
-        .label_style(("sans-serif", 14))
-        .light_line_style(RGBColor(240, 240, 240))
-        .draw()
-        .map_err(&err)?;
+    let mut chart = line_chart(
+        &root,
+        "the declared-fraction figure",
+        title,
+        (0.0..scans as f64, 0.0..1.0),
+        ("scan k", "fraction of runs declared by k"),
+        55,
+    )?;
     for (i, (name, fraction)) in series.iter().enumerate() {
         let colour = series_colour(i);
         chart
@@ -414,22 +436,14 @@ pub fn against_setting(
     let y1 = if y1 > 0.0 { 1.1 * y1 } else { 1.0 };
     let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(14)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(x0 - pad..x1 + pad, 0.0..y1)
-        .map_err(&err)?;
-    chart
-        .configure_mesh()
-        .x_desc(x_desc)
-        .y_desc(y_desc)
-        .axis_desc_style(("sans-serif", 17))
-        .label_style(("sans-serif", 14))
-        .light_line_style(RGBColor(240, 240, 240))
-        .draw()
-        .map_err(&err)?;
+    let mut chart = line_chart(
+        &root,
+        "the sweep figure",
+        title,
+        (x0 - pad..x1 + pad, 0.0..y1),
+        (x_desc, y_desc),
+        60,
+    )?;
     for (i, (name, points)) in series.iter().enumerate() {
         let colour = series_colour(i);
         for run in points
