@@ -8,8 +8,8 @@ use anyhow::{ensure, Context, Result};
 use auvnet_science::rng::{stream, Purpose};
 use auvnet_science::target::position;
 use auvnet_science::{
-    declaration, Area, ArrayKind, BernoulliFilter, ClutterModel, ConstantDetection, FilterConfig,
-    Receiver, ReceiverScan, SensorModel, SensorNoise, State, TargetModel, Vec2,
+    declaration, Area, ArrayKind, BernoulliFilter, ClutterModel, ConstantDetection, DetectionModel,
+    FilterConfig, Receiver, ReceiverScan, SensorModel, SensorNoise, State, TargetModel, Vec2,
 };
 use clap::Args;
 use rand::Rng;
@@ -116,6 +116,7 @@ impl Workload {
                 self.receiver.position,
                 Some((&x, self.detection.probability)),
                 &self.sensor,
+                self.detection.blanking_m(),
                 &mut rng,
             );
             truth.push(x);

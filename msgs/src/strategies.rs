@@ -94,17 +94,20 @@ pub fn filter_summary() -> impl Strategy<Value = FilterSummary> {
         (float(), float()),
         row(),
         proptest::array::uniform4(row()),
-        (float(), float()),
+        (float(), float(), float()),
     )
         .prop_map(
-            |(auv, (presence, predicted_presence), mean, covariance, (ess, llr))| FilterSummary {
-                auv,
-                presence,
-                predicted_presence,
-                mean,
-                covariance,
-                effective_sample_size: ess,
-                log_likelihood_ratio: llr,
+            |(auv, (presence, predicted_presence), mean, covariance, (ess, llr, outside))| {
+                FilterSummary {
+                    auv,
+                    presence,
+                    predicted_presence,
+                    mean,
+                    covariance,
+                    effective_sample_size: ess,
+                    log_likelihood_ratio: llr,
+                    mass_outside_area: outside,
+                }
             },
         )
 }

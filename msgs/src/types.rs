@@ -118,6 +118,8 @@ pub struct FilterSummary {
     pub effective_sample_size: f64,
     /// ln I, the log of the measurement likelihood ratio of presence against absence.
     pub log_likelihood_ratio: f64,
+    /// The posterior weight given presence outside the surveillance area (0 by construction).
+    pub mass_outside_area: f64,
 }
 
 /// An AUV's planning decision at the header's scan (AUV -> recorder).

@@ -115,6 +115,7 @@ pub fn estimate_to_wire(auv: u32, e: &ScanEstimate) -> wire::FilterSummary {
         covariance,
         effective_sample_size: e.effective_sample_size,
         log_likelihood_ratio: e.log_likelihood_ratio,
+        mass_outside_area: e.mass_outside_area,
     }
 }
 
@@ -128,6 +129,7 @@ pub fn estimate_from_wire(scan: u64, s: &wire::FilterSummary) -> ScanEstimate {
         covariance: Matrix4::from_fn(|row, column| s.covariance[row][column]),
         effective_sample_size: s.effective_sample_size,
         log_likelihood_ratio: s.log_likelihood_ratio,
+        mass_outside_area: s.mass_outside_area,
     }
 }
 
@@ -255,6 +257,7 @@ mod tests {
             covariance: Matrix4::from_fn(|r, c| (r * 4 + c) as f64 * v[0]),
             effective_sample_size: v[3],
             log_likelihood_ratio: v[5],
+            mass_outside_area: v[1],
         };
         let wire = estimate_to_wire(2, &estimate);
         assert_eq!(wire.auv, 2);

@@ -337,6 +337,7 @@ mod tests {
             covariance: nalgebra::Matrix4::zeros(),
             effective_sample_size: 1.0,
             log_likelihood_ratio: 0.0,
+            mass_outside_area: 0.0,
         };
         let mut rec = Recording::new(2, [0], true, &[]);
         rec.on_truth(1, None, []);
@@ -374,6 +375,7 @@ mod tests {
             covariance: nalgebra::Matrix4::zeros(),
             effective_sample_size: 1.0,
             log_likelihood_ratio: 0.0,
+            mass_outside_area: 0.0,
         };
         let mut rec = Recording::new(3, [0, 1], false, &[3]);
         for scan in 1..=3 {

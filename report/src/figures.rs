@@ -322,9 +322,21 @@ pub fn snapshot(
     let err = drawing_error("a posterior snapshot");
     let root = BitMapBackend::new(path, (700, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
+    // The frame is the area: say how much of the shown sample it leaves out, so that a
+    // posterior leaking out of the area cannot pass for a few scattered particles.
+    let outside = snapshot
+        .positions
+        .iter()
+        .filter(|p| !area.contains(**p))
+        .count();
+    let outside_percent = if snapshot.positions.is_empty() {
+        0.0
+    } else {
+        100.0 * outside as f64 / snapshot.positions.len() as f64
+    };
     let title = format!(
-        "AUV {} replica, k = {}, q = {:.3}",
-        snapshot.auv, snapshot.scan, snapshot.presence
+        "AUV {} replica, k = {}, q = {:.3}, {:.1}% outside the frame",
+        snapshot.auv, snapshot.scan, snapshot.presence, outside_percent
     );
     let mut chart = area_chart(&root, area, source, &title)?;
     chart

@@ -286,6 +286,7 @@ impl AuvAgent {
         let density = PredictedDensity::new(
             self.filter.posterior(),
             &mission.target,
+            &mission.area,
             mission.planner.planning_particles,
             horizon,
             self.seed,

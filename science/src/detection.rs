@@ -14,11 +14,23 @@ use crate::target::{position, State};
 /// every candidate position: implementations must be cheap and must not allocate.
 pub trait DetectionModel: Send + Sync {
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64;
+
+    /// How much longer than the direct path from source to receiver a bistatic range must
+    /// be for the receiver to hear anything: below |p - s| + this, the direct blast blanks
+    /// it and P_D is 0. Clutter is drawn, and its density taken, only beyond it. 0 for a
+    /// model without a direct blast.
+    fn blanking_m(&self) -> f64 {
+        0.0
+    }
 }
 
 impl<D: DetectionModel + ?Sized> DetectionModel for &D {
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
         (**self).detection_probability(target, receiver, source)
+    }
+
+    fn blanking_m(&self) -> f64 {
+        (**self).blanking_m()
     }
 }
 

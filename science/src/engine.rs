@@ -133,6 +133,20 @@ pub fn run(
     seed: u64,
     mut on_scan: impl FnMut(&ScanRecord),
 ) -> Result<RunOutcome, ConfigError> {
+    run_observed(scenario, mission, strategy, seed, |record, _| {
+        on_scan(record)
+    })
+}
+
+/// [`run`], with every agent as it is after each scan handed to `on_scan` too (its filter's
+/// particles, its pose), for recordings and tests that look inside the replicas.
+pub fn run_observed(
+    scenario: &Scenario,
+    mission: Arc<Mission>,
+    strategy: Strategy,
+    seed: u64,
+    mut on_scan: impl FnMut(&ScanRecord, &[AuvAgent]),
+) -> Result<RunOutcome, ConfigError> {
     let world = World::new(scenario, seed);
     let fleet = mission.fleet.len();
     let mut agents: Vec<AuvAgent> = (0..fleet as u32)
@@ -200,7 +214,7 @@ pub fn run(
             }
         }
         let record = ScanRecord { scan, truth, auvs };
-        on_scan(&record);
+        on_scan(&record, &agents);
         records.push(record);
     }
     let summary = summarize(
@@ -423,6 +437,7 @@ mod tests {
                         covariance: Matrix4::zeros(),
                         effective_sample_size: 1.0,
                         log_likelihood_ratio: 0.0,
+                        mass_outside_area: 0.0,
                     },
                     plan_cost: None,
                 })

@@ -4,6 +4,19 @@
 //!
 //! Every random draw comes from a stream keyed by (seed, scan, purpose), so a replica fed
 //! the same data produces the same bits, wherever it runs.
+//!
+//! **The surveillance area is the target's support.** SPEC section 1's Bernoulli model is
+//! read with a state-dependent survival: p_s(x) = p_s inside the area and 0 outside, so a
+//! target that leaves the area is no longer "present" (it is not the target being searched
+//! for), and q- = p_b (1 - q) + p_s q S, where S is the predicted share of the density still
+//! inside. The birth density of SPEC section 3 (the previous scan's contacts inverted onto
+//! their bistatic ellipses, plus a uniform part) is truncated to the area and renormalised:
+//! births that land outside are dropped and the others share p_b (1 - q), so a contact
+//! whose ellipse misses the area gives no birth. Without this, mass pushed out of the area
+//! by the motion model or born on far ellipses would sit where P_D is about 0, where no
+//! missed detection ever takes it away, and the reported presence would be mostly that of
+//! a target outside the area. The planner's prediction ([`crate::planner`]) uses the same
+//! support, and out-of-sequence re-runs repeat these same steps.
 
 use nalgebra::Matrix4;
 use rand::Rng;
@@ -88,6 +101,9 @@ pub struct ScanEstimate {
     pub effective_sample_size: f64,
     /// ln I, the log of the measurement likelihood ratio of presence against absence.
     pub log_likelihood_ratio: f64,
+    /// The posterior weight (given presence) of particles outside the surveillance area: 0,
+    /// since the area is the target's support; recorded so that a regression shows.
+    pub mass_outside_area: f64,
 }
 
 impl ScanEstimate {
@@ -168,7 +184,8 @@ impl BernoulliFilter {
         ))
     }
 
-    /// A filter that starts from the given particles (equally weighted) and q_0.
+    /// A filter that starts from the given particles (equally weighted, all inside `area`)
+    /// and q_0.
     pub fn from_particles(
         target: TargetModel,
         sensor: SensorModel,
@@ -182,6 +199,12 @@ impl BernoulliFilter {
             return Err(ConfigError::new(
                 "filter.particles",
                 "the initial particle set is empty",
+            ));
+        }
+        if let Some(i) = particles.iter().position(|x| !area.contains(position(x))) {
+            return Err(ConfigError::new(
+                format!("filter.particles[{i}]"),
+                "lies outside the area, the target's support",
             ));
         }
         Ok(Self::assemble(
@@ -265,11 +288,13 @@ impl BernoulliFilter {
         estimate
     }
 
-    /// Step 1: q- = p_b (1 - q) + p_s q; survivors move with the motion model and keep
-    /// weight p_s q w_i; B births share p_b (1 - q). Returns q-.
+    /// Step 1, with the surveillance area as the target's support: survivors move with the
+    /// motion model, and one that leaves the area does not survive (p_s(x) = 0 outside), so
+    /// q- = p_b (1 - q) + p_s q S with S the share of the density still inside. Survivors keep
+    /// weight p_s q w_i; the B births, drawn from the birth density truncated to the area,
+    /// share p_b (1 - q). Returns q-.
     pub fn predict(&mut self, scan: u64) -> f64 {
         let q = self.presence;
-        let predicted = self.target.predict_presence(q);
         let mut rng = stream(self.seed, scan, Purpose::FilterPredict);
         let motion = if self.resampled {
             self.jittered_motion
@@ -279,24 +304,61 @@ impl BernoulliFilter {
         for x in &mut self.particles {
             *x = motion.sample(x, &mut rng);
         }
-        let survivor_mass = self.target.survival_probability * q;
-        let birth_mass = if self.config.births > 0 {
-            self.target.birth_probability * (1.0 - q)
+        let total_before: f64 = self.weights.iter().sum();
+        let inside = retain_inside(&self.area, &mut self.particles, &mut self.weights);
+        let staying = if total_before > 0.0 {
+            inside / total_before
         } else {
             0.0
         };
-        let total = survivor_mass + birth_mass;
-        let (survivor_share, birth_share) = if total > 0.0 {
-            (survivor_mass / total, birth_mass / total)
+        let survivor_mass = self.target.survival_probability * q * staying;
+        let predicted = (self.target.birth_probability * (1.0 - q) + survivor_mass).clamp(0.0, 1.0);
+        let births = if self.config.births > 0 {
+            self.draw_births(scan)
         } else {
-            // Presence is certain to be zero; keep a usable density all the same.
+            Vec::new()
+        };
+        // Births carry p_b (1 - q) when there are any; without them the survivors carry the
+        // whole density, as they would with a birth density equal to theirs.
+        let birth_mass = if births.is_empty() {
+            0.0
+        } else {
+            self.target.birth_probability * (1.0 - q)
+        };
+        let total = survivor_mass + birth_mass;
+        if self.particles.is_empty() && births.is_empty() {
+            // Nothing left inside to carry a density (every survivor left, and no birth
+            // landed inside): start again from the prior, uniform over the area.
+            let mut rng = stream(self.seed, scan, Purpose::FilterRefill);
+            let n = self.config.particles;
+            self.particles = (0..n)
+                .map(|_| {
+                    state(
+                        self.area.sample_uniform(&mut rng),
+                        birth_velocity(&self.config, &mut rng),
+                    )
+                })
+                .collect();
+            self.weights = vec![1.0 / n as f64; n];
+            return predicted;
+        }
+        let (survivor_share, birth_share) = if total > 0.0 && !self.particles.is_empty() {
+            (survivor_mass / total, birth_mass / total)
+        } else if births.is_empty() {
             (1.0, 0.0)
+        } else {
+            // No survivor left (or none had mass): the births are the density.
+            (0.0, 1.0)
+        };
+        let survivor_scale = if inside > 0.0 {
+            survivor_share / inside
+        } else {
+            0.0
         };
         for w in &mut self.weights {
-            *w *= survivor_share;
+            *w *= survivor_scale;
         }
-        if self.config.births > 0 {
-            let births = self.draw_births(scan);
+        if !births.is_empty() {
             let w = birth_share / births.len() as f64;
             self.particles.extend(births);
             self.weights.resize(self.particles.len(), w);
@@ -305,7 +367,10 @@ impl BernoulliFilter {
     }
 
     /// The birth particles of `scan`: drawn at the previous scan from its contacts (both
-    /// sides of a line array) or uniformly over the area, then moved one scan.
+    /// sides of a line array) or uniformly over the area, then moved one scan. The birth
+    /// density is truncated to the area: draws that land outside it are dropped, which
+    /// leaves the kept ones equally weighted samples of the truncated, renormalised density
+    /// (a contact whose ellipse misses the area gives no birth at all).
     fn draw_births(&self, scan: u64) -> Vec<State> {
         let mut rng = stream(self.seed, scan, Purpose::FilterBirth);
         let sources: Vec<(&ReceiverScan, &Contact)> = self
@@ -321,7 +386,7 @@ impl BernoulliFilter {
         };
         let noise = &self.sensor.noise;
         (0..births)
-            .map(|i| {
+            .filter_map(|i| {
                 let from_contact = (i < births - uniform).then(|| {
                     let (data, contact) = sources[i % sources.len()];
                     let sampled = Contact {
@@ -336,11 +401,23 @@ impl BernoulliFilter {
                     };
                     data.receiver.invert(&sampled, side, data.source)
                 });
-                let place = from_contact
-                    .flatten()
-                    .unwrap_or_else(|| self.area.sample_uniform(&mut rng));
-                let born = state(place, birth_velocity(&self.config, &mut rng));
-                self.motion.sample(&born, &mut rng)
+                let place = match from_contact {
+                    // No ellipse for this draw (a range inside the direct path): no birth.
+                    Some(None) => None,
+                    Some(Some(p)) => Some(p),
+                    None => Some(self.area.sample_uniform(&mut rng)),
+                };
+                // The velocity and the move are drawn for every slot, kept or not, so that
+                // the stream's use does not depend on where the draws land.
+                let born = state(
+                    place.unwrap_or_else(Vec2::zeros),
+                    birth_velocity(&self.config, &mut rng),
+                );
+                let moved = self.motion.sample(&born, &mut rng);
+                place
+                    .filter(|p| self.area.contains(*p))
+                    .map(|_| moved)
+                    .filter(|x| self.area.contains(position(x)))
             })
             .collect()
     }
@@ -363,6 +440,7 @@ impl BernoulliFilter {
                     &d.contacts,
                     &self.sensor,
                     self.config.gate_sigmas,
+                    detection.blanking_m(),
                 )
             })
             .collect();
@@ -437,6 +515,7 @@ impl BernoulliFilter {
             covariance,
             effective_sample_size,
             log_likelihood_ratio: log_integral,
+            mass_outside_area: mass_outside(&self.area, &self.particles, &self.weights),
         }
     }
 
@@ -466,6 +545,32 @@ impl BernoulliFilter {
         self.weights.resize(n, step);
         self.resampled = true;
     }
+}
+
+/// Keeps the particles inside `area` (and their weights), in order; returns the weight kept.
+fn retain_inside(area: &Area, particles: &mut Vec<State>, weights: &mut Vec<f64>) -> f64 {
+    let mut kept = 0;
+    let mut weight = 0.0;
+    for i in 0..particles.len() {
+        if area.contains(position(&particles[i])) {
+            particles[kept] = particles[i];
+            weights[kept] = weights[i];
+            weight += weights[i];
+            kept += 1;
+        }
+    }
+    particles.truncate(kept);
+    weights.truncate(kept);
+    weight
+}
+
+/// The weight of the particles outside `area`.
+pub fn mass_outside(area: &Area, particles: &[State], weights: &[f64]) -> f64 {
+    particles
+        .iter()
+        .zip(weights)
+        .filter(|(x, _)| !area.contains(position(x)))
+        .fold(0.0, |total, (_, w)| total + w)
 }
 
 fn birth_velocity(config: &FilterConfig, rng: &mut StreamRng) -> Vec2 {

@@ -10,10 +10,10 @@ use serde::{Deserialize, Serialize};
 use crate::config::{positive, ConfigError};
 use crate::detection::{sanitized_probability, DetectionModel};
 use crate::filter::Posterior;
-use crate::geometry::{wrap_angle, Vec2};
+use crate::geometry::{wrap_angle, Area, Vec2};
 use crate::rng::{stream, Purpose};
 use crate::sensor::{ArrayKind, Receiver};
-use crate::target::{State, TargetModel};
+use crate::target::{position, State, TargetModel};
 use crate::terrain::Terrain;
 
 /// Settings of the planner, from the scenario.
@@ -30,6 +30,10 @@ pub struct PlannerConfig {
     pub cmnet_horizon_scans: usize,
     /// Particles drawn (systematically, by weight) from the posterior to score arcs.
     pub planning_particles: usize,
+    /// Scans over which an arc must stay admissible, for every strategy alike; absent: the
+    /// longest horizon and at least a full turning circle ([`Self::admissible_scans`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub admissible_window_scans: Option<usize>,
 }
 
 impl PlannerConfig {
@@ -66,21 +70,40 @@ impl PlannerConfig {
         if self.planning_particles == 0 {
             return Err(ConfigError::new("planning_particles", "must be at least 1"));
         }
+        if self.admissible_window_scans == Some(0) {
+            return Err(ConfigError::new(
+                "admissible_window_scans",
+                "must be at least 1",
+            ));
+        }
         Ok(())
     }
 
-    /// Scans to close a full circle at the largest heading change (the horizon over which
-    /// arcs must stay admissible); 1 when no arc turns.
+    /// Scans to close a full circle at the largest heading change; 1 when no arc turns.
     pub fn turn_circle_scans(&self) -> usize {
         let max_turn = self
             .heading_changes_deg
             .iter()
             .fold(0.0f64, |m, dh| m.max(dh.abs()));
         if max_turn > 0.0 {
-            (360.0 / max_turn).ceil() as usize
+            // Saturating: validate() bounds the turn from below, so this is at most 36,000.
+            (360.0 / max_turn).ceil().min(usize::MAX as f64) as usize
         } else {
             1
         }
+    }
+
+    /// The scans over which an arc must stay admissible to be chosen, the same for every
+    /// strategy: the longest horizon any strategy plans over, and at least a full turning
+    /// circle (so that an AUV can always loop where it is). A window that followed each
+    /// strategy's own horizon would let the myopic planner see 12 scans ahead at the
+    /// boundary while planning over 1, and the long-horizon one no further than it plans.
+    pub fn admissible_scans(&self) -> usize {
+        self.admissible_window_scans.unwrap_or_else(|| {
+            self.cnet_horizon_scans
+                .max(self.cmnet_horizon_scans)
+                .max(self.turn_circle_scans())
+        })
     }
 
     /// Every arc of V x H, speeds outermost, in the order of the scenario lists: the order
@@ -205,22 +228,28 @@ impl std::fmt::Display for Strategy {
 }
 
 /// The posterior predicted 1..L scans ahead, on a weighted subsample of particles: drawn
-/// once per scan and shared by every arc and every AUV a replica plans for.
+/// once per scan and shared by every arc and every AUV a replica plans for. As in the
+/// filter, the surveillance area is the target's support: a predicted particle that leaves
+/// it does not survive, and counts from then on as an absent target (cost 0).
 #[derive(Debug, Clone)]
 pub struct PredictedDensity {
-    /// `states[n]`: the subsample n + 1 scans ahead, equally weighted.
+    /// `states[n]`: the subsample's survivors n + 1 scans ahead, each of weight 1 / `drawn`.
     states: Vec<Vec<State>>,
+    /// The size of the subsample drawn from the posterior.
+    drawn: usize,
     /// The presence probability n + 1 scans ahead, carried along the Markov chain.
     presence: Vec<f64>,
 }
 
 impl PredictedDensity {
     /// Draws `count` particles from the weighted posterior (systematic resampling) and
-    /// propagates them `horizon` scans with the motion model. Seeded from (seed, scan), not
-    /// from the AUV, so every replica holding the same posterior predicts the same.
+    /// propagates them `horizon` scans with the motion model, dropping those that leave
+    /// `area`. Seeded from (seed, scan), not from the AUV, so every replica holding the same
+    /// posterior predicts the same.
     pub fn new(
         posterior: Posterior<'_>,
         target: &TargetModel,
+        area: &Area,
         count: usize,
         horizon: usize,
         seed: u64,
@@ -254,12 +283,14 @@ impl PredictedDensity {
             for x in &mut current {
                 *x = motion.sample(x, &mut rng);
             }
+            current.retain(|x| area.contains(position(x)));
             q = target.predict_presence(q);
             states.push(current.clone());
             presence_ahead.push(q);
         }
         Self {
             states,
+            drawn: count,
             presence: presence_ahead,
         }
     }
@@ -268,8 +299,15 @@ impl PredictedDensity {
         self.states.len()
     }
 
+    /// The survivors `ahead + 1` scans ahead, each standing for 1 / [`Self::drawn`] of the
+    /// density.
     pub fn states(&self, ahead: usize) -> &[State] {
         &self.states[ahead]
+    }
+
+    /// How many particles were drawn from the posterior.
+    pub fn drawn(&self) -> usize {
+        self.drawn
     }
 
     pub fn presence(&self, ahead: usize) -> f64 {
@@ -330,10 +368,10 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
             })
             .collect();
 
-        // An arc counts as admissible only if it stays so for long enough to close its
-        // tightest turning circle as well as the horizon: then the AUV can always loop where
-        // it is, and a short horizon (CM-NET) cannot steer it into a corner with no way out.
-        let safety = horizon.max(self.config.turn_circle_scans());
+        // An arc counts as admissible only if it stays so over the planner's admissibility
+        // window (the same for every strategy, at least the horizon): then the AUV can
+        // always loop where it is, and no strategy is steered into a corner with no way out.
+        let safety = self.config.admissible_scans().max(horizon);
         let mut best: Option<Plan> = None;
         // Without an admissible arc: the one admissible longest, then the one whose first
         // pose is nearest the area (an AUV outside heads back in).
@@ -394,7 +432,7 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
                         ))) * others
                     })
                     .sum();
-                self.density.presence(n) * miss / states.len() as f64
+                self.density.presence(n) * miss / self.density.drawn() as f64
             })
             .sum()
     }

@@ -11,7 +11,7 @@ pub fn scans_csv(records: &[ScanRecord]) -> String {
     let mut csv = String::from(
         "scan,auv,presence,est_x,est_y,auv_x,auv_y,auv_heading,target_present,true_x,true_y,\
          predicted_presence,est_vx,est_vy,est_sd_x,est_sd_y,effective_sample_size,contacts,target_detected,plan_cost,\
-         replica_presence_divergence,replica_position_divergence_m\n",
+         replica_presence_divergence,replica_position_divergence_m,mass_outside_area\n",
     );
     for record in records {
         let truth = record.truth;
@@ -21,7 +21,7 @@ pub fn scans_csv(records: &[ScanRecord]) -> String {
             let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.3}"));
             let _ = writeln!(
                 csv,
-                "{},{},{:.6},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{:.6},{:.4},{:.4},{:.2},{:.2},{:.1},{},{},{},{:.6},{:.2}",
+                "{},{},{:.6},{:.2},{:.2},{:.2},{:.2},{:.2},{},{},{},{:.6},{:.4},{:.4},{:.2},{:.2},{:.1},{},{},{},{:.6},{:.2},{:.6}",
                 record.scan,
                 a.auv,
                 e.presence,
@@ -44,6 +44,7 @@ pub fn scans_csv(records: &[ScanRecord]) -> String {
                 opt(a.plan_cost),
                 presence_divergence,
                 position_divergence,
+                e.mass_outside_area,
             );
         }
     }
@@ -108,6 +109,7 @@ mod tests {
                 covariance: nalgebra::Matrix4::identity() * 4.0,
                 effective_sample_size: 10.0,
                 log_likelihood_ratio: 0.0,
+                mass_outside_area: 0.0,
             },
             plan_cost: None,
         };

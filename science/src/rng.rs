@@ -21,6 +21,8 @@ pub enum Purpose {
     FilterBirth,
     /// The systematic resampler's offset.
     FilterResample,
+    /// A fresh uniform density when nothing of the old one is left inside the area.
+    FilterRefill,
     /// The planner's subsample of the posterior and its prediction along the horizon.
     PlannerPrediction,
     /// The true target's motion.
@@ -38,6 +40,7 @@ impl Purpose {
             Purpose::FilterPredict => 2,
             Purpose::FilterBirth => 3,
             Purpose::FilterResample => 4,
+            Purpose::FilterRefill => 5,
             Purpose::PlannerPrediction => 8,
             Purpose::TruthMotion => 16,
             Purpose::Contacts { receiver } => (1 << 32) | u64::from(receiver),

@@ -454,6 +454,14 @@ impl DetectionModel for ScenarioDetection {
             ScenarioDetection::Acoustic(m) => m.detection_probability(target, receiver, source),
         }
     }
+
+    fn blanking_m(&self) -> f64 {
+        match self {
+            ScenarioDetection::Constant(m) => m.blanking_m(),
+            ScenarioDetection::Range(m) => m.blanking_m(),
+            ScenarioDetection::Acoustic(m) => m.blanking_m(),
+        }
+    }
 }
 
 /// Sets `key` (dotted; numeric parts index arrays) to `value` in the document. Missing

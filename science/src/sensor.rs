@@ -183,14 +183,21 @@ fn normal_pdf(d: f64, sigma: f64) -> f64 {
 }
 
 impl Receiver {
-    /// The measurement space for contacts from this receiver with `source` pinging.
-    pub fn measurement_space(&self, source: Vec2, clutter: &ClutterModel) -> MeasurementSpace {
+    /// The measurement space for contacts from this receiver with `source` pinging: the
+    /// bistatic ranges it can hear, from the end of the direct blast (`blanking_m` beyond
+    /// the direct path, see [`crate::detection::DetectionModel::blanking_m`]) to b_max.
+    pub fn measurement_space(
+        &self,
+        source: Vec2,
+        clutter: &ClutterModel,
+        blanking_m: f64,
+    ) -> MeasurementSpace {
         let (bearing_min_rad, bearing_max_rad) = match self.kind {
             ArrayKind::TowedLine => (0.0, PI),
             ArrayKind::RangeBearing => (-PI, PI),
         };
         MeasurementSpace {
-            range_min_m: (self.position - source).norm(),
+            range_min_m: (self.position - source).norm() + blanking_m,
             range_max_m: clutter.max_range_m,
             bearing_min_rad,
             bearing_max_rad,
@@ -281,16 +288,18 @@ impl Receiver {
     }
 
     /// Draws one scan of contacts: the target's (if `target` is given, detected with
-    /// probability `detection_probability`, with Gaussian noise) and Poisson clutter, in a
-    /// random order.
+    /// probability `detection_probability`, with Gaussian noise) and Poisson clutter over
+    /// the ranges the receiver hears (beyond `blanking_m` past the direct path), in a random
+    /// order.
     pub fn draw_contacts<R: Rng + ?Sized>(
         &self,
         source: Vec2,
         target: Option<(&State, f64)>,
         sensor: &SensorModel,
+        blanking_m: f64,
         rng: &mut R,
     ) -> DrawnContacts {
-        let space = self.measurement_space(source, &sensor.clutter);
+        let space = self.measurement_space(source, &sensor.clutter, blanking_m);
         let mut contacts = Vec::new();
         let mut from_target = false;
         if let Some((state, pd)) = target {
@@ -367,16 +376,18 @@ pub struct ContactLikelihood {
 impl ContactLikelihood {
     /// `gate_sigmas`: contacts farther than this many standard deviations in range or
     /// bearing contribute at most exp(-gate^2 / 2) of their peak and are skipped.
+    /// `blanking_m`: the detection model's direct-blast window, where no clutter falls.
     pub fn new(
         receiver: &Receiver,
         source: Vec2,
         contacts: &[Contact],
         sensor: &SensorModel,
         gate_sigmas: f64,
+        blanking_m: f64,
     ) -> Self {
         let sigma_b = sensor.noise.sigma_range_m;
         let sigma_t = sensor.noise.sigma_bearing_rad();
-        let space = receiver.measurement_space(source, &sensor.clutter);
+        let space = receiver.measurement_space(source, &sensor.clutter, blanking_m);
         // f_t / (lambda c) = V / lambda * N N; with no measurement space there can be no
         // contacts, and the sum is empty.
         let scale = space.volume() / sensor.clutter.mean_count / (TAU * sigma_b * sigma_t);
@@ -553,6 +564,7 @@ mod tests {
         fn gated_ratio_sum_matches_the_exact_density(
             x in -5000.0f64..5000.0, y in -5000.0f64..5000.0, heading in -PI..PI,
             db in -60.0f64..60.0, dtheta in -0.15f64..0.15, towed in proptest::bool::ANY,
+            blanking in 0.0f64..1000.0,
         ) {
             let sensor = sensor();
             let kind = if towed { ArrayKind::TowedLine } else { ArrayKind::RangeBearing };
@@ -564,8 +576,8 @@ mod tests {
                 Contact { range_m: truth.range_m + db, bearing_rad: receiver.reported_bearing(wrap_angle(relative_bearing(target, receiver.position, heading) + dtheta)) },
                 Contact { range_m: truth.range_m + 3000.0, bearing_rad: 0.3 },
             ];
-            let fast = ContactLikelihood::new(&receiver, source, &contacts, &sensor, 8.0).ratio_sum(target);
-            let space = receiver.measurement_space(source, &sensor.clutter);
+            let fast = ContactLikelihood::new(&receiver, source, &contacts, &sensor, 8.0, blanking).ratio_sum(target);
+            let space = receiver.measurement_space(source, &sensor.clutter, blanking);
             let intensity = sensor.clutter.mean_count * space.clutter_density();
             let exact: f64 = contacts.iter().map(|c| receiver.target_density(c, target, source, &sensor.noise) / intensity).sum();
             // fast_atan2 is within 1e-8 rad: at 0.15 rad off a 2 degree sigma that moves the
@@ -645,21 +657,49 @@ mod tests {
         let sensor = sensor();
         let receiver = line(0.0, 0.0, 0.0);
         let source = Vec2::new(2000.0, 0.0);
-        let mut rng = crate::rng::stream(3, 0, crate::rng::Purpose::Contacts { receiver: 0 });
-        let scans = 4000;
-        let mut count = 0usize;
-        for _ in 0..scans {
-            let drawn = receiver.draw_contacts(source, None, &sensor, &mut rng);
-            assert_eq!(drawn.target_index, None);
-            for c in &drawn.contacts {
-                assert!(c.range_m >= 2000.0 && c.range_m <= 20_000.0);
-                assert!((0.0..=PI).contains(&c.bearing_rad));
+        for blanking in [0.0, 900.0] {
+            let mut rng = crate::rng::stream(3, 0, crate::rng::Purpose::Contacts { receiver: 0 });
+            let scans = 4000;
+            let mut count = 0usize;
+            let mut lowest = f64::INFINITY;
+            for _ in 0..scans {
+                let drawn = receiver.draw_contacts(source, None, &sensor, blanking, &mut rng);
+                assert_eq!(drawn.target_index, None);
+                for c in &drawn.contacts {
+                    assert!(c.range_m >= 2000.0 + blanking && c.range_m <= 20_000.0);
+                    assert!((0.0..=PI).contains(&c.bearing_rad));
+                    lowest = lowest.min(c.range_m);
+                }
+                count += drawn.contacts.len();
             }
-            count += drawn.contacts.len();
+            let mean = count as f64 / scans as f64;
+            // Poisson(10) over 4000 scans: standard error 0.05.
+            assert!((mean - 10.0).abs() < 0.25, "mean clutter count {mean}");
+            // 40,000 uniform draws over 18 km reach within a few metres of the window's start:
+            // the blanked window is empty and nothing beyond it is.
+            assert!(
+                lowest - (2000.0 + blanking) < 20.0,
+                "lowest clutter range {lowest}"
+            );
         }
-        let mean = count as f64 / scans as f64;
-        // Poisson(10) over 4000 scans: standard error 0.05.
-        assert!((mean - 10.0).abs() < 0.25, "mean clutter count {mean}");
+    }
+
+    /// The direct-blast window holds no clutter, so the clutter density is taken over the
+    /// ranges the receiver hears: c(z) = 1 / ((b_max - |p - s| - blanking) V_theta).
+    #[test]
+    fn the_clutter_density_leaves_out_the_blanked_window() {
+        let sensor = sensor();
+        let receiver = line(0.0, 0.0, 0.0);
+        let source = Vec2::new(2000.0, 0.0);
+        let open = receiver.measurement_space(source, &sensor.clutter, 0.0);
+        let blanked = receiver.measurement_space(source, &sensor.clutter, 900.0);
+        assert_eq!(open.range_min_m, 2000.0);
+        assert_eq!(blanked.range_min_m, 2900.0);
+        assert!(
+            (blanked.clutter_density() * (20_000.0 - 2900.0) * PI - 1.0).abs() < 1e-12,
+            "{}",
+            blanked.clutter_density()
+        );
     }
 
     #[test]
@@ -674,7 +714,7 @@ mod tests {
         let detected = (0..scans)
             .filter(|_| {
                 receiver
-                    .draw_contacts(source, Some((&target, 0.7)), &sensor, &mut rng)
+                    .draw_contacts(source, Some((&target, 0.7)), &sensor, 0.0, &mut rng)
                     .target_index
                     .is_some()
             })

@@ -63,7 +63,13 @@ impl World {
             )
         });
         let mut rng = stream(seed, scan, Purpose::Contacts { receiver: auv });
-        receiver.draw_contacts(self.source, target, &self.sensor, &mut rng)
+        receiver.draw_contacts(
+            self.source,
+            target,
+            &self.sensor,
+            detection.blanking_m(),
+            &mut rng,
+        )
     }
 }
 

@@ -201,7 +201,7 @@ fn wrong_version_is_named() {
             y_m: 6000.0,
         },
     };
-    for found in [0u16, 2, 250, 251, 300, u16::MAX] {
+    for found in [0u16, 1, 3, 250, 251, 300, u16::MAX] {
         let bytes = raw((found, MsgKind::Ping as u8, header(), body));
         let expected = DecodeError::WrongVersion {
             found,

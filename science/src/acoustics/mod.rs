@@ -99,6 +99,10 @@ impl DetectionModel for AcousticModel {
             source,
         )
     }
+
+    fn blanking_m(&self) -> f64 {
+        self.table.blanking_m()
+    }
 }
 
 /// The shelf of SPEC section 4 (100 m of 1500 m/s water over sand, a 3 kHz sonar), shared

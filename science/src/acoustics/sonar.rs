@@ -486,6 +486,10 @@ impl DetectionModel for SonarModel {
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
         self.detection_probability_at(position(target), receiver.position, source)
     }
+
+    fn blanking_m(&self) -> f64 {
+        self.blanking_m
+    }
 }
 
 #[cfg(test)]

@@ -214,6 +214,10 @@ impl DetectionModel for TabulatedDetection {
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
         self.detection_probability_at(Vec2::new(target[0], target[2]), receiver.position, source)
     }
+
+    fn blanking_m(&self) -> f64 {
+        self.blanking_m
+    }
 }
 
 #[cfg(test)]

@@ -102,6 +102,7 @@ impl Scenario {
                     self.source,
                     truth.as_ref().map(|x| (x, pd)),
                     &self.sensor,
+                    0.0,
                     &mut rng,
                 );
                 ReceiverScan {
@@ -237,42 +238,173 @@ fn with_a_target_presence_exceeds_095_within_10_scans_and_the_estimate_converges
     }
 }
 
+/// A filter of `n` motionless particles at `at` with no births, for tests of the prediction.
+fn still_cloud(model: TargetModel, at: Vec2, n: usize, births: usize) -> BernoulliFilter {
+    let config = FilterConfig {
+        particles: n,
+        births,
+        uniform_birth_fraction: 0.0,
+        birth_velocity_std_mps: 0.0,
+        ..config()
+    };
+    let particles = vec![state(at, Vec2::zeros()); n];
+    BernoulliFilter::from_particles(model, sensor(10.0), config, area(), 1, particles).unwrap()
+}
+
 #[test]
 fn with_zero_detection_probability_only_the_markov_chain_moves_presence() {
     // Not SPEC's p_b + p_s = 1 with q_0 = 0.5: that q_0 is the chain's fixed point, and a
-    // swapped p_b and p_s or a missing prediction would pass unseen.
+    // swapped p_b and p_s or a missing prediction would pass unseen. The motion is slow and
+    // the cloud central, so no particle leaves the area and the chain is the plain one.
+    let model = TargetModel {
+        birth_probability: 0.05,
+        survival_probability: 0.9,
+        initial_presence: 0.2,
+        process_noise: 1e-9,
+        ..target_model()
+    };
+    let with_target = crossing_pair(Some(walking_target()), 0.0, 10.0);
+    let without_target = crossing_pair(None, 0.0, 10.0);
+    let mut a = still_cloud(model, Vec2::new(5000.0, 5000.0), 2000, 0);
+    let mut b = a.clone();
+    let mut q = model.initial_presence;
+    for scan in 1..=300 {
+        let ea = a.step(scan, &with_target.data(5, scan), &with_target.detection);
+        let eb = b.step(
+            scan,
+            &without_target.data(6, scan),
+            &without_target.detection,
+        );
+        q = model.predict_presence(q);
+        if scan == 1 {
+            assert!((ea.presence - (0.05 * 0.8 + 0.9 * 0.2)).abs() < 1e-15);
+        }
+        assert!(
+            (ea.presence - q).abs() < 1e-12,
+            "scan {scan}: {} vs chain {q}",
+            ea.presence
+        );
+        assert_eq!(ea.presence.to_bits(), eb.presence.to_bits(), "scan {scan}");
+        assert_eq!(ea.log_likelihood_ratio, 0.0);
+        assert_eq!(ea.mass_outside_area, 0.0);
+    }
+    assert!(
+        (q - model.stationary_presence()).abs() < 1e-3,
+        "presence {q} vs {}",
+        model.stationary_presence()
+    );
+}
+
+/// The area is the target's support: a density that sails out of it does not survive, so
+/// presence falls to what births alone give, p_b (1 - q), and the density starts again from
+/// the prior inside the area.
+#[test]
+fn a_density_that_leaves_the_area_does_not_survive() {
     let model = TargetModel {
         birth_probability: 0.05,
         survival_probability: 0.9,
         initial_presence: 0.2,
         ..target_model()
     };
-    let with_data = crossing_pair(Some(walking_target()), 0.0, 10.0).run_with(model, 5, 300);
-    let without_target = crossing_pair(None, 0.0, 10.0).run_with(model, 6, 300);
-    assert!((with_data.estimates[0].presence - (0.05 * 0.8 + 0.9 * 0.2)).abs() < 1e-15);
-    let mut q = model.initial_presence;
-    for (a, b) in with_data.estimates.iter().zip(&without_target.estimates) {
-        q = model.predict_presence(q);
-        assert!(
-            (a.presence - q).abs() < 1e-12,
-            "scan {}: {} vs chain {q}",
-            a.scan,
-            a.presence
-        );
-        assert_eq!(
-            a.presence.to_bits(),
-            b.presence.to_bits(),
-            "scan {}",
-            a.scan
-        );
-        assert_eq!(a.log_likelihood_ratio, 0.0);
-    }
-    let last = with_data.estimates.last().unwrap().presence;
+    let config = FilterConfig {
+        particles: 500,
+        births: 0,
+        ..config()
+    };
+    // At the west edge, heading west at 5 m/s: 300 m out after one 60 s scan.
+    let particles = vec![State::new(10.0, -5.0, 5000.0, 0.0); 500];
+    let mut filter =
+        BernoulliFilter::from_particles(model, sensor(10.0), config, area(), 3, particles).unwrap();
+    let predicted = filter.predict(1);
+    assert_eq!(predicted, 0.05 * 0.8);
+    assert_eq!(filter.particles().len(), 500, "refilled from the prior");
+    assert!(filter
+        .particles()
+        .iter()
+        .all(|x| area().contains(position(x))));
+    // Half of them leaving takes half of the survivors' mass with it.
+    let mut half: Vec<State> = vec![State::new(10.0, -5.0, 5000.0, 0.0); 250];
+    half.extend(vec![State::new(5000.0, 0.0, 5000.0, 0.0); 250]);
+    let mut filter =
+        BernoulliFilter::from_particles(model, sensor(10.0), config, area(), 3, half).unwrap();
+    let predicted = filter.predict(1);
+    assert!((predicted - (0.05 * 0.8 + 0.9 * 0.2 * 0.5)).abs() < 1e-15);
+    assert_eq!(filter.particles().len(), 250);
+    // Particles outside the area cannot be a starting point.
+    let outside = vec![State::new(-1.0, 0.0, 5000.0, 0.0)];
+    let err = BernoulliFilter::from_particles(model, sensor(10.0), config, area(), 3, outside)
+        .unwrap_err();
+    assert!(err.to_string().contains("filter.particles[0]"), "{err}");
+}
+
+/// The births of the scan after `contact` was heard by a monostatic receiver at
+/// `receiver` heading east, and the predicted presence. The survivors are a motionless
+/// cloud in the middle of the area, so the particles past the first 1000 are the births.
+fn births_after(receiver: Vec2, contact: Contact) -> (Vec<State>, Vec<f64>, f64) {
+    let model = target_model();
+    let mut filter = still_cloud(model, Vec2::new(5000.0, 5000.0), 1000, 1000);
+    let data = vec![ReceiverScan {
+        receiver: Receiver {
+            position: receiver,
+            heading_rad: 0.0,
+            kind: ArrayKind::RangeBearing,
+        },
+        source: receiver,
+        contacts: vec![contact],
+    }];
+    // As if the previous scan had heard it.
+    filter.previous = data;
+    let q = filter.presence();
+    let predicted = filter.predict(1);
     assert!(
-        (last - model.stationary_presence()).abs() < 1e-3,
-        "presence {last} vs {}",
-        model.stationary_presence()
+        (predicted - model.predict_presence(q)).abs() < 1e-15,
+        "no survivor left the area"
     );
+    let births = filter.particles()[1000..].to_vec();
+    let weights = filter.weights()[1000..].to_vec();
+    (births, weights, q)
+}
+
+#[test]
+fn a_contact_whose_ellipse_misses_the_area_gives_no_birth() {
+    // A 20 km monostatic range from the middle: the circle of radius 10 km lies wholly
+    // outside the 10 km square.
+    let (births, _, _) = births_after(
+        Vec2::new(5000.0, 5000.0),
+        Contact {
+            range_m: 20_000.0,
+            bearing_rad: 0.7,
+        },
+    );
+    assert!(births.is_empty(), "{} births", births.len());
+}
+
+#[test]
+fn a_contact_on_the_edge_gives_births_only_inside_with_the_birth_mass() {
+    // 1 km due east of a receiver 1 km from the east edge: the point is on the edge, and
+    // the range and bearing noise put about half of the draws outside.
+    let (births, weights, q) = births_after(
+        Vec2::new(9000.0, 5000.0),
+        Contact {
+            range_m: 2000.0,
+            bearing_rad: 0.0,
+        },
+    );
+    assert!(
+        (300..700).contains(&births.len()),
+        "{} of 1000 draws kept",
+        births.len()
+    );
+    assert!(births.iter().all(|x| area().contains(position(x))));
+    assert!(births.iter().all(|x| x[0] > 9900.0), "born at the contact");
+    // The kept births carry the whole birth mass p_b (1 - q), renormalised over what
+    // stayed inside.
+    let model = target_model();
+    let birth_mass = model.birth_probability * (1.0 - q);
+    let expected = birth_mass / (birth_mass + model.survival_probability * q);
+    let total: f64 = weights.iter().sum();
+    assert!((total - expected).abs() < 1e-12, "{total} vs {expected}");
+    assert!(weights.iter().all(|&w| w == weights[0]));
 }
 
 /// One line array on an eastbound leg, with the source on its track line: the ghost is the
@@ -325,7 +457,14 @@ fn the_update_cannot_tell_a_line_array_ghost_from_the_target() {
         let terms: Vec<ContactLikelihood> = data
             .iter()
             .map(|d| {
-                ContactLikelihood::new(&d.receiver, d.source, &d.contacts, &scenario.sensor, 6.0)
+                ContactLikelihood::new(
+                    &d.receiver,
+                    d.source,
+                    &d.contacts,
+                    &scenario.sensor,
+                    6.0,
+                    0.0,
+                )
             })
             .collect();
         for x in filter.particles() {
@@ -428,7 +567,9 @@ fn resampling_keeps_n_particles_and_the_weighted_mean() {
     let q_pred = filter.predict(1);
     let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
     let estimate = filter.update(1, q_pred, &scenario.data(9, 1), &scenario.detection);
-    assert_eq!(filter.particles().len(), 11_000);
+    // The survivors that stayed inside the area, and the births.
+    let predicted = filter.particles().len();
+    assert!((10_000..=11_000).contains(&predicted), "{predicted}");
     filter.resample(1);
     assert_eq!(filter.particles().len(), 10_000);
     assert!(filter.weights().iter().all(|&w| w == 1e-4));

@@ -12,6 +12,7 @@ fn config() -> PlannerConfig {
         cnet_horizon_scans: 15,
         cmnet_horizon_scans: 1,
         planning_particles: 400,
+        admissible_window_scans: None,
     }
 }
 
@@ -60,6 +61,7 @@ fn cloud(at: Vec2, horizon: usize) -> PredictedDensity {
     PredictedDensity::new(
         posterior(&particles, &weights),
         &target_model(),
+        open_sea().area(),
         400,
         horizon,
         1,
@@ -184,6 +186,7 @@ fn coordinated_planning_spreads_the_fleet() {
     let density = PredictedDensity::new(
         posterior(&particles, &weights),
         &target_model(),
+        open_sea().area(),
         400,
         15,
         1,
@@ -219,6 +222,7 @@ fn coordinated_planning_spreads_the_fleet() {
     let again = PredictedDensity::new(
         posterior(&particles, &weights),
         &target_model(),
+        open_sea().area(),
         400,
         15,
         1,

@@ -1,0 +1,82 @@
+//! The surveillance area is the target's support (issue: the posterior leaking out of the
+//! area): on the default scenario, for every strategy and ten seeds, no particle of any
+//! replica lies outside the area at any scan, and the posterior spread stays within what a
+//! density on the area can have.
+
+use std::sync::Arc;
+
+use auvnet_science::agent::Mission;
+use auvnet_science::engine::run_observed;
+use auvnet_science::planner::Strategy;
+use auvnet_science::scenario::Scenario;
+use auvnet_science::target::position;
+
+fn no_mass_leaves_the_area(strategy: Strategy) {
+    let scenario = Scenario::default_collab13(&[]).unwrap();
+    let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
+    let area = scenario.area;
+    // The largest standard deviation of any distribution on an interval of length w is
+    // w / 2 (half the mass at each end).
+    let (sd_x_max, sd_y_max) = (area.width_m() / 2.0, area.height_m() / 2.0);
+    for seed in 1..=10 {
+        let mut scans = 0;
+        run_observed(
+            &scenario,
+            mission.clone(),
+            strategy,
+            seed,
+            |record, agents| {
+                scans += 1;
+                for agent in agents {
+                    let outside = agent
+                        .filter()
+                        .particles()
+                        .iter()
+                        .filter(|x| !area.contains(position(x)))
+                        .count();
+                    assert_eq!(
+                        outside,
+                        0,
+                        "{strategy} seed {seed} scan {}: AUV {} has {outside} particles outside",
+                        record.scan,
+                        agent.id()
+                    );
+                }
+                for auv in &record.auvs {
+                    let e = &auv.estimate;
+                    assert_eq!(e.mass_outside_area, 0.0);
+                    let (sd_x, sd_y) = (e.covariance[(0, 0)].sqrt(), e.covariance[(2, 2)].sqrt());
+                    assert!(
+                        sd_x <= sd_x_max && sd_y <= sd_y_max,
+                        "{strategy} seed {seed} scan {}: AUV {} spread {sd_x:.0} m x {sd_y:.0} m",
+                        record.scan,
+                        auv.auv
+                    );
+                    assert!(area.contains(e.mean_position()));
+                }
+            },
+        )
+        .unwrap();
+        assert_eq!(scans, scenario.scans);
+    }
+}
+
+#[test]
+fn cnet_keeps_every_particle_inside_the_area() {
+    no_mass_leaves_the_area(Strategy::Cnet);
+}
+
+#[test]
+fn cmnet_keeps_every_particle_inside_the_area() {
+    no_mass_leaves_the_area(Strategy::Cmnet);
+}
+
+#[test]
+fn ncnet_keeps_every_particle_inside_the_area() {
+    no_mass_leaves_the_area(Strategy::Ncnet);
+}
+
+#[test]
+fn coordinated_keeps_every_particle_inside_the_area() {
+    no_mass_leaves_the_area(Strategy::Coordinated);
+}
