@@ -3,173 +3,20 @@
 //! 5-scan, 1000-particle version of collab13, and the recorder's files must be identical
 //! to an in-process `engine::run` of the same scenario and seed.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+use common::*;
 
 use auvnet_science::agent::Mission;
 use auvnet_science::engine;
 use auvnet_science::planner::Strategy;
 use auvnet_science::records::{contacts_csv, scans_csv};
 use auvnet_science::scenario::Scenario;
-
-const HARD_TIMEOUT: Duration = Duration::from_secs(180);
-
-const SETS: [(&str, &str); 2] = [("scans", "5"), ("filter.particles", "1000")];
-
-fn scenario_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Kills every child still running when dropped, so a failing test leaves no process.
-struct Fleet(Vec<(String, Child)>);
-
-impl Drop for Fleet {
-    fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            if child.try_wait().ok().flatten().is_none() {
-                let _ = child.kill();
-                let _ = child.wait();
-            }
-        }
-    }
-}
-
-fn spawn(
-    name: &str,
-    bin: &str,
-    extra: &[String],
-    zenoh: &[String],
-    strategy: Strategy,
-    run: &str,
-    logs: &Path,
-) -> (String, Child) {
-    let mut cmd = Command::new(bin);
-    cmd.args(zenoh)
-        .arg("--no-multicast-scouting")
-        .args(["-m", "peer"])
-        .arg("--scenario")
-        .arg(scenario_path())
-        .args(["--run", run, "--seed", "3", "--strategy"])
-        .arg(strategy.to_string());
-    if !extra.iter().any(|a| a == "--scan-deadline-ms") {
-        cmd.args(["--scan-deadline-ms", "30000"]);
-    }
-    for (k, v) in SETS {
-        cmd.arg("--set").arg(format!("{k}={v}"));
-    }
-    cmd.args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(logs.join(format!("{name}.log"))).unwrap());
-    (name.to_owned(), cmd.spawn().unwrap())
-}
-
-/// The recorder (listening), source, world and channel, and the AUVs `auvs`; returns the
-/// fleet, the output folder and the arguments to start more AUVs with. `sets` are more
-/// scenario overrides, after (so over) the common ones.
-fn start(
-    strategy: Strategy,
-    dir: &Path,
-    auvs: &[u32],
-    sets: &[String],
-) -> (Fleet, PathBuf, Vec<String>) {
-    let port = free_port();
-    let seed_endpoint = format!("tcp/127.0.0.1:{port}");
-    let listen_seed = vec!["-l".to_owned(), seed_endpoint.clone()];
-    let connect = vec![
-        "-l".to_owned(),
-        "tcp/127.0.0.1:0".to_owned(),
-        "-e".to_owned(),
-        seed_endpoint,
-    ];
-    let run = format!("test-{strategy}");
-    let out = dir.join("out");
-    let mut out_arg = vec!["--out".to_owned(), out.display().to_string()];
-    out_arg.extend_from_slice(sets);
-    let mut fleet = Fleet(Vec::new());
-    fleet.0.push(spawn(
-        "recorder",
-        env!("CARGO_BIN_EXE_auvnet-recorder"),
-        &out_arg,
-        &listen_seed,
-        strategy,
-        &run,
-        dir,
-    ));
-    for (name, bin) in [
-        ("source", env!("CARGO_BIN_EXE_auvnet-source")),
-        ("world", env!("CARGO_BIN_EXE_auvnet-world")),
-        ("channel", env!("CARGO_BIN_EXE_auvnet-channel")),
-    ] {
-        fleet
-            .0
-            .push(spawn(name, bin, sets, &connect, strategy, &run, dir));
-    }
-    for &auv in auvs {
-        let mut extra = vec!["--auv".to_owned(), auv.to_string()];
-        extra.extend_from_slice(sets);
-        fleet.0.push(spawn(
-            &format!("auv-{auv}"),
-            env!("CARGO_BIN_EXE_auvnet-auv"),
-            &extra,
-            &connect,
-            strategy,
-            &run,
-            dir,
-        ));
-    }
-    (fleet, out, connect)
-}
-
-fn spawn_auv(fleet: &mut Fleet, auv: u32, connect: &[String], strategy: Strategy, dir: &Path) {
-    fleet.0.push(spawn(
-        &format!("auv-{auv}"),
-        env!("CARGO_BIN_EXE_auvnet-auv"),
-        &["--auv".to_owned(), auv.to_string()],
-        connect,
-        strategy,
-        &format!("test-{strategy}"),
-        dir,
-    ));
-}
-
-/// Waits for every node to exit successfully, within the hard timeout.
-fn wait(mut fleet: Fleet, strategy: Strategy, dir: &Path) {
-    let started = Instant::now();
-    let mut pending: Vec<usize> = (0..fleet.0.len()).collect();
-    while !pending.is_empty() {
-        assert!(
-            started.elapsed() < HARD_TIMEOUT,
-            "{strategy}: nodes still running after {HARD_TIMEOUT:?}; logs in {}",
-            dir.display()
-        );
-        pending.retain(|&i| {
-            let (name, child) = &mut fleet.0[i];
-            match child.try_wait().unwrap() {
-                Some(status) => {
-                    assert!(
-                        status.success(),
-                        "{strategy}: {name} exited with {status}; logs in {}",
-                        dir.display()
-                    );
-                    false
-                }
-                None => true,
-            }
-        });
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
 
 fn run_fleet(strategy: Strategy, dir: &Path) -> PathBuf {
     let (fleet, out, _) = start(strategy, dir, &[0, 1], &[]);
@@ -374,22 +221,6 @@ async fn nodes_fed_garbage_keep_running_and_count_it() {
 
 /// Long enough that the kill lands mid-run.
 const KILL_SCANS: u64 = 40;
-
-fn log_of(dir: &Path, node: &str) -> String {
-    std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap_or_default()
-}
-
-fn wait_for_log(dir: &Path, node: &str, needle: &str, timeout: Duration) {
-    let started = Instant::now();
-    while !log_of(dir, node).contains(needle) {
-        assert!(
-            started.elapsed() < timeout,
-            "{node} never logged {needle:?}:\n{}",
-            log_of(dir, node)
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
-}
 
 /// SIGKILL of one AUV mid-run: the source and the other AUV finish every scan without it,
 /// each counting its misses; at the end of the schedule the recorder writes the run

@@ -6,6 +6,13 @@
 //! run (then every other node leaves on its own), on Ctrl-C or SIGTERM (forwarded to every
 //! node), or when the source, world, channel or recorder exits before the recorder is done
 //! (the run cannot complete without them); it exits non-zero if any node failed.
+//!
+//! The start is watched: the launcher is a Zenoh peer of the run too, and sees each node's
+//! liveliness token. A node that exits before the whole fleet is up, or a fleet not whole
+//! within `--start-timeout-s`, stops the launch with the names of the nodes at fault
+//! (the first ping waits for the whole fleet, so without this it would wait forever).
+//! Signals go to the nodes with `kill(2)`, and every node gets SIGTERM from the kernel if
+//! the launcher dies (Linux's parent-death signal), so none outlives it.
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -51,7 +58,15 @@ pub struct LaunchArgs {
     /// Gives up (stopping every node, exit non-zero) after this many seconds.
     #[arg(long)]
     pub timeout_s: Option<f64>,
+    /// Gives up if the whole fleet is not up (every node's liveliness token seen) within
+    /// this many seconds, naming the nodes that are missing.
+    #[arg(long, default_value_t = DEFAULT_START_TIMEOUT_S)]
+    pub start_timeout_s: f64,
 }
+
+/// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
+/// before it declares itself, all of them at once on a laptop's cores.
+pub const DEFAULT_START_TIMEOUT_S: f64 = 60.0;
 
 /// What `launch.json` says about one node.
 #[derive(Debug, Clone, Serialize)]
@@ -69,6 +84,8 @@ pub struct LaunchOutcome {
     pub scans: u64,
     pub wall_s: f64,
     pub interrupted: bool,
+    /// Why the fleet never started, if it did not.
+    pub failed_start: Option<String>,
     pub nodes: Vec<NodeOutcome>,
 }
 
@@ -86,6 +103,9 @@ pub fn launch(args: &LaunchArgs) -> Result<()> {
     let failed = outcome.failed();
     if outcome.interrupted {
         bail!("interrupted; every node stopped");
+    }
+    if let Some(problem) = &outcome.failed_start {
+        bail!("{problem}; logs in {}", args.out.join("logs").display());
     }
     if !failed.is_empty() {
         let names: Vec<String> = failed
@@ -116,14 +136,23 @@ pub fn launch(args: &LaunchArgs) -> Result<()> {
 pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     // Fails here, with the file and field, rather than in every node.
     let scenario = args.scenario.load()?;
-    let timeout = match args.timeout_s {
-        Some(t) if !(t.is_finite() && t > 0.0) => {
-            bail!("--timeout-s {t}: must be a positive number of seconds")
-        }
-        t => t.map(Duration::from_secs_f64),
+    let seconds = |flag: &str, t: f64| match Duration::try_from_secs_f64(t) {
+        Ok(d) if t > 0.0 => Ok(d),
+        _ => Err(anyhow::anyhow!(
+            "{flag} {t}: must be a positive number of seconds"
+        )),
     };
-    if args.realtime && !(args.warp.is_finite() && args.warp > 0.0) {
-        bail!("--warp {}: must be a positive number", args.warp);
+    let timeout = args
+        .timeout_s
+        .map(|t| seconds("--timeout-s", t))
+        .transpose()?;
+    let start_timeout = seconds("--start-timeout-s", args.start_timeout_s)?;
+    // The same checks as every node's, before any node starts.
+    if args.realtime {
+        auvnet_nodes::limits::ping_period(scenario.target.scan_period_s, args.warp)
+            .map_err(anyhow::Error::msg)?;
+    } else {
+        auvnet_nodes::limits::scan_deadline(args.scan_deadline_ms).map_err(anyhow::Error::msg)?;
     }
     let bin_dir = node_bin_dir()?;
     let logs = args.out.join("logs");
@@ -132,6 +161,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         .run
         .clone()
         .unwrap_or_else(|| format!("launch-{}", std::process::id()));
+    let run_id = auvnet_msgs::RunId::new(run.clone()).context("--run")?;
     let port = free_port()?;
     let seed_endpoint = format!("tcp/127.0.0.1:{port}");
 
@@ -162,7 +192,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         "-l".to_owned(),
         "tcp/127.0.0.1:0".to_owned(),
         "-e".to_owned(),
-        seed_endpoint,
+        seed_endpoint.clone(),
     ];
 
     let mut specs: Vec<(String, String, Vec<String>)> = vec![(
@@ -183,6 +213,8 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
 
     let stop = stop_on_signal();
     let started = Instant::now();
+    let expected: Vec<String> = specs.iter().map(|(name, _, _)| name.clone()).collect();
+    let up = watch_liveliness(&run_id, &seed_endpoint)?;
     let mut fleet = Fleet::default();
     for (name, bin, extra) in specs {
         let log = logs.join(format!("{name}.log"));
@@ -196,6 +228,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
+        stop_with_parent(&mut command);
         let mut child = command
             .spawn()
             .with_context(|| format!("starting {}", bin_dir.join(&bin).display()))?;
@@ -218,10 +251,44 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let mut interrupted = false;
     let mut stopping = false;
     let mut leaving_since: Option<Instant> = None;
+    let mut whole = false;
+    let mut failed_start: Option<String> = None;
     loop {
         fleet.reap()?;
         if fleet.all_exited() {
             break;
+        }
+        if !whole && leaving_since.is_none() {
+            let seen = up.lock().unwrap_or_else(|e| e.into_inner()).clone();
+            let missing: Vec<&String> = expected.iter().filter(|n| !seen.contains(*n)).collect();
+            whole = missing.is_empty();
+            let exited: Vec<&str> = fleet
+                .nodes
+                .iter()
+                .filter(|n| n.status.is_some())
+                .map(|n| n.name.as_str())
+                .collect();
+            let problem = if !whole && !exited.is_empty() {
+                Some(format!(
+                    "{} exited before the fleet was up",
+                    exited.join(", ")
+                ))
+            } else if !whole && started.elapsed() > start_timeout {
+                let names: Vec<&str> = missing.iter().map(|s| s.as_str()).collect();
+                Some(format!(
+                    "the fleet was not up after {:.0} s (--start-timeout-s): {} never came up",
+                    start_timeout.as_secs_f64(),
+                    names.join(", ")
+                ))
+            } else {
+                None
+            };
+            if let Some(problem) = problem {
+                eprintln!("[launch] {problem}: stopping every node");
+                failed_start = Some(problem);
+                fleet.terminate();
+                leaving_since = Some(Instant::now());
+            }
         }
         let recorder_done = fleet.exited("recorder");
         let core_failed = fleet.nodes.iter().any(|n| {
@@ -286,6 +353,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         scans: scenario.scans,
         wall_s,
         interrupted,
+        failed_start,
         nodes,
     };
     auvnet_report::write_json(&args.out.join("launch.json"), &outcome)?;
@@ -346,9 +414,14 @@ impl Fleet {
     /// SIGTERM to every running node: each stops cleanly and closes its session.
     fn terminate(&mut self) {
         for node in self.nodes.iter().filter(|n| n.status.is_none()) {
-            let _ = Command::new("kill")
-                .args(["-TERM", &node.child.id().to_string()])
-                .status();
+            let Ok(pid) = i32::try_from(node.child.id()) else {
+                continue;
+            };
+            // A node that has just exited (not yet reaped) makes this fail harmlessly.
+            let _ = nix::sys::signal::kill(
+                nix::unistd::Pid::from_raw(pid),
+                nix::sys::signal::Signal::SIGTERM,
+            );
         }
     }
 }
@@ -364,6 +437,8 @@ impl Drop for Fleet {
 
 /// Copies a node's output to its log file and, with `echo`, to stderr, line by line,
 /// adding the node's name to lines that don't start with it (a panic, Zenoh's own output).
+/// It reads to the end whatever the bytes (invalid UTF-8 is shown with replacement
+/// characters), so that a node is never blocked writing to a pipe nobody reads.
 fn pump(
     name: String,
     stream: impl Read + Send + 'static,
@@ -373,10 +448,20 @@ fn pump(
     std::thread::spawn(move || {
         use std::io::Write;
         let prefix = format!("[{name}]");
-        for line in BufReader::new(stream).lines() {
-            let Ok(line) = line else { break };
+        let mut reader = BufReader::new(stream);
+        let mut bytes = Vec::new();
+        loop {
+            bytes.clear();
+            match reader.read_until(b'\n', &mut bytes) {
+                Ok(0) => break,
+                Ok(_) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(_) => break,
+            }
+            let text = String::from_utf8_lossy(&bytes);
+            let line = text.trim_end_matches(['\n', '\r']);
             let line = if line.starts_with(&prefix) {
-                line
+                line.to_owned()
             } else {
                 format!("{prefix} {line}")
             };
@@ -414,6 +499,103 @@ fn node_bin_dir() -> Result<PathBuf> {
         }
     }
     Ok(dir)
+}
+
+/// The names of the run's nodes whose liveliness tokens are up, kept by a Zenoh peer of
+/// the launcher's own that connects to the recorder's endpoint (retrying until it listens).
+fn watch_liveliness(
+    run: &auvnet_msgs::RunId,
+    endpoint: &str,
+) -> Result<Arc<std::sync::Mutex<std::collections::BTreeSet<String>>>> {
+    use auvnet_msgs::{Pattern, Topic};
+    let up = Arc::new(std::sync::Mutex::new(std::collections::BTreeSet::new()));
+    let sink = up.clone();
+    let zenoh = auvnet_nodes::ZenohArgs {
+        mode: Some("peer".into()),
+        connect: vec![endpoint.to_owned()],
+        listen: vec!["tcp/127.0.0.1:0".to_owned()],
+        no_multicast_scouting: true,
+        ..Default::default()
+    };
+    let config = zenoh.to_config()?;
+    let run = run.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
+    std::thread::spawn(move || {
+        let runtime = match tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+        {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = ready_tx.send(Err(e.into()));
+                return;
+            }
+        };
+        runtime.block_on(async move {
+            let watched = async {
+                let session = zenoh::open(config)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                let key_run = run.clone();
+                let subscriber = session
+                    .liveliness()
+                    .declare_subscriber(Pattern::AllAlive.key_expr(&run))
+                    .history(true)
+                    .callback(move |sample| {
+                        if let Ok((r, Topic::Alive { node })) =
+                            Topic::parse(sample.key_expr().as_str())
+                        {
+                            if r == key_run {
+                                let mut up = sink.lock().unwrap_or_else(|e| e.into_inner());
+                                if sample.kind() == zenoh::sample::SampleKind::Put {
+                                    up.insert(node.to_string());
+                                } else {
+                                    up.remove(node.as_str());
+                                }
+                            }
+                        }
+                    })
+                    .await
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                anyhow::Ok((session, subscriber))
+            };
+            match watched.await {
+                Ok(kept) => {
+                    let _ = ready_tx.send(Ok(()));
+                    // Kept for the launcher's lifetime: the thread ends with the process.
+                    let _kept = kept;
+                    std::future::pending::<()>().await;
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            }
+        });
+    });
+    ready_rx
+        .recv()
+        .context("the liveliness watcher did not start")?
+        .context("opening the launcher's Zenoh session")?;
+    Ok(up)
+}
+
+/// Asks the kernel to send the node SIGTERM when the launcher dies, however it dies.
+fn stop_with_parent(command: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: the closure runs in the child between fork and exec and only makes the
+        // prctl system call, which is async-signal-safe.
+        unsafe {
+            command.pre_exec(|| {
+                nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM)
+                    .map_err(std::io::Error::from)
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = command;
 }
 
 fn free_port() -> Result<u16> {
@@ -516,6 +698,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 realtime: false,
                 warp: 1.0,
                 timeout_s: Some(1800.0),
+                start_timeout_s: 600.0,
             },
             false,
         )?;

@@ -48,20 +48,12 @@ impl ScenarioArgs {
     }
 }
 
-/// Reads and validates a scenario; errors carry the file's path and the field at fault.
+/// Reads and validates a scenario, with every check the distributed runtime makes too, so
+/// that `run`, `sweep` and `launch` accept and refuse the same scenarios; errors carry the
+/// file's path and the field at fault.
 pub fn load_scenario(path: &Path, sets: &[String]) -> Result<Scenario> {
-    let overrides = sets
-        .iter()
-        .map(|s| match s.split_once('=') {
-            Some((k, v)) if !k.trim().is_empty() => {
-                Ok((k.trim().to_string(), v.trim().to_string()))
-            }
-            _ => bail!("--set {s}: expected KEY=VALUE"),
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading scenario {}", path.display()))?;
-    Scenario::from_toml(&text, &overrides).with_context(|| format!("scenario {}", path.display()))
+    let overrides = auvnet_nodes::limits::parse_sets(sets)?;
+    Ok(auvnet_nodes::limits::load_scenario(path, &overrides)?)
 }
 
 #[derive(Debug, Args)]

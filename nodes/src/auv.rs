@@ -14,14 +14,15 @@ use auvnet_science::engine;
 use tokio::sync::watch;
 use zenoh::Session;
 
+use crate::admission::{Reason, Rejections};
 use crate::convert::{
     contacts_from_wire, estimate_to_wire, finite_report, plan_to_wire, pose_to_wire,
     position_to_wire, report_from_wire, report_to_wire,
 };
 use crate::inbox::Inbox;
 use crate::net::{
-    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
-    NodeError, Outbox,
+    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
+    Outbox,
 };
 
 /// The AUV node's configuration: the run and which AUV it is.
@@ -47,7 +48,10 @@ pub struct AuvReport {
     pub decode: DecodeStats,
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
-    pub rejected: u64,
+    /// Messages refused, by reason.
+    pub rejected: Rejections,
+    /// Non-finite contacts left out of the world's lists (not the whole list).
+    pub non_finite_contacts: u64,
 }
 
 /// Runs AUV `config.auv` until it has fused the last scan and the recorder is gone, or
@@ -69,12 +73,18 @@ pub async fn run(
         Pattern::LinkReportsTo { to: id }.key_expr(run),
         Topic::LinkClosed { to: id }.key(run),
     ];
-    let mut inbound = Inbound::declare(&session, run, &keys, &me).await?;
+    let mut inbound = Inbound::declare(&session, run, &keys, &me, &node.members()).await?;
     let mut out = Outbox::new(session.clone(), node, me);
     let mut members = Membership::new(node.members());
+    let mut intake = Intake::new(node);
     // Half the source's deadline: an AUV waiting for a silent peer must still be done
     // before the source gives up on the scan, or it would be charged a miss itself.
-    let mut inbox = Inbox::new(id, node.fleet(), node.scan_deadline / 2);
+    let mut inbox = Inbox::new(
+        id,
+        node.fleet(),
+        node.scan_deadline / 2,
+        mission.link.replay_depth(),
+    );
     let mut report = AuvReport::default();
     let scans = node.scenario.scans;
     loop {
@@ -139,45 +149,65 @@ pub async fn run(
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Contacts { .. }, bytes }) => {
-                    let Some(m) = decode_counted::<wire::Contacts>(&bytes, &topic, &mut report.decode) else {
+                    let Some(m) = intake.take::<wire::Contacts>(&topic, &bytes) else {
                         continue;
                     };
                     let scan = m.header.scan;
-                    if m.body.auv != id || scan != report.scans + 1 {
-                        report.rejected += 1;
+                    if m.body.auv != id {
+                        intake.refuse(Reason::WrongId);
                         continue;
                     }
+                    if scan != report.scans + 1 {
+                        intake.refuse(Reason::OutOfWindow);
+                        continue;
+                    }
+                    // One bad number must not cost the scan: it is left out, and counted.
+                    let heard = m.body.contacts.len();
+                    let finite: Vec<wire::Contact> = m
+                        .body
+                        .contacts
+                        .into_iter()
+                        .filter(|c| c.range_m.is_finite() && c.bearing_rad.is_finite())
+                        .collect();
+                    report.non_finite_contacts += (heard - finite.len()) as u64;
                     let own = ContactReport {
                         auv: id,
                         scan,
                         pose: agent.pose(),
-                        contacts: contacts_from_wire(&m.body.contacts),
+                        contacts: contacts_from_wire(&finite),
                     };
-                    if inbox.on_own(own.clone(), Instant::now()) {
+                    if intake.admit(inbox.on_own(own.clone(), Instant::now())).is_some() {
                         out.put(&Topic::Report { auv: id }, scan, report_to_wire(&own)).await?;
                     }
                 }
-                Some(Event::Sample { topic: topic @ Topic::LinkReport { from, .. }, bytes }) => {
-                    let Some(m) = decode_counted::<wire::ContactReport>(&bytes, &topic, &mut report.decode) else {
+                Some(Event::Sample { topic: topic @ Topic::LinkReport { from, to }, bytes }) => {
+                    let Some(m) = intake.take::<wire::ContactReport>(&topic, &bytes) else {
                         continue;
                     };
-                    if m.body.auv != from || from == id || !finite_report(&m.body) {
-                        report.rejected += 1;
+                    if m.body.auv != from || from == id || to != id {
+                        intake.refuse(Reason::WrongId);
                         continue;
                     }
-                    inbox.on_peer(m.header.scan, report_from_wire(&m.body));
+                    if !finite_report(&m.body) {
+                        intake.refuse(Reason::NotFinite);
+                        continue;
+                    }
+                    intake.admit(inbox.on_peer(m.header.scan, report_from_wire(&m.body)));
                 }
                 Some(Event::Sample { topic: topic @ Topic::LinkClosed { to }, bytes }) => {
-                    let Some(m) = decode_counted::<wire::LinkClosed>(&bytes, &topic, &mut report.decode) else {
+                    let Some(m) = intake.take::<wire::LinkClosed>(&topic, &bytes) else {
                         continue;
                     };
                     if m.body.to != to || to != id {
-                        report.rejected += 1;
+                        intake.refuse(Reason::WrongId);
                         continue;
                     }
-                    inbox.on_closed(m.header.scan, m.body.reports.iter().map(|r| (r.auv, r.scan)).collect());
+                    let listed = m.body.reports.iter().map(|r| (r.auv, r.scan)).collect();
+                    intake.admit(inbox.on_closed(m.header.scan, listed));
                 }
-                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => report.rejected += 1,
+                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
+                    intake.refuse(Reason::UnexpectedKey);
+                }
                 Some(Event::Member { node: who, alive }) => {
                     if !alive {
                         tracing::info!(node = %who, "gone");
@@ -195,5 +225,7 @@ pub async fn run(
     report.misses = inbox.misses().clone();
     report.unclosed = inbox.unclosed();
     report.overflowed = inbound.overflowed();
+    report.decode = intake.decode;
+    report.rejected = intake.rejected;
     Ok(report)
 }

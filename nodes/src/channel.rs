@@ -10,10 +10,11 @@ use auvnet_science::link::LinkModel;
 use tokio::sync::watch;
 use zenoh::Session;
 
+use crate::admission::{Reason, Rejections};
 use crate::convert::{finite_report, link_stats_to_wire, report_from_wire, report_to_wire};
 use crate::net::{
-    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
-    NodeError, Outbox,
+    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
+    Outbox,
 };
 use crate::routing::{Route, Router};
 
@@ -24,7 +25,8 @@ pub struct ChannelReport {
     pub decode: DecodeStats,
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
-    pub rejected: u64,
+    /// Messages refused, by reason.
+    pub rejected: Rejections,
     pub links: wire::LinkStats,
 }
 
@@ -36,9 +38,11 @@ pub async fn run(
 ) -> Result<ChannelReport, NodeError> {
     let me = NodeName::channel();
     let keys = [Pattern::AllReports.key_expr(&config.run)];
-    let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
+    let mut inbound =
+        Inbound::declare(&session, &config.run, &keys, &me, &config.members()).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
     let mut members = Membership::new(config.members());
+    let mut intake = Intake::new(&config);
     let mission = config.mission()?;
     let fleet = mission.fleet.len();
     let link = LinkModel::new(mission.link.clone(), fleet, config.seed, mission.period_s())?;
@@ -58,21 +62,24 @@ pub async fn run(
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Report { auv }, bytes }) => {
-                    let Some(env) = decode_counted::<ContactReport>(&bytes, &topic, &mut report.decode) else {
+                    let Some(env) = intake.take::<ContactReport>(&topic, &bytes) else {
                         continue;
                     };
                     if env.body.auv != auv {
-                        report.rejected += 1;
+                        intake.refuse(Reason::WrongId);
                         continue;
                     }
                     if !finite_report(&env.body) {
-                        report.rejected += 1;
+                        intake.refuse(Reason::NotFinite);
                         continue;
                     }
-                    router.on_report(report_from_wire(&env.body), Instant::now())
+                    match intake.admit(router.on_report(report_from_wire(&env.body), Instant::now())) {
+                        Some(routes) => routes,
+                        None => continue,
+                    }
                 }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
-                    report.rejected += 1;
+                    intake.refuse(Reason::UnexpectedKey);
                     continue;
                 }
                 Some(Event::Member { node, alive }) => {
@@ -117,7 +124,8 @@ pub async fn run(
         }
     }
     report.links = link_stats_to_wire(router.counts());
-    report.rejected += router.rejected();
     report.overflowed = inbound.overflowed();
+    report.decode = intake.decode;
+    report.rejected = intake.rejected;
     Ok(report)
 }

@@ -5,11 +5,20 @@
 //! is in and the channel closed it and every listed report arrived, or when the
 //! wall-clock deadline after its own report expires (then with what is there). Scans are
 //! released in order, each once. Time is passed in.
+//!
+//! Its window: a delivery or a closing is taken for a scan from the next one to fuse to
+//! `depth + SCAN_SLACK` after it, and a delivered report must be of a scan at most `depth`
+//! (the out-of-sequence depth) before the one it is fused at; its own report only for the
+//! next scan. The first closing of a scan stands (a different one is a conflict). So the
+//! inbox holds at most `(depth + SCAN_SLACK + 1) x peers x (depth + 1)` reports, whatever
+//! the network sends.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
 use auvnet_science::agent::ContactReport;
+
+use crate::admission::{Reason, Window, SCAN_SLACK};
 
 /// The reports to fuse at one scan: its own, and the peers' (of this scan or, late, of
 /// earlier ones).
@@ -24,6 +33,8 @@ pub struct Inbox {
     own: u32,
     peers: BTreeSet<u32>,
     deadline: Duration,
+    /// The out-of-sequence depth: how many scans late a delivered report may be.
+    depth: u64,
     own_reports: BTreeMap<u64, (Instant, ContactReport)>,
     /// (scan to fuse at, sender, its scan) -> report.
     delivered: BTreeMap<(u64, u32, u64), ContactReport>,
@@ -35,14 +46,21 @@ pub struct Inbox {
 }
 
 impl Inbox {
-    /// The inbox of AUV `own` in `fleet`, releasing scans from 1 on.
-    pub fn new(own: u32, fleet: impl IntoIterator<Item = u32>, deadline: Duration) -> Self {
+    /// The inbox of AUV `own` in `fleet`, releasing scans from 1 on, taking reports up to
+    /// `depth` scans late.
+    pub fn new(
+        own: u32,
+        fleet: impl IntoIterator<Item = u32>,
+        deadline: Duration,
+        depth: u64,
+    ) -> Self {
         let peers: BTreeSet<u32> = fleet.into_iter().filter(|&a| a != own).collect();
         Self {
             own,
             misses: peers.iter().map(|&a| (a, 0)).collect(),
             peers,
             deadline,
+            depth,
             own_reports: BTreeMap::new(),
             delivered: BTreeMap::new(),
             closed: BTreeMap::new(),
@@ -51,38 +69,82 @@ impl Inbox {
         }
     }
 
-    /// Its own report; a stale or duplicate one is ignored (returns false).
-    pub fn on_own(&mut self, report: ContactReport, now: Instant) -> bool {
-        if report.auv != self.own || report.scan < self.next {
-            return false;
-        }
-        if self.own_reports.contains_key(&report.scan) {
-            return false;
-        }
-        self.own_reports.insert(report.scan, (now, report));
-        true
+    /// The scans for which deliveries and closings are taken.
+    fn window(&self) -> Window {
+        Window::ahead(self.next, self.depth.saturating_add(SCAN_SLACK))
     }
 
-    /// A peer's report, to be fused at `fuse_at`; stale, foreign and duplicate ones are
-    /// ignored (returns false).
-    pub fn on_peer(&mut self, fuse_at: u64, report: ContactReport) -> bool {
-        if !self.peers.contains(&report.auv) || fuse_at < self.next || report.scan > fuse_at {
-            return false;
+    /// Whether a report of scan `of` may be fused at `at`.
+    fn lateness_ok(&self, at: u64, of: u64) -> bool {
+        of <= at && at - of <= self.depth
+    }
+
+    /// Its own report of the next scan; any other, or a second one, is refused.
+    pub fn on_own(&mut self, report: ContactReport, now: Instant) -> Result<(), Reason> {
+        if report.auv != self.own {
+            return Err(Reason::WrongId);
+        }
+        if report.scan != self.next {
+            return Err(Reason::OutOfWindow);
+        }
+        if self.own_reports.contains_key(&report.scan) {
+            return Err(Reason::Duplicate);
+        }
+        self.own_reports.insert(report.scan, (now, report));
+        Ok(())
+    }
+
+    /// A peer's report, to be fused at `fuse_at`.
+    pub fn on_peer(&mut self, fuse_at: u64, report: ContactReport) -> Result<(), Reason> {
+        if !self.peers.contains(&report.auv) {
+            return Err(Reason::WrongId);
+        }
+        self.window().check(fuse_at)?;
+        if !self.lateness_ok(fuse_at, report.scan) {
+            return Err(Reason::OutOfWindow);
         }
         let key = (fuse_at, report.auv, report.scan);
         if self.delivered.contains_key(&key) {
-            return false;
+            return Err(Reason::Duplicate);
         }
         self.delivered.insert(key, report);
-        true
+        Ok(())
     }
 
     /// The channel's word: at `scan`, fuse exactly the peer reports `reports` (sender,
-    /// scan).
-    pub fn on_closed(&mut self, scan: u64, reports: Vec<(u32, u64)>) {
-        if scan >= self.next {
-            self.closed.entry(scan).or_insert(reports);
+    /// scan). The first word on a scan stands.
+    pub fn on_closed(&mut self, scan: u64, mut reports: Vec<(u32, u64)>) -> Result<(), Reason> {
+        self.window().check(scan)?;
+        reports.sort_unstable();
+        reports.dedup();
+        for &(auv, of) in &reports {
+            if !self.peers.contains(&auv) {
+                return Err(Reason::WrongId);
+            }
+            if !self.lateness_ok(scan, of) {
+                return Err(Reason::OutOfWindow);
+            }
         }
+        match self.closed.get(&scan) {
+            Some(first) if *first == reports => Err(Reason::Duplicate),
+            Some(_) => Err(Reason::Conflict),
+            None => {
+                self.closed.insert(scan, reports);
+                Ok(())
+            }
+        }
+    }
+
+    /// How many reports and closings the inbox holds (for the bound on its memory).
+    pub fn held(&self) -> usize {
+        self.own_reports.len() + self.delivered.len() + self.closed.len()
+    }
+
+    /// The most [`Inbox::held`] can be.
+    pub fn capacity(&self) -> usize {
+        let scans = self.depth.saturating_add(SCAN_SLACK).saturating_add(1) as usize;
+        let per_scan = self.peers.len() * (self.depth as usize).saturating_add(1);
+        1 + scans * per_scan.saturating_add(1)
     }
 
     /// When the next scan's deadline expires, if its own report is in.
@@ -161,19 +223,20 @@ mod tests {
     #[test]
     fn a_scan_is_released_when_the_channel_closed_it_and_its_reports_are_in() {
         let t = Instant::now();
-        let mut inbox = Inbox::new(1, [0, 1, 2], DEADLINE);
-        inbox.on_peer(1, report(2, 1));
+        let mut inbox = Inbox::new(1, [0, 1, 2], DEADLINE, 3);
+        inbox.on_peer(1, report(2, 1)).unwrap();
         assert!(inbox.poll(t).is_none(), "own report missing");
-        assert!(inbox.on_own(report(1, 1), t));
+        inbox.on_own(report(1, 1), t).unwrap();
         assert!(inbox.poll(t).is_none(), "not closed yet");
-        inbox.on_closed(1, vec![(0, 1), (2, 1)]);
+        inbox.on_closed(1, vec![(0, 1), (2, 1)]).unwrap();
         assert!(
             inbox.poll(t).is_none(),
             "AUV 0's report is listed but not in"
         );
-        inbox.on_peer(2, report(0, 2));
-        inbox.on_peer(1, report(0, 1));
-        inbox.on_peer(1, report(0, 1)); // a duplicate changes nothing
+        inbox.on_peer(2, report(0, 2)).unwrap();
+        inbox.on_peer(1, report(0, 1)).unwrap();
+        // A duplicate changes nothing.
+        assert_eq!(inbox.on_peer(1, report(0, 1)), Err(Reason::Duplicate));
         let ready = inbox.poll(t).unwrap();
         assert_eq!(ready.scan, 1);
         assert_eq!(
@@ -181,21 +244,25 @@ mod tests {
             [0, 1, 2]
         );
         assert!(inbox.poll(t).is_none());
-        assert!(!inbox.on_own(report(1, 1), t), "stale");
+        assert_eq!(
+            inbox.on_own(report(1, 1), t),
+            Err(Reason::OutOfWindow),
+            "stale"
+        );
         assert_eq!(inbox.misses().values().sum::<u64>(), 0);
     }
 
     #[test]
     fn a_late_report_is_released_with_the_scan_it_is_fused_at() {
         let t = Instant::now();
-        let mut inbox = Inbox::new(0, [0, 1], DEADLINE);
-        inbox.on_own(report(0, 1), t);
-        inbox.on_closed(1, vec![]);
+        let mut inbox = Inbox::new(0, [0, 1], DEADLINE, 3);
+        inbox.on_own(report(0, 1), t).unwrap();
+        inbox.on_closed(1, vec![]).unwrap();
         assert_eq!(inbox.poll(t).unwrap().reports.len(), 1);
         assert_eq!(inbox.misses()[&1], 1, "scan 1 fused without AUV 1");
-        inbox.on_own(report(0, 2), t);
-        inbox.on_peer(2, report(1, 1));
-        inbox.on_closed(2, vec![(1, 1)]);
+        inbox.on_own(report(0, 2), t).unwrap();
+        inbox.on_peer(2, report(1, 1)).unwrap();
+        inbox.on_closed(2, vec![(1, 1)]).unwrap();
         let ready = inbox.poll(t).unwrap();
         assert_eq!(ready.scan, 2);
         let got: Vec<(u32, u64)> = ready.reports.iter().map(|r| (r.auv, r.scan)).collect();
@@ -210,18 +277,74 @@ mod tests {
     #[test]
     fn the_deadline_releases_a_scan_without_the_channels_word_and_counts_the_misses() {
         let t = Instant::now();
-        let mut inbox = Inbox::new(0, [0, 1, 2], DEADLINE);
-        inbox.on_own(report(0, 1), t);
-        inbox.on_peer(1, report(2, 1));
+        let mut inbox = Inbox::new(0, [0, 1, 2], DEADLINE, 3);
+        inbox.on_own(report(0, 1), t).unwrap();
+        inbox.on_peer(1, report(2, 1)).unwrap();
         assert_eq!(inbox.due(), Some(t + DEADLINE));
         assert!(inbox.poll(t + DEADLINE / 2).is_none());
         let ready = inbox.poll(t + DEADLINE).unwrap();
         assert_eq!(ready.reports.len(), 2);
         assert_eq!((inbox.misses()[&1], inbox.misses()[&2]), (1, 0));
         assert_eq!(inbox.unclosed(), 1);
-        inbox.on_peer(1, report(7, 2)); // not in the fleet
-        inbox.on_own(report(0, 2), t);
-        inbox.on_closed(2, vec![]);
+        assert_eq!(inbox.on_peer(1, report(7, 2)), Err(Reason::WrongId));
+        inbox.on_own(report(0, 2), t).unwrap();
+        inbox.on_closed(2, vec![]).unwrap();
         assert_eq!(inbox.poll(t).unwrap().reports.len(), 1);
+    }
+
+    /// A flood of deliveries for future scans (distinct `fuse_at`, each a new key) and of
+    /// closings: everything beyond the window is refused, and what is held never exceeds
+    /// the stated capacity.
+    #[test]
+    fn a_flood_of_future_scans_is_refused_and_memory_stays_bounded() {
+        let t = Instant::now();
+        let mut inbox = Inbox::new(0, [0, 1, 2], DEADLINE, 3);
+        let mut taken = 0;
+        for i in 0..20_000u64 {
+            let fuse_at = 1 + i;
+            if inbox
+                .on_peer(
+                    fuse_at,
+                    report(1 + (i % 2) as u32, fuse_at.saturating_sub(i % 4)),
+                )
+                .is_ok()
+            {
+                taken += 1;
+            }
+            let _ = inbox.on_closed(fuse_at, vec![(1, fuse_at)]);
+            let _ = inbox.on_closed(u64::MAX - i, vec![]);
+            assert!(
+                inbox.held() <= inbox.capacity(),
+                "{} > {}",
+                inbox.held(),
+                inbox.capacity()
+            );
+        }
+        // Scans 1..=12 are in the window (depth 3 + slack 8).
+        assert_eq!(taken, 12);
+        assert_eq!(inbox.on_peer(13, report(1, 13)), Err(Reason::OutOfWindow));
+        assert_eq!(
+            inbox.on_peer(5, report(1, 1)),
+            Err(Reason::OutOfWindow),
+            "4 scans late"
+        );
+        assert_eq!(
+            inbox.on_peer(5, report(1, 6)),
+            Err(Reason::OutOfWindow),
+            "from the future"
+        );
+        assert_eq!(
+            inbox.on_closed(1, vec![(1, 1), (2, 1)]),
+            Err(Reason::Conflict)
+        );
+        assert_eq!(inbox.on_closed(1, vec![(1, 1)]), Err(Reason::Duplicate));
+        assert_eq!(
+            inbox.on_closed(2, vec![(0, 2)]),
+            Err(Reason::WrongId),
+            "its own report"
+        );
+        assert_eq!(inbox.on_own(report(0, 2), t), Err(Reason::OutOfWindow));
+        assert_eq!(inbox.on_own(report(1, 1), t), Err(Reason::WrongId));
+        assert!(inbox.capacity() < 200, "{}", inbox.capacity());
     }
 }

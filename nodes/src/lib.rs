@@ -12,9 +12,12 @@
 //! | channel | [`routing`]: the scenario's link model, decided scan by scan | [`channel`] |
 //! | recorder | [`recording`]: the engine's `ScanRecord`s | [`recorder`] |
 //!
-//! [`convert`] maps the science's types to the wire's and back; [`net`] holds what the
+//! [`convert`] maps the science's types to the wire's and back; `net` holds what the
 //! shells share (Zenoh configuration from the command line, the scenario arguments,
-//! publishing with sequence numbers, decoding with counters, membership by liveliness).
+//! publishing with sequence numbers, decoding with counters, membership by liveliness);
+//! [`admission`] is what every message is checked against before a core sees it, and
+//! [`limits`] what a scenario is checked against before any node starts. The shells are
+//! behind the default `runtime` feature: without it the crate is the cores alone.
 //!
 //! The scan protocol: every node declares its subscribers, then its liveliness token, and
 //! waits until it sees the tokens of the whole run (source, world, channel, recorder and
@@ -27,17 +30,26 @@
 //! writes the files when every scan is complete (or, with an AUV dead or behind, when the
 //! source announces the end of the schedule), and the other nodes stop when its token goes.
 
+pub mod admission;
+#[cfg(feature = "runtime")]
 pub mod auv;
+#[cfg(feature = "runtime")]
 pub mod channel;
 pub mod convert;
 pub mod inbox;
+pub mod limits;
+#[cfg(feature = "runtime")]
 pub mod net;
+#[cfg(feature = "runtime")]
 pub mod recorder;
 pub mod recording;
 pub mod routing;
 pub mod schedule;
 pub mod sensing;
+#[cfg(feature = "runtime")]
 pub mod source;
+#[cfg(feature = "runtime")]
 pub mod world;
 
+#[cfg(feature = "runtime")]
 pub use net::{NodeArgs, NodeConfig, NodeError, ZenohArgs};

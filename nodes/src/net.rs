@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -15,9 +15,11 @@ use auvnet_msgs::{
 };
 use auvnet_science::agent::Mission;
 use auvnet_science::planner::Strategy;
-use auvnet_science::scenario::{Scenario, ScenarioError};
+use auvnet_science::scenario::Scenario;
 use auvnet_science::ConfigError;
 use tokio::sync::{mpsc, watch};
+
+use crate::admission::{check_header, Reason, Rejections};
 use zenoh::sample::SampleKind;
 use zenoh::Session;
 
@@ -28,18 +30,8 @@ pub enum NodeError {
     Zenoh(String),
     #[error("zenoh configuration {key}: {reason}")]
     ZenohConfig { key: String, reason: String },
-    #[error("reading scenario {path}")]
-    ReadScenario {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("scenario {path}")]
-    Scenario {
-        path: PathBuf,
-        source: ScenarioError,
-    },
-    #[error("--set {0}: expected KEY=VALUE")]
-    BadSet(String),
+    #[error(transparent)]
+    Load(#[from] crate::limits::LoadError),
     #[error("{0}")]
     Config(#[from] ConfigError),
     #[error("name: {0}")]
@@ -165,16 +157,7 @@ pub struct NodeArgs {
 impl NodeArgs {
     /// The scenario overrides, `--auvs` included (last, so it wins over a --set).
     pub fn overrides(&self) -> Result<Vec<(String, String)>, NodeError> {
-        let mut overrides = self
-            .sets
-            .iter()
-            .map(|s| match s.split_once('=') {
-                Some((k, v)) if !k.trim().is_empty() => {
-                    Ok((k.trim().to_owned(), v.trim().to_owned()))
-                }
-                _ => Err(NodeError::BadSet(s.clone())),
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let mut overrides = crate::limits::parse_sets(&self.sets)?;
         if let Some(n) = self.auvs {
             overrides.push(("fleet.size".to_owned(), n.to_string()));
         }
@@ -198,31 +181,18 @@ pub struct NodeConfig {
 impl NodeConfig {
     pub fn load(args: &NodeArgs) -> Result<Self, NodeError> {
         let overrides = args.overrides()?;
-        let text =
-            std::fs::read_to_string(&args.scenario).map_err(|source| NodeError::ReadScenario {
-                path: args.scenario.clone(),
-                source,
-            })?;
-        let scenario =
-            Scenario::from_toml(&text, &overrides).map_err(|source| NodeError::Scenario {
-                path: args.scenario.clone(),
-                source,
-            })?;
+        let scenario = crate::limits::load_scenario(&args.scenario, &overrides)?;
+        let scan_deadline = if args.realtime {
+            crate::limits::ping_period(scenario.target.scan_period_s, args.warp)
+        } else {
+            crate::limits::scan_deadline(args.scan_deadline_ms)
+        }
+        .map_err(NodeError::Output)?;
         Ok(Self {
             run: RunId::new(args.run.clone())?,
             seed: args.seed,
             strategy: args.strategy,
-            scan_deadline: if args.realtime {
-                if !(args.warp.is_finite() && args.warp > 0.0) {
-                    return Err(NodeError::Output(format!(
-                        "--warp {}: must be a positive number",
-                        args.warp
-                    )));
-                }
-                Duration::from_secs_f64(scenario.target.scan_period_s / args.warp)
-            } else {
-                Duration::from_millis(args.scan_deadline_ms)
-            },
+            scan_deadline,
             realtime: args.realtime,
             scenario,
         })
@@ -308,22 +278,46 @@ pub enum Event {
 }
 
 /// A node's subscriptions and liveliness, merged into one stream of events. Samples wait
-/// in a queue of [`SAMPLE_QUEUE`]; when it is full (a flood), new ones are dropped and
-/// counted rather than buffered without bound or blocking Zenoh's receive thread.
-/// Liveliness changes have their own queue and are never dropped. Dropping it undeclares
-/// everything.
+/// in a queue of at most [`SAMPLE_QUEUE`] samples and [`SAMPLE_QUEUE_BYTES`] bytes; when it
+/// is full (a flood), new ones are dropped and counted rather than buffered without bound
+/// or blocking Zenoh's receive thread.
+/// Liveliness is kept as the latest state of each member of the run (tokens of anybody
+/// else are counted and ignored), so a flood of token changes can neither grow memory nor
+/// starve the samples, and the last word on each member is never lost. Dropping it
+/// undeclares everything.
 pub struct Inbound {
     samples: mpsc::Receiver<Event>,
-    membership: mpsc::UnboundedReceiver<Event>,
+    queued_bytes: Arc<AtomicUsize>,
+    membership: Arc<MembershipChanges>,
     overflowed: Arc<AtomicU64>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     _members: zenoh::pubsub::Subscriber<()>,
     token: Option<zenoh::liveliness::LivelinessToken>,
 }
 
+/// The members' liveliness changes not yet handed to the node's loop: at most one per
+/// member, the latest.
+#[derive(Default)]
+struct MembershipChanges {
+    pending: std::sync::Mutex<std::collections::BTreeMap<NodeName, bool>>,
+    changed: tokio::sync::Notify,
+    strangers: AtomicU64,
+}
+
+impl MembershipChanges {
+    fn take(&self) -> Option<(NodeName, bool)> {
+        let mut pending = self.pending.lock().unwrap_or_else(|e| e.into_inner());
+        pending.pop_first()
+    }
+}
+
 /// Samples a node may have waiting: far more than a lockstep scan of a large fleet
 /// produces.
 pub const SAMPLE_QUEUE: usize = 4096;
+
+/// Bytes of samples a node may have waiting: 128 of the largest messages, far more than a
+/// scan of a large fleet.
+pub const SAMPLE_QUEUE_BYTES: usize = 128 * auvnet_msgs::MAX_MESSAGE_BYTES;
 
 fn topic_of(key: &str, run: &RunId) -> Option<Topic> {
     match Topic::parse(key) {
@@ -333,34 +327,56 @@ fn topic_of(key: &str, run: &RunId) -> Option<Topic> {
 }
 
 impl Inbound {
-    /// Subscribes to the key expressions `keys` and the run's liveliness, then declares
-    /// `me`'s token: a peer that sees the token has seen the subscribers first.
+    /// Subscribes to the key expressions `keys` and the liveliness of the run's `members`,
+    /// then declares `me`'s token: a peer that sees the token has seen the subscribers
+    /// first.
     pub async fn declare(
         session: &Session,
         run: &RunId,
         keys: &[String],
         me: &NodeName,
+        members: &BTreeSet<NodeName>,
     ) -> Result<Self, NodeError> {
         let (tx, samples) = mpsc::channel(SAMPLE_QUEUE);
-        let (member_tx, membership) = mpsc::unbounded_channel();
         let overflowed = Arc::new(AtomicU64::new(0));
+        let queued_bytes = Arc::new(AtomicUsize::new(0));
         let mut subscribers = Vec::new();
         for key in keys {
             let tx = tx.clone();
             let run = run.clone();
             let overflowed = overflowed.clone();
+            let queued = queued_bytes.clone();
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |sample| {
+                    let len = sample.payload().len();
+                    // Checked before the payload is copied: a flood of large messages is
+                    // refused at the door.
+                    if queued.fetch_add(len, Ordering::AcqRel).saturating_add(len)
+                        > SAMPLE_QUEUE_BYTES
+                    {
+                        queued.fetch_sub(len, Ordering::AcqRel);
+                        overflowed.fetch_add(1, Ordering::Relaxed);
+                        return;
+                    }
                     let key = sample.key_expr().as_str();
                     let event = match topic_of(key, &run) {
                         Some(topic) => Event::Sample {
                             topic,
                             bytes: sample.payload().to_bytes().into_owned(),
                         },
-                        None => Event::BadKey(key.to_owned()),
+                        None => {
+                            // Only the key is kept.
+                            queued.fetch_sub(len, Ordering::AcqRel);
+                            Event::BadKey(key.to_owned())
+                        }
+                    };
+                    let kept = match &event {
+                        Event::Sample { bytes, .. } => bytes.len(),
+                        _ => 0,
                     };
                     if tx.try_send(event).is_err() {
+                        queued.fetch_sub(kept, Ordering::AcqRel);
                         overflowed.fetch_add(1, Ordering::Relaxed);
                     }
                 })
@@ -368,19 +384,29 @@ impl Inbound {
                 .map_err(zerr)?;
             subscribers.push(sub);
         }
+        let changes = Arc::new(MembershipChanges::default());
         let member_run = run.clone();
+        let watched = members.clone();
+        let sink = changes.clone();
         let members = session
             .liveliness()
             .declare_subscriber(Pattern::AllAlive.key_expr(run))
             .history(true)
-            .callback(move |sample| {
-                if let Some(Topic::Alive { node }) =
-                    topic_of(sample.key_expr().as_str(), &member_run)
-                {
-                    let alive = sample.kind() == SampleKind::Put;
-                    let _ = member_tx.send(Event::Member { node, alive });
-                }
-            })
+            .callback(
+                move |sample| match topic_of(sample.key_expr().as_str(), &member_run) {
+                    Some(Topic::Alive { node }) if watched.contains(&node) => {
+                        let alive = sample.kind() == SampleKind::Put;
+                        sink.pending
+                            .lock()
+                            .unwrap_or_else(|e| e.into_inner())
+                            .insert(node, alive);
+                        sink.changed.notify_one();
+                    }
+                    _ => {
+                        sink.strangers.fetch_add(1, Ordering::Relaxed);
+                    }
+                },
+            )
             .await
             .map_err(zerr)?;
         let token = session
@@ -390,7 +416,8 @@ impl Inbound {
             .map_err(zerr)?;
         Ok(Self {
             samples,
-            membership,
+            queued_bytes,
+            membership: changes,
             overflowed,
             _subscribers: subscribers,
             _members: members,
@@ -398,13 +425,22 @@ impl Inbound {
         })
     }
 
-    /// The next event, liveliness first; `None` once every source of events is gone.
+    /// The next event, a membership change first; `None` once the samples' source is gone.
     pub async fn next(&mut self) -> Option<Event> {
-        tokio::select! {
-            biased;
-            Some(event) = self.membership.recv() => Some(event),
-            Some(event) = self.samples.recv() => Some(event),
-            else => None,
+        loop {
+            if let Some((node, alive)) = self.membership.take() {
+                return Some(Event::Member { node, alive });
+            }
+            tokio::select! {
+                biased;
+                _ = self.membership.changed.notified() => continue,
+                event = self.samples.recv() => {
+                    if let Some(Event::Sample { bytes, .. }) = &event {
+                        self.queued_bytes.fetch_sub(bytes.len(), Ordering::AcqRel);
+                    }
+                    return event;
+                }
+            }
         }
     }
 
@@ -413,9 +449,62 @@ impl Inbound {
         self.overflowed.load(Ordering::Relaxed)
     }
 
+    /// Liveliness tokens seen of nodes that are not members of the run.
+    pub fn strangers(&self) -> u64 {
+        self.membership.strangers.load(Ordering::Relaxed)
+    }
+
     /// Takes this node's token down (the others see it gone).
     pub fn withdraw(&mut self) {
         self.token = None;
+    }
+}
+
+/// What a node takes in: every sample decoded with the bounded codec and admitted
+/// against the run ([`crate::admission`]), with the counts of both.
+#[derive(Debug, Clone)]
+pub struct Intake {
+    run: RunId,
+    fleet: u32,
+    pub decode: DecodeStats,
+    pub rejected: Rejections,
+}
+
+impl Intake {
+    pub fn new(config: &NodeConfig) -> Self {
+        Self {
+            run: config.run.clone(),
+            fleet: config.fleet().len() as u32,
+            decode: DecodeStats::default(),
+            rejected: Rejections::default(),
+        }
+    }
+
+    /// The envelope of a sample on `topic`, if it decodes and passes the header checks.
+    pub fn take<T: Message>(&mut self, topic: &Topic, bytes: &[u8]) -> Option<Envelope<T>> {
+        let envelope = decode_counted::<T>(bytes, topic, &mut self.decode)?;
+        let admitted = check_header(&envelope.header, topic, &self.run, self.fleet);
+        if let Err(reason) = admitted {
+            tracing::debug!(?topic, sender = %envelope.header.sender, %reason, "refused a message");
+        }
+        self.rejected.admit(admitted).then_some(envelope)
+    }
+
+    /// Counts a refusal by the node's own checks; returns false, for `if !...` guards.
+    pub fn refuse(&mut self, reason: Reason) -> bool {
+        self.rejected.count(reason);
+        false
+    }
+
+    /// Counts `outcome`'s reason if it is a refusal; returns its value if not.
+    pub fn admit<T>(&mut self, outcome: Result<T, Reason>) -> Option<T> {
+        match outcome {
+            Ok(value) => Some(value),
+            Err(reason) => {
+                self.rejected.count(reason);
+                None
+            }
+        }
     }
 }
 

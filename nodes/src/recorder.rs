@@ -17,13 +17,13 @@ use auvnet_science::link::links_csv;
 use tokio::sync::watch;
 use zenoh::Session;
 
+use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, estimate_from_wire, link_stats_from_wire, pose_from_wire,
+    contacts_from_wire, estimate_from_wire, finite_pose, link_stats_from_wire, pose_from_wire,
     position_from_wire, state_from_wire,
 };
 use crate::net::{
-    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
-    NodeError,
+    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
 };
 use crate::recording::Recording;
 
@@ -41,11 +41,11 @@ pub struct RecorderReport {
     pub complete: bool,
     pub scans: u64,
     pub incomplete_scans: Vec<u64>,
-    pub dropped: u64,
     pub decode: DecodeStats,
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
-    pub rejected: u64,
+    /// Messages refused, by reason (the recording's own refusals included).
+    pub rejected: Rejections,
     /// Per AUV, scans written without its row (it was dead or late at the end).
     pub missing: BTreeMap<u32, u64>,
 }
@@ -76,7 +76,7 @@ pub async fn run(
         Pattern::AllSnapshots.key_expr(run),
         Topic::LinkStats.key(run),
     ];
-    let mut inbound = Inbound::declare(&session, run, &keys, &me).await?;
+    let mut inbound = Inbound::declare(&session, run, &keys, &me, &node.members()).await?;
     let mut members = Membership::new(node.members());
     let plans = node.strategy.horizon(&node.scenario.planner).is_some();
     let mut recording = Recording::new(
@@ -86,8 +86,7 @@ pub async fn run(
         &node.scenario.report.snapshot_scans,
     );
     let mut report = RecorderReport::default();
-    let mut decode = DecodeStats::default();
-    let stats = &mut decode;
+    let mut intake = Intake::new(node);
     let mut end_due: Option<Instant> = None;
     // The channel's latest cumulative link counts, with the last scan they include.
     let mut links: Option<(u64, wire::LinkStats)> = None;
@@ -109,72 +108,88 @@ pub async fn run(
                 None => break,
                 Some(Event::Sample { topic, bytes }) => match topic {
                     Topic::Truth => {
-                        if let Some(m) = decode_counted::<wire::Truth>(&bytes, &topic, stats) {
+                        if let Some(m) = intake.take::<wire::Truth>(&topic, &bytes) {
                             let hits = m.body.target_contacts.iter().map(|t| (t.auv, t.contact as usize));
                             recording.on_truth(m.header.scan, m.body.target.map(state_from_wire), hits);
                         }
                     }
                     Topic::LinkStats => {
-                        if let Some(m) = decode_counted::<wire::LinkStats>(&bytes, &topic, stats) {
-                            if links.as_ref().is_none_or(|(scan, _)| m.header.scan >= *scan) {
-                                links = Some((m.header.scan, m.body));
+                        if let Some(m) = intake.take::<wire::LinkStats>(&topic, &bytes) {
+                            // Cumulative counts, stamped with the last scan decided: the
+                            // latest within the run stands.
+                            let scan = m.header.scan;
+                            if scan > scans {
+                                intake.refuse(Reason::OutOfWindow);
+                            } else if links.as_ref().is_none_or(|(latest, _)| scan >= *latest) {
+                                links = Some((scan, m.body));
                             }
                         }
                     }
                     Topic::End => {
-                        if decode_counted::<wire::RunEnd>(&bytes, &topic, stats).is_some() && end_due.is_none() {
-                            end_due = Some(Instant::now() + END_GRACE);
+                        if let Some(m) = intake.take::<wire::RunEnd>(&topic, &bytes) {
+                            // The source ends the run after its last scan, and only then.
+                            if m.header.scan != scans {
+                                intake.refuse(Reason::OutOfWindow);
+                            } else if end_due.is_none() {
+                                end_due = Some(Instant::now() + END_GRACE);
+                            }
                         }
                     }
                     Topic::Nav { auv } => {
-                        if let Some(m) = decode_counted::<wire::Nav>(&bytes, &topic, stats) {
-                            if m.body.auv == auv {
-                                recording.on_nav(auv, m.header.scan, pose_from_wire(m.body.pose));
+                        if let Some(m) = intake.take::<wire::Nav>(&topic, &bytes) {
+                            if m.body.auv != auv {
+                                intake.refuse(Reason::WrongId);
+                            } else if !finite_pose(&m.body.pose) {
+                                intake.refuse(Reason::NotFinite);
                             } else {
-                                report.rejected += 1;
+                                recording.on_nav(auv, m.header.scan, pose_from_wire(m.body.pose));
                             }
                         }
                     }
                     Topic::Contacts { auv } => {
-                        if let Some(m) = decode_counted::<wire::Contacts>(&bytes, &topic, stats) {
+                        if let Some(m) = intake.take::<wire::Contacts>(&topic, &bytes) {
                             if m.body.auv == auv {
                                 recording.on_contacts(auv, m.header.scan, contacts_from_wire(&m.body.contacts));
                             } else {
-                                report.rejected += 1;
+                                intake.refuse(Reason::WrongId);
                             }
                         }
                     }
                     Topic::Summary { auv } => {
-                        if let Some(m) = decode_counted::<wire::FilterSummary>(&bytes, &topic, stats) {
+                        if let Some(m) = intake.take::<wire::FilterSummary>(&topic, &bytes) {
                             if m.body.auv == auv {
                                 recording.on_summary(auv, estimate_from_wire(m.header.scan, &m.body));
                             } else {
-                                report.rejected += 1;
+                                intake.refuse(Reason::WrongId);
                             }
                         }
                     }
                     Topic::Plan { auv } => {
-                        if let Some(m) = decode_counted::<wire::Plan>(&bytes, &topic, stats) {
+                        if let Some(m) = intake.take::<wire::Plan>(&topic, &bytes) {
                             if m.body.auv == auv {
                                 recording.on_plan(auv, m.header.scan, m.body.expected_cost);
                             } else {
-                                report.rejected += 1;
+                                intake.refuse(Reason::WrongId);
                             }
                         }
                     }
                     Topic::Snapshot { auv } => {
-                        if let Some(m) = decode_counted::<wire::Snapshot>(&bytes, &topic, stats) {
+                        if let Some(m) = intake.take::<wire::Snapshot>(&topic, &bytes) {
                             if m.body.auv == auv {
                                 let positions = m.body.positions.iter().map(|&p| position_from_wire(p)).collect();
                                 recording.on_snapshot(auv, m.header.scan, m.body.presence, positions);
                             } else {
-                                report.rejected += 1;
+                                intake.refuse(Reason::WrongId);
                             }
                         }
                     }
-                    _ => report.rejected += 1,
+                    _ => {
+                        intake.refuse(Reason::UnexpectedKey);
+                    }
                 },
-                Some(Event::BadKey(_)) => report.rejected += 1,
+                Some(Event::BadKey(_)) => {
+                    intake.refuse(Reason::UnexpectedKey);
+                }
                 Some(Event::Member { node, alive }) => {
                     if !alive {
                         tracing::info!(%node, "gone");
@@ -184,10 +199,11 @@ pub async fn run(
             },
         }
     }
-    report.decode = decode;
+    intake.rejected.absorb(recording.rejected());
+    report.decode = intake.decode;
+    report.rejected = intake.rejected;
     report.scans = recording.records().len() as u64;
     report.incomplete_scans = recording.incomplete_scans();
-    report.dropped = recording.dropped();
     report.missing = recording.missing().clone();
     if recording.is_complete() {
         if links.is_none() {

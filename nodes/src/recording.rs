@@ -22,6 +22,8 @@ use auvnet_science::planner::Pose;
 use auvnet_science::sensor::Contact;
 use auvnet_science::target::{position, State};
 
+use crate::admission::{Reason, Rejections};
+
 #[derive(Debug, Clone, Default)]
 struct AuvPart {
     pose: Option<Pose>,
@@ -51,7 +53,8 @@ pub struct Recording {
     next: u64,
     records: Vec<ScanRecord>,
     snapshots: Vec<Snapshot>,
-    dropped: u64,
+    /// Messages refused: for released scans, scans beyond the run, unknown AUVs, repeats.
+    rejected: Rejections,
     /// AUV rows left out of released scans because they were incomplete at the finish.
     missing: BTreeMap<u32, u64>,
 }
@@ -77,26 +80,58 @@ impl Recording {
             next: 1,
             records: Vec::new(),
             snapshots: Vec::new(),
-            dropped: 0,
+            rejected: Rejections::default(),
             missing: BTreeMap::new(),
         }
     }
 
     fn part(&mut self, scan: u64, auv: Option<u32>) -> Option<&mut ScanPart> {
         let known = auv.is_none_or(|a| self.fleet.binary_search(&a).is_ok());
-        if scan < self.next || scan > self.scans || !known {
-            self.dropped += 1;
+        let reason = if !known {
+            Some(Reason::WrongId)
+        } else if scan < self.next || scan > self.scans {
+            Some(Reason::OutOfWindow)
+        } else {
+            None
+        };
+        if let Some(reason) = reason {
+            self.rejected.count(reason);
             return None;
         }
         Some(self.pending.entry(scan).or_default())
     }
 
-    fn auv(&mut self, scan: u64, auv: u32) -> Option<&mut AuvPart> {
-        self.part(scan, Some(auv))
-            .map(|p| p.auvs.entry(auv).or_default())
+    /// Fills one piece of AUV `auv`'s row of `scan`, the first message of each slot
+    /// standing: a repeat is a duplicate and a different one a conflict.
+    fn fill<T: PartialEq>(
+        &mut self,
+        scan: u64,
+        auv: u32,
+        slot: impl FnOnce(&mut AuvPart) -> &mut Option<T>,
+        value: T,
+    ) {
+        let outcome = match self.part(scan, Some(auv)) {
+            None => return,
+            Some(part) => {
+                let slot = slot(part.auvs.entry(auv).or_default());
+                match slot {
+                    Some(first) if *first == value => Err(Reason::Duplicate),
+                    Some(_) => Err(Reason::Conflict),
+                    None => {
+                        *slot = Some(value);
+                        Ok(())
+                    }
+                }
+            }
+        };
+        if self.rejected.admit(outcome) {
+            self.release();
+        }
     }
 
-    /// The truth at `scan`; `target_contacts` are (AUV, index of its contact).
+    /// The truth at `scan`; `target_contacts` are (AUV, index of its contact). The world
+    /// publishes a scan's truth again when a late AUV's contacts are drawn, with every hit
+    /// so far: the latest stands.
     pub fn on_truth(
         &mut self,
         scan: u64,
@@ -115,39 +150,31 @@ impl Recording {
             // The pose after the last scan belongs to no record; not an error.
             return;
         }
-        if let Some(part) = self.auv(done + 1, auv) {
-            part.pose = Some(pose);
+        match done.checked_add(1) {
+            Some(scan) => self.fill(scan, auv, |a| &mut a.pose, pose),
+            None => self.rejected.count(Reason::OutOfWindow),
         }
-        self.release();
     }
 
     pub fn on_contacts(&mut self, auv: u32, scan: u64, contacts: Vec<Contact>) {
-        if let Some(part) = self.auv(scan, auv) {
-            part.contacts = Some(contacts);
-        }
-        self.release();
+        self.fill(scan, auv, |a| &mut a.contacts, contacts);
     }
 
     pub fn on_summary(&mut self, auv: u32, estimate: ScanEstimate) {
-        if let Some(part) = self.auv(estimate.scan, auv) {
-            part.estimate = Some(estimate);
-        }
-        self.release();
+        self.fill(estimate.scan, auv, |a| &mut a.estimate, estimate);
     }
 
     pub fn on_plan(&mut self, auv: u32, scan: u64, cost: f64) {
-        if let Some(part) = self.auv(scan, auv) {
-            part.plan_cost = Some(cost);
-        }
-        self.release();
+        self.fill(scan, auv, |a| &mut a.plan_cost, cost);
     }
 
-    /// A sample of AUV `auv`'s particles after fusing `scan`.
+    /// A sample of AUV `auv`'s particles after fusing `scan`, one of the snapshot scans.
     pub fn on_snapshot(&mut self, auv: u32, scan: u64, presence: f64, positions: Vec<Vec2>) {
-        if let Some(part) = self.auv(scan, auv) {
-            part.snapshot = Some((presence, positions));
+        if !self.snapshot_scans.contains(&scan) {
+            self.rejected.count(Reason::OutOfWindow);
+            return;
         }
-        self.release();
+        self.fill(scan, auv, |a| &mut a.snapshot, (presence, positions));
     }
 
     fn release(&mut self) {
@@ -252,9 +279,9 @@ impl Recording {
         self.pending.keys().copied().collect()
     }
 
-    /// Messages dropped as out of the run, already released, or from unknown AUVs.
-    pub fn dropped(&self) -> u64 {
-        self.dropped
+    /// Messages refused as out of the run, already released, from unknown AUVs, or repeats.
+    pub fn rejected(&self) -> &Rejections {
+        &self.rejected
     }
 }
 
@@ -319,7 +346,7 @@ mod tests {
                 rec.records(),
             );
             assert_eq!(summary, out.summary);
-            assert_eq!(rec.dropped(), 0);
+            assert_eq!(rec.rejected().total(), 0);
         }
     }
 
@@ -351,12 +378,12 @@ mod tests {
         rec.on_summary(0, estimate(1)); // already released
         rec.on_contacts(3, 2, Vec::new()); // not in the fleet
         rec.on_contacts(0, 9, Vec::new()); // beyond the run
-        assert_eq!(rec.dropped(), 3);
+        assert_eq!(rec.rejected().total(), 3);
         assert_eq!(rec.incomplete_scans(), Vec::<u64>::new());
         rec.on_contacts(0, 2, Vec::new());
         assert_eq!(rec.incomplete_scans(), vec![2]);
         rec.on_nav(0, 2, pose); // after the last scan: ignored, not counted
-        assert_eq!(rec.dropped(), 3);
+        assert_eq!(rec.rejected().total(), 3);
     }
 
     /// AUV 1 dies after its summary of scan 2: at the finish, scans 1 and 2 are whole, scan 3

@@ -12,6 +12,10 @@
 //!
 //! Fed the same reports, the router makes the same decisions as the in-process engine:
 //! the same link model, the positions at transmit time taken from the reports.
+//!
+//! Its window: reports of scans from the next one to decide to [`SCAN_SLACK`] after it, one
+//! per AUV and scan (the first stands; a repeat is a duplicate, a different one a
+//! conflict), so it collects at most `(SCAN_SLACK + 1) x fleet` reports.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
@@ -19,6 +23,8 @@ use std::time::{Duration, Instant};
 use auvnet_science::agent::ContactReport;
 use auvnet_science::link::{BlockReason, Fate, LinkCounts, LinkModel, Transmission};
 use auvnet_science::Vec2;
+
+use crate::admission::{Reason, Window, SCAN_SLACK};
 
 /// What the channel must publish.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,8 +63,6 @@ pub struct Router {
     next: u64,
     /// (receiver, scan to fuse at) -> (sender, scan) of the reports delivered for it.
     due: BTreeMap<(u32, u64), Vec<(u32, u64)>>,
-    /// Reports from outside the fleet, or malformed for the link model.
-    rejected: u64,
 }
 
 impl Router {
@@ -74,28 +78,38 @@ impl Router {
             collecting: BTreeMap::new(),
             next: 1,
             due: BTreeMap::new(),
-            rejected: 0,
         }
     }
 
     /// AUV `report.auv`'s report of `report.scan`; returns what can be published now.
-    pub fn on_report(&mut self, report: ContactReport, now: Instant) -> Vec<Route> {
+    pub fn on_report(&mut self, report: ContactReport, now: Instant) -> Result<Vec<Route>, Reason> {
         if report.auv >= self.fleet {
-            self.rejected += 1;
-            return Vec::new();
+            return Err(Reason::WrongId);
         }
         if report.scan < self.next {
             // Its scan was decided without it: lost to every peer, counted as late.
             self.link.count_missed(report.auv, BlockReason::Late);
-            return Vec::new();
+            return Ok(Vec::new());
         }
-        self.live.insert(report.auv);
+        Window::ahead(self.next, SCAN_SLACK).check(report.scan)?;
         let scan = self.collecting.entry(report.scan).or_insert(Collecting {
             first_at: now,
             reports: BTreeMap::new(),
         });
-        scan.reports.entry(report.auv).or_insert(report);
-        self.poll(now)
+        match scan.reports.get(&report.auv) {
+            Some(first) if *first == report => return Err(Reason::Duplicate),
+            Some(_) => return Err(Reason::Conflict),
+            None => {
+                scan.reports.insert(report.auv, report.clone());
+            }
+        }
+        self.live.insert(report.auv);
+        Ok(self.poll(now))
+    }
+
+    /// How many reports the router is collecting (for the bound on its memory).
+    pub fn held(&self) -> usize {
+        self.collecting.values().map(|c| c.reports.len()).sum()
     }
 
     /// AUV `auv`'s liveliness token went away: no scan waits for it any more.
@@ -171,10 +185,6 @@ impl Router {
     pub fn counts(&self) -> &BTreeMap<(u32, u32), LinkCounts> {
         self.link.counts()
     }
-
-    pub fn rejected(&self) -> u64 {
-        self.rejected
-    }
 }
 
 #[cfg(test)]
@@ -215,9 +225,9 @@ mod tests {
     fn a_perfect_link_delivers_every_report_to_every_peer_once_the_scan_is_in() {
         let t = Instant::now();
         let mut r = router(LinkConfig::default(), 3);
-        assert!(r.on_report(report(2, 1), t).is_empty());
-        assert!(r.on_report(report(0, 1), t).is_empty());
-        let out = r.on_report(report(1, 1), t);
+        assert!(r.on_report(report(2, 1), t).unwrap().is_empty());
+        assert!(r.on_report(report(0, 1), t).unwrap().is_empty());
+        let out = r.on_report(report(1, 1), t).unwrap();
         let delivered = out
             .iter()
             .filter(|r| matches!(r, Route::Deliver { fuse_at: 1, .. }))
@@ -233,13 +243,13 @@ mod tests {
     fn a_silent_auv_is_waited_for_until_the_deadline_and_then_its_report_is_late() {
         let t = Instant::now();
         let mut r = router(LinkConfig::default(), 2);
-        assert!(r.on_report(report(0, 1), t).is_empty());
+        assert!(r.on_report(report(0, 1), t).unwrap().is_empty());
         assert_eq!(r.due(), Some(t + WAIT));
         let out = r.poll(t + WAIT);
         assert_eq!(closed(&out, 1), vec![(0, 1)]);
         assert_eq!(closed(&out, 0), Vec::<(u32, u64)>::new());
         // Its report comes after the decision: lost, counted late on its link.
-        assert!(r.on_report(report(1, 1), t + WAIT).is_empty());
+        assert!(r.on_report(report(1, 1), t + WAIT).unwrap().is_empty());
         let c = r.counts()[&(1, 0)];
         assert_eq!(
             (c.sent, c.delivered, c.blocked(BlockReason::Late)),
@@ -247,7 +257,7 @@ mod tests {
         );
         // A gone AUV is not waited for.
         r.on_gone(1, t);
-        let out = r.on_report(report(0, 2), t);
+        let out = r.on_report(report(0, 2), t).unwrap();
         assert_eq!(closed(&out, 1), vec![(0, 2)]);
     }
 
@@ -261,8 +271,8 @@ mod tests {
             ..LinkConfig::default()
         };
         let mut r = router(config, 2);
-        r.on_report(report(0, 1), t);
-        let out = r.on_report(report(1, 1), t);
+        r.on_report(report(0, 1), t).unwrap();
+        let out = r.on_report(report(1, 1), t).unwrap();
         assert!(out.iter().any(|r| matches!(
             r,
             Route::Deliver {
@@ -272,8 +282,8 @@ mod tests {
             }
         )));
         assert_eq!(closed(&out, 1), Vec::<(u32, u64)>::new());
-        r.on_report(report(0, 2), t);
-        let out = r.on_report(report(1, 2), t);
+        r.on_report(report(0, 2), t).unwrap();
+        let out = r.on_report(report(1, 2), t).unwrap();
         assert_eq!(
             closed(&out, 1),
             vec![(0, 1)],
@@ -284,7 +294,38 @@ mod tests {
     #[test]
     fn a_sender_outside_the_fleet_is_rejected() {
         let mut r = router(LinkConfig::default(), 2);
-        assert!(r.on_report(report(5, 1), Instant::now()).is_empty());
-        assert_eq!(r.rejected(), 1);
+        assert_eq!(
+            r.on_report(report(5, 1), Instant::now()),
+            Err(Reason::WrongId)
+        );
+    }
+
+    /// The first report of a slot stands: a repeat is a duplicate and a different one a
+    /// conflict, and neither replaces it in what is delivered; reports from far ahead are
+    /// refused, and the collection never holds more than its window.
+    #[test]
+    fn the_first_report_of_a_slot_stands_and_the_window_bounds_the_rest() {
+        let t = Instant::now();
+        let mut r = router(LinkConfig::default(), 2);
+        let real = report(0, 1);
+        let mut other = report(0, 1);
+        other.pose.position.x = 5000.0;
+        assert!(r.on_report(real.clone(), t).unwrap().is_empty());
+        assert_eq!(r.on_report(real.clone(), t), Err(Reason::Duplicate));
+        assert_eq!(r.on_report(other, t), Err(Reason::Conflict));
+        for scan in 0..20_000u64 {
+            let _ = r.on_report(report(1, 2 + scan), t);
+            let _ = r.on_report(report(1, u64::MAX - scan), t);
+            assert!(r.held() <= (SCAN_SLACK as usize + 1) * 2, "{}", r.held());
+        }
+        let out = r.on_report(report(1, 1), t).unwrap();
+        let to_1: Vec<&ContactReport> = out
+            .iter()
+            .filter_map(|route| match route {
+                Route::Deliver { to: 1, report, .. } => Some(report),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(to_1, vec![&real]);
     }
 }

@@ -18,6 +18,8 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
+use crate::admission::Reason;
+
 /// What the source should do now.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Action {
@@ -82,15 +84,20 @@ impl Schedule {
         }
     }
 
-    /// AUV `auv` has finished scan `scan` (0: ready for the first ping). Unknown AUVs are
-    /// ignored; a report of an AUV seen as gone brings it back.
-    pub fn on_done(&mut self, auv: u32, scan: u64) {
+    /// AUV `auv` has finished scan `scan` (0: ready for the first ping); a report of an AUV
+    /// seen as gone brings it back. An AUV outside the fleet, or one claiming to be done with
+    /// a scan not pinged yet, is refused: nothing an AUV says can move the schedule ahead.
+    pub fn on_done(&mut self, auv: u32, scan: u64) -> Result<(), Reason> {
         if !self.fleet.contains(&auv) {
-            return;
+            return Err(Reason::WrongId);
+        }
+        if scan > self.pinged {
+            return Err(Reason::OutOfWindow);
         }
         self.live.insert(auv);
         let entry = self.done.entry(auv).or_insert(scan);
         *entry = (*entry).max(scan);
+        Ok(())
     }
 
     /// AUV `auv`'s liveliness token went away: nobody waits for it any more.
@@ -134,11 +141,15 @@ impl Schedule {
                 Pacing::Realtime { .. } => everybody && k >= self.scans,
             }
         };
+        // Checked: a deadline or period too long to add to the clock means no deadline.
         let due = match self.pacing {
-            Pacing::Lockstep { deadline } => self.pinged_at.map(|at| at + deadline),
-            Pacing::Realtime { period } => self
-                .first_ping_at
-                .map(|at| at + period * u32::try_from(k).unwrap_or(u32::MAX)),
+            Pacing::Lockstep { deadline } => self.pinged_at.and_then(|at| at.checked_add(deadline)),
+            Pacing::Realtime { period } => self.first_ping_at.and_then(|at| {
+                u32::try_from(k)
+                    .ok()
+                    .and_then(|k| period.checked_mul(k))
+                    .and_then(|offset| at.checked_add(offset))
+            }),
         };
         let expired = due.is_some_and(|due| now >= due);
         if !ready && !expired {
@@ -175,9 +186,9 @@ mod tests {
         let t0 = Instant::now();
         let mut s = Schedule::new(3, DEADLINE, [0, 1]);
         assert_eq!(s.poll(t0), Action::Wait(None));
-        s.on_done(0, 0);
+        s.on_done(0, 0).unwrap();
         assert_eq!(s.poll(t0 + Duration::from_secs(100)), Action::Wait(None));
-        s.on_done(1, 0);
+        s.on_done(1, 0).unwrap();
         assert_eq!(s.poll(t0 + Duration::from_secs(101)), Action::Ping(1));
         assert_eq!(s.misses().values().sum::<u64>(), 0);
     }
@@ -186,20 +197,20 @@ mod tests {
     fn lockstep_pings_the_next_scan_when_everybody_is_done_then_finishes() {
         let t0 = Instant::now();
         let mut s = Schedule::new(2, DEADLINE, [0, 1]);
-        s.on_done(1, 0);
-        s.on_done(0, 0);
+        s.on_done(1, 0).unwrap();
+        s.on_done(0, 0).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(1));
         assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
-        s.on_done(0, 1);
+        s.on_done(0, 1).unwrap();
         assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
         // A stale or duplicate report changes nothing.
-        s.on_done(1, 0);
-        s.on_done(0, 1);
+        s.on_done(1, 0).unwrap();
+        s.on_done(0, 1).unwrap();
         assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
-        s.on_done(1, 1);
+        s.on_done(1, 1).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(2));
-        s.on_done(0, 2);
-        s.on_done(1, 2);
+        s.on_done(0, 2).unwrap();
+        s.on_done(1, 2).unwrap();
         assert_eq!(s.poll(t0), Action::Finished);
         assert_eq!(s.poll(t0), Action::Finished);
         assert_eq!(s.misses().values().sum::<u64>(), 0);
@@ -210,18 +221,18 @@ mod tests {
         let t0 = Instant::now();
         let mut s = Schedule::new(3, DEADLINE, [0, 1, 2]);
         for a in 0..3 {
-            s.on_done(a, 0);
+            s.on_done(a, 0).unwrap();
         }
         assert_eq!(s.poll(t0), Action::Ping(1));
-        s.on_done(0, 1);
-        s.on_done(2, 1);
+        s.on_done(0, 1).unwrap();
+        s.on_done(2, 1).unwrap();
         let just_before = t0 + DEADLINE - Duration::from_millis(1);
         assert_eq!(s.poll(just_before), Action::Wait(Some(t0 + DEADLINE)));
         let t1 = t0 + DEADLINE;
         assert_eq!(s.poll(t1), Action::Ping(2));
         assert_eq!(s.misses()[&1], 1);
-        s.on_done(0, 2);
-        s.on_done(2, 2);
+        s.on_done(0, 2).unwrap();
+        s.on_done(2, 2).unwrap();
         let t2 = t1 + DEADLINE;
         assert_eq!(s.poll(t2), Action::Ping(3));
         assert_eq!(s.misses()[&1], 2);
@@ -232,21 +243,21 @@ mod tests {
     fn a_gone_auv_is_not_waited_for_but_charged_until_it_comes_back() {
         let t0 = Instant::now();
         let mut s = Schedule::new(4, DEADLINE, [0, 1]);
-        s.on_done(0, 0);
-        s.on_done(1, 0);
+        s.on_done(0, 0).unwrap();
+        s.on_done(1, 0).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(1));
         s.on_gone(1);
-        s.on_done(0, 1);
+        s.on_done(0, 1).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(2));
         assert_eq!(s.misses()[&1], 1);
-        s.on_done(0, 2);
+        s.on_done(0, 2).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(3));
         assert_eq!(s.misses()[&1], 2);
         // It comes back late: it is waited for again.
-        s.on_done(1, 2);
-        s.on_done(0, 3);
+        s.on_done(1, 2).unwrap();
+        s.on_done(0, 3).unwrap();
         assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
-        s.on_done(1, 3);
+        s.on_done(1, 3).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(4));
         assert_eq!((s.misses()[&0], s.misses()[&1]), (0, 2));
     }
@@ -256,27 +267,27 @@ mod tests {
         const PERIOD: Duration = Duration::from_millis(500);
         let t0 = Instant::now();
         let mut s = Schedule::realtime(3, PERIOD, [0, 1]);
-        s.on_done(0, 0);
+        s.on_done(0, 0).unwrap();
         assert_eq!(
             s.poll(t0),
             Action::Wait(None),
             "the first ping waits for everybody"
         );
-        s.on_done(1, 0);
+        s.on_done(1, 0).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(1));
         // Everybody done early: the next ping still waits for its slot.
-        s.on_done(0, 1);
-        s.on_done(1, 1);
+        s.on_done(0, 1).unwrap();
+        s.on_done(1, 1).unwrap();
         assert_eq!(s.poll(t0 + PERIOD / 2), Action::Wait(Some(t0 + PERIOD)));
         assert_eq!(s.poll(t0 + PERIOD), Action::Ping(2));
         // AUV 1 is slow with scan 2: ping 3 goes out on time and it is charged.
-        s.on_done(0, 2);
+        s.on_done(0, 2).unwrap();
         // Polled late: the slot is still counted from the first ping, not the last.
         assert_eq!(s.poll(t0 + PERIOD * 2 + PERIOD / 4), Action::Ping(3));
         assert_eq!(s.misses()[&1], 1);
-        s.on_done(1, 2);
-        s.on_done(0, 3);
-        s.on_done(1, 3);
+        s.on_done(1, 2).unwrap();
+        s.on_done(0, 3).unwrap();
+        s.on_done(1, 3).unwrap();
         assert_eq!(s.poll(t0 + PERIOD * 2 + PERIOD / 2), Action::Finished);
         assert_eq!((s.misses()[&0], s.misses()[&1]), (0, 1));
     }
@@ -285,9 +296,52 @@ mod tests {
     fn unknown_auvs_are_ignored() {
         let t0 = Instant::now();
         let mut s = Schedule::new(1, DEADLINE, [0]);
-        s.on_done(9, 0);
+        assert_eq!(s.on_done(9, 0), Err(Reason::WrongId));
         assert_eq!(s.poll(t0), Action::Wait(None));
-        s.on_done(0, 0);
+        s.on_done(0, 0).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(1));
+    }
+}
+
+#[cfg(test)]
+mod window_tests {
+    use super::*;
+
+    /// A navigation claiming a scan not pinged yet (u64::MAX, say) is refused and moves
+    /// nothing: the schedule still waits for the real reports, and charges the misses.
+    #[test]
+    fn a_done_report_from_the_future_cannot_move_the_schedule() {
+        let t0 = Instant::now();
+        let deadline = Duration::from_secs(2);
+        let mut s = Schedule::new(1000, deadline, [0, 1]);
+        assert_eq!(s.on_done(0, u64::MAX), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_done(0, 1), Err(Reason::OutOfWindow));
+        s.on_done(0, 0).unwrap();
+        s.on_done(1, 0).unwrap();
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        assert_eq!(s.on_done(0, u64::MAX), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_done(1, 2), Err(Reason::OutOfWindow));
+        assert_eq!(s.poll(t0), Action::Wait(Some(t0 + deadline)));
+        assert_eq!(s.pinged(), 1);
+        s.on_done(0, 1).unwrap();
+        s.on_done(1, 1).unwrap();
+        assert_eq!(s.poll(t0), Action::Ping(2));
+        assert_eq!(s.misses().values().sum::<u64>(), 0);
+    }
+
+    /// Deadlines and periods too long to add to the clock do not panic: the schedule then
+    /// waits for the reports alone.
+    #[test]
+    fn a_huge_deadline_or_period_never_overflows_the_clock() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(3, Duration::MAX, [0]);
+        s.on_done(0, 0).unwrap();
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        assert_eq!(s.poll(t0), Action::Wait(None));
+        let mut r = Schedule::realtime(3, Duration::MAX / 2, [0]);
+        r.on_done(0, 0).unwrap();
+        assert_eq!(r.poll(t0), Action::Ping(1));
+        r.on_done(0, 1).unwrap();
+        assert_eq!(r.poll(t0), Action::Wait(None));
     }
 }

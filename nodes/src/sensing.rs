@@ -5,10 +5,17 @@
 //! which AUVs heard the target; or, if an AUV is behind, when the next ping goes out or the
 //! schedule ends without it. Contacts drawn for a scan whose truth is out already publish
 //! it again, with the late AUV's hit added, so that the recorder still gets a whole row.
+//!
+//! Its window: pings come in order (scan k + 1 only after k, never beyond the run); a pose
+//! is taken only from an AUV of the fleet done with a scan already pinged; the end is the
+//! run's last scan. Anything else is refused with its [`Reason`], so the world keeps state
+//! for at most the scans pinged and one pose per AUV ahead.
 
 use std::collections::{BTreeMap, BTreeSet};
 
 use auvnet_science::planner::Pose;
+
+use crate::admission::Reason;
 
 /// What the world must do next.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -26,6 +33,9 @@ pub struct Sensing {
     fleet: BTreeSet<u32>,
     live: BTreeSet<u32>,
     pinged: BTreeSet<u64>,
+    /// The highest scan pinged, 0 before the first.
+    last_ping: u64,
+    ended: bool,
     /// (AUV, scan it pings at) -> pose.
     poses: BTreeMap<(u32, u64), Pose>,
     drawn: BTreeMap<u64, BTreeSet<u32>>,
@@ -40,27 +50,43 @@ impl Sensing {
             live: fleet.clone(),
             fleet,
             pinged: BTreeSet::new(),
+            last_ping: 0,
+            ended: false,
             poses: BTreeMap::new(),
             drawn: BTreeMap::new(),
             truth_sent: BTreeSet::new(),
         }
     }
 
-    pub fn on_ping(&mut self, scan: u64) -> Vec<WorldTask> {
-        if (1..=self.scans).contains(&scan) {
-            self.pinged.insert(scan);
+    /// The ping of `scan`: the next one, within the run.
+    pub fn on_ping(&mut self, scan: u64) -> Result<Vec<WorldTask>, Reason> {
+        if self.pinged.contains(&scan) {
+            return Err(Reason::Duplicate);
         }
+        if scan == 0 || scan > self.scans || scan > self.last_ping.saturating_add(1) {
+            return Err(Reason::OutOfWindow);
+        }
+        self.pinged.insert(scan);
+        self.last_ping = scan;
         let mut tasks = self.tasks();
         // The schedule moved on: the earlier scans' truths wait for nobody any more.
         tasks.extend(self.flush(|s| s < scan));
-        tasks
+        Ok(tasks)
     }
 
-    /// The schedule is over: every pinged scan's truth goes out.
-    pub fn on_end(&mut self) -> Vec<WorldTask> {
+    /// The schedule is over after `scan`, which must be the run's last: every pinged
+    /// scan's truth goes out (once; the source repeats the end).
+    pub fn on_end(&mut self, scan: u64) -> Result<Vec<WorldTask>, Reason> {
+        if scan != self.scans {
+            return Err(Reason::OutOfWindow);
+        }
+        if self.ended {
+            return Ok(Vec::new());
+        }
+        self.ended = true;
         let mut tasks = self.tasks();
         tasks.extend(self.flush(|_| true));
-        tasks
+        Ok(tasks)
     }
 
     fn flush(&mut self, due: impl Fn(u64) -> bool) -> Vec<WorldTask> {
@@ -80,14 +106,20 @@ impl Sensing {
     }
 
     /// AUV `auv` is done with scan `done` and pings scan `done + 1` from `pose`; the first
-    /// pose reported for a scan counts.
-    pub fn on_nav(&mut self, auv: u32, done: u64, pose: Pose) -> Vec<WorldTask> {
-        let scan = done + 1;
-        if self.fleet.contains(&auv) && scan <= self.scans {
-            self.live.insert(auv);
-            self.poses.entry((auv, scan)).or_insert(pose);
+    /// pose reported for a scan counts. The pose after the last scan belongs to no ping.
+    pub fn on_nav(&mut self, auv: u32, done: u64, pose: Pose) -> Result<Vec<WorldTask>, Reason> {
+        if !self.fleet.contains(&auv) {
+            return Err(Reason::WrongId);
         }
-        self.tasks()
+        if done > self.last_ping {
+            return Err(Reason::OutOfWindow);
+        }
+        if done >= self.scans {
+            return Ok(Vec::new());
+        }
+        self.live.insert(auv);
+        self.poses.entry((auv, done + 1)).or_insert(pose);
+        Ok(self.tasks())
     }
 
     /// AUV `auv`'s liveliness token went away: the truth no longer waits for it.
@@ -146,9 +178,9 @@ mod tests {
     #[test]
     fn contacts_wait_for_both_the_ping_and_the_pose_in_either_order() {
         let mut s = Sensing::new(3, [0, 1]);
-        assert!(s.on_nav(0, 0, pose(1.0)).is_empty());
+        assert!(s.on_nav(0, 0, pose(1.0)).unwrap().is_empty());
         assert_eq!(
-            s.on_ping(1),
+            s.on_ping(1).unwrap(),
             vec![WorldTask::Contacts {
                 auv: 0,
                 scan: 1,
@@ -156,7 +188,7 @@ mod tests {
             }]
         );
         assert_eq!(
-            s.on_nav(1, 0, pose(2.0)),
+            s.on_nav(1, 0, pose(2.0)).unwrap(),
             vec![
                 WorldTask::Contacts {
                     auv: 1,
@@ -166,20 +198,41 @@ mod tests {
                 WorldTask::Truth { scan: 1 }
             ]
         );
-        // A duplicate pose after the draw does nothing.
-        assert!(s.on_nav(1, 0, pose(9.0)).is_empty());
-        assert!(s.on_ping(1).is_empty());
+        // A duplicate pose after the draw does nothing; a repeated ping is refused.
+        assert!(s.on_nav(1, 0, pose(9.0)).unwrap().is_empty());
+        assert_eq!(s.on_ping(1), Err(Reason::Duplicate));
     }
 
     #[test]
     fn the_truth_stops_waiting_for_a_gone_auv_and_out_of_run_input_is_ignored() {
         let mut s = Sensing::new(2, [0, 1]);
-        assert!(s.on_ping(1).is_empty());
-        assert_eq!(s.on_nav(0, 0, pose(1.0)).len(), 1);
+        assert!(s.on_ping(1).unwrap().is_empty());
+        assert_eq!(s.on_nav(0, 0, pose(1.0)).unwrap().len(), 1);
         assert_eq!(s.on_gone(1), vec![WorldTask::Truth { scan: 1 }]);
-        assert!(s.on_ping(7).is_empty());
-        assert!(s.on_nav(0, 2, pose(1.0)).is_empty());
-        assert!(s.on_nav(5, 0, pose(1.0)).is_empty());
+        assert_eq!(s.on_ping(7), Err(Reason::OutOfWindow), "beyond the run");
+        assert_eq!(
+            s.on_nav(0, 2, pose(1.0)),
+            Err(Reason::OutOfWindow),
+            "not pinged"
+        );
+        assert_eq!(s.on_nav(5, 0, pose(1.0)), Err(Reason::WrongId));
+    }
+
+    /// Pings out of order, navigation from the future (u64::MAX, whose "done + 1" used to
+    /// overflow) and an end that is not the run's last scan are refused and change nothing.
+    #[test]
+    fn nothing_outside_the_window_is_taken() {
+        let mut s = Sensing::new(3, [0]);
+        assert_eq!(s.on_ping(2), Err(Reason::OutOfWindow), "skips scan 1");
+        assert_eq!(s.on_ping(0), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_nav(0, u64::MAX, pose(1.0)), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_end(1), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_end(u64::MAX), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_ping(1).unwrap(), vec![]);
+        assert_eq!(s.on_nav(0, 0, pose(1.0)).unwrap().len(), 2);
+        assert_eq!(s.on_nav(0, u64::MAX, pose(1.0)), Err(Reason::OutOfWindow));
+        assert_eq!(s.on_end(3).unwrap(), vec![]);
+        assert!(s.poses.is_empty());
     }
 
     /// AUV 1 is behind: the truth of scan 1 goes out with the next ping, and again when
@@ -187,12 +240,12 @@ mod tests {
     #[test]
     fn the_truth_does_not_wait_for_an_auv_that_is_behind() {
         let mut s = Sensing::new(2, [0, 1]);
-        s.on_ping(1);
-        assert_eq!(s.on_nav(0, 0, pose(1.0)).len(), 1);
-        s.on_nav(0, 1, pose(1.0));
-        let tasks = s.on_ping(2);
+        s.on_ping(1).unwrap();
+        assert_eq!(s.on_nav(0, 0, pose(1.0)).unwrap().len(), 1);
+        s.on_nav(0, 1, pose(1.0)).unwrap();
+        let tasks = s.on_ping(2).unwrap();
         assert!(tasks.contains(&WorldTask::Truth { scan: 1 }), "{tasks:?}");
-        let late = s.on_nav(1, 0, pose(2.0));
+        let late = s.on_nav(1, 0, pose(2.0)).unwrap();
         assert_eq!(
             late,
             vec![
@@ -204,7 +257,7 @@ mod tests {
                 WorldTask::Truth { scan: 1 }
             ]
         );
-        assert_eq!(s.on_end(), vec![WorldTask::Truth { scan: 2 }]);
-        assert!(s.on_end().is_empty());
+        assert_eq!(s.on_end(2).unwrap(), vec![WorldTask::Truth { scan: 2 }]);
+        assert!(s.on_end(2).unwrap().is_empty());
     }
 }

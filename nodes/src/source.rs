@@ -6,13 +6,15 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use auvnet_msgs::{AuvMisses, DecodeStats, Nav, NodeName, Pattern, Ping, RunEnd, Topic};
+
+use crate::admission::{Reason, Rejections};
 use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::convert::position_to_wire;
 use crate::net::{
-    decode_counted, shutdown_requested, sleep_until, Event, Inbound, Membership, NodeConfig,
-    NodeError, Outbox,
+    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
+    Outbox,
 };
 use crate::schedule::{Action, Schedule};
 
@@ -25,8 +27,8 @@ pub struct SourceReport {
     pub decode: DecodeStats,
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
-    /// Messages whose body disagrees with their key.
-    pub rejected: u64,
+    /// Messages refused, by reason.
+    pub rejected: Rejections,
 }
 
 /// How often the end of the schedule is repeated while the recorder is still there.
@@ -40,9 +42,11 @@ pub async fn run(
 ) -> Result<SourceReport, NodeError> {
     let me = NodeName::source();
     let keys = [Pattern::AllNav.key_expr(&config.run)];
-    let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
+    let mut inbound =
+        Inbound::declare(&session, &config.run, &keys, &me, &config.members()).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
     let mut members = Membership::new(config.members());
+    let mut intake = Intake::new(&config);
     let mut schedule = if config.realtime {
         Schedule::realtime(config.scenario.scans, config.scan_deadline, config.fleet())
     } else {
@@ -94,15 +98,18 @@ pub async fn run(
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
-                    if let Some(nav) = decode_counted::<Nav>(&bytes, &topic, &mut report.decode) {
-                        if nav.body.auv == auv {
-                            schedule.on_done(auv, nav.header.scan);
-                        } else {
-                            report.rejected += 1;
+                    if let Some(nav) = intake.take::<Nav>(&topic, &bytes) {
+                        if nav.body.auv != auv {
+                            intake.refuse(Reason::WrongId);
+                        } else if let Err(reason) = schedule.on_done(auv, nav.header.scan) {
+                            tracing::debug!(auv, scan = nav.header.scan, %reason, "refused a navigation");
+                            intake.refuse(reason);
                         }
                     }
                 }
-                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => report.rejected += 1,
+                Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
+                    intake.refuse(Reason::UnexpectedKey);
+                }
                 Some(Event::Member { node, alive }) => {
                     if !alive {
                         tracing::info!(%node, "gone");
@@ -119,5 +126,7 @@ pub async fn run(
     }
     report.misses = schedule.misses().clone();
     report.overflowed = inbound.overflowed();
+    report.decode = intake.decode;
+    report.rejected = intake.rejected;
     Ok(report)
 }

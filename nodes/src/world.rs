@@ -10,9 +10,10 @@ use auvnet_science::world::World;
 use tokio::sync::watch;
 use zenoh::Session;
 
+use crate::admission::{Reason, Rejections};
 use crate::convert::{contacts_to_wire, finite_pose, pose_from_wire, state_to_wire};
 use crate::net::{
-    decode_counted, shutdown_requested, Event, Inbound, Membership, NodeConfig, NodeError, Outbox,
+    shutdown_requested, Event, Inbound, Intake, Membership, NodeConfig, NodeError, Outbox,
 };
 use crate::sensing::{Sensing, WorldTask};
 
@@ -24,7 +25,10 @@ pub struct WorldReport {
     pub decode: DecodeStats,
     /// Samples dropped because the node's queue was full.
     pub overflowed: u64,
-    pub rejected: u64,
+    /// Messages refused, by reason.
+    pub rejected: Rejections,
+    /// Contacts drawn that were not finite (a model fault), published as an empty list.
+    pub non_finite_contacts: u64,
 }
 
 /// Runs the world until the truth of every scan is out and the recorder is gone, or
@@ -42,9 +46,11 @@ pub async fn run(
         Topic::End.key(&config.run),
         Pattern::AllNav.key_expr(&config.run),
     ];
-    let mut inbound = Inbound::declare(&session, &config.run, &keys, &me).await?;
+    let mut inbound =
+        Inbound::declare(&session, &config.run, &keys, &me, &config.members()).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
     let mut members = Membership::new(config.members());
+    let mut intake = Intake::new(&config);
     let mut sensing = Sensing::new(config.scenario.scans, config.fleet());
     let mut hits: BTreeMap<u64, Vec<TargetContact>> = BTreeMap::new();
     let mut report = WorldReport::default();
@@ -57,31 +63,35 @@ pub async fn run(
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: Topic::Ping, bytes }) => {
-                    match decode_counted::<Ping>(&bytes, &Topic::Ping, &mut report.decode) {
-                        Some(ping) => sensing.on_ping(ping.header.scan),
+                    match intake.take::<Ping>(&Topic::Ping, &bytes) {
+                        Some(ping) => intake.admit(sensing.on_ping(ping.header.scan)).unwrap_or_default(),
                         None => Vec::new(),
                     }
                 }
                 Some(Event::Sample { topic: Topic::End, bytes }) => {
-                    match decode_counted::<RunEnd>(&bytes, &Topic::End, &mut report.decode) {
-                        Some(_) => sensing.on_end(),
+                    match intake.take::<RunEnd>(&Topic::End, &bytes) {
+                        Some(end) => intake.admit(sensing.on_end(end.header.scan)).unwrap_or_default(),
                         None => Vec::new(),
                     }
                 }
                 Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
-                    match decode_counted::<Nav>(&bytes, &topic, &mut report.decode) {
-                        Some(nav) if nav.body.auv == auv && finite_pose(&nav.body.pose) => {
-                            sensing.on_nav(auv, nav.header.scan, pose_from_wire(nav.body.pose))
-                        }
-                        Some(_) => {
-                            report.rejected += 1;
+                    match intake.take::<Nav>(&topic, &bytes) {
+                        Some(nav) if nav.body.auv != auv => {
+                            intake.refuse(Reason::WrongId);
                             Vec::new()
                         }
+                        Some(nav) if !finite_pose(&nav.body.pose) => {
+                            intake.refuse(Reason::NotFinite);
+                            Vec::new()
+                        }
+                        Some(nav) => intake
+                            .admit(sensing.on_nav(auv, nav.header.scan, pose_from_wire(nav.body.pose)))
+                            .unwrap_or_default(),
                         None => Vec::new(),
                     }
                 }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
-                    report.rejected += 1;
+                    intake.refuse(Reason::UnexpectedKey);
                     Vec::new()
                 }
                 Some(Event::Member { node, alive }) => {
@@ -96,7 +106,20 @@ pub async fn run(
         for task in tasks {
             match task {
                 WorldTask::Contacts { auv, scan, pose } => {
-                    let drawn = world.contacts(config.seed, scan, auv, pose, &mission.detection);
+                    let mut drawn =
+                        world.contacts(config.seed, scan, auv, pose, &mission.detection);
+                    if drawn
+                        .contacts
+                        .iter()
+                        .any(|c| !(c.range_m.is_finite() && c.bearing_rad.is_finite()))
+                    {
+                        // The peers would refuse the whole report: say so here, once, and
+                        // publish what they can fuse (nothing heard) instead.
+                        tracing::error!(auv, scan, "drew non-finite contacts: publishing none");
+                        report.non_finite_contacts += 1;
+                        drawn.contacts.clear();
+                        drawn.target_index = None;
+                    }
                     if let Some(index) = drawn.target_index {
                         hits.entry(scan).or_default().push(TargetContact {
                             auv,
@@ -123,5 +146,7 @@ pub async fn run(
         }
     }
     report.overflowed = inbound.overflowed();
+    report.decode = intake.decode;
+    report.rejected = intake.rejected;
     Ok(report)
 }

@@ -122,7 +122,7 @@ impl ScanRecord {
 }
 
 /// Particles kept per snapshot: enough to show the shape of the posterior.
-const SNAPSHOT_PARTICLES: usize = 2000;
+pub const SNAPSHOT_PARTICLES: usize = 2000;
 
 /// Runs `scenario` with `strategy` and `seed`, calling `on_scan` after every scan (for a
 /// progress display).

@@ -9,6 +9,7 @@
 
 pub mod acoustics;
 pub mod agent;
+pub mod budget;
 pub mod config;
 pub mod declaration;
 pub mod detection;

@@ -16,6 +16,9 @@ use crate::sensor::{ArrayKind, Receiver};
 use crate::target::{position, State, TargetModel};
 use crate::terrain::Terrain;
 
+/// The slowest turn an arc may hold, degrees per scan.
+pub const MIN_HEADING_CHANGE_DEG: f64 = 0.1;
+
 /// Settings of the planner, from the scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -55,6 +58,16 @@ impl PlannerConfig {
                 return Err(ConfigError::new(
                     format!("heading_changes_deg[{i}]"),
                     format!("must be finite and within (-180, 180), got {dh}"),
+                ));
+            }
+            if dh != 0.0 && dh.abs() < MIN_HEADING_CHANGE_DEG {
+                // A turn this slow never closes its circle within any run, and the window
+                // over which arcs must stay admissible would be the length of that circle.
+                return Err(ConfigError::new(
+                    format!("heading_changes_deg[{i}]"),
+                    format!(
+                        "must be 0 or at least {MIN_HEADING_CHANGE_DEG} degrees a scan (a full turn in at most 3600 scans), got {dh}"
+                    ),
                 ));
             }
         }

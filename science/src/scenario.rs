@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig};
+use crate::budget::LimitsConfig;
 use crate::config::{non_negative, positive, probability, ConfigError};
 use crate::declaration::DEFAULT_DECLARATION_THRESHOLD;
 use crate::detection::{ConstantDetection, DetectionModel, RangeDetection};
@@ -60,6 +61,9 @@ pub struct Scenario {
     /// How the fleet is resized (`fleet.size`, or `--auvs N`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fleet: Option<FleetConfig>,
+    /// The ceilings the run is checked against at load ([`crate::budget`]).
+    #[serde(default)]
+    pub limits: LimitsConfig,
     #[serde(rename = "auv")]
     pub auvs: Vec<AuvConfig>,
 }
@@ -191,6 +195,10 @@ impl AuvConfig {
     }
 }
 
+/// The most AUVs a scenario may have: far beyond any fleet studied, small enough that the
+/// fleet is made before the memory estimate judges it (the wire carries at most 64).
+pub const MAX_FLEET_SIZE: usize = 1024;
+
 /// The default scenario, `launch/scenarios/collab13.toml`, built in so that benchmarks and
 /// tests need no file path.
 pub const DEFAULT_SCENARIO_TOML: &str = include_str!("../../launch/scenarios/collab13.toml");
@@ -240,6 +248,13 @@ impl Scenario {
         };
         if size == 0 {
             return Err(within(ConfigError::new("size", "needs at least one AUV")));
+        }
+        if size > MAX_FLEET_SIZE {
+            // Refused before the AUVs are made: a billion of them would not fit in memory.
+            return Err(within(ConfigError::new(
+                "size",
+                format!("at most {MAX_FLEET_SIZE} AUVs, got {size}"),
+            )));
         }
         let listed = self.auvs.len();
         if size <= listed {
@@ -321,6 +336,18 @@ impl Scenario {
         if self.auvs.is_empty() {
             return Err(ConfigError::new("auv", "the fleet needs at least one AUV"));
         }
+        if self.auvs.len() > MAX_FLEET_SIZE {
+            return Err(ConfigError::new(
+                "auv",
+                format!("at most {MAX_FLEET_SIZE} AUVs, got {}", self.auvs.len()),
+            ));
+        }
+        if !(self.limits.memory_mb.is_finite() && self.limits.memory_mb > 0.0) {
+            return Err(ConfigError::new(
+                "limits.memory_mb",
+                format!("must be a finite number > 0, got {}", self.limits.memory_mb),
+            ));
+        }
         if let Some(link) = &self.link {
             // Its errors already name `link.<field>`.
             link.validate(self.auvs.len())?;
@@ -345,7 +372,7 @@ impl Scenario {
                 )));
             }
         }
-        Ok(())
+        self.check_memory()
     }
 
     pub fn source_position(&self) -> Vec2 {

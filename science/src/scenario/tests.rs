@@ -105,3 +105,26 @@ fn fleet_size_keeps_the_listed_auvs_and_rings_the_extras_around_the_source() {
     let err = load(&[("fleet.size", "0")]).unwrap_err().to_string();
     assert_eq!(err, "fleet.size: needs at least one AUV");
 }
+
+/// Values that used to abort the process on an allocation or saturate an integer are
+/// refused at load, naming the field.
+#[test]
+fn absurd_sizes_are_refused_before_anything_is_allocated() {
+    let message = |overrides: &[(&str, &str)]| load(overrides).unwrap_err().to_string();
+    assert_eq!(
+        message(&[("fleet.size", "1000000000")]),
+        "fleet.size: at most 1024 AUVs, got 1000000000"
+    );
+    let turn = message(&[("planner.heading_changes_deg", "[1e-300]")]);
+    assert!(
+        turn.starts_with("planner.heading_changes_deg[0]: must be 0 or at least 0.1 degrees"),
+        "{turn}"
+    );
+    assert!(load(&[("planner.heading_changes_deg", "[0.0, 0.1, -0.1]")]).is_ok());
+    let window = message(&[("planner.admissible_window_scans", "0")]);
+    assert!(
+        window.starts_with("planner.admissible_window_scans: must be at least 1"),
+        "{window}"
+    );
+    assert!(message(&[("limits.memory_mb", "-1")]).starts_with("limits.memory_mb: must be"));
+}

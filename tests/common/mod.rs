@@ -1,0 +1,294 @@
+//! What the multi-process tests share: the nodes started by hand on loopback (the recorder
+//! listening on a free port, the others connecting to it, multicast scouting off), waiting
+//! for them within a hard timeout, their logs, and a Zenoh session of the test's own that
+//! joins the run to watch it or to send it messages.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use auvnet_science::planner::Strategy;
+
+pub const HARD_TIMEOUT: Duration = Duration::from_secs(180);
+
+pub const SETS: [(&str, &str); 2] = [("scans", "5"), ("filter.particles", "1000")];
+
+pub fn scenario_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Kills every child still running when dropped, so a failing test leaves no process.
+pub struct Fleet(pub Vec<(String, Child)>);
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.0 {
+            if child.try_wait().ok().flatten().is_none() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+    }
+}
+
+pub fn spawn(
+    name: &str,
+    bin: &str,
+    extra: &[String],
+    zenoh: &[String],
+    strategy: Strategy,
+    run: &str,
+    logs: &Path,
+) -> (String, Child) {
+    let mut cmd = Command::new(bin);
+    cmd.args(zenoh)
+        .arg("--no-multicast-scouting")
+        .args(["-m", "peer"])
+        .arg("--scenario")
+        .arg(scenario_path())
+        .args(["--run", run, "--seed", "3", "--strategy"])
+        .arg(strategy.to_string());
+    if !extra.iter().any(|a| a == "--scan-deadline-ms") {
+        cmd.args(["--scan-deadline-ms", "30000"]);
+    }
+    for (k, v) in SETS {
+        cmd.arg("--set").arg(format!("{k}={v}"));
+    }
+    cmd.args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(logs.join(format!("{name}.log"))).unwrap());
+    (name.to_owned(), cmd.spawn().unwrap())
+}
+
+/// The recorder (listening), source, world and channel, and the AUVs `auvs`; returns the
+/// fleet, the output folder and the arguments to start more AUVs with. `sets` are more
+/// scenario overrides, after (so over) the common ones.
+pub fn start(
+    strategy: Strategy,
+    dir: &Path,
+    auvs: &[u32],
+    sets: &[String],
+) -> (Fleet, PathBuf, Vec<String>) {
+    let port = free_port();
+    let seed_endpoint = format!("tcp/127.0.0.1:{port}");
+    let listen_seed = vec!["-l".to_owned(), seed_endpoint.clone()];
+    let connect = vec![
+        "-l".to_owned(),
+        "tcp/127.0.0.1:0".to_owned(),
+        "-e".to_owned(),
+        seed_endpoint,
+    ];
+    let run = format!("test-{strategy}");
+    let out = dir.join("out");
+    let mut out_arg = vec!["--out".to_owned(), out.display().to_string()];
+    out_arg.extend_from_slice(sets);
+    let mut fleet = Fleet(Vec::new());
+    fleet.0.push(spawn(
+        "recorder",
+        env!("CARGO_BIN_EXE_auvnet-recorder"),
+        &out_arg,
+        &listen_seed,
+        strategy,
+        &run,
+        dir,
+    ));
+    for (name, bin) in [
+        ("source", env!("CARGO_BIN_EXE_auvnet-source")),
+        ("world", env!("CARGO_BIN_EXE_auvnet-world")),
+        ("channel", env!("CARGO_BIN_EXE_auvnet-channel")),
+    ] {
+        fleet
+            .0
+            .push(spawn(name, bin, sets, &connect, strategy, &run, dir));
+    }
+    for &auv in auvs {
+        let mut extra = vec!["--auv".to_owned(), auv.to_string()];
+        extra.extend_from_slice(sets);
+        fleet.0.push(spawn(
+            &format!("auv-{auv}"),
+            env!("CARGO_BIN_EXE_auvnet-auv"),
+            &extra,
+            &connect,
+            strategy,
+            &run,
+            dir,
+        ));
+    }
+    (fleet, out, connect)
+}
+
+pub fn spawn_auv(fleet: &mut Fleet, auv: u32, connect: &[String], strategy: Strategy, dir: &Path) {
+    spawn_auv_with(fleet, auv, connect, strategy, dir, &[]);
+}
+
+/// [`spawn_auv`] with more arguments (`--set`s as [`start`] took them).
+pub fn spawn_auv_with(
+    fleet: &mut Fleet,
+    auv: u32,
+    connect: &[String],
+    strategy: Strategy,
+    dir: &Path,
+    extra: &[String],
+) {
+    let mut args = vec!["--auv".to_owned(), auv.to_string()];
+    args.extend_from_slice(extra);
+    fleet.0.push(spawn(
+        &format!("auv-{auv}"),
+        env!("CARGO_BIN_EXE_auvnet-auv"),
+        &args,
+        connect,
+        strategy,
+        &format!("test-{strategy}"),
+        dir,
+    ));
+}
+
+/// Waits for every node to exit successfully, within the hard timeout.
+pub fn wait(mut fleet: Fleet, strategy: Strategy, dir: &Path) {
+    let started = Instant::now();
+    let mut pending: Vec<usize> = (0..fleet.0.len()).collect();
+    while !pending.is_empty() {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "{strategy}: nodes still running after {HARD_TIMEOUT:?}; logs in {}",
+            dir.display()
+        );
+        pending.retain(|&i| {
+            let (name, child) = &mut fleet.0[i];
+            match child.try_wait().unwrap() {
+                Some(status) => {
+                    assert!(
+                        status.success(),
+                        "{strategy}: {name} exited with {status}; logs in {}",
+                        dir.display()
+                    );
+                    false
+                }
+                None => true,
+            }
+        });
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+pub fn log_of(dir: &Path, node: &str) -> String {
+    std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap_or_default()
+}
+
+pub fn wait_for_log(dir: &Path, node: &str, needle: &str, timeout: Duration) {
+    let started = Instant::now();
+    while !log_of(dir, node).contains(needle) {
+        assert!(
+            started.elapsed() < timeout,
+            "{node} never logged {needle:?}:\n{}",
+            log_of(dir, node)
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// A peer session of the test's own, connected to the fleet's seed endpoint (`connect`
+/// as [`start`] returns it).
+pub async fn test_session(connect: &[String]) -> zenoh::Session {
+    let mut config = zenoh::Config::default();
+    config.insert_json5("mode", "\"peer\"").unwrap();
+    config
+        .insert_json5("connect/endpoints", &format!("[\"{}\"]", connect[3]))
+        .unwrap();
+    config
+        .insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]")
+        .unwrap();
+    config
+        .insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    zenoh::open(config).await.unwrap()
+}
+
+/// Waits until the liveliness tokens of `nodes` of run `run` are all up.
+pub async fn wait_for_members(session: &zenoh::Session, run: &str, nodes: &[&str]) {
+    let alive = session
+        .liveliness()
+        .declare_subscriber(format!("auvnet/{run}/alive/**"))
+        .history(true)
+        .await
+        .unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    while !nodes.iter().all(|n| seen.contains(*n)) {
+        let sample = tokio::time::timeout(Duration::from_secs(60), alive.recv_async())
+            .await
+            .expect("the nodes came up")
+            .unwrap();
+        let key = sample.key_expr().as_str().to_owned();
+        seen.insert(key.rsplit('/').next().unwrap().to_owned());
+    }
+}
+
+/// The resident memory of process `pid`, kB (Linux).
+pub fn rss_kb(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse().ok())
+}
+
+/// A node's final report (its "stopped" line), from its log.
+pub fn final_report(dir: &Path, node: &str) -> String {
+    let log = log_of(dir, node);
+    log.lines()
+        .find(|l| l.contains("stopped"))
+        .unwrap_or_else(|| panic!("{node} has no final report:\n{log}"))
+        .to_owned()
+}
+
+/// The count of `reason` (a `Reason` variant's name, e.g. `WrongSender`) in a node's final
+/// report, 0 if absent.
+pub fn rejected(report: &str, reason: &str) -> u64 {
+    let Some(at) = report.find(&format!("{reason}: ")) else {
+        return 0;
+    };
+    report[at + reason.len() + 2..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect::<String>()
+        .parse()
+        .unwrap()
+}
+
+/// A scratch folder for one test, emptied.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("auvnet-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// SIGTERM to every node still running, and waits for all of them to exit.
+pub fn stop_all(fleet: &mut Fleet) {
+    for (_, child) in &fleet.0 {
+        let _ = Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status();
+    }
+    let started = Instant::now();
+    for (name, child) in &mut fleet.0 {
+        while child.try_wait().unwrap().is_none() {
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "{name} ignored SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
