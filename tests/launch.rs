@@ -331,6 +331,199 @@ fn stopping_the_launcher_stops_every_node() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// SIGTERM to the launcher with no `PATH` (no `kill` program to be found): the nodes are
+/// stopped with the system call all the same.
+#[test]
+fn stopping_a_launcher_without_path_stops_every_node() {
+    let dir = scratch("stop-nopath");
+    let run_id = format!("stop-nopath-{}", std::process::id());
+    let out = dir.join("out");
+    let mut cmd = auvnet();
+    cmd.arg("launch");
+    let child = with_sets(&mut cmd, 100)
+        .arg("--out")
+        .arg(&out)
+        .args(["--run", &run_id, "--timeout-s", "170"])
+        .env("PATH", "")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for(&out, "auv-0", "every node is up");
+    signal(child.id(), nix::sys::signal::Signal::SIGTERM);
+    let started = Instant::now();
+    let output = wait_with_timeout(child, "launch");
+    // Well inside the launcher's 15 s grace before it kills what did not leave.
+    assert!(
+        started.elapsed() < Duration::from_secs(10),
+        "{:?}",
+        started.elapsed()
+    );
+    assert!(
+        stderr(&output).contains("interrupted"),
+        "{}",
+        stderr(&output)
+    );
+    assert!(
+        !stderr(&output).contains("did not leave"),
+        "{}",
+        stderr(&output)
+    );
+    assert_eq!(find_process(&[&format!("--run {run_id}")]), None);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGKILL of the launcher itself mid-run: the kernel's parent-death signal stops every
+/// node it started, and none is left after 5 s.
+#[test]
+fn killing_the_launcher_leaves_no_node_behind() {
+    let dir = scratch("kill-launcher");
+    let run_id = format!("kill-launcher-{}", std::process::id());
+    let out = dir.join("out");
+    let mut child = spawn_launch(&out, 100, &["--run", &run_id]);
+    wait_for(&out, "auv-0", "every node is up");
+    assert!(find_process(&[&format!("--run {run_id}")]).is_some());
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let started = Instant::now();
+    while find_process(&[&format!("--run {run_id}")]).is_some() {
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "nodes still running 5 s after the launcher was killed"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn signal(pid: u32, signal: nix::sys::signal::Signal) {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), signal).unwrap();
+}
+
+/// Waits for the process of AUV `auv` of run `run_id` to exist.
+fn wait_for_process(run_id: &str, auv: u32) -> u32 {
+    let started = Instant::now();
+    loop {
+        if let Some(pid) = find_process(&[&format!("--run {run_id}"), &format!("--auv {auv}")]) {
+            return pid;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "auv-{auv} never started"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// An AUV that dies right after it is spawned, before the first ping: the launch stops the
+/// fleet at once and fails naming it, instead of every node waiting forever for it.
+#[test]
+fn an_auv_dying_at_start_fails_the_launch_naming_it() {
+    let dir = scratch("dead-at-start");
+    let run_id = format!("dead-at-start-{}", std::process::id());
+    let out = dir.join("out");
+    let child = spawn_launch(&out, 20, &["--run", &run_id]);
+    let victim = wait_for_process(&run_id, 1);
+    signal(victim, nix::sys::signal::Signal::SIGKILL);
+    let started = Instant::now();
+    let output = wait_with_timeout(child, "launch");
+    let log = stderr(&output);
+    assert!(!output.status.success(), "{log}");
+    assert!(log.contains("auv-1 exited before the run started"), "{log}");
+    assert!(
+        started.elapsed() < Duration::from_secs(30),
+        "{:?}",
+        started.elapsed()
+    );
+    assert_eq!(find_process(&[&format!("--run {run_id}")]), None);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// An AUV stopped (SIGSTOP) right after it is spawned never comes up: past the start
+/// timeout the launch stops the fleet and fails naming it.
+#[test]
+fn a_fleet_that_does_not_start_in_time_fails_naming_the_missing_node() {
+    let dir = scratch("slow-start");
+    let run_id = format!("slow-start-{}", std::process::id());
+    let out = dir.join("out");
+    let child = spawn_launch(&out, 20, &["--run", &run_id, "--start-timeout-s", "4"]);
+    let victim = wait_for_process(&run_id, 1);
+    signal(victim, nix::sys::signal::Signal::SIGSTOP);
+    let started = Instant::now();
+    // Continued once the launch has given up, so that it takes the launcher's SIGTERM.
+    let log_file = out.join("logs").join("auv-0.log");
+    while started.elapsed() < Duration::from_secs(4) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    signal(victim, nix::sys::signal::Signal::SIGCONT);
+    let output = wait_with_timeout(child, "launch");
+    let log = stderr(&output);
+    assert!(!output.status.success(), "{log}");
+    assert!(
+        log.contains("the run had not started after 4 s (--start-timeout-s): auv-1"),
+        "{log}"
+    );
+    assert!(log_file.is_file());
+    assert_eq!(find_process(&[&format!("--run {run_id}")]), None);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// What the distributed runtime cannot carry is refused by `run` and by `launch` alike,
+/// before anything runs: the fleet beyond the wire's 64 AUVs, and a clutter rate whose
+/// contact lists would overflow a message.
+#[test]
+fn run_and_launch_refuse_the_same_scenarios() {
+    let dir = scratch("limits");
+    for (extra, field) in [
+        (vec!["--auvs", "65"], "fleet.size"),
+        (
+            vec!["--set", "sensor.clutter.mean_count=3000"],
+            "sensor.clutter.mean_count",
+        ),
+        (
+            vec!["--set", "filter.particles=1000000000000"],
+            "filter.particles",
+        ),
+    ] {
+        for command in ["run", "launch"] {
+            let out = dir.join(command);
+            let mut cmd = auvnet();
+            cmd.arg(command);
+            let output = with_sets(&mut cmd, 5)
+                .arg("--out")
+                .arg(&out)
+                .args(&extra)
+                .output()
+                .unwrap();
+            let log = stderr(&output);
+            assert!(!output.status.success(), "{command} {extra:?} was accepted");
+            assert!(
+                log.contains(field) && log.contains("collab13.toml"),
+                "{command} {extra:?}: {log}"
+            );
+            assert!(!out.join("logs").exists() && !out.join("scans.csv").exists());
+        }
+    }
+    // The clock cannot wait a ping period of 6e301 s.
+    let output = auvnet()
+        .arg("launch")
+        .arg(scenario_path())
+        .args(["--out"])
+        .arg(dir.join("warp"))
+        .args(["--realtime", "--warp", "1e-300"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(
+        stderr(&output).contains("--warp 1e-300"),
+        "{}",
+        stderr(&output)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A bad setting fails at start, naming the file and the field, and starts no node.
 #[test]
 fn a_bad_scenario_fails_the_launch_before_any_node_starts() {

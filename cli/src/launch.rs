@@ -1,16 +1,17 @@
 //! `auvnet launch`: the fleet of processes. Spawns the source, world, channel, recorder and
 //! one process per AUV (the node binaries beside this one), in Zenoh peer mode on loopback
-//! with multicast scouting off: the recorder listens on a free port, everybody else listens
-//! on any port and connects to it, and gossip makes the full mesh. Each node's log lines
+//! with multicast scouting off: the launcher's own Zenoh peer listens on a free port, every
+//! node listens on any port and connects to it, and gossip makes the full mesh. Each node's log lines
 //! reach stderr prefixed with its name. The launch ends when the recorder has written the
 //! run (then every other node leaves on its own), on Ctrl-C or SIGTERM (forwarded to every
 //! node), or when the source, world, channel or recorder exits before the recorder is done
 //! (the run cannot complete without them); it exits non-zero if any node failed.
 //!
 //! The start is watched: the launcher is a Zenoh peer of the run too, and sees each node's
-//! liveliness token. A node that exits before the whole fleet is up, or a fleet not whole
-//! within `--start-timeout-s`, stops the launch with the names of the nodes at fault
-//! (the first ping waits for the whole fleet, so without this it would wait forever).
+//! liveliness token, each AUV's "ready" (its first navigation) and the first ping. A node
+//! that exits before the run has started, or a run not started within `--start-timeout-s`,
+//! stops the launch with the names of the nodes at fault (the first ping waits for the
+//! whole fleet, so without this the others would wait forever).
 //! Signals go to the nodes with `kill(2)`, and every node gets SIGTERM from the kernel if
 //! the launcher dies (Linux's parent-death signal), so none outlives it.
 
@@ -58,8 +59,8 @@ pub struct LaunchArgs {
     /// Gives up (stopping every node, exit non-zero) after this many seconds.
     #[arg(long)]
     pub timeout_s: Option<f64>,
-    /// Gives up if the whole fleet is not up (every node's liveliness token seen) within
-    /// this many seconds, naming the nodes that are missing.
+    /// Gives up if the run has not started (every node up and ready, the first ping out)
+    /// within this many seconds, naming the nodes that are missing.
     #[arg(long, default_value_t = DEFAULT_START_TIMEOUT_S)]
     pub start_timeout_s: f64,
 }
@@ -187,7 +188,6 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     if args.realtime {
         common.extend(["--realtime".into(), "--warp".into(), args.warp.to_string()]);
     }
-    let listen = vec!["-l".to_owned(), seed_endpoint.clone()];
     let connect = vec![
         "-l".to_owned(),
         "tcp/127.0.0.1:0".to_owned(),
@@ -198,7 +198,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let mut specs: Vec<(String, String, Vec<String>)> = vec![(
         "recorder".into(),
         "auvnet-recorder".into(),
-        [listen, vec!["--out".into(), args.out.display().to_string()]].concat(),
+        [connect.clone(), vec!["--out".into(), args.out.display().to_string()]].concat(),
     )];
     for kind in ["source", "world", "channel"] {
         specs.push((kind.into(), format!("auvnet-{kind}"), connect.clone()));
@@ -214,7 +214,9 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let stop = stop_on_signal();
     let started = Instant::now();
     let expected: Vec<String> = specs.iter().map(|(name, _, _)| name.clone()).collect();
-    let up = watch_liveliness(&run_id, &seed_endpoint)?;
+    // Listening before any node starts: every node connects to it, so it hears each one
+    // directly, whatever the mesh does.
+    let start = watch_start(&run_id, &seed_endpoint)?;
     let mut fleet = Fleet::default();
     for (name, bin, extra) in specs {
         let log = logs.join(format!("{name}.log"));
@@ -251,37 +253,40 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let mut interrupted = false;
     let mut stopping = false;
     let mut leaving_since: Option<Instant> = None;
-    let mut whole = false;
+    let mut started_run = false;
     let mut failed_start: Option<String> = None;
     loop {
         fleet.reap()?;
         if fleet.all_exited() {
             break;
         }
-        if !whole && leaving_since.is_none() {
-            let seen = up.lock().unwrap_or_else(|e| e.into_inner()).clone();
-            let missing: Vec<&String> = expected.iter().filter(|n| !seen.contains(*n)).collect();
-            whole = missing.is_empty();
+        if !started_run && leaving_since.is_none() {
+            let missing = start
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .missing(&expected);
+            // A recorder that wrote the run saw it start, however fast it went.
+            started_run = missing.is_none() || recorder_succeeded(&fleet);
+            // A node leaves with success only once the recorder is done (or on a stop), so
+            // only a failed or killed one tells of a start gone wrong; the watcher may also
+            // join a fast run only after its first ping.
             let exited: Vec<&str> = fleet
                 .nodes
                 .iter()
-                .filter(|n| n.status.is_some())
+                .filter(|n| n.failed())
                 .map(|n| n.name.as_str())
                 .collect();
-            let problem = if !whole && !exited.is_empty() {
-                Some(format!(
-                    "{} exited before the fleet was up",
+            let problem = match missing {
+                _ if started_run => None,
+                Some(_) if !exited.is_empty() => Some(format!(
+                    "{} exited before the run started",
                     exited.join(", ")
-                ))
-            } else if !whole && started.elapsed() > start_timeout {
-                let names: Vec<&str> = missing.iter().map(|s| s.as_str()).collect();
-                Some(format!(
-                    "the fleet was not up after {:.0} s (--start-timeout-s): {} never came up",
-                    start_timeout.as_secs_f64(),
-                    names.join(", ")
-                ))
-            } else {
-                None
+                )),
+                Some(missing) if started.elapsed() > start_timeout => Some(format!(
+                    "the run had not started after {:.0} s (--start-timeout-s): {missing}",
+                    start_timeout.as_secs_f64()
+                )),
+                _ => None,
             };
             if let Some(problem) = problem {
                 eprintln!("[launch] {problem}: stopping every node");
@@ -501,24 +506,63 @@ fn node_bin_dir() -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// The names of the run's nodes whose liveliness tokens are up, kept by a Zenoh peer of
-/// the launcher's own that connects to the recorder's endpoint (retrying until it listens).
-fn watch_liveliness(
+/// What the launcher sees of a fleet's start: the nodes whose liveliness tokens are up,
+/// the AUVs that said they are ready (their navigation "done with scan 0"), and whether the
+/// first ping went out.
+#[derive(Debug, Default, Clone)]
+struct StartState {
+    up: std::collections::BTreeSet<String>,
+    ready: std::collections::BTreeSet<String>,
+    pinged: bool,
+}
+
+impl StartState {
+    /// What keeps the run from starting, or None once it has (the first ping).
+    fn missing(&self, expected: &[String]) -> Option<String> {
+        if self.pinged {
+            return None;
+        }
+        let not_up: Vec<&str> = expected
+            .iter()
+            .filter(|n| !self.up.contains(*n))
+            .map(String::as_str)
+            .collect();
+        if !not_up.is_empty() {
+            return Some(format!("{} never came up", not_up.join(", ")));
+        }
+        let not_ready: Vec<&str> = expected
+            .iter()
+            .filter(|n| n.starts_with("auv-") && !self.ready.contains(*n))
+            .map(String::as_str)
+            .collect();
+        if !not_ready.is_empty() {
+            return Some(format!(
+                "{} came up but never reported ready",
+                not_ready.join(", ")
+            ));
+        }
+        Some("every node is ready but the source never pinged".to_owned())
+    }
+}
+
+/// Watches a fleet's start with a Zenoh peer of the launcher's own, listening on `endpoint`
+/// (the one every node connects to): liveliness tokens, the AUVs' first navigation, the
+/// first ping.
+fn watch_start(
     run: &auvnet_msgs::RunId,
     endpoint: &str,
-) -> Result<Arc<std::sync::Mutex<std::collections::BTreeSet<String>>>> {
+) -> Result<Arc<std::sync::Mutex<StartState>>> {
     use auvnet_msgs::{Pattern, Topic};
-    let up = Arc::new(std::sync::Mutex::new(std::collections::BTreeSet::new()));
-    let sink = up.clone();
+    let state = Arc::new(std::sync::Mutex::new(StartState::default()));
     let zenoh = auvnet_nodes::ZenohArgs {
         mode: Some("peer".into()),
-        connect: vec![endpoint.to_owned()],
-        listen: vec!["tcp/127.0.0.1:0".to_owned()],
+        listen: vec![endpoint.to_owned()],
         no_multicast_scouting: true,
         ..Default::default()
     };
     let config = zenoh.to_config()?;
     let run = run.clone();
+    let sink = state.clone();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
     std::thread::spawn(move || {
         let runtime = match tokio::runtime::Builder::new_multi_thread()
@@ -533,12 +577,14 @@ fn watch_liveliness(
             }
         };
         runtime.block_on(async move {
+            let update = move |f: &dyn Fn(&mut StartState)| {
+                f(&mut sink.lock().unwrap_or_else(|e| e.into_inner()));
+            };
             let watched = async {
-                let session = zenoh::open(config)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("{e}"))?;
-                let key_run = run.clone();
-                let subscriber = session
+                let zerr = |e: zenoh::Error| anyhow::anyhow!("{e}");
+                let session = zenoh::open(config).await.map_err(zerr)?;
+                let (key_run, up) = (run.clone(), update.clone());
+                let tokens = session
                     .liveliness()
                     .declare_subscriber(Pattern::AllAlive.key_expr(&run))
                     .history(true)
@@ -546,19 +592,50 @@ fn watch_liveliness(
                         if let Ok((r, Topic::Alive { node })) =
                             Topic::parse(sample.key_expr().as_str())
                         {
+                            let alive = sample.kind() == zenoh::sample::SampleKind::Put;
                             if r == key_run {
-                                let mut up = sink.lock().unwrap_or_else(|e| e.into_inner());
-                                if sample.kind() == zenoh::sample::SampleKind::Put {
-                                    up.insert(node.to_string());
-                                } else {
-                                    up.remove(node.as_str());
-                                }
+                                up(&|s: &mut StartState| {
+                                    if alive {
+                                        s.up.insert(node.to_string());
+                                    } else {
+                                        s.up.remove(node.as_str());
+                                    }
+                                });
                             }
                         }
                     })
                     .await
-                    .map_err(|e| anyhow::anyhow!("{e}"))?;
-                anyhow::Ok((session, subscriber))
+                    .map_err(zerr)?;
+                let ready = update.clone();
+                let navs = session
+                    .declare_subscriber(Pattern::AllNav.key_expr(&run))
+                    .callback(move |sample| {
+                        let bytes = sample.payload().to_bytes();
+                        if let Ok(nav) = auvnet_msgs::decode::<auvnet_msgs::Nav>(&bytes) {
+                            if nav.header.scan == 0 {
+                                let name = nav.header.sender.to_string();
+                                ready(&|s: &mut StartState| {
+                                    s.ready.insert(name.clone());
+                                });
+                            }
+                        }
+                    })
+                    .await
+                    .map_err(zerr)?;
+                let pinged = update.clone();
+                let pings = session
+                    .declare_subscriber(Topic::Ping.key(&run))
+                    .callback(move |_| {
+                        pinged(&|s: &mut StartState| {
+                            if !s.pinged {
+                                tracing::debug!("the launcher saw the first ping");
+                            }
+                            s.pinged = true
+                        })
+                    })
+                    .await
+                    .map_err(zerr)?;
+                anyhow::Ok((session, tokens, navs, pings))
             };
             match watched.await {
                 Ok(kept) => {
@@ -575,9 +652,9 @@ fn watch_liveliness(
     });
     ready_rx
         .recv()
-        .context("the liveliness watcher did not start")?
+        .context("the start watcher did not start")?
         .context("opening the launcher's Zenoh session")?;
-    Ok(up)
+    Ok(state)
 }
 
 /// Asks the kernel to send the node SIGTERM when the launcher dies, however it dies.
@@ -599,8 +676,8 @@ fn stop_with_parent(command: &mut Command) {
 }
 
 fn free_port() -> Result<u16> {
-    // Bound and released: the recorder binds it again at once. Another process taking it
-    // in between makes the recorder fail to listen, which the launch reports.
+    // Bound and released: the launcher's peer binds it again at once. Another process
+    // taking it in between makes that fail, which the launch reports.
     let listener = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
     Ok(listener.local_addr()?.port())
 }

@@ -140,13 +140,13 @@ pub fn parse_sets(sets: &[String]) -> Result<Vec<(String, String)>, LoadError> {
 /// [`MAX_PING_PERIOD`].
 pub fn ping_period(scan_period_s: f64, warp: f64) -> Result<Duration, String> {
     if !(warp.is_finite() && warp > 0.0) {
-        return Err(format!("--warp {warp}: must be a positive number"));
+        return Err(format!("--warp {warp:?}: must be a positive number"));
     }
     let seconds = scan_period_s / warp;
     match Duration::try_from_secs_f64(seconds) {
         Ok(period) if (MIN_PING_PERIOD..=MAX_PING_PERIOD).contains(&period) => Ok(period),
         _ => Err(format!(
-            "--warp {warp}: a ping every {seconds:e} s (the scan period {scan_period_s} s divided by the warp) is outside {} ms to {} days",
+            "--warp {warp:?}: a ping every {seconds:e} s (the scan period {scan_period_s} s divided by the warp) is outside {} ms to {} days",
             MIN_PING_PERIOD.as_millis(),
             MAX_PING_PERIOD.as_secs() / 86_400
         )),
@@ -210,7 +210,7 @@ mod tests {
         assert_eq!(ping_period(60.0, 60.0), Ok(Duration::from_secs(1)));
         for warp in [1e-300, 0.0, -1.0, f64::NAN, f64::INFINITY, 1e9] {
             let err = ping_period(60.0, warp).unwrap_err();
-            assert!(err.starts_with(&format!("--warp {warp}")), "{err}");
+            assert!(err.starts_with(&format!("--warp {warp:?}")), "{err}");
         }
         assert_eq!(scan_deadline(10_000), Ok(Duration::from_secs(10)));
         assert!(scan_deadline(0).is_err());
