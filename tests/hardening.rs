@@ -16,6 +16,7 @@ use auvnet_msgs::{
 };
 use auvnet_science::agent::Mission;
 use auvnet_science::engine;
+use auvnet_science::link::links_csv;
 use auvnet_science::planner::Strategy;
 use auvnet_science::records::{contacts_csv, scans_csv};
 use auvnet_science::scenario::Scenario;
@@ -196,6 +197,9 @@ async fn forged_messages_neither_end_nor_move_nor_shadow_the_run() {
     assert_eq!(scans, scans_csv(&expected.records), "records differ");
     let contacts = std::fs::read_to_string(out.join("contacts.csv")).unwrap();
     assert_eq!(contacts, contacts_csv(&expected.records));
+    // A count stamped u64::MAX did not freeze the link counts at a stale value.
+    let links = std::fs::read_to_string(out.join("links.csv")).unwrap();
+    assert_eq!(links, links_csv(&expected.links));
 
     let recorder = final_report(&dir, "recorder");
     assert!(rejected(&recorder, "WrongSender") > 0, "{recorder}");

@@ -198,7 +198,11 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let mut specs: Vec<(String, String, Vec<String>)> = vec![(
         "recorder".into(),
         "auvnet-recorder".into(),
-        [connect.clone(), vec!["--out".into(), args.out.display().to_string()]].concat(),
+        [
+            connect.clone(),
+            vec!["--out".into(), args.out.display().to_string()],
+        ]
+        .concat(),
     )];
     for kind in ["source", "world", "channel"] {
         specs.push((kind.into(), format!("auvnet-{kind}"), connect.clone()));
@@ -817,4 +821,36 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
         cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         fleets,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A node whose output is not UTF-8 keeps being read to its end: every line reaches
+    /// the log, the bad bytes shown as replacement characters.
+    #[test]
+    fn the_log_pump_reads_any_bytes_to_the_end() {
+        let dir = std::env::temp_dir().join(format!("auvnet-pump-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("node.log");
+        let file = Arc::new(std::sync::Mutex::new(std::fs::File::create(&path).unwrap()));
+        let mut bytes: Vec<u8> = b"[node] INFO first\n".to_vec();
+        bytes.extend_from_slice(&[0xff, 0xfe, b' ', 0xc3, b'\n']);
+        for i in 0..10_000 {
+            bytes.extend_from_slice(format!("line {i}\n").as_bytes());
+        }
+        bytes.extend_from_slice(b"no newline at the end");
+        pump("node".into(), std::io::Cursor::new(bytes), file, false)
+            .join()
+            .unwrap();
+        let log = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = log.lines().collect();
+        assert_eq!(lines.len(), 1 + 1 + 10_000 + 1);
+        assert_eq!(lines[0], "[node] INFO first");
+        assert_eq!(lines[1], "[node] \u{fffd}\u{fffd} \u{fffd}");
+        assert_eq!(lines[10_001], "[node] line 9999");
+        assert_eq!(lines[10_002], "[node] no newline at the end");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -270,3 +270,56 @@ fn pdmap_writes_png_and_csv() {
     assert!(csv.starts_with("x_m,y_m,pd\n"));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// Every scenario value that used to abort the process on an allocation it could not make,
+/// saturate an integer or panic on a duration is refused at start, naming its field, and
+/// nothing is written.
+#[test]
+fn absurd_scenario_values_are_refused_naming_their_field() {
+    let out = scratch("absurd");
+    for (args, field) in [
+        (
+            vec!["--set", "filter.particles=1000000000000"],
+            "filter.particles",
+        ),
+        (
+            vec!["--set", "filter.births=1000000000000"],
+            "filter.births",
+        ),
+        (
+            vec!["--set", "planner.planning_particles=1000000000000"],
+            "planner.planning_particles",
+        ),
+        (
+            vec!["--set", "planner.cnet_horizon_scans=1000000000"],
+            "planner.cnet_horizon_scans",
+        ),
+        (vec!["--auvs", "1000000000"], "fleet.size"),
+        (
+            vec!["--set", "sensor.clutter.mean_count=1e12"],
+            "sensor.clutter.mean_count",
+        ),
+        (vec!["--set", "scans=9223372036854775807"], "scans"),
+        (
+            vec!["--set", "planner.heading_changes_deg=[1e-300]"],
+            "planner.heading_changes_deg[0]",
+        ),
+    ] {
+        let output = auvnet()
+            .arg("run")
+            .arg(scenario())
+            .args(&args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} was accepted");
+        assert!(
+            stderr.contains(field) && stderr.contains("collab13.toml"),
+            "{args:?}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+}
