@@ -112,11 +112,13 @@ impl Workload {
         for scan in 1..=scans {
             x = motion.sample(&x, &mut stream(seed, scan, Purpose::TruthMotion));
             let mut rng = stream(seed, scan, Purpose::Contacts { receiver: 0 });
+            let mut target_rng = stream(seed, scan, Purpose::TargetContact { receiver: 0 });
             let drawn = self.receiver.draw_contacts(
                 self.receiver.position,
                 Some((&x, self.detection.probability)),
                 &self.sensor,
                 self.detection.blanking_m(),
+                &mut target_rng,
                 &mut rng,
             );
             truth.push(x);

@@ -8,9 +8,11 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use auvnet_science::agent::Mission;
+use auvnet_science::declaration::DeclarationConfig;
 use auvnet_science::engine::{self, RunSummary};
 use auvnet_science::planner::Strategy;
 use auvnet_science::scenario::Scenario;
+use auvnet_science::stats::{self, PairedComparison};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -141,10 +143,19 @@ pub struct SweepArgs {
     /// First seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Declaration thresholds to report besides the scenario's own, comma-separated
-    /// (from the same runs).
+    /// Declaration thresholds to report besides the scenario's own, comma-separated (the
+    /// scenario's rule, judged on the same runs).
     #[arg(long, value_delimiter = ',')]
     pub thresholds: Vec<f64>,
+    /// Declaration rules to report besides the scenario's own, at its threshold,
+    /// comma-separated: first, sustained:M, quorum:K or quorum:KxM (K replicas for M scans).
+    #[arg(long, value_delimiter = ',')]
+    pub rules: Vec<String>,
+    /// Also runs every run's target-absent twin (the same seed, the same clutter, no
+    /// target): sweep.json then gives the probability of a false declaration by each scan,
+    /// and operating.png the operating characteristic of each strategy.
+    #[arg(long)]
+    pub absent: bool,
     /// Runs the sweep once per value of one numeric setting, e.g.
     /// link.drop_percentage=0,20,40: sweep.json gets a `points` list and the figures
     /// `vary_*.png` show the statistics against the setting.
@@ -171,6 +182,9 @@ struct StrategyStats {
     /// runs (absent without a radius).
     #[serde(skip_serializing_if = "Option::is_none")]
     declared_on_target_fraction: Option<f64>,
+    /// The median over all runs of the scan of a declaration on the target (within the
+    /// radius, while present), a run without one counting as later than any scan.
+    correct_declaration_scan_median: Option<f64>,
     /// Median over all runs of the first scan at which any AUV heard the target.
     first_detection_scan_median: Option<f64>,
     /// Mean number of scans at which two or more AUVs heard the target.
@@ -184,9 +198,26 @@ struct StrategyStats {
     /// Declarations made while the target was absent.
     false_declarations: usize,
     runs: usize,
+    /// With --absent: the target-absent twins that declared by the last scan, over all
+    /// twins.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    false_declaration_fraction: Option<f64>,
+    /// With --absent: the twins that declared by each scan 1, 2, ..., over all twins.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    false_declaration_by_scan: Option<Vec<f64>>,
 }
 
 type StatsByStrategy = std::collections::BTreeMap<String, StrategyStats>;
+
+/// One point of a strategy's operating characteristic: a threshold of the scenario's
+/// rule, how often its target-absent twins declare, how soon its runs declare correctly.
+#[derive(Debug, Serialize)]
+struct OperatingPoint {
+    threshold: f64,
+    false_declaration_fraction: f64,
+    correct_declaration_scan_median: Option<f64>,
+    declared_on_target_fraction: Option<f64>,
+}
 
 #[derive(Debug, Serialize)]
 struct SweepReport {
@@ -196,12 +227,26 @@ struct SweepReport {
     scans: u64,
     elapsed_s: f64,
     threads: usize,
-    /// The scenario's threshold, which `strategies` is computed with.
+    /// The scenario's rule, which `strategies` is computed with.
+    declaration: DeclarationConfig,
+    /// Its threshold (also in `declaration`).
     declaration_threshold: f64,
+    /// Whether target-absent twins were run (--absent).
+    absent_twins: bool,
     strategies: StatsByStrategy,
     /// The same runs judged with the extra thresholds of --thresholds.
     #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     by_threshold: std::collections::BTreeMap<String, StatsByStrategy>,
+    /// The same runs judged with the extra rules of --rules.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    by_rule: std::collections::BTreeMap<String, StatsByStrategy>,
+    /// Every pair of strategies on the same seeds, under the scenario's rule.
+    paired: Vec<PairedComparison>,
+    /// What the paired comparison measures.
+    paired_measure: &'static str,
+    /// With --absent: each strategy's operating characteristic.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    operating: std::collections::BTreeMap<String, Vec<OperatingPoint>>,
     /// With --vary: the same statistics for each value of the varied setting
     /// (`strategies` above is the scenario as given).
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -216,7 +261,18 @@ struct PointReport {
     strategies: StatsByStrategy,
     #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     by_threshold: std::collections::BTreeMap<String, StatsByStrategy>,
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    by_rule: std::collections::BTreeMap<String, StatsByStrategy>,
+    paired: Vec<PairedComparison>,
 }
+
+/// What the paired comparison of two strategies measures, per seed.
+const PAIRED_MEASURE: &str = "the scan of a declaration on the target (within report.on_target_radius_m, while present) under the scenario's rule; a run without one counts as scans + 1";
+
+/// The thresholds of the operating characteristic (besides --thresholds).
+const OPERATING_THRESHOLDS: [f64; 12] = [
+    0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999, 0.9999,
+];
 
 /// `KEY=V1,V2,...` of --vary.
 fn parse_vary(text: &str) -> Result<(String, Vec<String>)> {
@@ -235,12 +291,79 @@ fn parse_vary(text: &str) -> Result<(String, Vec<String>)> {
     Ok((key.to_string(), values))
 }
 
+/// The ways one scenario's runs are judged: its own rule first, then the extra thresholds,
+/// the extra rules, and (with twins) the operating characteristic's thresholds.
+struct Judges {
+    all: Vec<DeclarationConfig>,
+    thresholds: Vec<(String, usize)>,
+    rules: Vec<(String, usize)>,
+    operating: Vec<usize>,
+}
+
+impl Judges {
+    fn new(scenario: &Scenario, args: &SweepArgs) -> Result<Self> {
+        let own = scenario.declaration;
+        let mut all = vec![own];
+        let mut index_of = |config: DeclarationConfig| match all.iter().position(|c| *c == config) {
+            Some(i) => i,
+            None => {
+                all.push(config);
+                all.len() - 1
+            }
+        };
+        let thresholds = args
+            .thresholds
+            .iter()
+            .map(|&t| (t.to_string(), index_of(own.at(t))))
+            .collect();
+        let mut rules = Vec::new();
+        for text in &args.rules {
+            let config = DeclarationConfig::parse(text, own.threshold)
+                .map_err(|e| anyhow::anyhow!("--rules {e}"))?;
+            config
+                .validate(scenario.auvs.len())
+                .map_err(|e| anyhow::anyhow!("--rules {text}: {e}"))?;
+            rules.push((config.label(), index_of(config)));
+        }
+        let operating = if args.absent {
+            let mut grid: Vec<f64> = OPERATING_THRESHOLDS.to_vec();
+            grid.extend(&args.thresholds);
+            grid.push(own.threshold);
+            grid.sort_by(f64::total_cmp);
+            grid.dedup();
+            grid.into_iter().map(|t| index_of(own.at(t))).collect()
+        } else {
+            Vec::new()
+        };
+        Ok(Self {
+            all,
+            thresholds,
+            rules,
+            operating,
+        })
+    }
+}
+
+/// One run of a sweep: its scenario, strategy, seed, and whether it is a target-absent twin.
+#[derive(Debug, Clone, Copy)]
+struct Job {
+    scenario: usize,
+    strategy: Strategy,
+    seed: u64,
+    absent: bool,
+}
+
 pub fn sweep(args: &SweepArgs) -> Result<()> {
     if args.runs == 0 {
         bail!("--runs must be at least 1");
     }
     if args.strategies.is_empty() {
         bail!("--strategies needs at least one strategy");
+    }
+    for &t in &args.thresholds {
+        if !(0.0..1.0).contains(&t) {
+            bail!("--thresholds: {t} is not a probability in [0, 1)");
+        }
     }
     let base = args.scenario.load()?;
     let started = Instant::now();
@@ -272,105 +395,214 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         .map(|(_, s)| Mission::from_scenario(s).map(Arc::new))
         .collect::<Result<Vec<_>, _>>()
         .context("building the mission")?;
+    // Each twin is its scenario with no target: the world draws the same clutter from the
+    // same seed, and the mission (what the AUVs know) is the same.
+    let twins: Vec<Scenario> = scenarios
+        .iter()
+        .map(|(_, s)| {
+            let mut twin = s.clone();
+            twin.truth.appears_at_scan = None;
+            twin
+        })
+        .collect();
+    let judges = scenarios
+        .iter()
+        .map(|(_, s)| Judges::new(s, args))
+        .collect::<Result<Vec<_>>>()?;
 
-    for &t in &args.thresholds {
-        if !(0.0..1.0).contains(&t) {
-            bail!("--thresholds: {t} is not a probability in [0, 1)");
-        }
-    }
-    // Each scenario's own threshold first (a point may vary it), then the extra ones.
-    let thresholds_of = |scenario: &Scenario| {
-        let mut thresholds = vec![scenario.report.declaration_threshold];
-        for &t in &args.thresholds {
-            if !thresholds.contains(&t) {
-                thresholds.push(t);
-            }
-        }
-        thresholds
-    };
-    let thresholds = thresholds_of(&base);
-    let all_thresholds: Vec<Vec<f64>> = scenarios.iter().map(|(_, s)| thresholds_of(s)).collect();
-    let jobs: Vec<(usize, Strategy, u64)> = (0..scenarios.len())
-        .flat_map(|i| {
-            args.strategies.iter().flat_map(move |&s| {
-                (args.seed..args.seed + args.runs).map(move |seed| (i, s, seed))
+    let jobs: Vec<Job> = (0..scenarios.len())
+        .flat_map(|scenario| {
+            args.strategies.iter().flat_map(move |&strategy| {
+                (args.seed..args.seed + args.runs).flat_map(move |seed| {
+                    [false, true]
+                        .into_iter()
+                        .filter(|&absent| !absent || args.absent)
+                        .map(move |absent| Job {
+                            scenario,
+                            strategy,
+                            seed,
+                            absent,
+                        })
+                })
             })
         })
         .collect();
     let progress = progress_bar(jobs.len() as u64, "runs");
-    // One summary per threshold for every run, all from the same records.
+    // One summary per judge for every run, all from the same records.
     let summaries: Vec<Vec<RunSummary>> = jobs
         .par_iter()
-        .map(|&(i, strategy, seed)| {
-            let scenario = &scenarios[i].1;
-            let outcome = engine::run(scenario, missions[i].clone(), strategy, seed, |_| {});
+        .map(|job| {
+            let scenario = if job.absent {
+                &twins[job.scenario]
+            } else {
+                &scenarios[job.scenario].1
+            };
+            let mission = missions[job.scenario].clone();
+            let outcome = engine::run(scenario, mission, job.strategy, job.seed, |_| {});
             progress.inc(1);
             outcome.map(|o| {
-                all_thresholds[i]
+                judges[job.scenario]
+                    .all
                     .iter()
-                    .map(|&t| engine::summarize(&scenario.name, strategy, seed, t, &o.records))
+                    .map(|d| {
+                        engine::summarize(&scenario.name, job.strategy, job.seed, d, &o.records)
+                    })
                     .collect()
             })
         })
         .collect::<Result<_, _>>()?;
     progress.finish_and_clear();
 
-    // Per scenario, per threshold: the statistics of every strategy.
-    let stats_of = |index: usize, t: usize| -> StatsByStrategy {
-        let radius = scenarios[index].1.report.on_target_radius_m;
+    // The summaries of one scenario's runs of one strategy under judge `j`, seed by seed.
+    let runs_of = |index: usize, strategy: Strategy, j: usize, absent: bool| -> Vec<&RunSummary> {
+        jobs.iter()
+            .zip(&summaries)
+            .filter(|(job, _)| {
+                job.scenario == index && job.strategy == strategy && job.absent == absent
+            })
+            .map(|(_, per_judge)| &per_judge[j])
+            .collect()
+    };
+    let stats_of = |index: usize, j: usize| -> StatsByStrategy {
+        let scenario = &scenarios[index].1;
         args.strategies
             .iter()
             .map(|&strategy| {
-                let runs: Vec<&RunSummary> = jobs
-                    .iter()
-                    .zip(&summaries)
-                    .filter(|((i, s, _), _)| *i == index && *s == strategy)
-                    .map(|(_, per_threshold)| &per_threshold[t])
-                    .collect();
-                (strategy.name().to_string(), strategy_stats(&runs, radius))
+                let present = runs_of(index, strategy, j, false);
+                let twins = args.absent.then(|| runs_of(index, strategy, j, true));
+                let stats = strategy_stats(
+                    &present,
+                    twins.as_deref(),
+                    scenario.report.on_target_radius_m,
+                    scenario.scans,
+                );
+                (strategy.name().to_string(), stats)
             })
             .collect()
     };
-    for (t, &threshold) in thresholds.iter().enumerate() {
+    let named = |index: usize, list: &[(String, usize)]| {
+        list.iter()
+            .map(|(name, j)| (name.clone(), stats_of(index, *j)))
+            .collect()
+    };
+    let paired_of = |index: usize| -> Vec<PairedComparison> {
+        let scenario = &scenarios[index].1;
+        let measure = |strategy: Strategy| -> Vec<f64> {
+            runs_of(index, strategy, 0, false)
+                .iter()
+                .map(|r| {
+                    correct_declaration_scan(r, scenario.report.on_target_radius_m, scenario.scans)
+                })
+                .collect()
+        };
+        let mut paired = Vec::new();
+        for (i, &a) in args.strategies.iter().enumerate() {
+            for &b in &args.strategies[i + 1..] {
+                let pairs: Vec<(f64, f64)> = measure(a).into_iter().zip(measure(b)).collect();
+                paired.push(stats::compare(a.name(), b.name(), &pairs, args.seed));
+            }
+        }
+        paired
+    };
+
+    // The declared fraction by scan, per strategy, for the base scenario and each threshold.
+    let base_judges = &judges[base_index];
+    let mut figure_judges = vec![(String::new(), 0)];
+    figure_judges.extend(
+        base_judges
+            .thresholds
+            .iter()
+            .map(|(t, j)| (format!("_q{t}"), *j)),
+    );
+    for (suffix, j) in &figure_judges {
         let curves: Vec<(String, Vec<f64>)> = args
             .strategies
             .iter()
             .map(|&strategy| {
-                let runs: Vec<&RunSummary> = jobs
-                    .iter()
-                    .zip(&summaries)
-                    .filter(|((i, s, _), _)| *i == base_index && *s == strategy)
-                    .map(|(_, per_threshold)| &per_threshold[t])
-                    .collect();
                 (
                     strategy.name().to_string(),
-                    declared_by_scan(&runs, base.scans),
+                    declared_by_scan(&runs_of(base_index, strategy, *j, false), base.scans),
                 )
             })
             .collect();
-        let (figure, title) = if t == 0 {
-            ("declared_fraction.png".to_string(), String::new())
+        let title = if suffix.is_empty() {
+            String::new()
         } else {
-            (
-                format!("declared_fraction_q{threshold}.png"),
-                format!(", declared at q > {threshold}"),
-            )
+            format!(", declared at q > {}", base_judges.all[*j].threshold)
         };
         figures::declared_fraction(
             &curves,
             base.scans,
             &format!("{}: {} runs per strategy{title}", base.name, args.runs),
-            &args.out.join(figure),
+            &args.out.join(format!("declared_fraction{suffix}.png")),
         )?;
     }
-    let by_threshold_of = |index: usize| {
-        all_thresholds[index]
+
+    // The operating characteristic: each strategy's curve over the thresholds.
+    let operating: std::collections::BTreeMap<String, Vec<OperatingPoint>> = if args.absent {
+        args.strategies
             .iter()
-            .enumerate()
-            .skip(1)
-            .map(|(t, threshold)| (threshold.to_string(), stats_of(index, t)))
+            .map(|&strategy| {
+                let points = base_judges
+                    .operating
+                    .iter()
+                    .map(|&j| {
+                        let present = runs_of(base_index, strategy, j, false);
+                        let twins = runs_of(base_index, strategy, j, true);
+                        let s = strategy_stats(
+                            &present,
+                            Some(&twins),
+                            base.report.on_target_radius_m,
+                            base.scans,
+                        );
+                        OperatingPoint {
+                            threshold: base_judges.all[j].threshold,
+                            false_declaration_fraction: s.false_declaration_fraction.unwrap_or(0.0),
+                            correct_declaration_scan_median: s.correct_declaration_scan_median,
+                            declared_on_target_fraction: s.declared_on_target_fraction,
+                        }
+                    })
+                    .collect();
+                (strategy.name().to_string(), points)
+            })
             .collect()
+    } else {
+        Default::default()
     };
+    if args.absent {
+        let curves: Vec<figures::Curve> = operating
+            .iter()
+            .map(|(name, points)| {
+                (
+                    name.clone(),
+                    points
+                        .iter()
+                        .map(|p| {
+                            (
+                                p.false_declaration_fraction,
+                                p.correct_declaration_scan_median,
+                            )
+                        })
+                        .collect(),
+                )
+            })
+            .collect();
+        figures::against_setting(
+            &curves,
+            "probability of a false declaration by the last scan (target-absent twins)",
+            "median scan of a correct declaration",
+            &format!(
+                "{}: {} runs per strategy, rule {}, thresholds {} to {}",
+                base.name,
+                args.runs,
+                base.declaration.label(),
+                OPERATING_THRESHOLDS[0],
+                OPERATING_THRESHOLDS[OPERATING_THRESHOLDS.len() - 1]
+            ),
+            &args.out.join("operating.png"),
+        )?;
+    }
+
     let points: Vec<PointReport> = match &vary {
         None => Vec::new(),
         Some((key, _)) => scenarios
@@ -385,7 +617,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                     .and_then(|v| serde_json::Number::from_f64(v).map(serde_json::Value::Number))
                     .unwrap_or_else(|| serde_json::Value::String(value.clone())),
                 strategies: stats_of(i, 0),
-                by_threshold: by_threshold_of(i),
+                by_threshold: named(i, &judges[i].thresholds),
+                by_rule: named(i, &judges[i].rules),
+                paired: paired_of(i),
             })
             .collect(),
     };
@@ -406,18 +640,29 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         scans: base.scans,
         elapsed_s: started.elapsed().as_secs_f64(),
         threads: rayon::current_num_threads(),
-        declaration_threshold: thresholds[0],
+        declaration: base.declaration,
+        declaration_threshold: base.declaration.threshold,
+        absent_twins: args.absent,
         strategies: stats_of(base_index, 0),
-        by_threshold: by_threshold_of(base_index),
+        by_threshold: named(base_index, &base_judges.thresholds),
+        by_rule: named(base_index, &base_judges.rules),
+        paired: paired_of(base_index),
+        paired_measure: PAIRED_MEASURE,
+        operating,
         points,
     };
     write_json(&args.out.join("sweep.json"), &report)?;
     let values: Vec<Option<&str>> = scenarios.iter().map(|(v, _)| v.as_deref()).collect();
-    let all: Vec<(Option<&str>, &RunSummary)> = jobs
-        .iter()
-        .zip(&summaries)
-        .flat_map(|((i, _, _), per_threshold)| per_threshold.iter().map(|s| (values[*i], s)))
-        .collect();
+    let mut all: Vec<(Option<&str>, &Job, &RunSummary)> = Vec::new();
+    for (job, per_judge) in jobs.iter().zip(&summaries) {
+        let judged = &judges[job.scenario];
+        let listed = std::iter::once(0)
+            .chain(judged.thresholds.iter().map(|(_, j)| *j))
+            .chain(judged.rules.iter().map(|(_, j)| *j));
+        for j in listed {
+            all.push((values[job.scenario], job, &per_judge[j]));
+        }
+    }
     write_file(&args.out.join("runs.csv"), &runs_csv(&all))?;
     print!("{}", sweep_table(&report));
     Ok(())
@@ -515,12 +760,43 @@ fn quantile(sorted: &[f64], p: f64) -> Option<f64> {
     value.is_finite().then_some(value)
 }
 
-fn strategy_stats(runs: &[&RunSummary], on_target_radius_m: Option<f64>) -> StrategyStats {
+/// The scan of `run`'s declaration if it was on the target (within `radius`, while the
+/// target was present), else `scans + 1`: later than any scan.
+fn correct_declaration_scan(run: &RunSummary, radius: Option<f64>, scans: u64) -> f64 {
+    let on_target = run.declaration_correct == Some(true)
+        && match radius {
+            Some(radius) => run.declaration_error_m.is_some_and(|e| e <= radius),
+            None => true,
+        };
+    match run.declared_scan {
+        Some(scan) if on_target => scan as f64,
+        _ => scans as f64 + 1.0,
+    }
+}
+
+fn strategy_stats(
+    runs: &[&RunSummary],
+    twins: Option<&[&RunSummary]>,
+    on_target_radius_m: Option<f64>,
+    scans_per_run: u64,
+) -> StrategyStats {
     let mut scans: Vec<f64> = runs
         .iter()
         .map(|r| r.declared_scan.map_or(f64::INFINITY, |k| k as f64))
         .collect();
     scans.sort_by(f64::total_cmp);
+    let mut correct: Vec<f64> = runs
+        .iter()
+        .map(|r| {
+            let k = correct_declaration_scan(r, on_target_radius_m, scans_per_run);
+            if k > scans_per_run as f64 {
+                f64::INFINITY
+            } else {
+                k
+            }
+        })
+        .collect();
+    correct.sort_by(f64::total_cmp);
     let mut errors: Vec<f64> = runs
         .iter()
         .filter_map(|r| r.position_error_after_declaration_m)
@@ -539,6 +815,7 @@ fn strategy_stats(runs: &[&RunSummary], on_target_radius_m: Option<f64>) -> Stra
                 .count() as f64
                 / runs.len().max(1) as f64
         }),
+        correct_declaration_scan_median: quantile(&correct, 0.5),
         first_detection_scan_median: {
             let mut first: Vec<f64> = runs
                 .iter()
@@ -574,6 +851,10 @@ fn strategy_stats(runs: &[&RunSummary], on_target_radius_m: Option<f64>) -> Stra
             .filter(|r| r.declaration_correct == Some(false))
             .count(),
         runs: runs.len(),
+        false_declaration_fraction: twins.map(|t| {
+            t.iter().filter(|r| r.declared_scan.is_some()).count() as f64 / t.len().max(1) as f64
+        }),
+        false_declaration_by_scan: twins.map(|t| declared_by_scan(t, scans_per_run)),
     }
 }
 
@@ -589,16 +870,19 @@ fn declared_by_scan(runs: &[&RunSummary], scans: u64) -> Vec<f64> {
         .collect()
 }
 
-/// One row per run and threshold; `varied` is the --vary value of the run's point.
-fn runs_csv(summaries: &[(Option<&str>, &RunSummary)]) -> String {
+/// One row per run and judgement (the scenario's rule, each extra threshold and rule);
+/// `varied` is the --vary value of the run's point, `target` whether the target was there
+/// (`absent` for a twin).
+fn runs_csv(summaries: &[(Option<&str>, &Job, &RunSummary)]) -> String {
     let mut csv = String::from(
         "varied,strategy,seed,declaration_threshold,declared_scan,declared_by,declaration_correct,final_presence,\
-         position_error_after_declaration_m,declaration_error_m,replica_presence_divergence_mean\n",
+         position_error_after_declaration_m,declaration_error_m,replica_presence_divergence_mean,\
+         declaration_rule,target\n",
     );
-    for (varied, s) in summaries {
+    for (varied, job, s) in summaries {
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{},{:.6},{},{},{:.6}",
+            "{},{},{},{},{},{},{},{:.6},{},{},{:.6},{},{}",
             varied.unwrap_or_default(),
             s.strategy,
             s.seed,
@@ -613,6 +897,8 @@ fn runs_csv(summaries: &[(Option<&str>, &RunSummary)]) -> String {
             s.declaration_error_m
                 .map_or(String::new(), |e| format!("{e:.2}")),
             s.replica_presence_divergence_mean,
+            s.declaration.label(),
+            if job.absent { "absent" } else { "present" },
         );
     }
     csv
@@ -623,23 +909,63 @@ fn sweep_table(report: &SweepReport) -> String {
         "{} runs per strategy of {} ({:.0} s on {} threads)\n",
         report.runs, report.scenario, report.elapsed_s, report.threads
     );
-    let thresholds =
-        std::iter::once((report.declaration_threshold.to_string(), &report.strategies))
-            .chain(report.by_threshold.iter().map(|(t, s)| (t.clone(), s)));
-    for (threshold, strategies) in thresholds {
-        text += &stats_table(&threshold, strategies);
+    let own = format!(
+        "{} at q > {}",
+        report.declaration.label(),
+        report.declaration.threshold
+    );
+    let thresholds = std::iter::once((own, &report.strategies))
+        .chain(
+            report
+                .by_threshold
+                .iter()
+                .map(|(t, s)| (format!("{} at q > {t}", report.declaration.label()), s)),
+        )
+        .chain(
+            report
+                .by_rule
+                .iter()
+                .map(|(rule, s)| (format!("{rule} at q > {}", report.declaration.threshold), s)),
+        );
+    for (judged, strategies) in thresholds {
+        text += &stats_table(&judged, strategies);
+    }
+    if !report.paired.is_empty() {
+        text += "paired (a - b, scan of a declaration on the target)\n";
+        for p in &report.paired {
+            let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:+.1}"));
+            let _ = writeln!(
+                text,
+                "{:>12} - {:<12} median {:>6} ci95 [{}, {}]  a wins {:>3.0}%  b wins {:>3.0}%  wilcoxon p {:.3}",
+                p.a,
+                p.b,
+                fmt(p.median_difference_scans),
+                fmt(p.ci95.map(|c| c[0])),
+                fmt(p.ci95.map(|c| c[1])),
+                100.0 * p.a_wins_fraction,
+                100.0 * p.b_wins_fraction,
+                p.wilcoxon_p
+            );
+        }
     }
     for point in &report.points {
         text += &format!("\n{} = {}: ", point.key, point.value);
-        text += &stats_table(&report.declaration_threshold.to_string(), &point.strategies);
+        text += &stats_table(
+            &format!(
+                "{} at q > {}",
+                report.declaration.label(),
+                report.declaration.threshold
+            ),
+            &point.strategies,
+        );
     }
     text
 }
 
-fn stats_table(threshold: &str, strategies: &StatsByStrategy) -> String {
+fn stats_table(judged: &str, strategies: &StatsByStrategy) -> String {
     let fmt = |v: Option<f64>| v.map_or("never".to_string(), |v| format!("{v:.1}"));
     let mut table = format!(
-        "declared at q > {threshold}\n{:<12} {:>9} {:>10} {:>8} {:>8} {:>8} {:>12} {:>6} {:>10}\n",
+        "declared by {judged}\n{:<12} {:>9} {:>10} {:>8} {:>8} {:>8} {:>12} {:>7} {:>10}\n",
         "strategy",
         "declared",
         "on target",
@@ -651,9 +977,15 @@ fn stats_table(threshold: &str, strategies: &StatsByStrategy) -> String {
         "divergence"
     );
     for (name, s) in strategies {
+        // With twins, the share of them that declared; without, the count of declarations
+        // made while the target was absent.
+        let false_declarations = match s.false_declaration_fraction {
+            Some(f) => format!("{:.0}%", 100.0 * f),
+            None => s.false_declarations.to_string(),
+        };
         let _ = writeln!(
             table,
-            "{:<12} {:>8.0}% {:>10} {:>8} {:>8} {:>8} {:>12} {:>6} {:>10}",
+            "{:<12} {:>8.0}% {:>10} {:>8} {:>8} {:>8} {:>12} {:>7} {:>10}",
             name,
             100.0 * s.declared_fraction,
             s.declared_on_target_fraction
@@ -663,7 +995,7 @@ fn stats_table(threshold: &str, strategies: &StatsByStrategy) -> String {
             fmt(s.declared_scan_q3),
             s.position_error_median_m
                 .map_or("-".to_string(), |e| format!("{e:.0}")),
-            s.false_declarations,
+            false_declarations,
             s.replica_divergence_median
                 .map_or("-".to_string(), |d| format!("{d:.3}")),
         );

@@ -81,7 +81,7 @@ pub fn check_wire_limits(scenario: &Scenario) -> Result<(), ConfigError> {
     }
     let lambda = scenario.sensor.clutter.mean_count;
     let worst = lambda + CLUTTER_SIGMAS * lambda.sqrt() + 1.0;
-    if !(worst <= MAX_CONTACTS as f64) {
+    if worst.is_nan() || worst > MAX_CONTACTS as f64 {
         return Err(ConfigError::new(
             "sensor.clutter.mean_count",
             format!(

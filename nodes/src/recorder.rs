@@ -244,7 +244,7 @@ fn write_outputs(
         &node.scenario.name,
         node.strategy,
         node.seed,
-        node.scenario.report.declaration_threshold,
+        &node.scenario.declaration,
         records,
     );
     write_run(

@@ -342,7 +342,7 @@ mod tests {
                 &scenario.name,
                 strategy,
                 3,
-                mission.declaration_threshold,
+                &mission.declaration,
                 rec.records(),
             );
             assert_eq!(summary, out.summary);

@@ -92,7 +92,7 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     let source = scenario.source_position();
     figures::presence(
         run.records,
-        scenario.report.declaration_threshold,
+        scenario.declaration.threshold,
         &title("Presence"),
         &out.join("presence.png"),
     )?;

@@ -15,6 +15,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::config::ConfigError;
+use crate::declaration::DeclarationConfig;
 use crate::filter::{BernoulliFilter, FilterConfig, ReceiverScan, ScanEstimate};
 use crate::geometry::{Area, Vec2};
 use crate::link::LinkConfig;
@@ -47,7 +48,7 @@ pub struct Mission {
     pub arcs: Vec<ArcChoice>,
     pub terrain: Terrain,
     pub fleet: Vec<AuvConfig>,
-    pub declaration_threshold: f64,
+    pub declaration: DeclarationConfig,
     pub detection: ScenarioDetection,
     /// The links between the AUVs (a perfect network by default).
     pub link: LinkConfig,
@@ -67,7 +68,7 @@ impl Mission {
             arcs: scenario.planner.arcs(),
             terrain: scenario.terrain(),
             fleet: scenario.auvs.clone(),
-            declaration_threshold: scenario.report.declaration_threshold,
+            declaration: scenario.declaration,
             detection: scenario.detection_model()?,
             link: scenario.link.clone().unwrap_or_default(),
         })

@@ -1,11 +1,204 @@
-//! The declaration rule shared by every report: the target is declared present at the
-//! first scan whose presence probability exceeds a threshold (SPEC section 3).
+//! When the fleet declares the target present: the rule shared by every report, a scenario
+//! setting (`[declaration]`), judged on every replica's presence series.
+//!
+//! - `first`: the paper's rule (SPEC section 3), the first scan at which any replica's
+//!   presence is above the threshold;
+//! - `sustained`: the first scan at which a replica's presence has been above the threshold
+//!   for `scans` (M) consecutive scans, that scan included;
+//! - `quorum`: the first scan at which at least `replicas` (K) replicas are each above the
+//!   threshold, for `scans` consecutive scans (1 by default).
+//!
+//! All three are one rule, "K replicas above the threshold for M scans", with `first` the
+//! case K = M = 1 and `sustained` the case K = 1. The declaring replica is the lowest id
+//! among those that make the declaration.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{probability, ConfigError};
 
 /// The default declaration threshold of the paper.
 pub const DEFAULT_DECLARATION_THRESHOLD: f64 = 0.5;
 
+/// Which rule declares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rule {
+    First,
+    Sustained,
+    Quorum,
+}
+
+impl Rule {
+    pub fn name(self) -> &'static str {
+        match self {
+            Rule::First => "first",
+            Rule::Sustained => "sustained",
+            Rule::Quorum => "quorum",
+        }
+    }
+}
+
+/// The declaration rule of a scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeclarationConfig {
+    pub rule: Rule,
+    /// Presence must be strictly above this.
+    pub threshold: f64,
+    /// M: consecutive scans above the threshold (`sustained`, `quorum`).
+    #[serde(default = "one")]
+    pub scans: u64,
+    /// K: replicas above the threshold at the same scans (`quorum`).
+    #[serde(default = "one")]
+    pub replicas: usize,
+}
+
+fn one<T: From<u8>>() -> T {
+    T::from(1)
+}
+
+impl Default for DeclarationConfig {
+    /// The paper's rule.
+    fn default() -> Self {
+        Self {
+            rule: Rule::First,
+            threshold: DEFAULT_DECLARATION_THRESHOLD,
+            scans: 1,
+            replicas: 1,
+        }
+    }
+}
+
+/// A declaration: the scan and the replica that made it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Declaration {
+    pub scan: u64,
+    pub by: u32,
+}
+
+impl DeclarationConfig {
+    /// Checks the settings for a fleet of `fleet` AUVs; errors name `declaration.<field>`.
+    pub fn validate(&self, fleet: usize) -> Result<(), ConfigError> {
+        let within = |e: ConfigError| e.within("declaration");
+        probability("threshold", self.threshold).map_err(within)?;
+        if self.scans == 0 {
+            return Err(within(ConfigError::new("scans", "must be at least 1")));
+        }
+        if self.replicas == 0 {
+            return Err(within(ConfigError::new("replicas", "must be at least 1")));
+        }
+        match self.rule {
+            Rule::First if self.scans != 1 || self.replicas != 1 => Err(within(ConfigError::new(
+                "rule",
+                "\"first\" takes no scans or replicas (use \"sustained\" or \"quorum\")",
+            ))),
+            Rule::Sustained if self.replicas != 1 => Err(within(ConfigError::new(
+                "replicas",
+                "\"sustained\" is one replica's; use \"quorum\" for several",
+            ))),
+            Rule::Quorum if self.replicas > fleet => Err(within(ConfigError::new(
+                "replicas",
+                format!(
+                    "a quorum of {} in a fleet of {fleet} can never be met",
+                    self.replicas
+                ),
+            ))),
+            _ => Ok(()),
+        }
+    }
+
+    /// The same rule at another threshold.
+    pub fn at(&self, threshold: f64) -> Self {
+        Self { threshold, ..*self }
+    }
+
+    /// A short name for tables and files: `first`, `sustained:3`, `quorum:2` or
+    /// `quorum:2x3` (K replicas for M scans).
+    pub fn label(&self) -> String {
+        match self.rule {
+            Rule::First => "first".to_string(),
+            Rule::Sustained => format!("sustained:{}", self.scans),
+            Rule::Quorum if self.scans == 1 => format!("quorum:{}", self.replicas),
+            Rule::Quorum => format!("quorum:{}x{}", self.replicas, self.scans),
+        }
+    }
+
+    /// Parses [`DeclarationConfig::label`]'s form, at `threshold`.
+    pub fn parse(text: &str, threshold: f64) -> Result<Self, String> {
+        let number = |s: &str| -> Result<u64, String> {
+            s.parse::<u64>()
+                .map_err(|_| format!("{text:?}: {s:?} is not a whole number"))
+        };
+        let (name, params) = text.split_once(':').unwrap_or((text, ""));
+        let config = match (name, params) {
+            ("first", "") => Self::default().at(threshold),
+            ("sustained", m) if !m.is_empty() => Self {
+                rule: Rule::Sustained,
+                threshold,
+                scans: number(m)?,
+                replicas: 1,
+            },
+            ("quorum", k) if !k.is_empty() => {
+                let (k, m) = k.split_once('x').unwrap_or((k, "1"));
+                Self {
+                    rule: Rule::Quorum,
+                    threshold,
+                    scans: number(m)?,
+                    replicas: usize::try_from(number(k)?).map_err(|e| e.to_string())?,
+                }
+            }
+            _ => {
+                return Err(format!(
+                    "{text:?}: expected first, sustained:M, quorum:K or quorum:KxM"
+                ))
+            }
+        };
+        Ok(config)
+    }
+
+    /// The declaration over `scans`, each a scan number and the presence of every replica
+    /// that reported it, `(auv, presence)`, in scan order. A replica missing from a scan
+    /// (a dead node) breaks its run of scans above the threshold.
+    pub fn declare<'a, I>(&self, scans: I) -> Option<Declaration>
+    where
+        I: IntoIterator<Item = (u64, &'a [(u32, f64)])>,
+    {
+        // Per replica: how many consecutive scans, up to the current one, it has been above.
+        let mut runs: std::collections::BTreeMap<u32, (u64, u64)> = Default::default();
+        for (scan, replicas) in scans {
+            for &(auv, q) in replicas {
+                let entry = runs.entry(auv).or_insert((0, 0));
+                let consecutive = if entry.0 + 1 == scan { entry.1 } else { 0 };
+                *entry = (
+                    scan,
+                    if q > self.threshold {
+                        consecutive + 1
+                    } else {
+                        0
+                    },
+                );
+            }
+            let mut holding = replicas
+                .iter()
+                .filter(|(auv, _)| {
+                    runs.get(auv)
+                        .is_some_and(|&(at, n)| at == scan && n >= self.scans)
+                })
+                .map(|&(auv, _)| auv);
+            let first = holding.next();
+            if let Some(by) = first {
+                if 1 + holding.count() >= self.replicas {
+                    return Some(Declaration { scan, by });
+                }
+            }
+        }
+        None
+    }
+}
+
 /// The first scan whose presence probability is strictly above `threshold`, or `None` when
-/// no scan is. `presence` yields `(scan, presence probability)` in scan order.
+/// no scan is (the paper's rule on one replica). `presence` yields `(scan, presence
+/// probability)` in scan order.
 pub fn declaration_scan<I>(presence: I, threshold: f64) -> Option<u64>
 where
     I: IntoIterator<Item = (u64, f64)>,
@@ -27,5 +220,99 @@ mod tests {
         assert_eq!(declaration_scan(series, 0.95), None);
         assert_eq!(declaration_scan(series, 0.0), Some(1));
         assert_eq!(declaration_scan(std::iter::empty(), 0.5), None);
+    }
+
+    /// Hand-made series of two replicas, one scan per row.
+    fn fleet() -> Vec<(u64, Vec<(u32, f64)>)> {
+        let a = [0.2, 0.95, 0.3, 0.95, 0.95, 0.95, 0.4, 0.95, 0.95, 0.95];
+        let b = [0.2, 0.3, 0.3, 0.3, 0.95, 0.3, 0.95, 0.95, 0.95, 0.95];
+        (0..10)
+            .map(|i| (i as u64 + 1, vec![(0, a[i]), (1, b[i])]))
+            .collect()
+    }
+
+    fn declare(config: DeclarationConfig, rows: &[(u64, Vec<(u32, f64)>)]) -> Option<Declaration> {
+        config.declare(rows.iter().map(|(k, v)| (*k, v.as_slice())))
+    }
+
+    #[test]
+    fn each_rule_on_hand_made_series() {
+        let rows = fleet();
+        let rule = |text: &str| DeclarationConfig::parse(text, 0.9).unwrap();
+        assert_eq!(
+            declare(rule("first"), &rows),
+            Some(Declaration { scan: 2, by: 0 })
+        );
+        // A's first run of three is scans 4-6.
+        assert_eq!(
+            declare(rule("sustained:3"), &rows),
+            Some(Declaration { scan: 6, by: 0 })
+        );
+        // A never holds four in a row; B does at 7-10.
+        assert_eq!(
+            declare(rule("sustained:4"), &rows),
+            Some(Declaration { scan: 10, by: 1 })
+        );
+        // Both above at scan 5, alone at 7 for B.
+        assert_eq!(
+            declare(rule("quorum:2"), &rows),
+            Some(Declaration { scan: 5, by: 0 })
+        );
+        // Both above for two scans in a row: 8 and 9.
+        assert_eq!(
+            declare(rule("quorum:2x2"), &rows),
+            Some(Declaration { scan: 9, by: 0 })
+        );
+        assert_eq!(declare(rule("sustained:11"), &rows), None);
+        assert_eq!(declare(rule("first").at(0.99), &rows), None);
+        // A quorum of one for two scans is sustained:2, first held by A at 5 (4 and 5).
+        assert_eq!(
+            declare(rule("quorum:1x2"), &rows),
+            Some(Declaration { scan: 5, by: 0 })
+        );
+    }
+
+    /// A replica missing from a scan breaks its run; a scan missing from the series breaks
+    /// every run.
+    #[test]
+    fn gaps_break_a_run_of_scans() {
+        let rule = DeclarationConfig::parse("sustained:2", 0.5).unwrap();
+        let rows: Vec<(u64, Vec<(u32, f64)>)> = vec![
+            (1, vec![(0, 0.9)]),
+            (2, vec![(1, 0.9)]),
+            (4, vec![(0, 0.9), (1, 0.9)]),
+            (5, vec![(0, 0.9), (1, 0.1)]),
+        ];
+        assert_eq!(declare(rule, &rows), Some(Declaration { scan: 5, by: 0 }));
+    }
+
+    #[test]
+    fn bad_settings_name_their_field() {
+        let bad = |config: DeclarationConfig| config.validate(2).unwrap_err().to_string();
+        let base = DeclarationConfig::default();
+        assert!(bad(DeclarationConfig {
+            threshold: 1.5,
+            ..base
+        })
+        .starts_with("declaration.threshold"));
+        assert!(bad(DeclarationConfig { scans: 3, ..base }).starts_with("declaration.rule"));
+        assert!(bad(DeclarationConfig {
+            rule: Rule::Quorum,
+            replicas: 3,
+            ..base
+        })
+        .starts_with("declaration.replicas: a quorum of 3 in a fleet of 2"));
+        assert!(bad(DeclarationConfig {
+            rule: Rule::Sustained,
+            scans: 0,
+            ..base
+        })
+        .starts_with("declaration.scans"));
+        assert!(DeclarationConfig::parse("quorum", 0.5).is_err());
+        assert!(DeclarationConfig::parse("sustained:x", 0.5).is_err());
+        assert_eq!(
+            DeclarationConfig::parse("quorum:2x3", 0.5).unwrap().label(),
+            "quorum:2x3"
+        );
     }
 }

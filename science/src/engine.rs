@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{AuvAgent, ContactReport, Mission};
 use crate::config::ConfigError;
-use crate::declaration::declaration_scan;
+use crate::declaration::DeclarationConfig;
 use crate::filter::ScanEstimate;
 use crate::geometry::Vec2;
 use crate::link::{Fate, LinkCounts, LinkModel, Transmission};
@@ -84,7 +84,10 @@ pub struct RunSummary {
     /// scan (`None` if never declared or declared while absent): tells a declaration on the
     /// target from one on clutter or a ghost.
     pub declaration_error_m: Option<f64>,
+    /// The rule's threshold (also in `declaration`).
     pub declaration_threshold: f64,
+    /// The declaration rule the run was judged by.
+    pub declaration: DeclarationConfig,
     /// Replica divergence: per scan the largest difference in presence between two
     /// replicas, averaged over the scans, and its largest value.
     pub replica_presence_divergence_mean: f64,
@@ -221,7 +224,7 @@ pub fn run_observed(
         &scenario.name,
         strategy,
         seed,
-        mission.declaration_threshold,
+        &mission.declaration,
         &records,
     );
     Ok(RunOutcome {
@@ -251,7 +254,7 @@ pub fn summarize(
     scenario: &str,
     strategy: Strategy,
     seed: u64,
-    threshold: f64,
+    declaration: &DeclarationConfig,
     records: &[ScanRecord],
 ) -> RunSummary {
     // Replicas are looked up by AUV id, and one may be missing from some scans (a node
@@ -263,15 +266,21 @@ pub fn summarize(
     fn replica(r: &ScanRecord, id: u32) -> Option<&ScanEstimate> {
         r.auvs.iter().find(|a| a.auv == id).map(|a| &a.estimate)
     }
-    let first = ids
+    let presences: Vec<(u64, Vec<(u32, f64)>)> = records
         .iter()
-        .filter_map(|&id| {
-            let series = records
+        .map(|r| {
+            let mut replicas: Vec<(u32, f64)> = r
+                .auvs
                 .iter()
-                .filter_map(|r| replica(r, id).map(|e| (r.scan, e.presence)));
-            declaration_scan(series, threshold).map(|scan| (scan, id))
+                .map(|a| (a.auv, a.estimate.presence))
+                .collect();
+            replicas.sort_by_key(|&(auv, _)| auv);
+            (r.scan, replicas)
         })
-        .min();
+        .collect();
+    let first = declaration
+        .declare(presences.iter().map(|(k, v)| (*k, v.as_slice())))
+        .map(|d| (d.scan, d.by));
     let error_at = |r: &ScanRecord, id: u32| {
         let estimate = replica(r, id)?;
         r.truth
@@ -342,7 +351,8 @@ pub fn summarize(
         final_presence_per_auv,
         position_error_after_declaration_m: position_error,
         declaration_error_m: declaration_error,
-        declaration_threshold: threshold,
+        declaration_threshold: declaration.threshold,
+        declaration: *declaration,
     }
 }
 
@@ -457,7 +467,8 @@ mod tests {
         records[1].auvs[1].target_contact = Some(0);
         records[2].auvs[0].target_contact = Some(0);
         records[2].auvs[1].target_contact = Some(0);
-        let s = summarize("t", Strategy::Cnet, 9, 0.5, &records);
+        let first = DeclarationConfig::default();
+        let s = summarize("t", Strategy::Cnet, 9, &first, &records);
         assert_eq!(s.declared_scan, Some(2));
         assert_eq!(s.declared_by, Some(1));
         assert_eq!(s.declaration_correct, Some(true));
@@ -473,13 +484,13 @@ mod tests {
         let mut partial = records.clone();
         partial[3].auvs.remove(1);
         partial[2].auvs.remove(0);
-        let p = summarize("t", Strategy::Cnet, 9, 0.5, &partial);
+        let p = summarize("t", Strategy::Cnet, 9, &first, &partial);
         assert_eq!(
             (p.auvs, p.declared_scan, p.declared_by),
             (2, Some(2), Some(1))
         );
         assert_eq!(p.final_presence_per_auv, vec![0.8, 0.9]);
-        let never = summarize("t", Strategy::Ncnet, 9, 0.95, &records);
+        let never = summarize("t", Strategy::Ncnet, 9, &first.at(0.95), &records);
         assert_eq!(
             (
                 never.declared_scan,

@@ -22,6 +22,7 @@ pub mod records;
 pub mod rng;
 pub mod scenario;
 pub mod sensor;
+pub mod stats;
 pub mod target;
 pub mod terrain;
 pub mod world;

@@ -27,10 +27,16 @@ pub enum Purpose {
     PlannerPrediction,
     /// The true target's motion.
     TruthMotion,
-    /// One receiver's contacts (detection draw, noise, clutter).
+    /// One receiver's clutter.
     Contacts { receiver: u32 },
+    /// One receiver's contact from the target (the detection draw, its noise, its place in
+    /// the list): apart from the clutter, so that a run without a target has the same
+    /// clutter as its twin with one.
+    TargetContact { receiver: u32 },
     /// One directed link's delivery draws (drop, frame error).
     Link { from: u32, to: u32 },
+    /// Resampling of results (bootstrap intervals).
+    Statistics,
 }
 
 impl Purpose {
@@ -45,6 +51,8 @@ impl Purpose {
             Purpose::TruthMotion => 16,
             Purpose::Contacts { receiver } => (1 << 32) | u64::from(receiver),
             Purpose::Link { from, to } => (2 << 32) | (u64::from(from) << 16) | u64::from(to),
+            Purpose::TargetContact { receiver } => (3 << 32) | u64::from(receiver),
+            Purpose::Statistics => 32,
         }
     }
 }

@@ -9,7 +9,7 @@ use thiserror::Error;
 use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig};
 use crate::budget::LimitsConfig;
 use crate::config::{non_negative, positive, probability, ConfigError};
-use crate::declaration::DEFAULT_DECLARATION_THRESHOLD;
+use crate::declaration::DeclarationConfig;
 use crate::detection::{ConstantDetection, DetectionModel, RangeDetection};
 use crate::filter::FilterConfig;
 use crate::geometry::{Area, Vec2};
@@ -55,6 +55,10 @@ pub struct Scenario {
     pub navigation: NavigationConfig,
     #[serde(default)]
     pub report: ReportConfig,
+    /// When the fleet declares the target ([`crate::declaration`]); absent: the paper's
+    /// rule, the first scan with q > 0.5.
+    #[serde(default)]
+    pub declaration: DeclarationConfig,
     /// The links between the AUVs (SPEC section 7); absent: a perfect network.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub link: Option<LinkConfig>,
@@ -140,12 +144,9 @@ pub struct NavigationConfig {
 }
 
 /// Settings of the records and figures.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReportConfig {
-    /// The target is declared at the first scan whose presence exceeds this.
-    #[serde(default = "default_threshold")]
-    pub declaration_threshold: f64,
     /// Scans at which particle snapshots are kept for the figures.
     #[serde(default)]
     pub snapshot_scans: Vec<u64>,
@@ -155,19 +156,7 @@ pub struct ReportConfig {
     pub on_target_radius_m: Option<f64>,
 }
 
-fn default_threshold() -> f64 {
-    DEFAULT_DECLARATION_THRESHOLD
-}
 
-impl Default for ReportConfig {
-    fn default() -> Self {
-        Self {
-            declaration_threshold: DEFAULT_DECLARATION_THRESHOLD,
-            snapshot_scans: Vec::new(),
-            on_target_radius_m: None,
-        }
-    }
-}
 
 /// One AUV of the fleet.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -331,8 +320,6 @@ impl Scenario {
             self.navigation.default_water_depth_m,
         )
         .map_err(|e| e.within("navigation"))?;
-        probability("declaration_threshold", self.report.declaration_threshold)
-            .map_err(|e| e.within("report"))?;
         if self.auvs.is_empty() {
             return Err(ConfigError::new("auv", "the fleet needs at least one AUV"));
         }
@@ -352,6 +339,7 @@ impl Scenario {
             // Its errors already name `link.<field>`.
             link.validate(self.auvs.len())?;
         }
+        self.declaration.validate(self.auvs.len())?;
         let terrain = self.terrain();
         for (i, auv) in self.auvs.iter().enumerate() {
             let within = |e: ConfigError| e.within(&format!("auv[{i}]"));

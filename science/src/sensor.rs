@@ -288,35 +288,37 @@ impl Receiver {
     }
 
     /// Draws one scan of contacts: the target's (if `target` is given, detected with
-    /// probability `detection_probability`, with Gaussian noise) and Poisson clutter over
-    /// the ranges the receiver hears (beyond `blanking_m` past the direct path), in a random
-    /// order.
-    pub fn draw_contacts<R: Rng + ?Sized>(
+    /// probability `detection_probability`, with Gaussian noise, from `target_rng`) and
+    /// Poisson clutter over the ranges the receiver hears (beyond `blanking_m` past the
+    /// direct path, from `clutter_rng`), in a random order. The clutter's draws do not
+    /// depend on the target's, so a run without a target has its twin's clutter.
+    pub fn draw_contacts<R: Rng + ?Sized, T: Rng + ?Sized>(
         &self,
         source: Vec2,
         target: Option<(&State, f64)>,
         sensor: &SensorModel,
         blanking_m: f64,
-        rng: &mut R,
+        target_rng: &mut T,
+        clutter_rng: &mut R,
     ) -> DrawnContacts {
+        let rng = clutter_rng;
         let space = self.measurement_space(source, &sensor.clutter, blanking_m);
         let mut contacts = Vec::new();
-        let mut from_target = false;
+        let mut target_contact = None;
         if let Some((state, pd)) = target {
-            if rng.random::<f64>() < pd {
+            if target_rng.random::<f64>() < pd {
                 let p = position(state);
-                let noise_b: f64 = rng.sample(StandardNormal);
-                let noise_t: f64 = rng.sample(StandardNormal);
+                let noise_b: f64 = target_rng.sample(StandardNormal);
+                let noise_t: f64 = target_rng.sample(StandardNormal);
                 let range =
                     bistatic_range(p, self.position, source) + sensor.noise.sigma_range_m * noise_b;
                 let theta = relative_bearing(p, self.position, self.heading_rad)
                     + sensor.noise.sigma_bearing_rad() * noise_t;
                 if range <= space.range_max_m {
-                    contacts.push(Contact {
+                    target_contact = Some(Contact {
                         range_m: range,
                         bearing_rad: self.reported_bearing(wrap_angle(theta)),
                     });
-                    from_target = true;
                 }
             }
         }
@@ -334,10 +336,11 @@ impl Receiver {
             }
         }
         // The target's contact must not be recognisable by its place in the list.
-        let target_index = from_target.then(|| rng.random_range(0..contacts.len()));
-        if let Some(i) = target_index {
-            contacts.swap(0, i);
-        }
+        let target_index = target_contact.map(|contact| {
+            let i = target_rng.random_range(0..=contacts.len());
+            contacts.insert(i, contact);
+            i
+        });
         DrawnContacts {
             contacts,
             target_index,
@@ -663,7 +666,14 @@ mod tests {
             let mut count = 0usize;
             let mut lowest = f64::INFINITY;
             for _ in 0..scans {
-                let drawn = receiver.draw_contacts(source, None, &sensor, blanking, &mut rng);
+                let drawn = receiver.draw_contacts(
+                    source,
+                    None,
+                    &sensor,
+                    blanking,
+                    &mut rng.clone(),
+                    &mut rng,
+                );
                 assert_eq!(drawn.target_index, None);
                 for c in &drawn.contacts {
                     assert!(c.range_m >= 2000.0 + blanking && c.range_m <= 20_000.0);
@@ -710,11 +720,19 @@ mod tests {
         let source = Vec2::new(0.0, 0.0);
         let target = State::new(1000.0, 0.0, 1000.0, 0.0);
         let mut rng = crate::rng::stream(4, 0, crate::rng::Purpose::Contacts { receiver: 0 });
+        let mut clutter = crate::rng::stream(4, 1, crate::rng::Purpose::Contacts { receiver: 0 });
         let scans = 10_000;
         let detected = (0..scans)
             .filter(|_| {
                 receiver
-                    .draw_contacts(source, Some((&target, 0.7)), &sensor, 0.0, &mut rng)
+                    .draw_contacts(
+                        source,
+                        Some((&target, 0.7)),
+                        &sensor,
+                        0.0,
+                        &mut rng,
+                        &mut clutter,
+                    )
                     .target_index
                     .is_some()
             })

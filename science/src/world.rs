@@ -62,13 +62,15 @@ impl World {
                 detection.detection_probability(x, &receiver, self.source),
             )
         });
-        let mut rng = stream(seed, scan, Purpose::Contacts { receiver: auv });
+        let mut clutter = stream(seed, scan, Purpose::Contacts { receiver: auv });
+        let mut from_target = stream(seed, scan, Purpose::TargetContact { receiver: auv });
         receiver.draw_contacts(
             self.source,
             target,
             &self.sensor,
             detection.blanking_m(),
-            &mut rng,
+            &mut from_target,
+            &mut clutter,
         )
     }
 }
@@ -207,6 +209,36 @@ mod tests {
             .contacts
             .iter()
             .all(|c| (0.0..=std::f64::consts::PI).contains(&c.bearing_rad)));
+    }
+
+    /// A run without a target has the same clutter as its twin with one: the target's
+    /// contact comes from a stream of its own.
+    #[test]
+    fn a_twin_without_the_target_hears_the_same_clutter() {
+        let with = scenario(&[
+            ("detection.model", "constant"),
+            ("detection.probability", "1"),
+        ]);
+        let without = scenario(&[
+            ("detection.model", "constant"),
+            ("detection.probability", "1"),
+            ("truth.appears_at_scan", "1000"),
+        ]);
+        let detection = with.detection_model().unwrap();
+        let (a, b) = (World::new(&with, 5), World::new(&without, 5));
+        let pose = Pose {
+            position: Vec2::new(6500.0, 6500.0),
+            heading_rad: 1.0,
+        };
+        for scan in 1..=20 {
+            let heard = a.contacts(5, scan, 0, pose, &detection);
+            let quiet = b.contacts(5, scan, 0, pose, &detection);
+            let target = heard.target_index.expect("P_D = 1 detects");
+            let mut clutter = heard.contacts.clone();
+            clutter.remove(target);
+            assert_eq!(clutter, quiet.contacts, "scan {scan}");
+            assert_eq!(quiet.target_index, None);
+        }
     }
 
     #[test]

@@ -89,6 +89,18 @@ impl Scenario {
     }
 
     fn data(&self, seed: u64, scan: u64) -> Vec<ReceiverScan> {
+        self.drawn(seed, scan).into_iter().map(|(d, _)| d).collect()
+    }
+
+    /// Which receivers heard the target at `scan` (the truth behind [`Self::data`]).
+    fn detected(&self, seed: u64, scan: u64) -> Vec<bool> {
+        self.drawn(seed, scan)
+            .into_iter()
+            .map(|(_, hit)| hit)
+            .collect()
+    }
+
+    fn drawn(&self, seed: u64, scan: u64) -> Vec<(ReceiverScan, bool)> {
         let period = target_model().scan_period_s;
         let truth = self.truth_at(scan);
         self.receivers
@@ -96,20 +108,38 @@ impl Scenario {
             .enumerate()
             .map(|(i, track)| {
                 let receiver = track.at(scan, period);
-                let mut rng = stream(seed, scan, Purpose::Contacts { receiver: i as u32 });
+                let receiver_id = i as u32;
+                let mut rng = stream(
+                    seed,
+                    scan,
+                    Purpose::Contacts {
+                        receiver: receiver_id,
+                    },
+                );
+                let mut target_rng = stream(
+                    seed,
+                    scan,
+                    Purpose::TargetContact {
+                        receiver: receiver_id,
+                    },
+                );
                 let pd = self.detection.probability;
                 let drawn = receiver.draw_contacts(
                     self.source,
                     truth.as_ref().map(|x| (x, pd)),
                     &self.sensor,
                     0.0,
+                    &mut target_rng,
                     &mut rng,
                 );
-                ReceiverScan {
-                    receiver,
-                    source: self.source,
-                    contacts: drawn.contacts,
-                }
+                (
+                    ReceiverScan {
+                        receiver,
+                        source: self.source,
+                        contacts: drawn.contacts,
+                    },
+                    drawn.target_index.is_some(),
+                )
             })
             .collect()
     }
@@ -214,27 +244,37 @@ fn with_a_target_presence_exceeds_095_within_10_scans_and_the_estimate_converges
         // one receiver's bistatic range. A range error sigma_b moves the position by
         // sigma_b / |grad b| along the ellipse normal, |grad b| = 2 cos(beta / 2) >= 1.4 here,
         // so a single scan's fix has at most 15 m per axis, 21 m radial RMS. Every scan after
-        // convergence must be within 3.5 times that (75 m); the mean, which the filter
-        // improves by averaging scans, within 25 m.
-        let errors: Vec<f64> = out.estimates[15..]
-            .iter()
-            .zip(&out.truth[15..])
-            .map(|(e, truth)| {
-                let error = (e.mean_position() - position(truth.as_ref().unwrap())).norm();
+        // convergence where both receivers heard the target must be within 3.5 times that
+        // (75 m); the mean over all scans, within 25 m. A scan where one misses (P_D = 0.9
+        // each) holds that axis only by the prediction and the other's bearing.
+        let mut errors = Vec::new();
+        for (e, truth) in out.estimates[15..].iter().zip(&out.truth[15..]) {
+            let error = (e.mean_position() - position(truth.as_ref().unwrap())).norm();
+            let heard = scenario.detected(seed, e.scan);
+            if heard.iter().all(|&h| h) {
                 assert!(
                     error < 75.0,
                     "seed {seed} scan {}: error {error:.1} m",
                     e.scan
                 );
-                error
-            })
-            .collect();
+            }
+            // Presence stays high whenever anybody heard the target; a scan where both
+            // missed (1 in 100) may halve it, and the next detection restores it.
+            if heard.iter().any(|&h| h) {
+                assert!(
+                    e.presence > 0.95,
+                    "seed {seed} scan {}: presence {} with a detection",
+                    e.scan,
+                    e.presence
+                );
+            }
+            errors.push(error);
+        }
         let mean_error = errors.iter().sum::<f64>() / errors.len() as f64;
         assert!(
             mean_error < 25.0,
             "seed {seed}: mean error {mean_error:.1} m"
         );
-        assert!(out.estimates[15..].iter().all(|e| e.presence > 0.95));
     }
 }
 
