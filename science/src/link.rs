@@ -213,7 +213,97 @@ pub fn thorp_absorption_db_per_km(frequency_khz: f64) -> f64 {
     0.11 * f2 / (1.0 + f2) + 44.0 * f2 / (4100.0 + f2) + 2.75e-4 * f2 + 0.003
 }
 
+/// Whether two time windows `(start, end)` share any instant (touching ends do not).
+pub fn windows_overlap((s0, e0): (f64, f64), (s1, e1): (f64, f64)) -> bool {
+    s0 < e1 && s1 < e0
+}
+
+/// The two uniform draws of one directed link for one message, `(u_drop, u_fer)`, from the
+/// stream keyed by (`seed`, `key`, link). `LinkModel::scan` keys by the scan; a caller that
+/// decides one transmission at a time (the modem emulator) keys by its own count. Both
+/// draws always, in this order, so one rule's outcome never shifts another's randomness.
+pub fn link_draws(seed: u64, key: u64, from: u32, to: u32) -> (f64, f64) {
+    let mut rng = stream(seed, key, Purpose::Link { from, to });
+    let u_drop: f64 = rng.random();
+    let u_fer: f64 = rng.random();
+    (u_drop, u_fer)
+}
+
+/// Why a message did not cross the water on one link, by the range, drop and frame-error
+/// rules (`LinkConfig::path_rule`). Finer than `BlockReason`, which counts a frame error
+/// as `dropped`: a modem that heard a frame it could not decode says so (a bad CRC), one
+/// that heard nothing says nothing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PathBlock {
+    TooFar,
+    Dropped,
+    FrameError,
+}
+
+impl PathBlock {
+    pub fn block_reason(self) -> BlockReason {
+        match self {
+            PathBlock::TooFar => BlockReason::TooFar,
+            PathBlock::Dropped | PathBlock::FrameError => BlockReason::Dropped,
+        }
+    }
+}
+
+impl LinkConfig {
+    /// The sender-level rules of `LinkModel::scan` (1 and 2) for a message of `bytes`
+    /// sent `since_last_sent_s` seconds after the sender's previous sent message (`None`:
+    /// its first).
+    pub fn sender_gate(&self, bytes: u64, since_last_sent_s: Option<f64>) -> Option<BlockReason> {
+        if self.max_msg_length.is_some_and(|max| bytes > max) {
+            return Some(BlockReason::TooLong);
+        }
+        if since_last_sent_s
+            .is_some_and(|since| since < self.min_msg_interval - INTERVAL_TOLERANCE_S)
+        {
+            return Some(BlockReason::TooSoon);
+        }
+        None
+    }
+
+    /// Rules 3 to 6 of `LinkModel::scan` for one link `from -> to` at `range_m`, with the
+    /// link's draws (`link_draws`).
+    pub fn path_rule(
+        &self,
+        from: u32,
+        to: u32,
+        range_m: f64,
+        u_drop: f64,
+        u_fer: f64,
+    ) -> Option<PathBlock> {
+        if range_m <= self.critical_range {
+            return None;
+        }
+        let multiplier = |list: &[f64], id: u32| list.get(id as usize).copied().unwrap_or(1.0);
+        if let Some(comms) = self.comms_range {
+            if range_m > comms * multiplier(&self.stealth, from) * multiplier(&self.earange, to) {
+                return Some(PathBlock::TooFar);
+            }
+        }
+        if u_drop * 100.0 < self.drop_percentage {
+            return Some(PathBlock::Dropped);
+        }
+        if let Some(a) = &self.acoustic {
+            if u_fer < a.frame_error_rate(a.snr_db(range_m)) {
+                return Some(PathBlock::FrameError);
+            }
+        }
+        None
+    }
+}
+
 impl AcousticLink {
+    /// When a transmission that starts at `start_s` and lasts `duration_s` is heard
+    /// `range_m` away: `(start, end)` of its reception, seconds.
+    pub fn arrival_window(&self, start_s: f64, duration_s: f64, range_m: f64) -> (f64, f64) {
+        let start = start_s + range_m / self.sound_speed_mps;
+        (start, start + duration_s)
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         positive("sound_speed_mps", self.sound_speed_mps)?;
         positive("bit_rate_bps", self.bit_rate_bps)?;
@@ -495,11 +585,7 @@ impl LinkModel {
         let mut deliveries = Vec::with_capacity(order.len() * self.fleet.saturating_sub(1));
         for (t, gate) in order.iter().zip(gates) {
             for to in (0..self.fleet as u32).filter(|&to| to != t.from) {
-                let mut rng = stream(self.seed, scan, Purpose::Link { from: t.from, to });
-                // Both draws always, in this order, so one rule's outcome never shifts
-                // another's randomness.
-                let u_drop: f64 = rng.random();
-                let u_fer: f64 = rng.random();
+                let (u_drop, u_fer) = link_draws(self.seed, scan, t.from, to);
                 let fate = match gate {
                     Some(reason) => Fate::Blocked(reason),
                     None => self.link_fate(t, to, receivers[to as usize], u_drop, u_fer, &on_air),
@@ -521,16 +607,8 @@ impl LinkModel {
     }
 
     fn gate(&self, t: &Transmission, ping_s: f64) -> Option<BlockReason> {
-        if self.config.max_msg_length.is_some_and(|max| t.bytes > max) {
-            return Some(BlockReason::TooLong);
-        }
-        let last = self.last_sent[t.from as usize];
-        if last
-            .is_some_and(|last| ping_s - last < self.config.min_msg_interval - INTERVAL_TOLERANCE_S)
-        {
-            return Some(BlockReason::TooSoon);
-        }
-        None
+        let since_last = self.last_sent[t.from as usize].map(|last| ping_s - last);
+        self.config.sender_gate(t.bytes, since_last)
     }
 
     /// Seconds after the ping at which `id` starts transmitting.
@@ -552,30 +630,16 @@ impl LinkModel {
     ) -> Fate {
         let c = &self.config;
         let range = (t.position - receiver).norm();
-        if range > c.critical_range {
-            let multiplier = |list: &[f64], id: u32| list.get(id as usize).copied().unwrap_or(1.0);
-            if let Some(comms) = c.comms_range {
-                if range > comms * multiplier(&c.stealth, t.from) * multiplier(&c.earange, to) {
-                    return Fate::Blocked(BlockReason::TooFar);
-                }
-            }
-            if u_drop * 100.0 < c.drop_percentage {
-                return Fate::Blocked(BlockReason::Dropped);
-            }
-            if let Some(a) = &c.acoustic {
-                if u_fer < a.frame_error_rate(a.snr_db(range)) {
-                    return Fate::Blocked(BlockReason::Dropped);
-                }
-            }
+        if let Some(block) = c.path_rule(t.from, to, range, u_drop, u_fer) {
+            return Fate::Blocked(block.block_reason());
         }
         let delay_s = match &c.acoustic {
             None => 0.0,
             Some(a) => {
                 let arrival = |o: &OnAir| {
-                    let start = o.start_s + (o.position - receiver).norm() / a.sound_speed_mps;
-                    (start, start + o.duration_s)
+                    a.arrival_window(o.start_s, o.duration_s, (o.position - receiver).norm())
                 };
-                let overlaps = |(s0, e0): (f64, f64), (s1, e1): (f64, f64)| s0 < e1 && s1 < e0;
+                let overlaps = windows_overlap;
                 let reception = arrival(&OnAir {
                     from: t.from,
                     start_s: self.offset_s(t.from),
@@ -877,6 +941,45 @@ mod tests {
             ..config
         };
         assert_eq!(late_scans(fate_at(deeper, 0.2)), 4);
+    }
+
+    #[test]
+    fn per_message_helpers_tell_a_frame_error_from_a_drop() {
+        let config = sonar(|_| ());
+        let far = 20_000.0;
+        assert_eq!(config.path_rule(0, 1, 10.0, 0.0, 0.0), None);
+        assert_eq!(
+            config.path_rule(0, 1, far, 0.5, 0.5),
+            Some(PathBlock::FrameError)
+        );
+        let dropping = LinkConfig {
+            drop_percentage: 60.0,
+            ..config.clone()
+        };
+        assert_eq!(
+            dropping.path_rule(0, 1, 10.0, 0.5, 0.99),
+            Some(PathBlock::Dropped)
+        );
+        assert_eq!(PathBlock::FrameError.block_reason(), Dropped);
+        let gated = with(|c| (c.max_msg_length, c.min_msg_interval) = (Some(64), 2.0));
+        assert_eq!(gated.sender_gate(65, None), Some(TooLong));
+        assert_eq!(gated.sender_gate(64, Some(1.0)), Some(TooSoon));
+        assert_eq!(gated.sender_gate(64, Some(2.0)), None);
+        // The per-message draws are the scan's: key 1 is scan 1.
+        let (u_drop, _) = link_draws(7, 1, 0, 1);
+        let mut m = model(with(|c| c.drop_percentage = 100.0 * u_drop + 1e-9), 2);
+        assert_eq!(
+            run(&mut m, 1, &[(0, 32)], &[p(0.0), p(10.0)])[0].fate,
+            Fate::Blocked(Dropped)
+        );
+        let mut m = model(with(|c| c.drop_percentage = 100.0 * u_drop - 1e-9), 2);
+        assert!(run(&mut m, 1, &[(0, 32)], &[p(0.0), p(10.0)])[0]
+            .fate
+            .is_delivered());
+        let a = AcousticLink::default();
+        assert_eq!(a.arrival_window(1.0, 0.5, 1500.0), (2.0, 2.5));
+        assert!(windows_overlap((0.0, 1.0), (0.5, 2.0)));
+        assert!(!windows_overlap((0.0, 1.0), (1.0, 2.0)));
     }
 
     fn drop_pattern(seed: u64, percentage: f64, scans: u64) -> Vec<Fate> {
