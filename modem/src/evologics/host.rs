@@ -534,3 +534,6 @@ impl Driver for HostDriver {
         &self.out.counters
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -834,3 +834,6 @@ impl Driver for HostDriver {
         &self.out.counters
     }
 }
+
+#[cfg(test)]
+mod tests;
