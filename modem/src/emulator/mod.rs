@@ -712,3 +712,6 @@ impl EmulatorCore {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;

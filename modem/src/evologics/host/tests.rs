@@ -138,8 +138,14 @@ fn failed_canceled_and_unanswered_acknowledgements() {
     r.feed(b"+++AT*SENDIM:2:OK\r\n");
     r.feed(b"+++AT:10:FAILEDIM,3\r\n+++AT:12:CANCELEDIM,4\r\n");
     let events = r.events();
-    assert!(events.contains(&finished(1, SendFate::Failed)), "{events:?}");
-    assert!(events.contains(&finished(2, SendFate::Canceled)), "{events:?}");
+    assert!(
+        events.contains(&finished(1, SendFate::Failed)),
+        "{events:?}"
+    );
+    assert!(
+        events.contains(&finished(2, SendFate::Canceled)),
+        "{events:?}"
+    );
     r.advance(Duration::from_secs(29));
     let early = r.events();
     assert!(early.is_empty(), "{early:?}");
@@ -270,14 +276,18 @@ fn a_modem_that_refuses_the_address_is_unresponsive() {
         assert_eq!(show(&r.written()), show(b"+++AT!AL1\n"));
         r.feed(b"+++AT!AL:18:ERROR WRONG FORMAT\r\n");
     }
-    assert!(matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("WRONG FORMAT")));
+    assert!(
+        matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("WRONG FORMAT"))
+    );
     // A modem that says it kept another address is no better.
     let mut r = Rig::new(HostConfig::new(1));
     r.written();
     r.feed(b"+++AT!AL:2:OK\r\n");
     r.written();
     r.feed(b"+++AT?AL:1:9\r\n");
-    assert!(matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("address 9")));
+    assert!(
+        matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("address 9"))
+    );
     // And one that never answers.
     let mut r = Rig::new(HostConfig::new(1));
     for _ in 0..3 {
@@ -313,7 +323,10 @@ fn losing_the_link_ends_every_send_in_progress() {
     r.d.link_lost(r.now);
     let events = r.events();
     for id in 1..=3 {
-        assert!(events.contains(&finished(id, SendFate::LinkLost)), "{events:?}");
+        assert!(
+            events.contains(&finished(id, SendFate::LinkLost)),
+            "{events:?}"
+        );
     }
     assert_eq!(r.d.state(), &ModemState::Disconnected);
     assert_eq!(r.d.counters().link_lost, 3);

@@ -165,7 +165,10 @@ fn extended_notifications() {
 fn recvim_standard_layout_with_binary_payload() {
     // The BIR driver's command-mode vector.
     let r = recv(&with_payload(b"RECVIM,5,1,2,ack,312,14,11,0.03,", &BINARY));
-    assert_eq!((r.source, r.destination, r.flag), (1, 2, Some(AckFlag::Ack)));
+    assert_eq!(
+        (r.source, r.destination, r.flag),
+        (1, 2, Some(AckFlag::Ack))
+    );
     assert_eq!(
         (r.duration_us, r.rssi_db, r.integrity),
         (Some(312), Some(14), Some(11))
@@ -206,7 +209,9 @@ fn payloads_with_line_ends_and_commas_in_both_layouts() {
     .concat();
     let all = ok(false, &stream);
     assert_eq!(all.len(), 2);
-    assert!(matches!(&all[1], ModemOutput::Notification(Notification::Recv(r)) if r.payload == b"\r\n" && r.source == 4));
+    assert!(
+        matches!(&all[1], ModemOutput::Notification(Notification::Recv(r)) if r.payload == b"\r\n" && r.source == 4)
+    );
 }
 
 #[test]
@@ -214,7 +219,10 @@ fn a_parser_learns_the_older_layout_and_still_reads_the_newer() {
     let mut p = OutputParser::new(false, None);
     assert_eq!(p.preferred_layout(), RecvimLayout::Standard);
     p.push(b"RECVIM,3,1,2,noack,10,-50,100,2000,0.00,abc\r\n");
-    assert!(matches!(p.next(), Some(Ok(ModemOutput::Notification(Notification::Recv(_))))));
+    assert!(matches!(
+        p.next(),
+        Some(Ok(ModemOutput::Notification(Notification::Recv(_))))
+    ));
     assert_eq!(p.preferred_layout(), RecvimLayout::WithPropagationTime);
     // Standard-layout message, last in the stream, whose payload holds a comma: the older
     // layout would need bytes that never come; the newer one fits now.
@@ -236,10 +244,16 @@ fn a_parser_learns_the_older_layout_and_still_reads_the_newer() {
 #[test]
 fn other_counted_receptions() {
     let ims = recv(b"RECVIMS,3,1,2,1234567,3000,-40,150,0.10,x\ny\r\n");
-    assert_eq!((ims.kind, ims.timestamp_us), (RecvKind::Ims, Some(1_234_567)));
+    assert_eq!(
+        (ims.kind, ims.timestamp_us),
+        (RecvKind::Ims, Some(1_234_567))
+    );
     assert_eq!(ims.payload, b"x\ny");
     let pbm = recv(b"RECVPBM,2,1,2,3000,-40,150,0.10,\r\n\r\n");
-    assert_eq!((pbm.kind, pbm.payload.as_slice()), (RecvKind::Pbm, &b"\r\n"[..]));
+    assert_eq!(
+        (pbm.kind, pbm.payload.as_slice()),
+        (RecvKind::Pbm, &b"\r\n"[..])
+    );
     let burst = recv(b"RECV,4,1,2,13917,-40,150,2093,0.00,abcd\r\n");
     assert_eq!((burst.kind, burst.bitrate), (RecvKind::Burst, Some(13917)));
 }
@@ -312,8 +326,14 @@ fn a_frame_inside_a_payload_is_payload() {
 fn raw_data_around_frames() {
     let raw = |b: &[u8]| ModemOutput::RawData(b.to_vec());
     let frame = reply(None, Reply::Value("12345".into()));
-    assert_eq!(ok(true, b"12345+++AT:5:12345\r\n"), [raw(b"12345"), frame.clone()]);
-    assert_eq!(ok(true, b"12345++++AT:5:12345\r\n"), [raw(b"12345+"), frame.clone()]);
+    assert_eq!(
+        ok(true, b"12345+++AT:5:12345\r\n"),
+        [raw(b"12345"), frame.clone()]
+    );
+    assert_eq!(
+        ok(true, b"12345++++AT:5:12345\r\n"),
+        [raw(b"12345+"), frame.clone()]
+    );
     assert_eq!(
         ok(true, b"+++A+++A++++++AT:5:12345\r\n"),
         [raw(b"+++A+++A+++"), frame]
@@ -486,7 +506,17 @@ fn host_commands_in_command_mode() {
         ]
     );
     let ims = commands(false, b"AT*SENDIMS,2,3,,ab\n");
-    assert!(matches!(&ims[0], Ok(HostInput::Command { command: Command::Send { kind: SendKind::Ims, timestamp_us: None, .. }, .. })));
+    assert!(matches!(
+        &ims[0],
+        Ok(HostInput::Command {
+            command: Command::Send {
+                kind: SendKind::Ims,
+                timestamp_us: None,
+                ..
+            },
+            ..
+        })
+    ));
 }
 
 #[test]
@@ -519,13 +549,19 @@ fn bad_host_commands_are_refused_and_reading_goes_on() {
     ] {
         let all = commands(false, &[bad, b"AT?AL\n"].concat());
         assert!(all[0].is_err(), "{}: {all:?}", show(bad));
-        assert_eq!(all.last(), Some(&command(false, at("?AL", ""))), "{}", show(bad));
+        assert_eq!(
+            all.last(),
+            Some(&command(false, at("?AL", ""))),
+            "{}",
+            show(bad)
+        );
     }
 }
 
 #[test]
 fn host_commands_split_at_every_byte_parse_the_same() {
-    let stream = b"AT*SENDIM,6,2,ack,a,\r\nb,\nAT!AL3\r\n+++AT*SENDIM,2,3,noack,\n\n\nAT?S\r".to_vec();
+    let stream =
+        b"AT*SENDIM,6,2,ack,a,\r\nb,\nAT!AL3\r\n+++AT*SENDIM,2,3,noack,\n\n\nAT?S\r".to_vec();
     let whole = commands(false, &stream);
     assert_eq!(whole.len(), 4, "{whole:?}");
     for cut in 0..=stream.len() {
@@ -563,11 +599,24 @@ fn any_recv() -> impl Strategy<Value = Recv> {
         any::<u8>(),
         any::<u8>(),
         prop::collection::vec(any::<u8>(), 0..80),
-        (0u64..10_000_000, -120i32..0, 0i32..255, prop::option::of(0u64..10_000_000)),
+        (
+            0u64..10_000_000,
+            -120i32..0,
+            0i32..255,
+            prop::option::of(0u64..10_000_000),
+        ),
         (-999i32..999, 0u64..u64::from(u32::MAX), 0u32..20_000),
     )
         .prop_map(
-            |(kind, pid, source, destination, payload, (dur, rssi, int, ptime), (v, ts, bitrate))| {
+            |(
+                kind,
+                pid,
+                source,
+                destination,
+                payload,
+                (dur, rssi, int, ptime),
+                (v, ts, bitrate),
+            )| {
                 let mut r = Recv {
                     kind,
                     pid,

@@ -106,7 +106,11 @@ impl Rig {
             let written = self.written();
             assert_eq!(
                 show(&written),
-                show(&Sentence::parse(format!("${txd}").as_bytes(), false).unwrap().encode()),
+                show(
+                    &Sentence::parse(format!("${txd}").as_bytes(), false)
+                        .unwrap()
+                        .encode()
+                ),
             );
             self.feed(&say(ModemSentence::Txd {
                 src: 1,
@@ -137,7 +141,9 @@ fn a_command_without_echo_is_written_again_then_given_up() {
         r.advance(Duration::from_secs(3));
     }
     assert_eq!(r.d.counters().resends, 2);
-    assert!(matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("no echo")));
+    assert!(
+        matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("no echo"))
+    );
 }
 
 #[test]
@@ -277,7 +283,10 @@ fn flexible_data_packets() {
     );
     assert!(r.written().is_empty());
     r.send(3, b"Hello", false).unwrap();
-    assert_eq!(show(&r.written()), show(b"$CCTDP,2,1,0,0,48656C6C6F*10\r\n"));
+    assert_eq!(
+        show(&r.written()),
+        show(b"$CCTDP,2,1,0,0,48656C6C6F*10\r\n")
+    );
     r.feed(&say(ModemSentence::Tdp {
         dst: 2,
         rate: 1,
@@ -287,10 +296,15 @@ fn flexible_data_packets() {
     r.feed(&say(ModemSentence::TxEnd(vec!["5".into()])));
     assert_eq!(
         r.events(),
-        [DriverEvent::Accepted(SendId(3)), finished(3, SendFate::Sent)]
+        [
+            DriverEvent::Accepted(SendId(3)),
+            finished(3, SendFate::Sent)
+        ]
     );
     r.feed(b"$CARDP,3,1,1,0,0,,1;5;48656C6C6F*20\r\n");
-    assert!(matches!(&r.events()[..], [DriverEvent::Received(f)] if f.payload == b"Hello" && f.source == 3));
+    assert!(
+        matches!(&r.events()[..], [DriverEvent::Received(f)] if f.payload == b"Hello" && f.source == 3)
+    );
     r.feed(&say(ModemSentence::Rdp {
         src: 3,
         dst: 1,
@@ -336,7 +350,10 @@ fn a_reboot_cancels_the_cycle_and_starts_again() {
     r.feed(b"$CAREV,000100,INIT,MM2*46\r\n");
     let events = r.events();
     assert!(events.contains(&DriverEvent::Rebooted), "{events:?}");
-    assert!(events.contains(&finished(1, SendFate::Canceled)), "{events:?}");
+    assert!(
+        events.contains(&finished(1, SendFate::Canceled)),
+        "{events:?}"
+    );
     assert_eq!(r.d.state(), &ModemState::Starting);
     assert_eq!(show(&r.written()), show(b"$CCCFG,SRC,1*31\r\n"));
     assert_eq!(r.d.counters().reboots, 1);

@@ -274,7 +274,11 @@ fn lines_split_at_every_byte_read_the_same() {
     let whole = read(&[stream]);
     assert_eq!(whole.len(), 4);
     for cut in 0..=stream.len() {
-        assert_eq!(read(&[&stream[..cut], &stream[cut..]]), whole, "cut at {cut}");
+        assert_eq!(
+            read(&[&stream[..cut], &stream[cut..]]),
+            whole,
+            "cut at {cut}"
+        );
     }
 }
 
@@ -292,30 +296,76 @@ fn any_modem_sentence() -> impl Strategy<Value = ModemSentence> {
     let addr = 0u8..=MAX_ADDRESS;
     let data = prop::collection::vec(any::<u8>(), 0..64);
     prop_oneof![
-        (addr.clone(), addr.clone(), 0u8..7, any::<bool>(), 1u8..9).prop_map(|(src, dst, rate, ack, frames)| {
-            ModemSentence::Cyc { src, dst, rate, ack, frames }
-        }),
-        (addr.clone(), addr.clone(), any::<bool>(), 1u8..9, data.clone()).prop_map(|(src, dst, ack, frame, data)| {
-            ModemSentence::Rxd { src, dst, ack, frame, data }
-        }),
-        (addr.clone(), addr.clone(), 1u8..9).prop_map(|(src, dst, frame)| ModemSentence::Ack { src, dst, frame }),
-        (addr.clone(), addr.clone(), any::<bool>(), 0u32..300, 1u8..9).prop_map(|(src, dst, ack, bytes, frame)| {
-            ModemSentence::Drq { time: "120000".into(), src, dst, ack, bytes, frame }
-        }),
-        (addr.clone(), addr, 0u8..7, prop::collection::vec((any::<bool>(), data), 1..4)).prop_map(|(src, dst, rate, frames)| {
-            ModemSentence::Rdp {
-                src,
-                dst,
-                rate,
-                ack: false,
-                mini: Vec::new(),
-                frames: frames.into_iter().map(|(crc_ok, data)| FdpFrame {
-                    crc_ok,
-                    data: if crc_ok { data } else { Vec::new() },
-                }).collect(),
+        (addr.clone(), addr.clone(), 0u8..7, any::<bool>(), 1u8..9).prop_map(
+            |(src, dst, rate, ack, frames)| {
+                ModemSentence::Cyc {
+                    src,
+                    dst,
+                    rate,
+                    ack,
+                    frames,
+                }
             }
+        ),
+        (
+            addr.clone(),
+            addr.clone(),
+            any::<bool>(),
+            1u8..9,
+            data.clone()
+        )
+            .prop_map(|(src, dst, ack, frame, data)| {
+                ModemSentence::Rxd {
+                    src,
+                    dst,
+                    ack,
+                    frame,
+                    data,
+                }
+            }),
+        (addr.clone(), addr.clone(), 1u8..9).prop_map(|(src, dst, frame)| ModemSentence::Ack {
+            src,
+            dst,
+            frame
         }),
-        "[A-Z_]{1,12}".prop_map(|kind| ModemSentence::Msg { kind, params: vec!["1".into()] }),
+        (addr.clone(), addr.clone(), any::<bool>(), 0u32..300, 1u8..9).prop_map(
+            |(src, dst, ack, bytes, frame)| {
+                ModemSentence::Drq {
+                    time: "120000".into(),
+                    src,
+                    dst,
+                    ack,
+                    bytes,
+                    frame,
+                }
+            }
+        ),
+        (
+            addr.clone(),
+            addr,
+            0u8..7,
+            prop::collection::vec((any::<bool>(), data), 1..4)
+        )
+            .prop_map(|(src, dst, rate, frames)| {
+                ModemSentence::Rdp {
+                    src,
+                    dst,
+                    rate,
+                    ack: false,
+                    mini: Vec::new(),
+                    frames: frames
+                        .into_iter()
+                        .map(|(crc_ok, data)| FdpFrame {
+                            crc_ok,
+                            data: if crc_ok { data } else { Vec::new() },
+                        })
+                        .collect(),
+                }
+            }),
+        "[A-Z_]{1,12}".prop_map(|kind| ModemSentence::Msg {
+            kind,
+            params: vec!["1".into()]
+        }),
     ]
 }
 
