@@ -179,7 +179,7 @@ impl Emulator {
             connections: (0..config.modems).map(|_| None).collect(),
             next_connection: 0,
         };
-        let task = tokio::spawn(world.run(rx, tasks));
+        let task = tokio::spawn(world.run(rx));
         Ok(EmulatorHandle {
             addrs,
             addresses,
@@ -187,6 +187,7 @@ impl Emulator {
             positions,
             clock,
             task: Some(task),
+            listeners: tasks,
         })
     }
 }
@@ -200,6 +201,7 @@ pub struct EmulatorHandle {
     positions: Positions,
     clock: SimClock,
     task: Option<JoinHandle<()>>,
+    listeners: Vec<JoinHandle<()>>,
 }
 
 impl EmulatorHandle {
@@ -244,8 +246,13 @@ impl EmulatorHandle {
         rx.await.ok().flatten()
     }
 
-    /// Closes every listener and connection and waits for the emulator to stop.
+    /// Closes every listener and connection and waits for the emulator to stop: its
+    /// ports are free when this returns.
     pub async fn shutdown(mut self) {
+        for listener in std::mem::take(&mut self.listeners) {
+            listener.abort();
+            let _ = listener.await;
+        }
         if let Some(task) = self.task.take() {
             task.abort();
             let _ = task.await;
@@ -255,6 +262,9 @@ impl EmulatorHandle {
 
 impl Drop for EmulatorHandle {
     fn drop(&mut self) {
+        for listener in &self.listeners {
+            listener.abort();
+        }
         if let Some(task) = self.task.take() {
             task.abort();
         }
@@ -283,24 +293,8 @@ struct World {
     next_connection: u64,
 }
 
-/// Aborts the listener tasks when the world ends, however it ends.
-struct AbortOnDrop(Vec<JoinHandle<()>>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        for t in &self.0 {
-            t.abort();
-        }
-    }
-}
-
 impl World {
-    async fn run(
-        mut self,
-        mut rx: mpsc::UnboundedReceiver<Control>,
-        listeners: Vec<JoinHandle<()>>,
-    ) {
-        let _listeners = AbortOnDrop(listeners);
+    async fn run(mut self, mut rx: mpsc::UnboundedReceiver<Control>) {
         loop {
             self.flush();
             let due = self.core.poll_timeout();
