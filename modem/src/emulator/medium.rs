@@ -297,23 +297,28 @@ impl LinkMedium {
 
 impl Medium for LinkMedium {
     fn transmit(&mut self, tx: &Transmission, positions: &[Vec2]) -> Decision {
-        let fleet = self.data_sent.len();
+        // Every modem the positions name takes part, whatever fleet the medium was made for.
+        let fleet = positions.len().max(tx.from + 1).max(self.data_sent.len());
+        for list in [&mut self.data_sent, &mut self.acks_sent] {
+            list.resize(fleet, 0);
+        }
+        self.last_sent_s.resize(fleet, None);
         let from = tx.from;
         let position = |i: usize| positions.get(i).copied().unwrap_or_else(Vec2::zeros);
         let airtime_s = self.airtime_s(tx.bytes);
         let key = match tx.kind {
             TransmissionKind::Data => {
-                self.data_sent[from.min(fleet - 1)] += 1;
-                self.data_sent[from.min(fleet - 1)]
+                self.data_sent[from] += 1;
+                self.data_sent[from]
             }
             TransmissionKind::Ack => {
-                self.acks_sent[from.min(fleet - 1)] += 1;
-                ACK_KEY | self.acks_sent[from.min(fleet - 1)]
+                self.acks_sent[from] += 1;
+                ACK_KEY | self.acks_sent[from]
             }
         };
         let gate = match tx.kind {
             TransmissionKind::Data => {
-                let since = self.last_sent_s[from.min(fleet - 1)].map(|last| tx.start_s - last);
+                let since = self.last_sent_s[from].map(|last| tx.start_s - last);
                 self.config.sender_gate(tx.bytes, since)
             }
             TransmissionKind::Ack => None,
@@ -321,7 +326,7 @@ impl Medium for LinkMedium {
         let mut receptions = Vec::with_capacity(fleet.saturating_sub(1));
         if gate.is_none() {
             if tx.kind == TransmissionKind::Data {
-                self.last_sent_s[from.min(fleet - 1)] = Some(tx.start_s);
+                self.last_sent_s[from] = Some(tx.start_s);
             }
             self.on_air
                 .retain(|o| o.start_s + o.duration_s + ON_AIR_HORIZON_S >= tx.start_s);

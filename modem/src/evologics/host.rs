@@ -232,7 +232,11 @@ impl HostDriver {
             self.out.counters.unexpected += 1;
             return;
         };
-        if command.as_ref().is_some_and(|c| *c != flight.name) {
+        // Firmware may repeat the command's name alone or with its parameters.
+        if command
+            .as_ref()
+            .is_some_and(|c| !(c.starts_with(&flight.name) || flight.name.starts_with(c.as_str())))
+        {
             // A framed reply to some other command: not ours.
             self.out.counters.unexpected += 1;
             self.in_flight = Some(flight);
