@@ -298,6 +298,15 @@ impl World {
         loop {
             self.flush();
             let due = self.core.poll_timeout();
+            // What is due now runs now: a timer would round it up to tokio's next tick.
+            if let Some(at) = due.filter(|&at| at <= self.clock.now_s()) {
+                self.core.handle_timeout(self.clock.now_s().max(at));
+                // Control messages still get their turn between bursts of events.
+                while let Ok(c) = rx.try_recv() {
+                    self.control(c);
+                }
+                continue;
+            }
             let sleep = async {
                 match due {
                     Some(at) => tokio::time::sleep_until(self.clock.instant_at(at)).await,
