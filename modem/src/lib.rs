@@ -14,6 +14,47 @@
 //! - `emulator`: one emulated modem per AUV on TCP, a pluggable `Medium` (the science link
 //!   model's `LinkMedium`), positions, a warped clock, fault knobs.
 //! - `bench`: frames per second and added latency through each driver.
+//!
+//! # A bridge's view
+//!
+//! One `Modem` per AUV. `send` never blocks and refuses at once (nothing written) what
+//! the protocol cannot carry; `max_payload` says how much fits. Every send ends in one
+//! `DriverEvent::Finished` with its fate; received frames come as `DriverEvent::Received`
+//! with their source, destination and link quality. A modem that goes away is reconnected
+//! with backoff; meanwhile sends end `NotConnected`. `status()` has the counters.
+//!
+//! ```no_run
+//! use auvnet_modem::{Destination, DriverConfig, DriverEvent, Modem, OutgoingFrame, Protocol, Reconnect};
+//! # async fn bridge(auv: u8) -> Result<(), Box<dyn std::error::Error>> {
+//! let protocol: Protocol = "evologics".parse()?;
+//! let device = "tcp:127.0.0.1:9200".parse()?;
+//! let mut modem = Modem::spawn(DriverConfig::new(protocol, auv + 1), device, Reconnect::default())?;
+//! let report = vec![0u8; modem.max_payload().min(40)];
+//! modem.send(OutgoingFrame { destination: Destination::Broadcast, payload: report, ack: false })?;
+//! while let Some(event) = modem.next_event().await {
+//!     match event {
+//!         DriverEvent::Received(frame) => { /* the peer `frame.source - 1`'s report */ }
+//!         DriverEvent::Finished { id, fate } => { /* count `fate` for this send */ }
+//!         _ => {}
+//!     }
+//! }
+//! # Ok(()) }
+//! ```
+//!
+//! # The emulator
+//!
+//! ```no_run
+//! use auvnet_modem::emulator::Emulator;
+//! use auvnet_modem::Protocol;
+//! # async fn sim(scenario: auvnet_science::scenario::Scenario) -> Result<(), Box<dyn std::error::Error>> {
+//! let listen = "127.0.0.1:9200".parse()?;
+//! let emulator = Emulator::start_for_scenario(&scenario, Protocol::Whoi, listen, 10.0, 1).await?;
+//! for (i, addr) in emulator.local_addrs().iter().enumerate() {
+//!     println!("modem of AUV {i} (address {}) listening on {addr}", emulator.addresses()[i]);
+//! }
+//! // As the fleet moves: emulator.positions().set(i, position);
+//! # Ok(()) }
+//! ```
 
 pub mod bench;
 pub mod device;

@@ -438,3 +438,57 @@ fn udp_drivers_carry_and_acknowledge_frames() {
         assert_eq!(m[0].status().counters.resends, 2);
     });
 }
+
+#[test]
+fn the_emulator_of_a_scenario_loses_what_the_link_model_loses() {
+    with_deadline(60, || async {
+        use auvnet_science::link::{LinkModel, Transmission};
+        use auvnet_science::scenario::Scenario;
+        let scenario = Scenario::default_collab13(&[("link.drop_percentage", "40")]).unwrap();
+        let seed = 13;
+        let listen = SocketAddr::from(([127, 0, 0, 1], 0));
+        let emulator =
+            Emulator::start_for_scenario(&scenario, Protocol::Evologics, listen, 1.0, seed)
+                .await
+                .unwrap();
+        assert_eq!(emulator.local_addrs().len(), scenario.auvs.len());
+        assert_eq!(emulator.addresses(), &[1, 2]);
+        let (mut a, mut b) = modems(Protocol::Evologics, &emulator);
+        ready(&a).await;
+        ready(&b).await;
+        let frames = 120u64;
+        for k in 0..frames {
+            let id = a.send(OutgoingFrame {
+                destination: Destination::Broadcast,
+                payload: k.to_be_bytes().to_vec(),
+                ack: false,
+            });
+            assert_eq!(fate(&mut a, id.unwrap()).await, SendFate::Sent);
+        }
+        let got: Vec<u64> = received_within(&mut b, Duration::from_secs(5))
+            .await
+            .iter()
+            .map(|f| u64::from_be_bytes(f.payload[..8].try_into().unwrap()))
+            .collect();
+        // The k-th frame meets the draws of scan k + 1 of the in-process link model.
+        let mut model = LinkModel::new(scenario.link.clone().unwrap(), 2, seed, 10.0).unwrap();
+        let at: Vec<Vec2> = scenario.auvs.iter().map(|a| a.start()).collect();
+        let expected: Vec<u64> = (0..frames)
+            .filter(|&k| {
+                let tx = Transmission {
+                    from: 0,
+                    bytes: 8,
+                    position: at[0],
+                };
+                model.scan(k + 1, &[tx], &at)[0].fate.is_delivered()
+            })
+            .collect();
+        assert_eq!(got, expected);
+        let fraction = got.len() as f64 / frames as f64;
+        assert!((0.45..0.75).contains(&fraction), "{fraction}");
+        let stats = emulator.stats().await.unwrap();
+        let tally = &stats.links[&(0, 1)];
+        assert_eq!(tally.delivered as usize, got.len());
+        assert_eq!(tally.sent, frames);
+    });
+}

@@ -6,6 +6,10 @@
 
 use std::net::SocketAddr;
 
+use auvnet_science::link::LinkConfig;
+use auvnet_science::scenario::Scenario;
+use auvnet_science::ConfigError;
+use thiserror::Error;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{mpsc, oneshot};
@@ -13,9 +17,10 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 
 use super::{
-    EmulatorCore, EmulatorStats, Fault, Faults, Medium, ModemSide, Positions, WorldConfig,
+    EmulatorCore, EmulatorStats, Fault, Faults, LinkMedium, Medium, ModemSide, Positions,
+    WorldConfig, ACK_BYTES,
 };
-use crate::driver::Address;
+use crate::driver::{Address, Protocol};
 use crate::{evologics, whoi};
 
 /// Emulator seconds on tokio's clock: `warp` emulator seconds pass per second.
@@ -60,6 +65,22 @@ pub enum EmulatedProtocol {
 }
 
 impl EmulatedProtocol {
+    /// The protocol's emulated modem with its defaults; `None` for UDP (no modem).
+    pub fn default_for(protocol: Protocol) -> Option<Self> {
+        match protocol {
+            Protocol::Evologics => Some(EmulatedProtocol::Evologics(Default::default())),
+            Protocol::Whoi => Some(EmulatedProtocol::Whoi(Default::default())),
+            Protocol::Udp => None,
+        }
+    }
+
+    pub fn protocol(&self) -> Protocol {
+        match self {
+            EmulatedProtocol::Evologics(_) => Protocol::Evologics,
+            EmulatedProtocol::Whoi(_) => Protocol::Whoi,
+        }
+    }
+
     fn side(&self, address: Address) -> Box<dyn ModemSide> {
         match self {
             EmulatedProtocol::Evologics(c) => {
@@ -92,6 +113,42 @@ impl EmulatorConfig {
     }
 }
 
+impl WorldConfig {
+    /// An acknowledgement wait long enough for the round trip across `range_m` on `link`:
+    /// from the end of a transmission, its propagation, the receiver finishing a frame of
+    /// up to `max_frame_bytes` it may be sending, the acknowledgement's airtime and its
+    /// propagation back, plus a second.
+    pub fn for_range(range_m: f64, link: &LinkConfig, max_frame_bytes: u64) -> Self {
+        let range_m = link
+            .comms_range
+            .map_or(range_m, |r| r.min(range_m))
+            .max(0.0);
+        let (speed, airtime) = link.acoustic.as_ref().map_or((1500.0, 0.0), |a| {
+            (
+                a.sound_speed_mps,
+                a.transmit_time_s(max_frame_bytes.saturating_add(ACK_BYTES)),
+            )
+        });
+        Self {
+            ack_wait_s: 2.0 * range_m / speed + airtime + 1.0,
+            ..Self::default()
+        }
+    }
+}
+
+/// Why an emulator did not start.
+#[derive(Debug, Error)]
+pub enum EmulatorError {
+    #[error(transparent)]
+    Link(#[from] ConfigError),
+    #[error("{0}")]
+    Clock(String),
+    #[error("{protocol} has no modem to emulate")]
+    NoModem { protocol: Protocol },
+    #[error("emulator could not listen: {0}")]
+    Io(#[from] std::io::Error),
+}
+
 enum Control {
     Accepted {
         modem: usize,
@@ -121,6 +178,41 @@ enum Control {
 pub struct Emulator;
 
 impl Emulator {
+    /// The emulator of a scenario's fleet (what `auvnet modem-sim` runs): modem `i` for AUV
+    /// `i` on `listen`'s port + `i` with address `i + 1`, the scenario's link model seeded
+    /// with `seed` (a perfect network where it has none), the AUVs at their start positions
+    /// (update them through `EmulatorHandle::positions` as the fleet moves), and an
+    /// acknowledgement wait for the area's diagonal.
+    pub async fn start_for_scenario(
+        scenario: &Scenario,
+        protocol: Protocol,
+        listen: SocketAddr,
+        warp: f64,
+        seed: u64,
+    ) -> Result<EmulatorHandle, EmulatorError> {
+        let emulated =
+            EmulatedProtocol::default_for(protocol).ok_or(EmulatorError::NoModem { protocol })?;
+        let fleet = scenario.auvs.len();
+        let link = scenario.link.clone().unwrap_or_default();
+        let area = &scenario.area;
+        let diagonal = (area.x_max_m - area.x_min_m).hypot(area.y_max_m - area.y_min_m);
+        let mut config = EmulatorConfig::new(emulated, fleet, listen);
+        let max_frame = match protocol {
+            Protocol::Whoi => whoi::RATES.iter().map(|&(b, f)| b * f).max().unwrap_or(0),
+            _ => evologics::MAX_IM_PAYLOAD,
+        };
+        config.world = WorldConfig::for_range(diagonal, &link, max_frame as u64);
+        let medium = LinkMedium::new(link, fleet, seed)?;
+        let clock = SimClock::start(warp).map_err(EmulatorError::Clock)?;
+        Ok(Self::start(
+            config,
+            Box::new(medium),
+            Positions::from_scenario(scenario),
+            clock,
+        )
+        .await?)
+    }
+
     /// Binds every modem's listener, then runs until the handle is shut down or dropped.
     pub async fn start(
         config: EmulatorConfig,
