@@ -16,7 +16,13 @@ fuzz_target!(|data: &[u8]| {
     let now = Instant::now();
     driver.start(now);
     for datagram in data.split(|&b| b == 0xFF) {
-        driver.handle_input(Input::Datagram { from: peer, bytes: datagram }, now);
+        driver.handle_input(
+            Input::Datagram {
+                from: peer,
+                bytes: datagram,
+            },
+            now,
+        );
         while driver.poll_transmit().is_some() {}
         while driver.poll_event().is_some() {}
     }

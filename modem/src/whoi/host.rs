@@ -111,6 +111,12 @@ enum Job {
     Data {
         frame: u8,
     },
+    /// No data, answering a `$CADRQ` of no cycle of ours (so that the modem stops asking).
+    Blank {
+        src: Address,
+        dst: Address,
+        ack: bool,
+    },
 }
 
 #[derive(Debug)]
@@ -284,6 +290,15 @@ impl HostDriver {
                     ),
                 }
             }
+            Job::Blank { src, dst, ack } => (
+                HostSentence::Txd {
+                    src: *src,
+                    dst: *dst,
+                    ack: *ack,
+                    data: Vec::new(),
+                },
+                Echo::Id("TXD".into()),
+            ),
             Job::Data { frame } => {
                 let Some(cycle) = &self.cycle else {
                     return;
@@ -377,7 +392,7 @@ impl HostDriver {
                     }
                 }
             }
-            Job::Data { .. } => {}
+            Job::Data { .. } | Job::Blank { .. } => {}
         }
     }
 
@@ -398,12 +413,13 @@ impl HostDriver {
                     self.out.finish(cycle.id, fate);
                 }
             }
+            Job::Blank { .. } => {}
         }
     }
 
     fn enqueue_start(&mut self) {
         self.queue
-            .retain(|j| !matches!(j, Job::Start(_) | Job::Data { .. }));
+            .retain(|j| !matches!(j, Job::Start(_) | Job::Data { .. } | Job::Blank { .. }));
         self.queue.push_front(Job::Start(Step::ReadAddress));
         self.queue.push_front(Job::Start(Step::SetAddress));
     }
@@ -491,12 +507,19 @@ impl HostDriver {
                 }
                 _ => self.out.counters.notifications += 1,
             },
-            ModemSentence::Drq { frame, .. } => {
+            ModemSentence::Drq {
+                src,
+                dst,
+                ack,
+                frame,
+                ..
+            } => {
                 if self.cycle.is_some() {
                     self.queue.push_front(Job::Data { frame });
                 } else {
                     // A request for data we do not have: answer blank, as Goby does.
                     self.out.counters.unexpected += 1;
+                    self.queue.push_front(Job::Blank { src, dst, ack });
                 }
             }
             ModemSentence::TxEnd(_) => self.transmitted(now),
@@ -653,7 +676,7 @@ impl HostDriver {
             match flight.job {
                 // Written again after the start-up.
                 Job::Send { id, frame } => self.queue.push_front(Job::Send { id, frame }),
-                Job::Start(_) | Job::Data { .. } => {}
+                Job::Start(_) | Job::Data { .. } | Job::Blank { .. } => {}
             }
         }
         self.rx = None;

@@ -189,6 +189,14 @@ fn the_next_cycle_waits_for_the_one_before() {
 }
 
 #[test]
+fn a_data_request_of_no_cycle_of_ours_is_answered_blank() {
+    let mut r = Rig::started();
+    r.feed(b"$CADRQ,000013,1,2,1,64,1*46\r\n");
+    assert_eq!(show(&r.written()), show(b"$CCTXD,1,2,1,*7A\r\n"));
+    assert_eq!(r.d.counters().unexpected, 1);
+}
+
+#[test]
 fn a_refused_cycle_is_rejected() {
     let mut r = Rig::started();
     r.send(1, b"Hello", false).unwrap();
