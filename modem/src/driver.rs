@@ -345,6 +345,13 @@ pub trait Driver: Send {
     fn counters(&self) -> &Counters;
 }
 
+/// `now + timeout`, never overflowing: a timeout too long to add never comes.
+pub(crate) fn after(now: Instant, timeout: std::time::Duration) -> Instant {
+    now.checked_add(timeout)
+        .or_else(|| now.checked_add(std::time::Duration::from_secs(1 << 32)))
+        .unwrap_or(now)
+}
+
 /// The common output side of a driver: what it will write, what it will tell, its counts.
 #[derive(Debug, Default)]
 pub(crate) struct Outbox {

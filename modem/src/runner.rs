@@ -286,7 +286,8 @@ impl Runner {
 
     /// Waits `delay` (or less, if stopped), ending every send that comes meanwhile.
     async fn wait(&mut self, delay: Duration) -> bool {
-        let until = Instant::now() + delay;
+        let now = Instant::now();
+        let until = now.checked_add(delay).unwrap_or(now);
         loop {
             tokio::select! {
                 _ = tokio::time::sleep_until(until) => return true,
@@ -338,7 +339,7 @@ impl Runner {
                     if !self.wait(backoff).await {
                         return;
                     }
-                    backoff = (backoff * 2).min(self.reconnect.max);
+                    backoff = backoff.saturating_mul(2).min(self.reconnect.max);
                     continue;
                 }
             };
@@ -368,7 +369,7 @@ impl Runner {
                     if !self.wait(backoff).await {
                         return;
                     }
-                    backoff = (backoff * 2).min(self.reconnect.max);
+                    backoff = backoff.saturating_mul(2).min(self.reconnect.max);
                 }
             }
         }

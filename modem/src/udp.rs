@@ -330,7 +330,7 @@ impl Driver for UdpDriver {
                 sequence: self.sequence,
                 to,
                 datagram,
-                deadline: now + self.config.ack_timeout,
+                deadline: crate::driver::after(now, self.config.ack_timeout),
                 sends: 1,
             }),
             _ => self.out.finish(id, SendFate::Sent),
@@ -358,7 +358,7 @@ impl Driver for UdpDriver {
             if self.awaiting[i].sends <= self.config.retries {
                 let w = &mut self.awaiting[i];
                 w.sends += 1;
-                w.deadline = now + self.config.ack_timeout;
+                w.deadline = crate::driver::after(now, self.config.ack_timeout);
                 let (to, bytes) = (w.to, w.datagram.clone());
                 self.out.counters.resends += 1;
                 self.datagram(to, bytes);

@@ -53,7 +53,8 @@ impl SimClock {
     /// The instant at which `sim_s` emulator seconds will have passed.
     pub fn instant_at(&self, sim_s: f64) -> Instant {
         let real = (sim_s / self.warp).clamp(0.0, 1e9);
-        self.origin + std::time::Duration::from_secs_f64(real)
+        let real = std::time::Duration::from_secs_f64(real);
+        self.origin.checked_add(real).unwrap_or(self.origin)
     }
 }
 

@@ -223,7 +223,7 @@ impl HostDriver {
         self.in_flight = Some(InFlight {
             job,
             name: command.name().to_string(),
-            deadline: now + self.config.reply_timeout,
+            deadline: crate::driver::after(now, self.config.reply_timeout),
         });
     }
 
@@ -252,7 +252,7 @@ impl HostDriver {
                             self.awaiting_ack.push_back(AckWait {
                                 id,
                                 destination,
-                                deadline: now + self.config.ack_timeout,
+                                deadline: crate::driver::after(now, self.config.ack_timeout),
                             });
                         }
                     } else {

@@ -325,7 +325,7 @@ impl HostDriver {
             job,
             bytes,
             echo,
-            deadline: now + self.config.echo_timeout,
+            deadline: crate::driver::after(now, self.config.echo_timeout),
             writes: 1,
         });
     }
@@ -375,7 +375,7 @@ impl HostDriver {
                             acked: vec![false; frames.len()],
                             frames,
                             stage: Stage::Transmitting,
-                            deadline: now + self.config.transmit_timeout,
+                            deadline: crate::driver::after(now, self.config.transmit_timeout),
                         });
                     }
                     DataMode::Flexible => {
@@ -387,7 +387,7 @@ impl HostDriver {
                             frames: vec![frame.payload],
                             acked: Vec::new(),
                             stage: Stage::Transmitting,
-                            deadline: now + self.config.transmit_timeout,
+                            deadline: crate::driver::after(now, self.config.transmit_timeout),
                         });
                     }
                 }
@@ -539,7 +539,7 @@ impl HostDriver {
                     ack,
                     frames: vec![None; usize::from(frames.max(1))],
                     failed: false,
-                    deadline: now + self.config.receive_timeout,
+                    deadline: crate::driver::after(now, self.config.receive_timeout),
                 });
             }
             ModemSentence::Rxd {
@@ -590,7 +590,7 @@ impl HostDriver {
             ack,
             frames: vec![None; usize::from(frame.max(1))],
             failed: false,
-            deadline: now + self.config.receive_timeout,
+            deadline: crate::driver::after(now, self.config.receive_timeout),
         });
         let index = usize::from(frame).wrapping_sub(1);
         if rx.src != src || index >= rx.frames.len() {
@@ -640,7 +640,7 @@ impl HostDriver {
         }
         if cycle.ack {
             cycle.stage = Stage::AwaitingAck;
-            cycle.deadline = now + self.config.ack_timeout;
+            cycle.deadline = crate::driver::after(now, self.config.ack_timeout);
         } else if let Some(cycle) = self.cycle.take() {
             self.out.finish(cycle.id, SendFate::Sent);
         }
@@ -775,7 +775,7 @@ impl Driver for HostDriver {
                 if flight.writes < self.config.attempts {
                     self.out.counters.resends += 1;
                     flight.writes += 1;
-                    flight.deadline = now + self.config.echo_timeout;
+                    flight.deadline = crate::driver::after(now, self.config.echo_timeout);
                     self.out.write(flight.bytes.clone());
                     self.in_flight = Some(flight);
                 } else {
