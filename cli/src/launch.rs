@@ -220,7 +220,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let expected: Vec<String> = specs.iter().map(|(name, _, _)| name.clone()).collect();
     // Listening before any node starts: every node connects to it, so it hears each one
     // directly, whatever the mesh does.
-    let start = watch_start(&run_id, &seed_endpoint)?;
+    let start = watch_start(&run_id, &seed_endpoint, &expected)?;
     let mut fleet = Fleet::default();
     for (name, bin, extra) in specs {
         let log = logs.join(format!("{name}.log"));
@@ -555,7 +555,11 @@ impl StartState {
 fn watch_start(
     run: &auvnet_msgs::RunId,
     endpoint: &str,
+    expected: &[String],
 ) -> Result<Arc<std::sync::Mutex<StartState>>> {
+    // Only the run's own nodes are noted, so that strangers cannot grow the sets.
+    let expected: Arc<std::collections::BTreeSet<String>> =
+        Arc::new(expected.iter().cloned().collect());
     use auvnet_msgs::{Pattern, Topic};
     let state = Arc::new(std::sync::Mutex::new(StartState::default()));
     let zenoh = auvnet_nodes::ZenohArgs {
@@ -587,7 +591,7 @@ fn watch_start(
             let watched = async {
                 let zerr = |e: zenoh::Error| anyhow::anyhow!("{e}");
                 let session = zenoh::open(config).await.map_err(zerr)?;
-                let (key_run, up) = (run.clone(), update.clone());
+                let (key_run, up, members) = (run.clone(), update.clone(), expected.clone());
                 let tokens = session
                     .liveliness()
                     .declare_subscriber(Pattern::AllAlive.key_expr(&run))
@@ -597,7 +601,7 @@ fn watch_start(
                             Topic::parse(sample.key_expr().as_str())
                         {
                             let alive = sample.kind() == zenoh::sample::SampleKind::Put;
-                            if r == key_run {
+                            if r == key_run && members.contains(node.as_str()) {
                                 up(&|s: &mut StartState| {
                                     if alive {
                                         s.up.insert(node.to_string());
@@ -610,14 +614,23 @@ fn watch_start(
                     })
                     .await
                     .map_err(zerr)?;
-                let ready = update.clone();
+                let (ready, nav_run, members) = (update.clone(), run.clone(), expected.clone());
                 let navs = session
                     .declare_subscriber(Pattern::AllNav.key_expr(&run))
                     .callback(move |sample| {
+                        let Ok((r, Topic::Nav { auv })) = Topic::parse(sample.key_expr().as_str())
+                        else {
+                            return;
+                        };
                         let bytes = sample.payload().to_bytes();
-                        if let Ok(nav) = auvnet_msgs::decode::<auvnet_msgs::Nav>(&bytes) {
-                            if nav.header.scan == 0 {
-                                let name = nav.header.sender.to_string();
+                        let Ok(nav) = auvnet_msgs::decode::<auvnet_msgs::Nav>(&bytes) else {
+                            return;
+                        };
+                        let name = auvnet_msgs::NodeName::auv(auv);
+                        let rightful = nav.header.sender == name && nav.header.run == nav_run;
+                        if r == nav_run && rightful && nav.header.scan == 0 {
+                            let name = name.to_string();
+                            if members.contains(&name) {
                                 ready(&|s: &mut StartState| {
                                     s.ready.insert(name.clone());
                                 });

@@ -147,8 +147,9 @@ pub struct SweepArgs {
     /// scenario's rule, judged on the same runs).
     #[arg(long, value_delimiter = ',')]
     pub thresholds: Vec<f64>,
-    /// Declaration rules to report besides the scenario's own, at its threshold,
-    /// comma-separated: first, sustained:M, quorum:K or quorum:KxM (K replicas for M scans).
+    /// Declaration rules to report besides the scenario's own, comma-separated: first,
+    /// sustained:M, quorum:K or quorum:KxM (K replicas for M scans), at the scenario's
+    /// threshold or at their own with @T (sustained:3@0.9).
     #[arg(long, value_delimiter = ',')]
     pub rules: Vec<String>,
     /// Also runs every run's target-absent twin (the same seed, the same clutter, no
@@ -242,6 +243,9 @@ struct SweepReport {
     by_rule: std::collections::BTreeMap<String, StatsByStrategy>,
     /// Every pair of strategies on the same seeds, under the scenario's rule.
     paired: Vec<PairedComparison>,
+    /// The same under each extra rule of --rules.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    paired_by_rule: std::collections::BTreeMap<String, Vec<PairedComparison>>,
     /// What the paired comparison measures.
     paired_measure: &'static str,
     /// With --absent: each strategy's operating characteristic.
@@ -268,6 +272,10 @@ struct PointReport {
 
 /// What the paired comparison of two strategies measures, per seed.
 const PAIRED_MEASURE: &str = "the scan of a declaration on the target (within report.on_target_radius_m, while present) under the scenario's rule; a run without one counts as scans + 1";
+
+/// The most runs per strategy a sweep takes: more than any study on one machine needs,
+/// few enough that the list of runs fits in memory.
+const MAX_SWEEP_RUNS: u64 = 1_000_000;
 
 /// The thresholds of the operating characteristic (besides --thresholds).
 const OPERATING_THRESHOLDS: [f64; 12] = [
@@ -323,7 +331,7 @@ impl Judges {
             config
                 .validate(scenario.auvs.len())
                 .map_err(|e| anyhow::anyhow!("--rules {text}: {e}"))?;
-            rules.push((config.label(), index_of(config)));
+            rules.push((config.label_at(), index_of(config)));
         }
         let operating = if args.absent {
             let mut grid: Vec<f64> = OPERATING_THRESHOLDS.to_vec();
@@ -360,6 +368,20 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if args.strategies.is_empty() {
         bail!("--strategies needs at least one strategy");
     }
+    if args.runs > MAX_SWEEP_RUNS {
+        bail!(
+            "--runs {}: at most {MAX_SWEEP_RUNS} runs per strategy",
+            args.runs
+        );
+    }
+    let last_seed = args.seed.checked_add(args.runs - 1).with_context(|| {
+        format!(
+            "--seed {} --runs {}: the last seed would be past {}",
+            args.seed,
+            args.runs,
+            u64::MAX
+        )
+    })?;
     for &t in &args.thresholds {
         if !(0.0..1.0).contains(&t) {
             bail!("--thresholds: {t} is not a probability in [0, 1)");
@@ -413,7 +435,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let jobs: Vec<Job> = (0..scenarios.len())
         .flat_map(|scenario| {
             args.strategies.iter().flat_map(move |&strategy| {
-                (args.seed..args.seed + args.runs).flat_map(move |seed| {
+                (args.seed..=last_seed).flat_map(move |seed| {
                     [false, true]
                         .into_iter()
                         .filter(|&absent| !absent || args.absent)
@@ -485,10 +507,10 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             .map(|(name, j)| (name.clone(), stats_of(index, *j)))
             .collect()
     };
-    let paired_of = |index: usize| -> Vec<PairedComparison> {
+    let paired_of = |index: usize, j: usize| -> Vec<PairedComparison> {
         let scenario = &scenarios[index].1;
         let measure = |strategy: Strategy| -> Vec<f64> {
-            runs_of(index, strategy, 0, false)
+            runs_of(index, strategy, j, false)
                 .iter()
                 .map(|r| {
                     correct_declaration_scan(r, scenario.report.on_target_radius_m, scenario.scans)
@@ -619,7 +641,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                 strategies: stats_of(i, 0),
                 by_threshold: named(i, &judges[i].thresholds),
                 by_rule: named(i, &judges[i].rules),
-                paired: paired_of(i),
+                paired: paired_of(i, 0),
             })
             .collect(),
     };
@@ -646,7 +668,12 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         strategies: stats_of(base_index, 0),
         by_threshold: named(base_index, &base_judges.thresholds),
         by_rule: named(base_index, &base_judges.rules),
-        paired: paired_of(base_index),
+        paired: paired_of(base_index, 0),
+        paired_by_rule: base_judges
+            .rules
+            .iter()
+            .map(|(name, j)| (name.clone(), paired_of(base_index, *j)))
+            .collect(),
         paired_measure: PAIRED_MEASURE,
         operating,
         points,
@@ -921,12 +948,7 @@ fn sweep_table(report: &SweepReport) -> String {
                 .iter()
                 .map(|(t, s)| (format!("{} at q > {t}", report.declaration.label()), s)),
         )
-        .chain(
-            report
-                .by_rule
-                .iter()
-                .map(|(rule, s)| (format!("{rule} at q > {}", report.declaration.threshold), s)),
-        );
+        .chain(report.by_rule.iter().map(|(rule, s)| (rule.clone(), s)));
     for (judged, strategies) in thresholds {
         text += &stats_table(&judged, strategies);
     }

@@ -323,3 +323,82 @@ fn absurd_scenario_values_are_refused_naming_their_field() {
         assert!(!out.exists(), "{args:?} wrote {}", out.display());
     }
 }
+
+/// A threshold below q_0 = 0.5, so that some twins declare within a short run.
+const LOW_THRESHOLD: [&str; 2] = ["--set", "declaration.threshold=0.4"];
+
+/// With no target and fixed seeds, the false declarations `sweep --absent` reports equal a
+/// count made directly from each twin run's scans.csv (the first scan at which any replica's
+/// presence is above the threshold).
+#[test]
+fn false_declarations_of_a_sweep_equal_a_direct_count_from_the_records() {
+    let out = scratch("absent-sweep");
+    let seeds = 6u64;
+    let status = auvnet()
+        .arg("sweep")
+        .arg(scenario())
+        .args(SHORT)
+        .args(LOW_THRESHOLD)
+        .args(["--runs", &seeds.to_string(), "--strategies", "ncnet,cnet"])
+        .args(["--absent", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let sweep: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("sweep.json")).unwrap()).unwrap();
+    // The twin: the same scenario with no appearance, hence no target.
+    let text = std::fs::read_to_string(scenario()).unwrap();
+    let absent: String = text
+        .lines()
+        .filter(|l| !l.trim_start().starts_with("appears_at_scan"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let twin = out.join("twin.toml");
+    std::fs::write(&twin, absent).unwrap();
+    let threshold = sweep["declaration"]["threshold"].as_f64().unwrap();
+    let mut total = 0;
+    for strategy in ["ncnet", "cnet"] {
+        let mut declared = 0;
+        for seed in 1..=seeds {
+            let run = out.join(format!("{strategy}-{seed}"));
+            let status = auvnet()
+                .arg("run")
+                .arg(&twin)
+                .args(SHORT)
+                .args(LOW_THRESHOLD)
+                .args(["--strategy", strategy, "--seed", &seed.to_string(), "--out"])
+                .arg(&run)
+                .status()
+                .unwrap();
+            assert!(status.success());
+            let scans = std::fs::read_to_string(run.join("scans.csv")).unwrap();
+            let mut lines = scans.lines();
+            let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+            let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+            let (presence, present) = (column("presence"), column("target_present"));
+            let any_above = lines.any(|l| {
+                let fields: Vec<&str> = l.split(',').collect();
+                assert_eq!(fields[present], "0", "the twin has no target");
+                fields[presence].parse::<f64>().unwrap() > threshold
+            });
+            declared += u64::from(any_above);
+        }
+        let reported = sweep["strategies"][strategy]["false_declaration_fraction"]
+            .as_f64()
+            .unwrap();
+        assert_eq!(
+            (reported * seeds as f64).round() as u64,
+            declared,
+            "{strategy}: sweep {reported} of {seeds}, counted {declared}"
+        );
+        total += declared;
+    }
+    // Below q_0 = 0.5, clutter keeps some twins over the threshold: both outcomes occur.
+    assert!(
+        total > 0 && total < 2 * seeds,
+        "{total} of {} twins declared: the check would be empty",
+        2 * seeds
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -37,6 +37,9 @@ pub enum Reason {
     Conflict,
     /// A non-finite number where the models need a finite one.
     NotFinite,
+    /// A finite number no run can produce: a pose far outside the area, a contact beyond
+    /// the largest range a receiver processes.
+    Implausible,
     /// A key the node does not subscribe to, or cannot parse.
     UnexpectedKey,
     /// Dropped because a bounded buffer was full.
@@ -44,7 +47,7 @@ pub enum Reason {
 }
 
 impl Reason {
-    pub const ALL: [Reason; 9] = [
+    pub const ALL: [Reason; 10] = [
         Reason::WrongRun,
         Reason::WrongSender,
         Reason::WrongId,
@@ -52,6 +55,7 @@ impl Reason {
         Reason::Duplicate,
         Reason::Conflict,
         Reason::NotFinite,
+        Reason::Implausible,
         Reason::UnexpectedKey,
         Reason::Overflow,
     ];
@@ -65,6 +69,7 @@ impl Reason {
             Reason::Duplicate => "duplicate",
             Reason::Conflict => "conflict",
             Reason::NotFinite => "not_finite",
+            Reason::Implausible => "implausible",
             Reason::UnexpectedKey => "unexpected_key",
             Reason::Overflow => "overflow",
         }
@@ -180,6 +185,60 @@ pub fn check_header(header: &Header, topic: &Topic, run: &RunId, fleet: u32) -> 
         Some(sender) if sender == header.sender => Ok(()),
         Some(_) => Err(Reason::WrongSender),
         None => Err(Reason::UnexpectedKey),
+    }
+}
+
+/// The numbers a pose or a contact from the network may hold: finite; a position within
+/// the area widened by its diagonal on every side (an AUV heading back in may be a little
+/// outside, one 10^30 m away is a bug that would overflow the acoustic tables); a contact
+/// within the largest bistatic range a receiver processes, its bearing within [-pi, pi].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plausible {
+    x: (f64, f64),
+    y: (f64, f64),
+    max_range_m: f64,
+}
+
+impl Plausible {
+    pub fn new(area: &auvnet_science::Area, max_range_m: f64) -> Self {
+        let margin = area.width_m().hypot(area.height_m());
+        Self {
+            x: (area.x_min_m - margin, area.x_max_m + margin),
+            y: (area.y_min_m - margin, area.y_max_m + margin),
+            max_range_m,
+        }
+    }
+
+    pub fn pose(&self, pose: &auvnet_msgs::Pose) -> Result<(), Reason> {
+        let (x, y) = (pose.position.x_m, pose.position.y_m);
+        if !(x.is_finite() && y.is_finite() && pose.heading_rad.is_finite()) {
+            return Err(Reason::NotFinite);
+        }
+        let inside = (self.x.0..=self.x.1).contains(&x) && (self.y.0..=self.y.1).contains(&y);
+        if inside {
+            Ok(())
+        } else {
+            Err(Reason::Implausible)
+        }
+    }
+
+    pub fn contact(&self, contact: &auvnet_msgs::Contact) -> Result<(), Reason> {
+        let (range, bearing) = (contact.range_m, contact.bearing_rad);
+        if !(range.is_finite() && bearing.is_finite()) {
+            return Err(Reason::NotFinite);
+        }
+        let pi = std::f64::consts::PI;
+        if (0.0..=self.max_range_m).contains(&range) && (-pi..=pi).contains(&bearing) {
+            Ok(())
+        } else {
+            Err(Reason::Implausible)
+        }
+    }
+
+    /// A report: its pose and every contact.
+    pub fn report(&self, report: &auvnet_msgs::ContactReport) -> Result<(), Reason> {
+        self.pose(&report.pose)?;
+        report.contacts.iter().try_for_each(|c| self.contact(c))
     }
 }
 

@@ -16,8 +16,8 @@ use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, estimate_to_wire, finite_report, plan_to_wire, pose_to_wire,
-    position_to_wire, report_from_wire, report_to_wire,
+    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_to_wire, position_to_wire,
+    report_from_wire, report_to_wire,
 };
 use crate::inbox::Inbox;
 use crate::net::{
@@ -167,7 +167,7 @@ pub async fn run(
                         .body
                         .contacts
                         .into_iter()
-                        .filter(|c| c.range_m.is_finite() && c.bearing_rad.is_finite())
+                        .filter(|c| intake.plausible.contact(c).is_ok())
                         .collect();
                     report.non_finite_contacts += (heard - finite.len()) as u64;
                     let own = ContactReport {
@@ -188,8 +188,7 @@ pub async fn run(
                         intake.refuse(Reason::WrongId);
                         continue;
                     }
-                    if !finite_report(&m.body) {
-                        intake.refuse(Reason::NotFinite);
+                    if intake.admit(intake.plausible.report(&m.body)).is_none() {
                         continue;
                     }
                     intake.admit(inbox.on_peer(m.header.scan, report_from_wire(&m.body)));
@@ -225,6 +224,7 @@ pub async fn run(
     report.misses = inbox.misses().clone();
     report.unclosed = inbox.unclosed();
     report.overflowed = inbound.overflowed();
+    inbound.add_door_counts(&mut intake);
     report.decode = intake.decode;
     report.rejected = intake.rejected;
     Ok(report)

@@ -11,7 +11,7 @@ use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
-use crate::convert::{finite_report, link_stats_to_wire, report_from_wire, report_to_wire};
+use crate::convert::{link_stats_to_wire, report_from_wire, report_to_wire};
 use crate::net::{
     shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
     Outbox,
@@ -69,8 +69,7 @@ pub async fn run(
                         intake.refuse(Reason::WrongId);
                         continue;
                     }
-                    if !finite_report(&env.body) {
-                        intake.refuse(Reason::NotFinite);
+                    if intake.admit(intake.plausible.report(&env.body)).is_none() {
                         continue;
                     }
                     match intake.admit(router.on_report(report_from_wire(&env.body), Instant::now())) {
@@ -125,6 +124,7 @@ pub async fn run(
     }
     report.links = link_stats_to_wire(router.counts());
     report.overflowed = inbound.overflowed();
+    inbound.add_door_counts(&mut intake);
     report.decode = intake.decode;
     report.rejected = intake.rejected;
     Ok(report)

@@ -75,21 +75,6 @@ pub fn report_to_wire(report: &ContactReport) -> wire::ContactReport {
     }
 }
 
-/// Whether every number of a pose is finite: a NaN from the network would poison a
-/// filter for good, and slip past the link model's range checks.
-pub fn finite_pose(pose: &wire::Pose) -> bool {
-    pose.position.x_m.is_finite() && pose.position.y_m.is_finite() && pose.heading_rad.is_finite()
-}
-
-/// Whether every number of a report is finite.
-pub fn finite_report(report: &wire::ContactReport) -> bool {
-    finite_pose(&report.pose)
-        && report
-            .contacts
-            .iter()
-            .all(|c| c.range_m.is_finite() && c.bearing_rad.is_finite())
-}
-
 pub fn report_from_wire(report: &wire::ContactReport) -> ContactReport {
     ContactReport {
         auv: report.auv,

@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -17,7 +17,7 @@ use auvnet_science::agent::Mission;
 use auvnet_science::planner::Strategy;
 use auvnet_science::scenario::Scenario;
 use auvnet_science::ConfigError;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::watch;
 
 use crate::admission::{check_header, Reason, Rejections};
 use zenoh::sample::SampleKind;
@@ -104,6 +104,12 @@ impl ZenohArgs {
         if self.no_multicast_scouting {
             set("scouting/multicast/enabled", "false".to_owned())?;
         }
+        // No auvnet message is larger than the codec's limit: Zenoh need not reassemble
+        // anything larger (its default is 1 GiB) before the codec refuses it.
+        set(
+            "transport/link/rx/max_message_size",
+            (2 * auvnet_msgs::MAX_MESSAGE_BYTES).to_string(),
+        )?;
         Ok(config)
     }
 
@@ -269,30 +275,132 @@ impl Outbox {
 /// One event of a node's loop.
 #[derive(Debug)]
 pub enum Event {
-    /// A message arrived on `topic`.
+    /// A message arrived on `topic`, already checked at the door (see [`Inbound`]).
     Sample { topic: Topic, bytes: Vec<u8> },
     /// A node's liveliness token appeared (`alive`) or went away.
     Member { node: NodeName, alive: bool },
-    /// A key the node cannot parse (counted as malformed).
+    /// Kept for the shells' matches; the door counts bad keys itself and never queues them.
     BadKey(String),
 }
 
-/// A node's subscriptions and liveliness, merged into one stream of events. Samples wait
-/// in a queue of at most [`SAMPLE_QUEUE`] samples and [`SAMPLE_QUEUE_BYTES`] bytes; when it
-/// is full (a flood), new ones are dropped and counted rather than buffered without bound
-/// or blocking Zenoh's receive thread.
+/// A node's subscriptions and liveliness, merged into one stream of events.
+///
+/// Every sample is checked at the door, on Zenoh's receive thread, before it is queued: its
+/// key, the bounded decode of the whole message, its kind against the key, and the header
+/// against the run ([`crate::admission::check_header`]: the run, the key's rightful sender,
+/// the fleet's ids). What fails is counted by reason and never queued, so no flood of
+/// refused messages can push out the ones a node needs. What passes waits in a queue of
+/// its rightful sender's own, of at most [`SENDER_QUEUE`] samples and
+/// [`SENDER_QUEUE_BYTES`] bytes, served round robin: a sender that floods (a buggy peer)
+/// loses its own samples, not the others'. A node hears from at most fleet + 4 senders, so
+/// the queues hold at most (fleet + 4) x [`SENDER_QUEUE_BYTES`].
+///
 /// Liveliness is kept as the latest state of each member of the run (tokens of anybody
 /// else are counted and ignored), so a flood of token changes can neither grow memory nor
 /// starve the samples, and the last word on each member is never lost. Dropping it
 /// undeclares everything.
 pub struct Inbound {
-    samples: mpsc::Receiver<Event>,
-    queued_bytes: Arc<AtomicUsize>,
+    queue: Arc<FairQueue>,
+    door: Arc<Door>,
     membership: Arc<MembershipChanges>,
-    overflowed: Arc<AtomicU64>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     _members: zenoh::pubsub::Subscriber<()>,
     token: Option<zenoh::liveliness::LivelinessToken>,
+}
+
+/// Samples one sender may have waiting: far more than a lockstep scan produces.
+pub const SENDER_QUEUE: usize = 1024;
+
+/// Bytes of samples one sender may have waiting: four of the largest messages.
+pub const SENDER_QUEUE_BYTES: usize = 4 * auvnet_msgs::MAX_MESSAGE_BYTES;
+
+/// The counts of what the door refused.
+#[derive(Default)]
+struct Door {
+    counts: std::sync::Mutex<(DecodeStats, Rejections)>,
+    overflowed: AtomicU64,
+}
+
+impl Door {
+    fn refuse(&self, reason: Reason) {
+        self.lock().1.count(reason);
+    }
+
+    fn undecodable(&self, topic: &Topic, error: &auvnet_msgs::DecodeError) {
+        let failures = {
+            let mut counts = self.lock();
+            counts.0.count_failure(error.kind());
+            counts.0.failures()
+        };
+        // Logged at 1, 2, 4, 8, ... failures: a flood of garbage must not flood the log.
+        if failures.is_power_of_two() {
+            tracing::warn!(?topic, %error, failures, "dropped an undecodable message");
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, (DecodeStats, Rejections)> {
+        self.counts.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// One queue per rightful sender, served round robin.
+#[derive(Default)]
+struct FairQueue {
+    state: std::sync::Mutex<FairState>,
+    ready: tokio::sync::Notify,
+}
+
+#[derive(Default)]
+struct FairState {
+    senders: std::collections::BTreeMap<NodeName, SenderQueue>,
+    /// The sender served last.
+    last: Option<NodeName>,
+}
+
+#[derive(Default)]
+struct SenderQueue {
+    items: std::collections::VecDeque<(Topic, Vec<u8>)>,
+    bytes: usize,
+}
+
+impl FairQueue {
+    /// Queues a sample of `sender`'s; false if its queue is full.
+    fn push(&self, sender: &NodeName, topic: Topic, bytes: Vec<u8>) -> bool {
+        {
+            let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+            let queue = state.senders.entry(sender.clone()).or_default();
+            if queue.items.len() >= SENDER_QUEUE
+                || queue.bytes.saturating_add(bytes.len()) > SENDER_QUEUE_BYTES
+            {
+                return false;
+            }
+            queue.bytes += bytes.len();
+            queue.items.push_back((topic, bytes));
+        }
+        self.ready.notify_one();
+        true
+    }
+
+    /// The next sample, the senders taking turns.
+    fn pop(&self) -> Option<(Topic, Vec<u8>)> {
+        let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let names: Vec<NodeName> = state.senders.keys().cloned().collect();
+        let start = state
+            .last
+            .as_ref()
+            .and_then(|last| names.iter().position(|n| n == last))
+            .map_or(0, |i| i + 1);
+        for k in 0..names.len() {
+            let name = &names[(start + k) % names.len()];
+            let queue = state.senders.get_mut(name).expect("listed above");
+            if let Some((topic, bytes)) = queue.items.pop_front() {
+                queue.bytes -= bytes.len();
+                state.last = Some(name.clone());
+                return Some((topic, bytes));
+            }
+        }
+        None
+    }
 }
 
 /// The members' liveliness changes not yet handed to the node's loop: at most one per
@@ -311,14 +419,6 @@ impl MembershipChanges {
     }
 }
 
-/// Samples a node may have waiting: far more than a lockstep scan of a large fleet
-/// produces.
-pub const SAMPLE_QUEUE: usize = 4096;
-
-/// Bytes of samples a node may have waiting: 128 of the largest messages, far more than a
-/// scan of a large fleet.
-pub const SAMPLE_QUEUE_BYTES: usize = 128 * auvnet_msgs::MAX_MESSAGE_BYTES;
-
 fn topic_of(key: &str, run: &RunId) -> Option<Topic> {
     match Topic::parse(key) {
         Ok((r, topic)) if &r == run => Some(topic),
@@ -326,10 +426,28 @@ fn topic_of(key: &str, run: &RunId) -> Option<Topic> {
     }
 }
 
+/// The door's check of one sample: Ok with its rightful sender, or why it is refused.
+fn at_the_door(
+    bytes: &[u8],
+    topic: &Topic,
+    run: &RunId,
+    fleet: u32,
+) -> Result<NodeName, Result<auvnet_msgs::DecodeError, Reason>> {
+    let envelope = auvnet_msgs::decode_any(bytes).map_err(Ok)?;
+    if topic.message_kind() != Some(envelope.body.kind()) {
+        return Err(Ok(auvnet_msgs::DecodeError::WrongKind {
+            found: envelope.body.kind() as u8,
+            expected: topic.message_kind().unwrap_or(envelope.body.kind()),
+        }));
+    }
+    check_header(&envelope.header, topic, run, fleet).map_err(Err)?;
+    Ok(envelope.header.sender)
+}
+
 impl Inbound {
     /// Subscribes to the key expressions `keys` and the liveliness of the run's `members`,
     /// then declares `me`'s token: a peer that sees the token has seen the subscribers
-    /// first.
+    /// first. `fleet` is the number of AUVs (for the door's id check).
     pub async fn declare(
         session: &Session,
         run: &RunId,
@@ -337,47 +455,29 @@ impl Inbound {
         me: &NodeName,
         members: &BTreeSet<NodeName>,
     ) -> Result<Self, NodeError> {
-        let (tx, samples) = mpsc::channel(SAMPLE_QUEUE);
-        let overflowed = Arc::new(AtomicU64::new(0));
-        let queued_bytes = Arc::new(AtomicUsize::new(0));
+        let fleet = members.iter().filter(|m| m.auv_id().is_some()).count() as u32;
+        let queue = Arc::new(FairQueue::default());
+        let door = Arc::new(Door::default());
         let mut subscribers = Vec::new();
         for key in keys {
-            let tx = tx.clone();
             let run = run.clone();
-            let overflowed = overflowed.clone();
-            let queued = queued_bytes.clone();
+            let (queue, door) = (queue.clone(), door.clone());
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |sample| {
-                    let len = sample.payload().len();
-                    // Checked before the payload is copied: a flood of large messages is
-                    // refused at the door.
-                    if queued.fetch_add(len, Ordering::AcqRel).saturating_add(len)
-                        > SAMPLE_QUEUE_BYTES
-                    {
-                        queued.fetch_sub(len, Ordering::AcqRel);
-                        overflowed.fetch_add(1, Ordering::Relaxed);
+                    let Some(topic) = topic_of(sample.key_expr().as_str(), &run) else {
+                        door.refuse(Reason::UnexpectedKey);
                         return;
-                    }
-                    let key = sample.key_expr().as_str();
-                    let event = match topic_of(key, &run) {
-                        Some(topic) => Event::Sample {
-                            topic,
-                            bytes: sample.payload().to_bytes().into_owned(),
-                        },
-                        None => {
-                            // Only the key is kept.
-                            queued.fetch_sub(len, Ordering::AcqRel);
-                            Event::BadKey(key.to_owned())
+                    };
+                    let bytes = sample.payload().to_bytes();
+                    match at_the_door(&bytes, &topic, &run, fleet) {
+                        Ok(sender) => {
+                            if !queue.push(&sender, topic, bytes.into_owned()) {
+                                door.overflowed.fetch_add(1, Ordering::Relaxed);
+                            }
                         }
-                    };
-                    let kept = match &event {
-                        Event::Sample { bytes, .. } => bytes.len(),
-                        _ => 0,
-                    };
-                    if tx.try_send(event).is_err() {
-                        queued.fetch_sub(kept, Ordering::AcqRel);
-                        overflowed.fetch_add(1, Ordering::Relaxed);
+                        Err(Ok(error)) => door.undecodable(&topic, &error),
+                        Err(Err(reason)) => door.refuse(reason),
                     }
                 })
                 .await
@@ -415,43 +515,47 @@ impl Inbound {
             .await
             .map_err(zerr)?;
         Ok(Self {
-            samples,
-            queued_bytes,
+            queue,
+            door,
             membership: changes,
-            overflowed,
             _subscribers: subscribers,
             _members: members,
             token: Some(token),
         })
     }
 
-    /// The next event, a membership change first; `None` once the samples' source is gone.
+    /// The next event, a membership change first. Never ends while the node subscribes.
     pub async fn next(&mut self) -> Option<Event> {
         loop {
             if let Some((node, alive)) = self.membership.take() {
                 return Some(Event::Member { node, alive });
             }
+            if let Some((topic, bytes)) = self.queue.pop() {
+                return Some(Event::Sample { topic, bytes });
+            }
             tokio::select! {
                 biased;
-                _ = self.membership.changed.notified() => continue,
-                event = self.samples.recv() => {
-                    if let Some(Event::Sample { bytes, .. }) = &event {
-                        self.queued_bytes.fetch_sub(bytes.len(), Ordering::AcqRel);
-                    }
-                    return event;
-                }
+                _ = self.membership.changed.notified() => {}
+                _ = self.queue.ready.notified() => {}
             }
         }
     }
 
-    /// Samples dropped because the queue was full.
+    /// Samples dropped because their sender's queue was full.
     pub fn overflowed(&self) -> u64 {
-        self.overflowed.load(Ordering::Relaxed)
+        self.door.overflowed.load(Ordering::Relaxed)
     }
 
     /// Liveliness tokens seen of nodes that are not members of the run.
     pub fn strangers(&self) -> u64 {
         self.membership.strangers.load(Ordering::Relaxed)
+    }
+
+    /// Adds what the door refused to a node's own counts.
+    pub fn add_door_counts(&self, intake: &mut Intake) {
+        let counts = self.door.lock();
+        intake.decode.merge(&counts.0);
+        intake.rejected.absorb(&counts.1);
     }
 
     /// Takes this node's token down (the others see it gone).
@@ -466,6 +570,8 @@ impl Inbound {
 pub struct Intake {
     run: RunId,
     fleet: u32,
+    /// What numbers from the network may be.
+    pub plausible: crate::admission::Plausible,
     pub decode: DecodeStats,
     pub rejected: Rejections,
 }
@@ -475,6 +581,10 @@ impl Intake {
         Self {
             run: config.run.clone(),
             fleet: config.fleet().len() as u32,
+            plausible: crate::admission::Plausible::new(
+                &config.scenario.area,
+                config.scenario.sensor.clutter.max_range_m,
+            ),
             decode: DecodeStats::default(),
             rejected: Rejections::default(),
         }

@@ -19,7 +19,7 @@ use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, estimate_from_wire, finite_pose, link_stats_from_wire, pose_from_wire,
+    contacts_from_wire, estimate_from_wire, link_stats_from_wire, pose_from_wire,
     position_from_wire, state_from_wire,
 };
 use crate::net::{
@@ -137,11 +137,10 @@ pub async fn run(
                     }
                     Topic::Nav { auv } => {
                         if let Some(m) = intake.take::<wire::Nav>(&topic, &bytes) {
+                            let plausible = intake.plausible.pose(&m.body.pose);
                             if m.body.auv != auv {
                                 intake.refuse(Reason::WrongId);
-                            } else if !finite_pose(&m.body.pose) {
-                                intake.refuse(Reason::NotFinite);
-                            } else {
+                            } else if intake.admit(plausible).is_some() {
                                 recording.on_nav(auv, m.header.scan, pose_from_wire(m.body.pose));
                             }
                         }
@@ -200,6 +199,7 @@ pub async fn run(
         }
     }
     intake.rejected.absorb(recording.rejected());
+    inbound.add_door_counts(&mut intake);
     report.decode = intake.decode;
     report.rejected = intake.rejected;
     report.scans = recording.records().len() as u64;

@@ -63,6 +63,9 @@ pub struct Router {
     next: u64,
     /// (receiver, scan to fuse at) -> (sender, scan) of the reports delivered for it.
     due: BTreeMap<(u32, u64), Vec<(u32, u64)>>,
+    /// The senders of the last [`SCAN_SLACK`] decided scans (in the decision, or counted
+    /// late after it): a report of theirs for such a scan again is a duplicate.
+    heard: BTreeMap<u64, BTreeSet<u32>>,
 }
 
 impl Router {
@@ -78,6 +81,7 @@ impl Router {
             collecting: BTreeMap::new(),
             next: 1,
             due: BTreeMap::new(),
+            heard: BTreeMap::new(),
         }
     }
 
@@ -87,7 +91,14 @@ impl Router {
             return Err(Reason::WrongId);
         }
         if report.scan < self.next {
-            // Its scan was decided without it: lost to every peer, counted as late.
+            // Its scan was decided without it: lost to every peer, counted as late, once.
+            let heard = self
+                .heard
+                .get_mut(&report.scan)
+                .ok_or(Reason::OutOfWindow)?;
+            if !heard.insert(report.auv) {
+                return Err(Reason::Duplicate);
+            }
             self.link.count_missed(report.auv, BlockReason::Late);
             return Ok(Vec::new());
         }
@@ -143,6 +154,10 @@ impl Router {
     fn decide(&mut self, scan: u64, reports: BTreeMap<u32, ContactReport>, out: &mut Vec<Route>) {
         for r in reports.values() {
             self.positions[r.auv as usize] = r.pose.position;
+        }
+        self.heard.insert(scan, reports.keys().copied().collect());
+        while self.heard.len() as u64 > SCAN_SLACK {
+            self.heard.pop_first();
         }
         let transmissions: Vec<Transmission> = reports
             .values()
@@ -327,5 +342,31 @@ mod tests {
             })
             .collect();
         assert_eq!(to_1, vec![&real]);
+    }
+
+    /// A stale report replayed is counted late once, not once per replay, and one older
+    /// than the window is refused: the link counts stay those of the run.
+    #[test]
+    fn a_replayed_stale_report_is_counted_late_once() {
+        let t = Instant::now();
+        let mut r = router(LinkConfig::default(), 2);
+        r.on_report(report(0, 1), t).unwrap();
+        r.poll(t + WAIT);
+        for _ in 0..5 {
+            let _ = r.on_report(report(1, 1), t + WAIT);
+        }
+        assert_eq!(r.on_report(report(1, 1), t), Err(Reason::Duplicate));
+        assert_eq!(
+            r.on_report(report(0, 1), t),
+            Err(Reason::Duplicate),
+            "it was decided"
+        );
+        let c = r.counts()[&(1, 0)];
+        assert_eq!((c.sent, c.blocked(BlockReason::Late)), (1, 1));
+        for scan in 2..=(SCAN_SLACK + 2) {
+            r.on_report(report(0, scan), t).unwrap();
+            r.on_report(report(1, scan), t).unwrap();
+        }
+        assert_eq!(r.on_report(report(1, 1), t), Err(Reason::OutOfWindow));
     }
 }

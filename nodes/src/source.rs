@@ -126,6 +126,7 @@ pub async fn run(
     }
     report.misses = schedule.misses().clone();
     report.overflowed = inbound.overflowed();
+    inbound.add_door_counts(&mut intake);
     report.decode = intake.decode;
     report.rejected = intake.rejected;
     Ok(report)

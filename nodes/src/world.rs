@@ -11,7 +11,7 @@ use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
-use crate::convert::{contacts_to_wire, finite_pose, pose_from_wire, state_to_wire};
+use crate::convert::{contacts_to_wire, pose_from_wire, state_to_wire};
 use crate::net::{
     shutdown_requested, Event, Inbound, Intake, Membership, NodeConfig, NodeError, Outbox,
 };
@@ -80,8 +80,7 @@ pub async fn run(
                             intake.refuse(Reason::WrongId);
                             Vec::new()
                         }
-                        Some(nav) if !finite_pose(&nav.body.pose) => {
-                            intake.refuse(Reason::NotFinite);
+                        Some(nav) if intake.admit(intake.plausible.pose(&nav.body.pose)).is_none() => {
                             Vec::new()
                         }
                         Some(nav) => intake
@@ -146,6 +145,7 @@ pub async fn run(
         }
     }
     report.overflowed = inbound.overflowed();
+    inbound.add_door_counts(&mut intake);
     report.decode = intake.decode;
     report.rejected = intake.rejected;
     Ok(report)

@@ -41,6 +41,30 @@ pub(crate) fn positive(field: &str, value: f64) -> Result<(), ConfigError> {
     }
 }
 
+/// A positive number no larger than `max`: the bound keeps the clock, the figures and the
+/// acoustic tables' arithmetic within range (`what` says what the bound means).
+pub(crate) fn positive_at_most(
+    field: &str,
+    value: f64,
+    max: f64,
+    what: &str,
+) -> Result<(), ConfigError> {
+    positive(field, value)?;
+    if value > max {
+        return Err(ConfigError::new(
+            field,
+            format!("must be at most {max} ({what}), got {value}"),
+        ));
+    }
+    Ok(())
+}
+
+/// The fastest any vehicle of a scenario may go, m/s.
+pub const MAX_SPEED_MPS: f64 = 50.0;
+
+/// The longest scan period, s.
+pub const MAX_SCAN_PERIOD_S: f64 = 86_400.0;
+
 pub(crate) fn non_negative(field: &str, value: f64) -> Result<(), ConfigError> {
     if value.is_finite() && value >= 0.0 {
         Ok(())

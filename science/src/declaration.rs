@@ -42,8 +42,10 @@ impl Rule {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DeclarationConfig {
+    #[serde(default = "first")]
     pub rule: Rule,
     /// Presence must be strictly above this.
+    #[serde(default = "paper_threshold")]
     pub threshold: f64,
     /// M: consecutive scans above the threshold (`sustained`, `quorum`).
     #[serde(default = "one")]
@@ -51,6 +53,14 @@ pub struct DeclarationConfig {
     /// K: replicas above the threshold at the same scans (`quorum`).
     #[serde(default = "one")]
     pub replicas: usize,
+}
+
+fn first() -> Rule {
+    Rule::First
+}
+
+fn paper_threshold() -> f64 {
+    DEFAULT_DECLARATION_THRESHOLD
 }
 
 fn one<T: From<u8>>() -> T {
@@ -123,13 +133,26 @@ impl DeclarationConfig {
         }
     }
 
-    /// Parses [`DeclarationConfig::label`]'s form, at `threshold`.
+    /// [`DeclarationConfig::label`] with the threshold: `sustained:3@0.9`.
+    pub fn label_at(&self) -> String {
+        format!("{}@{}", self.label(), self.threshold)
+    }
+
+    /// Parses [`DeclarationConfig::label`]'s form, at `threshold` unless the text gives its
+    /// own (`sustained:3@0.9`).
     pub fn parse(text: &str, threshold: f64) -> Result<Self, String> {
         let number = |s: &str| -> Result<u64, String> {
             s.parse::<u64>()
                 .map_err(|_| format!("{text:?}: {s:?} is not a whole number"))
         };
-        let (name, params) = text.split_once(':').unwrap_or((text, ""));
+        let (text_rule, threshold) = match text.split_once('@') {
+            Some((rule, t)) => match t.parse::<f64>() {
+                Ok(t) if (0.0..1.0).contains(&t) => (rule, t),
+                _ => return Err(format!("{text:?}: {t:?} is not a threshold in [0, 1)")),
+            },
+            None => (text, threshold),
+        };
+        let (name, params) = text_rule.split_once(':').unwrap_or((text_rule, ""));
         let config = match (name, params) {
             ("first", "") => Self::default().at(threshold),
             ("sustained", m) if !m.is_empty() => Self {
@@ -314,5 +337,11 @@ mod tests {
             DeclarationConfig::parse("quorum:2x3", 0.5).unwrap().label(),
             "quorum:2x3"
         );
+        let at = DeclarationConfig::parse("sustained:3@0.9", 0.5).unwrap();
+        assert_eq!(
+            (at.threshold, at.label_at()),
+            (0.9, "sustained:3@0.9".to_string())
+        );
+        assert!(DeclarationConfig::parse("first@1.5", 0.5).is_err());
     }
 }

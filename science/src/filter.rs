@@ -313,11 +313,16 @@ impl BernoulliFilter {
         };
         let survivor_mass = self.target.survival_probability * q * staying;
         let predicted = (self.target.birth_probability * (1.0 - q) + survivor_mass).clamp(0.0, 1.0);
-        let births = if self.config.births > 0 {
+        let mut births = if self.config.births > 0 {
             self.draw_births(scan)
         } else {
             Vec::new()
         };
+        if self.config.births > 0 && births.is_empty() {
+            // No draw of the birth density landed inside (no uniform part, every contact's
+            // ellipse outside): a target can still appear, anywhere in the area.
+            births = self.uniform_states(scan, self.config.births);
+        }
         // Births carry p_b (1 - q) when there are any; without them the survivors carry the
         // whole density, as they would with a birth density equal to theirs.
         let birth_mass = if births.is_empty() {
@@ -327,18 +332,10 @@ impl BernoulliFilter {
         };
         let total = survivor_mass + birth_mass;
         if self.particles.is_empty() && births.is_empty() {
-            // Nothing left inside to carry a density (every survivor left, and no birth
-            // landed inside): start again from the prior, uniform over the area.
-            let mut rng = stream(self.seed, scan, Purpose::FilterRefill);
+            // Nothing left inside to carry a density (every survivor left, and there are
+            // no births): start again from the prior, uniform over the area.
             let n = self.config.particles;
-            self.particles = (0..n)
-                .map(|_| {
-                    state(
-                        self.area.sample_uniform(&mut rng),
-                        birth_velocity(&self.config, &mut rng),
-                    )
-                })
-                .collect();
+            self.particles = self.uniform_states(scan, n);
             self.weights = vec![1.0 / n as f64; n];
             return predicted;
         }
@@ -364,6 +361,20 @@ impl BernoulliFilter {
             self.weights.resize(self.particles.len(), w);
         }
         predicted
+    }
+
+    /// `count` states uniform over the area with birth velocities, from the stream kept for
+    /// the cases where nothing else can carry the density.
+    fn uniform_states(&self, scan: u64, count: usize) -> Vec<State> {
+        let mut rng = stream(self.seed, scan, Purpose::FilterRefill);
+        (0..count)
+            .map(|_| {
+                state(
+                    self.area.sample_uniform(&mut rng),
+                    birth_velocity(&self.config, &mut rng),
+                )
+            })
+            .collect()
     }
 
     /// The birth particles of `scan`: drawn at the previous scan from its contacts (both

@@ -7,7 +7,7 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{positive, ConfigError};
+use crate::config::ConfigError;
 use crate::detection::{sanitized_probability, DetectionModel};
 use crate::filter::Posterior;
 use crate::geometry::{wrap_angle, Area, Vec2};
@@ -45,7 +45,12 @@ impl PlannerConfig {
             return Err(ConfigError::new("speeds_mps", "needs at least one speed"));
         }
         for (i, &v) in self.speeds_mps.iter().enumerate() {
-            positive(&format!("speeds_mps[{i}]"), v)?;
+            crate::config::positive_at_most(
+                &format!("speeds_mps[{i}]"),
+                v,
+                crate::config::MAX_SPEED_MPS,
+                "faster than any vehicle",
+            )?;
         }
         if self.heading_changes_deg.is_empty() {
             return Err(ConfigError::new(

@@ -156,8 +156,6 @@ pub struct ReportConfig {
     pub on_target_radius_m: Option<f64>,
 }
 
-
-
 /// One AUV of the fleet.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -231,7 +229,13 @@ impl Scenario {
         };
         let within = |e: ConfigError| e.within("fleet");
         positive("ring_radius_m", fleet.ring_radius_m).map_err(within)?;
-        positive("speed_mps", fleet.speed_mps).map_err(within)?;
+        crate::config::positive_at_most(
+            "speed_mps",
+            fleet.speed_mps,
+            crate::config::MAX_SPEED_MPS,
+            "faster than any vehicle",
+        )
+        .map_err(within)?;
         let Some(size) = fleet.size else {
             return Ok(());
         };
@@ -343,7 +347,13 @@ impl Scenario {
         let terrain = self.terrain();
         for (i, auv) in self.auvs.iter().enumerate() {
             let within = |e: ConfigError| e.within(&format!("auv[{i}]"));
-            positive("speed_mps", auv.speed_mps).map_err(within)?;
+            crate::config::positive_at_most(
+                "speed_mps",
+                auv.speed_mps,
+                crate::config::MAX_SPEED_MPS,
+                "faster than any vehicle",
+            )
+            .map_err(within)?;
             if !auv.heading_deg.is_finite() {
                 return Err(within(ConfigError::new("heading_deg", "must be finite")));
             }
@@ -434,7 +444,13 @@ impl TruthConfig {
                 speed_mps,
                 waypoints_m,
             } => {
-                positive("speed_mps", *speed_mps).map_err(|e| e.within("track"))?;
+                crate::config::positive_at_most(
+                    "speed_mps",
+                    *speed_mps,
+                    crate::config::MAX_SPEED_MPS,
+                    "faster than any vehicle",
+                )
+                .map_err(|e| e.within("track"))?;
                 if waypoints_m.is_empty() {
                     return Err(ConfigError::new(
                         "track.waypoints_m",

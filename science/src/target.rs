@@ -47,7 +47,12 @@ pub struct TargetModel {
 
 impl TargetModel {
     pub fn validate(&self) -> Result<(), ConfigError> {
-        positive("scan_period_s", self.scan_period_s)?;
+        crate::config::positive_at_most(
+            "scan_period_s",
+            self.scan_period_s,
+            crate::config::MAX_SCAN_PERIOD_S,
+            "a day between pings",
+        )?;
         positive("process_noise", self.process_noise)?;
         probability("birth_probability", self.birth_probability)?;
         probability("survival_probability", self.survival_probability)?;

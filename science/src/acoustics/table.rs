@@ -197,8 +197,10 @@ impl TabulatedDetection {
 /// Linear interpolation in `entries` at fractional index `x`, None past the end.
 #[inline(always)]
 fn interpolate(entries: &[Entry], x: f64) -> Option<Interpolated> {
+    // `x as usize` saturates, and i + 2 must not overflow: a leg of 1e30 m (a bogus pose)
+    // is past the end like any other.
     let i = x as usize;
-    let pair = entries.get(i..i + 2)?;
+    let pair = entries.get(i..i.checked_add(2)?)?;
     let f = x - i as f64;
     let lerp = |a: f32, b: f32| f64::from(a) + f * (f64::from(b) - f64::from(a));
     let (a, b) = (pair[0], pair[1]);

@@ -408,15 +408,32 @@ fn births_after(receiver: Vec2, contact: Contact) -> (Vec<State>, Vec<f64>, f64)
 #[test]
 fn a_contact_whose_ellipse_misses_the_area_gives_no_birth() {
     // A 20 km monostatic range from the middle: the circle of radius 10 km lies wholly
-    // outside the 10 km square.
-    let (births, _, _) = births_after(
+    // outside the 10 km square. With no uniform part, no draw of the birth density lands
+    // inside: a target can still appear, so the births fall back to uniform over the area,
+    // none of them near that contact's circle.
+    let (births, weights, q) = births_after(
         Vec2::new(5000.0, 5000.0),
         Contact {
             range_m: 20_000.0,
             bearing_rad: 0.7,
         },
     );
-    assert!(births.is_empty(), "{} births", births.len());
+    assert_eq!(births.len(), 1000);
+    assert!(births.iter().all(|x| area().contains(position(x))));
+    // Uniform over the 10 km square: a mean near its middle and a spread of about
+    // 10 km / sqrt(12) = 2.9 km per axis.
+    let n = births.len() as f64;
+    let mean = births.iter().map(position).sum::<Vec2>() / n;
+    let sd_x = (births.iter().map(|x| (x[0] - mean.x).powi(2)).sum::<f64>() / n).sqrt();
+    assert!(
+        (mean - Vec2::new(5000.0, 5000.0)).norm() < 300.0,
+        "{mean:?}"
+    );
+    assert!((sd_x - 2887.0).abs() < 200.0, "{sd_x}");
+    let model = target_model();
+    let birth_mass = model.birth_probability * (1.0 - q);
+    let expected = birth_mass / (birth_mass + model.survival_probability * q);
+    assert!((weights.iter().sum::<f64>() - expected).abs() < 1e-12);
 }
 
 #[test]
