@@ -164,6 +164,56 @@ async fn forged_messages_neither_end_nor_move_nor_shadow_the_run() {
             envelope(&run, NodeName::auv(1), scan, report),
         ));
     }
+    // The largest messages there are, under names not their keys' rightful senders, and
+    // bytes of the codec's largest size that decode to nothing: refused at the door, they
+    // must not crowd out one rightful message.
+    let full = vec![
+        Contact {
+            range_m: 9000.0,
+            bearing_rad: 1.0,
+        };
+        auvnet_msgs::MAX_CONTACTS
+    ];
+    for auv in 0..2 {
+        forged.push((
+            Topic::Contacts { auv },
+            envelope(
+                &run,
+                stranger.clone(),
+                2,
+                auvnet_msgs::Contacts {
+                    auv,
+                    contacts: full.clone(),
+                },
+            ),
+        ));
+        forged.push((
+            Topic::LinkReport {
+                from: 1 - auv,
+                to: auv,
+            },
+            envelope(
+                &run,
+                NodeName::auv(1 - auv),
+                2,
+                ContactReport {
+                    scan: 2,
+                    auv: 1 - auv,
+                    contacts: full.clone(),
+                    ..Default::default()
+                },
+            ),
+        ));
+        for topic in [
+            Topic::Report { auv },
+            Topic::LinkReport {
+                from: 1 - auv,
+                to: auv,
+            },
+        ] {
+            forged.push((topic, vec![0xA5; auvnet_msgs::MAX_MESSAGE_BYTES]));
+        }
+    }
     let done = Arc::new(AtomicBool::new(false));
     let sender = {
         let done = done.clone();
@@ -215,6 +265,14 @@ async fn forged_messages_neither_end_nor_move_nor_shadow_the_run() {
     assert!(rejected(&channel, "WrongSender") > 0, "{channel}");
     let auv = final_report(&dir, "auv-0");
     assert!(rejected(&auv, "WrongSender") > 0, "{auv}");
+    // The garbage reached the AUVs' and the channel's doors and was counted there.
+    for node in ["auv-0", "auv-1", "channel"] {
+        let report = final_report(&dir, node);
+        assert!(
+            decode_failures(&report) > 0,
+            "{node} counted no undecodable message: {report}"
+        );
+    }
     for node in ["source", "world", "channel", "recorder", "auv-0", "auv-1"] {
         assert!(!log_of(&dir, node).contains("panicked"), "{node} panicked");
     }

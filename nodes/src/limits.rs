@@ -51,6 +51,15 @@ pub const MAX_PING_PERIOD: Duration = Duration::from_secs(7 * 24 * 3600);
 /// The longest per-scan deadline, milliseconds (a week).
 pub const MAX_SCAN_DEADLINE_MS: u64 = 7 * 24 * 3600 * 1000;
 
+/// The largest clutter mean whose worst scan (the mean, [`CLUTTER_SIGMAS`] standard
+/// deviations and the target's contact) fits a contact message: the root of
+/// lambda + s sqrt(lambda) + 1 = MAX_CONTACTS.
+pub fn max_clutter_mean() -> f64 {
+    let s = CLUTTER_SIGMAS;
+    let root = (-s + (s * s + 4.0 * (MAX_CONTACTS as f64 - 1.0)).sqrt()) / 2.0;
+    root * root
+}
+
 /// Refuses a scenario whose messages the wire cannot carry, naming the setting.
 pub fn check_wire_limits(scenario: &Scenario) -> Result<(), ConfigError> {
     let fleet = scenario.auvs.len();
@@ -85,7 +94,8 @@ pub fn check_wire_limits(scenario: &Scenario) -> Result<(), ConfigError> {
         return Err(ConfigError::new(
             "sensor.clutter.mean_count",
             format!(
-                "a contact message carries at most {MAX_CONTACTS} contacts, and a mean of {lambda} clutter contacts a scan would overflow it (at most about 730)"
+                "a contact message carries at most {MAX_CONTACTS} contacts, and a mean of {lambda} clutter contacts a scan would overflow it (at most {:.2})",
+                max_clutter_mean()
             ),
         ));
     }
@@ -188,6 +198,16 @@ mod tests {
             "{clutter}"
         );
         assert_eq!(with(&[("sensor.clutter.mean_count", "700")]), Ok(()));
+        // The limit the message states is the one applied.
+        let limit = max_clutter_mean();
+        assert!((749.0..750.0).contains(&limit), "{limit}");
+        assert_eq!(
+            with(&[("sensor.clutter.mean_count", &format!("{}", limit - 1e-6))]),
+            Ok(())
+        );
+        let over =
+            with(&[("sensor.clutter.mean_count", &format!("{}", limit + 1e-6))]).unwrap_err();
+        assert!(over.ends_with("(at most 749.27)"), "{over}");
         let horizon = with(&[("planner.cnet_horizon_scans", "300")]).unwrap_err();
         assert!(
             horizon.starts_with("planner.cnet_horizon_scans: a plan message"),

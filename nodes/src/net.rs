@@ -827,6 +827,31 @@ mod tests {
     }
 
     #[test]
+    fn a_flooding_sender_fills_its_own_queue_and_never_delays_the_others() {
+        let queue = FairQueue::default();
+        let (flooder, other) = (NodeName::auv(1), NodeName::channel());
+        let pushed = (0..3 * SENDER_QUEUE)
+            .filter(|_| queue.push(&flooder, Topic::Report { auv: 1 }, vec![0; 16]))
+            .count();
+        assert_eq!(
+            pushed, SENDER_QUEUE,
+            "the flooder's queue is bounded in samples"
+        );
+        assert!(queue.push(&other, Topic::LinkStats, vec![1]));
+        // The other sender's sample comes within the first two, not after the flood.
+        let first_two: Vec<Topic> = (0..2).map(|_| queue.pop().unwrap().0).collect();
+        assert!(first_two.contains(&Topic::LinkStats), "{first_two:?}");
+        let rest = std::iter::from_fn(|| queue.pop()).count();
+        assert_eq!(rest, SENDER_QUEUE - 1);
+        // Bounded in bytes too: four of the largest messages, then no more.
+        let big = vec![0; auvnet_msgs::MAX_MESSAGE_BYTES];
+        let taken = (0..8)
+            .filter(|_| queue.push(&flooder, Topic::Report { auv: 1 }, big.clone()))
+            .count();
+        assert_eq!(taken, SENDER_QUEUE_BYTES / auvnet_msgs::MAX_MESSAGE_BYTES);
+    }
+
+    #[test]
     fn membership_completes_once_with_everybody() {
         let a = NodeName::auv(0);
         let mut m = Membership::new([a.clone(), NodeName::source()].into_iter().collect());

@@ -225,6 +225,9 @@ pub async fn run(
             scans = report.scans,
             ended,
             incomplete = ?report.incomplete_scans,
+            undecodable = report.decode.failures(),
+            rejected = ?report.rejected,
+            overflowed = inbound.overflowed(),
             "stopped before the run was complete: nothing written"
         );
     }

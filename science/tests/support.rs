@@ -1,7 +1,9 @@
 //! The surveillance area is the target's support (issue: the posterior leaking out of the
 //! area): on the default scenario, for every strategy and ten seeds, no particle of any
 //! replica lies outside the area at any scan, and the posterior spread stays within what a
-//! density on the area can have.
+//! density on the area can have. The same under a lossy, slow link, where late reports
+//! are folded in by re-running the filter from a stored past scan (out-of-sequence
+//! processing): the re-runs keep the support too.
 
 use std::sync::Arc;
 
@@ -12,13 +14,21 @@ use auvnet_science::scenario::Scenario;
 use auvnet_science::target::position;
 
 fn no_mass_leaves_the_area(strategy: Strategy) {
-    let scenario = Scenario::default_collab13(&[]).unwrap();
+    no_mass_leaves_the_area_of(strategy, &[], 1..=10);
+}
+
+fn no_mass_leaves_the_area_of(
+    strategy: Strategy,
+    overrides: &[(&str, &str)],
+    seeds: std::ops::RangeInclusive<u64>,
+) {
+    let scenario = Scenario::default_collab13(overrides).unwrap();
     let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
     let area = scenario.area;
     // The largest standard deviation of any distribution on an interval of length w is
     // w / 2 (half the mass at each end).
     let (sd_x_max, sd_y_max) = (area.width_m() / 2.0, area.height_m() / 2.0);
-    for seed in 1..=10 {
+    for seed in seeds {
         let mut scans = 0;
         run_observed(
             &scenario,
@@ -79,4 +89,18 @@ fn ncnet_keeps_every_particle_inside_the_area() {
 #[test]
 fn coordinated_keeps_every_particle_inside_the_area() {
     no_mass_leaves_the_area(Strategy::Coordinated);
+}
+
+/// 40% loss, and every report that gets through a scan late (1000 bit/s, 0.5 s deadline):
+/// the out-of-sequence re-runs of every replica.
+#[test]
+fn out_of_sequence_re_runs_keep_every_particle_inside_the_area() {
+    let lossy = [
+        ("link.drop_percentage", "40"),
+        ("link.update_deadline_s", "0.5"),
+        ("link.acoustic.bit_rate_bps", "1000"),
+        ("link.out_of_sequence_depth", "3"),
+    ];
+    no_mass_leaves_the_area_of(Strategy::Cmnet, &lossy, 1..=3);
+    no_mass_leaves_the_area_of(Strategy::Ncnet, &lossy, 1..=3);
 }

@@ -292,3 +292,20 @@ pub fn stop_all(fleet: &mut Fleet) {
         }
     }
 }
+
+/// The undecodable messages a node's final report counts (every `DecodeStats` field but
+/// `decoded`).
+pub fn decode_failures(report: &str) -> u64 {
+    let Some(start) = report.find("DecodeStats {") else {
+        return 0;
+    };
+    let stats = &report[start..];
+    let stats = &stats[..stats.find('}').unwrap_or(stats.len())];
+    stats
+        .trim_start_matches("DecodeStats {")
+        .split(',')
+        .filter_map(|field| field.split_once(':'))
+        .filter(|(name, _)| name.trim() != "decoded")
+        .filter_map(|(_, n)| n.trim().parse::<u64>().ok())
+        .sum()
+}

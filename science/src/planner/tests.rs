@@ -321,3 +321,58 @@ fn bad_planner_settings_name_the_field() {
     c.heading_changes_deg.clear();
     assert_eq!(c.validate().unwrap_err().field, "heading_changes_deg");
 }
+
+/// The surveillance area is the target's support in the prediction too: particles at the
+/// east edge sailing east leave it within a few scans, and every one that leaves is gone
+/// from then on, so that what is left stands for the mass still inside (each survivor one
+/// `drawn`-th of the density, the leavers an absent target).
+#[test]
+fn predicted_particles_that_leave_the_area_are_dropped_for_good() {
+    let area = Area::new(0.0, 10_000.0, 0.0, 10_000.0).unwrap();
+    // A cloud 100-280 m inside the east edge, heading east at 5 m/s (300 m a scan).
+    let particles: Vec<State> = (0..100)
+        .map(|i| State::new(9_720.0 + (i % 10) as f64 * 20.0, 5.0, 5_000.0, 0.0))
+        .collect();
+    let weights = vec![0.01; 100];
+    let horizon = 10;
+    let density = PredictedDensity::new(
+        posterior(&particles, &weights),
+        &target_model(),
+        &area,
+        400,
+        horizon,
+        1,
+        1,
+    );
+    assert_eq!(density.drawn(), 400);
+    let survivors: Vec<usize> = (0..horizon).map(|n| density.states(n).len()).collect();
+    assert!(
+        survivors.windows(2).all(|w| w[1] <= w[0]),
+        "a leaver came back: {survivors:?}"
+    );
+    assert!(
+        survivors[0] < 400 && survivors[horizon - 1] < 40,
+        "{survivors:?}"
+    );
+    for n in 0..horizon {
+        assert!(density
+            .states(n)
+            .iter()
+            .all(|x| area.contains(crate::target::position(x))));
+    }
+    // The same cloud in the middle of the area keeps (nearly) all of it.
+    let inside: Vec<State> = particles
+        .iter()
+        .map(|x| State::new(x[0] - 5_000.0, 0.0, x[2], 0.0))
+        .collect();
+    let kept = PredictedDensity::new(
+        posterior(&inside, &weights),
+        &target_model(),
+        &area,
+        400,
+        horizon,
+        1,
+        1,
+    );
+    assert_eq!(kept.states(horizon - 1).len(), 400);
+}
