@@ -304,6 +304,8 @@ fn absurd_scenario_values_are_refused_naming_their_field() {
             vec!["--set", "planner.heading_changes_deg=[1e-300]"],
             "planner.heading_changes_deg[0]",
         ),
+        (vec!["--set", "area.x_max_m=1e300"], "area.x_max_m"),
+        (vec!["--set", "area.y_max_m=1e9"], "area.y_max_m"),
     ] {
         let output = auvnet()
             .arg("run")

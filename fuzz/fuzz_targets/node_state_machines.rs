@@ -8,7 +8,10 @@
 //! - the schedule pings in order, never beyond the run, and never a scan more than one
 //!   ahead of what the slowest live AUV said it is done with, unless its deadline passed;
 //! - the world draws contacts only for a scan pinged and an AUV of the fleet;
-//! - the recording keeps at most one row per scan of the run.
+//! - the recording releases rows in scan order, one per scan of the run at most.
+//!
+//! The router runs on a lossy, slow acoustic link (late deliveries, drops, collisions); the
+//! recording waits for one AUV, so that the events the input holds can complete rows.
 #![no_main]
 
 use std::time::{Duration, Instant};
@@ -20,6 +23,9 @@ use auvnet_nodes::routing::{Route, Router};
 use auvnet_nodes::schedule::{Action, Schedule};
 use auvnet_nodes::sensing::{Sensing, WorldTask};
 use auvnet_science::agent::ContactReport;
+use auvnet_science::filter::ScanEstimate;
+use auvnet_science::target::State;
+use nalgebra::Matrix4;
 use auvnet_science::link::{LinkConfig, LinkModel};
 use auvnet_science::planner::Pose;
 use auvnet_science::sensor::Contact;
@@ -93,13 +99,14 @@ fuzz_target!(|data: &[u8]| {
     let mut now = start;
     let fleet = 0..FLEET;
     let starts = (0..FLEET).map(|a| Vec2::new(f64::from(a) * 100.0, 0.0)).collect();
-    let link = LinkModel::new(LinkConfig::default(), FLEET as usize, 1, 60.0).expect("default link");
+    let link = LinkModel::new(lossy_link(), FLEET as usize, 1, 60.0).expect("a valid link");
     let mut router = Router::new(link, starts, DEADLINE);
     let depth = 3;
     let mut inbox = Inbox::new(0, fleet.clone(), DEADLINE, depth);
     let mut schedule = Schedule::new(SCANS, DEADLINE, fleet.clone());
     let mut sensing = Sensing::new(SCANS, fleet.clone());
-    let mut recording = Recording::new(SCANS, fleet.clone(), true, &[5, 10]);
+    let mut recording = Recording::new(SCANS, [0], false, &[2]);
+    let mut rows = 0usize;
 
     let mut released = 0u64;
     let mut pinged = 0u64;
@@ -180,10 +187,35 @@ fuzz_target!(|data: &[u8]| {
                     .collect();
                 recording.on_contacts(auv, scan, contacts);
             }
-            14 => {
-                let (auv, scan, cost) = (input.id(), input.u64(), input.f64());
-                recording.on_plan(auv, scan, cost);
-            }
+            14 => match input.u8() % 3 {
+                0 => {
+                    let (auv, scan, cost) = (input.id(), input.u64(), input.f64());
+                    recording.on_plan(auv, scan, cost);
+                }
+                1 => {
+                    let scan = input.u64();
+                    let target = (input.u8() % 2 == 0)
+                        .then(|| State::new(input.f64(), 0.0, input.f64(), 0.0));
+                    let hits: Vec<(u32, usize)> = (0..input.u8() % 3)
+                        .map(|_| (input.id(), usize::from(input.u8())))
+                        .collect();
+                    recording.on_truth(scan, target, hits);
+                }
+                _ => {
+                    let auv = input.id();
+                    let estimate = ScanEstimate {
+                        scan: input.u64(),
+                        presence: input.f64(),
+                        predicted_presence: input.f64(),
+                        mean: State::new(input.f64(), 0.0, input.f64(), 0.0),
+                        covariance: Matrix4::identity(),
+                        effective_sample_size: input.f64(),
+                        log_likelihood_ratio: input.f64(),
+                        mass_outside_area: 0.0,
+                    };
+                    recording.on_summary(auv, estimate);
+                }
+            },
             _ => {
                 let (auv, scan, presence) = (input.id(), input.u64(), input.f64());
                 let positions = (0..input.u8() % 3)
@@ -230,11 +262,40 @@ fuzz_target!(|data: &[u8]| {
             Action::Finished | Action::Wait(_) => {}
         }
         assert_eq!(schedule.pinged(), pinged);
-        assert!(recording.records().len() as u64 <= SCANS);
+        rows = check_rows(&recording, rows);
     }
     let _ = recording.finish();
-    assert!(recording.records().len() as u64 <= SCANS);
+    check_rows(&recording, rows);
 });
+
+/// Rows come out in scan order from scan 1, one per scan, never beyond the run; the rows
+/// already out never change. Returns how many there are.
+fn check_rows(recording: &Recording, before: usize) -> usize {
+    let records = recording.records();
+    assert!(records.len() >= before, "a released row went away");
+    for (i, record) in records.iter().enumerate() {
+        assert_eq!(record.scan, i as u64 + 1, "rows out of order");
+    }
+    assert!(records.len() as u64 <= SCANS, "rows beyond the run");
+    records.len()
+}
+
+/// 40% loss, a 1000 bit/s half-duplex modem and a 0.5 s deadline: most reports arrive a
+/// scan late, some collide, some are lost.
+fn lossy_link() -> LinkConfig {
+    let mut link: LinkConfig = toml::from_str(
+        r#"
+        drop_percentage = 40.0
+        update_deadline_s = 0.5
+        out_of_sequence_depth = 3
+        [acoustic]
+        bit_rate_bps = 1000.0
+        "#,
+    )
+    .expect("a valid link table");
+    link.comms_range = Some(8_000.0);
+    link
+}
 
 fn check_routes(routes: &[Route]) {
     for route in routes {

@@ -90,8 +90,15 @@ pub struct Rejections {
 
 impl Rejections {
     pub fn count(&mut self, reason: Reason) {
-        let n = self.counts.entry(reason).or_insert(0);
-        *n = n.saturating_add(1);
+        self.add(reason, 1);
+    }
+
+    /// Counts `n` messages refused for `reason`.
+    pub fn add(&mut self, reason: Reason, n: u64) {
+        if n > 0 {
+            let slot = self.counts.entry(reason).or_insert(0);
+            *slot = slot.saturating_add(n);
+        }
     }
 
     /// Counts `result`'s reason if it is an error; true if it is Ok.

@@ -50,8 +50,9 @@ pub struct AuvReport {
     pub overflowed: u64,
     /// Messages refused, by reason.
     pub rejected: Rejections,
-    /// Non-finite contacts left out of the world's lists (not the whole list).
-    pub non_finite_contacts: u64,
+    /// Contacts left out of the world's lists (not the whole list) as not finite or not
+    /// plausible; each also counted `implausible` in `rejected`.
+    pub implausible_contacts: u64,
 }
 
 /// Runs AUV `config.auv` until it has fused the last scan and the recorder is gone, or
@@ -169,7 +170,9 @@ pub async fn run(
                         .into_iter()
                         .filter(|c| intake.plausible.contact(c).is_ok())
                         .collect();
-                    report.non_finite_contacts += (heard - finite.len()) as u64;
+                    let left_out = (heard - finite.len()) as u64;
+                    report.implausible_contacts += left_out;
+                    intake.rejected.add(Reason::Implausible, left_out);
                     let own = ContactReport {
                         auv: id,
                         scan,

@@ -32,7 +32,7 @@ pub enum NodeError {
     ZenohConfig { key: String, reason: String },
     #[error(transparent)]
     Load(#[from] crate::limits::LoadError),
-    #[error("{0}")]
+    #[error(transparent)]
     Config(#[from] ConfigError),
     #[error("name: {0}")]
     Name(#[from] NameError),
@@ -556,6 +556,7 @@ impl Inbound {
         let counts = self.door.lock();
         intake.decode.merge(&counts.0);
         intake.rejected.absorb(&counts.1);
+        intake.rejected.add(Reason::Overflow, self.overflowed());
     }
 
     /// Takes this node's token down (the others see it gone).

@@ -12,7 +12,9 @@
 //! inside. The birth density of SPEC section 3 (the previous scan's contacts inverted onto
 //! their bistatic ellipses, plus a uniform part) is truncated to the area and renormalised:
 //! births that land outside are dropped and the others share p_b (1 - q), so a contact
-//! whose ellipse misses the area gives no birth. Without this, mass pushed out of the area
+//! whose ellipse misses the area gives no birth. Should no draw land inside at all (no
+//! uniform part, and every contact's ellipse outside or missed by chance), the births are
+//! drawn uniformly over the area instead: a target must still be able to appear. Without this, mass pushed out of the area
 //! by the motion model or born on far ellipses would sit where P_D is about 0, where no
 //! missed detection ever takes it away, and the reported presence would be mostly that of
 //! a target outside the area. The planner's prediction ([`crate::planner`]) uses the same
@@ -381,7 +383,8 @@ impl BernoulliFilter {
     /// sides of a line array) or uniformly over the area, then moved one scan. The birth
     /// density is truncated to the area: draws that land outside it are dropped, which
     /// leaves the kept ones equally weighted samples of the truncated, renormalised density
-    /// (a contact whose ellipse misses the area gives no birth at all).
+    /// (a contact whose ellipse misses the area gives no birth at all; see the module docs
+    /// for when no draw lands inside).
     fn draw_births(&self, scan: u64) -> Vec<State> {
         let mut rng = stream(self.seed, scan, Purpose::FilterBirth);
         let sources: Vec<(&ReceiverScan, &Contact)> = self

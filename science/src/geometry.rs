@@ -78,6 +78,10 @@ pub fn fast_atan2(y: f64, x: f64) -> f64 {
     }
 }
 
+/// The longest side a surveillance area may have: 1000 km, far beyond any sonar's reach
+/// and any modem's, and small enough that every table over its diagonal fits in memory.
+pub const MAX_AREA_SIDE_M: f64 = 1.0e6;
+
 /// An axis-aligned rectangle: where the target is searched for and uniform births land.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -121,6 +125,16 @@ impl Area {
                 "y_max_m",
                 format!("must exceed y_min_m ({} <= {})", self.y_max_m, self.y_min_m),
             ));
+        }
+        for (field, side) in [("x_max_m", self.width_m()), ("y_max_m", self.height_m())] {
+            if !(side <= MAX_AREA_SIDE_M) {
+                return Err(ConfigError::new(
+                    field,
+                    format!(
+                        "the area's side is {side} m, at most {MAX_AREA_SIDE_M} m (the acoustic tables and the link cover the area's diagonal)"
+                    ),
+                ));
+            }
         }
         Ok(())
     }

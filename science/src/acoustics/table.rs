@@ -78,7 +78,17 @@ impl TabulatedDetection {
         positive("max_range_m", max_range_m)?;
         let step_m = (exact.waveguide().depth_m / STEPS_PER_DEPTH).clamp(MIN_STEP_M, MAX_STEP_M);
         // One entry beyond max_range_m so that its interpolation interval exists.
-        let count = (max_range_m / step_m).ceil() as usize + 2;
+        // Compared before the cast: a huge range must be refused, not saturate and wrap.
+        let entries = (max_range_m / step_m).ceil() + 2.0;
+        if !(entries <= MAX_ENTRIES as f64) {
+            return Err(ConfigError::new(
+                "max_range_m",
+                format!(
+                    "{max_range_m} m needs {entries} table entries at {step_m} m steps (at most {MAX_ENTRIES})"
+                ),
+            ));
+        }
+        let count = entries as usize;
         if count > MAX_ENTRIES {
             return Err(ConfigError::new(
                 "max_range_m",

@@ -406,7 +406,7 @@ fn births_after(receiver: Vec2, contact: Contact) -> (Vec<State>, Vec<f64>, f64)
 }
 
 #[test]
-fn a_contact_whose_ellipse_misses_the_area_gives_no_birth() {
+fn a_contact_whose_ellipse_misses_the_area_gives_no_birth_near_it() {
     // A 20 km monostatic range from the middle: the circle of radius 10 km lies wholly
     // outside the 10 km square. With no uniform part, no draw of the birth density lands
     // inside: a target can still appear, so the births fall back to uniform over the area,
