@@ -127,7 +127,7 @@ impl Area {
             ));
         }
         for (field, side) in [("x_max_m", self.width_m()), ("y_max_m", self.height_m())] {
-            if !(side <= MAX_AREA_SIDE_M) {
+            if side.is_nan() || side > MAX_AREA_SIDE_M {
                 return Err(ConfigError::new(
                     field,
                     format!(

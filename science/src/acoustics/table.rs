@@ -80,7 +80,7 @@ impl TabulatedDetection {
         // One entry beyond max_range_m so that its interpolation interval exists.
         // Compared before the cast: a huge range must be refused, not saturate and wrap.
         let entries = (max_range_m / step_m).ceil() + 2.0;
-        if !(entries <= MAX_ENTRIES as f64) {
+        if entries.is_nan() || entries > MAX_ENTRIES as f64 {
             return Err(ConfigError::new(
                 "max_range_m",
                 format!(
