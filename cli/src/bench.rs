@@ -206,7 +206,7 @@ pub fn filter(args: &FilterBenchArgs) -> Result<()> {
         presence_mean_last50: presence / 50.0,
         declared_scan: declaration::declaration_scan(
             estimates.iter().map(|e| (e.scan, e.presence)),
-            declaration::DEFAULT_DECLARATION_THRESHOLD,
+            declaration::PAPER_DECLARATION_THRESHOLD,
         ),
         particles: args.particles,
         births: args.births,

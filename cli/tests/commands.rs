@@ -326,8 +326,16 @@ fn absurd_scenario_values_are_refused_naming_their_field() {
     }
 }
 
-/// A threshold below q_0 = 0.5, so that some twins declare within a short run.
-const LOW_THRESHOLD: [&str; 2] = ["--set", "declaration.threshold=0.4"];
+/// The paper's rule at a threshold below q_0 = 0.5, so that some twins declare within a
+/// short run.
+const LOW_THRESHOLD: [&str; 6] = [
+    "--set",
+    "declaration.rule=first",
+    "--set",
+    "declaration.scans=1",
+    "--set",
+    "declaration.threshold=0.4",
+];
 
 /// With no target and fixed seeds, the false declarations `sweep --absent` reports equal a
 /// count made directly from each twin run's scans.csv (the first scan at which any replica's

@@ -16,8 +16,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{probability, ConfigError};
 
-/// The default declaration threshold of the paper.
-pub const DEFAULT_DECLARATION_THRESHOLD: f64 = 0.5;
+/// The paper's declaration threshold (SPEC section 3): q > 0.5.
+pub const PAPER_DECLARATION_THRESHOLD: f64 = 0.5;
 
 /// Which rule declares.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -38,41 +38,41 @@ impl Rule {
     }
 }
 
-/// The declaration rule of a scenario.
+/// The declaration rule of a scenario. A field left out takes the default's value.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct DeclarationConfig {
-    #[serde(default = "first")]
     pub rule: Rule,
     /// Presence must be strictly above this.
-    #[serde(default = "paper_threshold")]
     pub threshold: f64,
     /// M: consecutive scans above the threshold (`sustained`, `quorum`).
-    #[serde(default = "one")]
     pub scans: u64,
     /// K: replicas above the threshold at the same scans (`quorum`).
-    #[serde(default = "one")]
     pub replicas: usize,
 }
 
-fn first() -> Rule {
-    Rule::First
-}
-
-fn paper_threshold() -> f64 {
-    DEFAULT_DECLARATION_THRESHOLD
-}
-
-fn one<T: From<u8>>() -> T {
-    T::from(1)
-}
-
 impl Default for DeclarationConfig {
-    /// The paper's rule.
+    /// Sustained: one replica above 0.9 for 3 consecutive scans. Chosen from target-absent
+    /// twins (README, "Declaration rules"): on the default scenario (60 seeds) and under
+    /// 60% loss (40 seeds), for C-NET, CM-NET and NC-NET, no twin declared under it, while
+    /// every present target was declared on the target, 1-2 scans later than the paper's
+    /// rule at 0.9 (which 3-7% of the twins trip, and 40% at 0.5).
     fn default() -> Self {
         Self {
+            rule: Rule::Sustained,
+            threshold: 0.9,
+            scans: 3,
+            replicas: 1,
+        }
+    }
+}
+
+impl DeclarationConfig {
+    /// The paper's rule: the first scan with q > 0.5.
+    pub const fn paper() -> Self {
+        Self {
             rule: Rule::First,
-            threshold: DEFAULT_DECLARATION_THRESHOLD,
+            threshold: PAPER_DECLARATION_THRESHOLD,
             scans: 1,
             replicas: 1,
         }
@@ -100,7 +100,10 @@ impl DeclarationConfig {
         match self.rule {
             Rule::First if self.scans != 1 || self.replicas != 1 => Err(within(ConfigError::new(
                 "rule",
-                "\"first\" takes no scans or replicas (use \"sustained\" or \"quorum\")",
+                format!(
+                    "\"first\" takes scans = 1 and replicas = 1, got {} and {} (set declaration.scans=1, or use \"sustained\" or \"quorum\")",
+                    self.scans, self.replicas
+                ),
             ))),
             Rule::Sustained if self.replicas != 1 => Err(within(ConfigError::new(
                 "replicas",
@@ -154,7 +157,7 @@ impl DeclarationConfig {
         };
         let (name, params) = text_rule.split_once(':').unwrap_or((text_rule, ""));
         let config = match (name, params) {
-            ("first", "") => Self::default().at(threshold),
+            ("first", "") => Self::paper().at(threshold),
             ("sustained", m) if !m.is_empty() => Self {
                 rule: Rule::Sustained,
                 threshold,
@@ -312,7 +315,7 @@ mod tests {
     #[test]
     fn bad_settings_name_their_field() {
         let bad = |config: DeclarationConfig| config.validate(2).unwrap_err().to_string();
-        let base = DeclarationConfig::default();
+        let base = DeclarationConfig::paper();
         assert!(bad(DeclarationConfig {
             threshold: 1.5,
             ..base

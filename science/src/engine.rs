@@ -467,7 +467,7 @@ mod tests {
         records[1].auvs[1].target_contact = Some(0);
         records[2].auvs[0].target_contact = Some(0);
         records[2].auvs[1].target_contact = Some(0);
-        let first = DeclarationConfig::default();
+        let first = DeclarationConfig::paper();
         let s = summarize("t", Strategy::Cnet, 9, &first, &records);
         assert_eq!(s.declared_scan, Some(2));
         assert_eq!(s.declared_by, Some(1));
