@@ -7,7 +7,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use auvnet_science::agent::Mission;
 use auvnet_science::declaration::DeclarationConfig;
 use auvnet_science::engine::{self, RunSummary};
 use auvnet_science::planner::Strategy;
@@ -76,7 +75,8 @@ pub struct RunArgs {
 pub fn run(args: &RunArgs) -> Result<()> {
     let scenario = args.scenario.load()?;
     let started = Instant::now();
-    let mission = Arc::new(Mission::from_scenario(&scenario).context("building the mission")?);
+    let mission =
+        Arc::new(auvnet_nodes::frame::mission(&scenario).context("building the mission")?);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
@@ -95,7 +95,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             records: &outcome.records,
             snapshots: &outcome.snapshots,
             summary: &outcome.summary,
-            links_csv: Some(&auvnet_science::link::links_csv(&outcome.links)),
+            links_csv: Some(&links_csv(&scenario, &outcome)),
         },
     )?;
     let out = &args.out;
@@ -113,6 +113,31 @@ pub fn run(args: &RunArgs) -> Result<()> {
         out.display()
     );
     Ok(())
+}
+
+/// `links.csv`; with the compact frame, each link's row also says how many contacts
+/// the sender's frames cut (every peer of a sender gets the same frames).
+fn links_csv(scenario: &Scenario, outcome: &engine::RunOutcome) -> String {
+    use auvnet_science::link::Encoding;
+    let plain = auvnet_science::link::links_csv(&outcome.links);
+    let compact = scenario
+        .link
+        .as_ref()
+        .is_some_and(|l| l.encoding == Encoding::Compact);
+    if !compact {
+        return plain;
+    }
+    let mut rows = plain.lines();
+    let mut csv = format!("{},cut_contacts\n", rows.next().unwrap_or_default());
+    for (row, &(from, _)) in rows.zip(outcome.links.keys()) {
+        let cut = outcome
+            .cut_contacts
+            .get(from as usize)
+            .copied()
+            .unwrap_or(0);
+        let _ = writeln!(csv, "{row},{cut}");
+    }
+    csv
 }
 
 fn progress_bar(length: u64, unit: &str) -> ProgressBar {
@@ -414,7 +439,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     };
     let missions = scenarios
         .iter()
-        .map(|(_, s)| Mission::from_scenario(s).map(Arc::new))
+        .map(|(_, s)| auvnet_nodes::frame::mission(s).map(Arc::new))
         .collect::<Result<Vec<_>, _>>()
         .context("building the mission")?;
     // Each twin is its scenario with no target: the world draws the same clutter from the

@@ -402,3 +402,52 @@ fn false_declarations_of_a_sweep_equal_a_direct_count_from_the_records() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `--set link.encoding=compact`: every report crosses as the compact modem frame; a
+/// 32-byte frame holds 7 contacts, so with the default clutter contacts are cut and
+/// links.csv says how many; the peers' replicas fuse less than at full precision. A frame
+/// that cannot hold the header is refused, naming the setting.
+#[test]
+fn run_with_the_compact_frame_counts_cut_contacts_and_refuses_a_frame_too_small() {
+    let run = |name: &str, sets: &[&str]| {
+        let out = scratch(name);
+        let mut command = auvnet();
+        command.arg("run").arg(scenario()).args(SHORT);
+        for set in sets {
+            command.args(["--set", set]);
+        }
+        let output = command
+            .args(["--strategy", "ncnet", "--seed", "5", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        (out, output)
+    };
+    let (full, status) = run("full", &[]);
+    assert!(status.status.success());
+    let (compact, status) = run("compact", &["link.encoding=compact", "link.frame_bytes=32"]);
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let links = std::fs::read_to_string(compact.join("links.csv")).unwrap();
+    let mut rows = links.lines();
+    assert!(rows.next().unwrap().ends_with(",cut_contacts"));
+    let cut: u64 = rows
+        .map(|row| row.rsplit(',').next().unwrap().parse::<u64>().unwrap())
+        .sum();
+    assert!(cut > 0, "{links}");
+    let plain = std::fs::read_to_string(full.join("links.csv")).unwrap();
+    assert!(!plain.contains("cut_contacts"));
+    let scans = |dir: &Path| std::fs::read_to_string(dir.join("scans.csv")).unwrap();
+    assert_ne!(scans(&full), scans(&compact));
+
+    let (tiny, refused) = run("tiny", &["link.encoding=compact", "link.frame_bytes=7"]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("link.frame_bytes"), "{stderr}");
+    for dir in [full, compact, tiny] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}

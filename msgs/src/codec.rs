@@ -27,11 +27,11 @@ use thiserror::Error;
 
 use crate::types::{
     Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkClosed, LinkStats, Message,
-    MsgKind, Nav, Ping, Plan, RunEnd, Snapshot, Truth,
+    ModemStats, MsgKind, Nav, Ping, Plan, RunEnd, Snapshot, Truth,
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
-pub const SCHEMA_VERSION: u16 = 2;
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// The largest message, in bytes, that is encoded or decoded: 512 KiB. The largest
 /// legitimate message is a [`LinkStats`] of [`MAX_LINKS`] links with every counter at
@@ -239,6 +239,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
         MsgKind::Snapshot => wrap::<Snapshot>(bytes),
         MsgKind::RunEnd => wrap::<RunEnd>(bytes),
         MsgKind::LinkClosed => wrap::<LinkClosed>(bytes),
+        MsgKind::ModemStats => wrap::<ModemStats>(bytes),
     }
 }
 
@@ -257,6 +258,7 @@ pub fn encode_any(envelope: &Envelope<Body>) -> Result<Vec<u8>, EncodeError> {
         Body::Snapshot(body) => encode_parts(header, body),
         Body::RunEnd(body) => encode_parts(header, body),
         Body::LinkClosed(body) => encode_parts(header, body),
+        Body::ModemStats(body) => encode_parts(header, body),
     }
 }
 

@@ -13,13 +13,17 @@
 //! auvnet/<run>/link/stats                channel -> recorder     LinkStats
 //! auvnet/<run>/auv/<id>/snapshot         AUV -> recorder         Snapshot
 //! auvnet/<run>/end                       source -> all           RunEnd
+//! auvnet/<run>/modem/<to>/<from>/report  bridge of <to> -> <to>  ContactReport
+//! auvnet/<run>/modem/<id>/stats          bridge of <id> -> rec.  ModemStats
 //! auvnet/<run>/alive/<node>              liveliness token of each node
 //! ```
 //!
 //! AUV ids are canonical decimal u32 (`7`, never `07`), so a key has one spelling and
 //! [`Topic::parse`] inverts [`Topic::key`] exactly. Reports go through the channel on a
 //! key per directed link, so that the place where lossy links go in decides per link and
-//! each AUV subscribes to its own inbox, `link/*/<id>/report`.
+//! each AUV subscribes to its own inbox, `link/*/<id>/report`. With acoustic modems in
+//! place of the channel, the modem bridge on AUV `<to>`'s hull publishes each peer frame it
+//! decodes on `modem/<to>/<from>/report`, and its counts on `modem/<to>/stats`.
 
 use thiserror::Error;
 
@@ -33,18 +37,45 @@ pub const ROOT: &str = "auvnet";
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum Topic {
     Ping,
-    Nav { auv: u32 },
-    Contacts { auv: u32 },
-    Report { auv: u32 },
-    LinkReport { from: u32, to: u32 },
-    LinkClosed { to: u32 },
+    Nav {
+        auv: u32,
+    },
+    Contacts {
+        auv: u32,
+    },
+    Report {
+        auv: u32,
+    },
+    LinkReport {
+        from: u32,
+        to: u32,
+    },
+    LinkClosed {
+        to: u32,
+    },
     Truth,
-    Summary { auv: u32 },
-    Plan { auv: u32 },
+    Summary {
+        auv: u32,
+    },
+    Plan {
+        auv: u32,
+    },
     LinkStats,
-    Snapshot { auv: u32 },
+    Snapshot {
+        auv: u32,
+    },
     End,
-    Alive { node: NodeName },
+    Alive {
+        node: NodeName,
+    },
+    /// Peer `from`'s report as AUV `to`'s modem received it.
+    ModemReport {
+        to: u32,
+        from: u32,
+    },
+    ModemStats {
+        auv: u32,
+    },
 }
 
 /// Why a key is not one of auvnet's.
@@ -79,6 +110,8 @@ impl Topic {
             Topic::Snapshot { auv } => format!("auv/{auv}/snapshot"),
             Topic::End => "end".to_owned(),
             Topic::Alive { node } => format!("alive/{node}"),
+            Topic::ModemReport { to, from } => format!("modem/{to}/{from}/report"),
+            Topic::ModemStats { auv } => format!("modem/{auv}/stats"),
         };
         format!("{ROOT}/{run}/{rest}")
     }
@@ -123,6 +156,11 @@ impl Topic {
                 }
             }
             ["link", to, "closed"] => Topic::LinkClosed { to: id(to)? },
+            ["modem", to, from, "report"] => Topic::ModemReport {
+                to: id(to)?,
+                from: id(from)?,
+            },
+            ["modem", auv, "stats"] => Topic::ModemStats { auv: id(auv)? },
             ["link", from, to, "report"] => Topic::LinkReport {
                 from: id(from)?,
                 to: id(to)?,
@@ -144,7 +182,10 @@ impl Topic {
             Topic::Ping => Some(MsgKind::Ping),
             Topic::Nav { .. } => Some(MsgKind::Nav),
             Topic::Contacts { .. } => Some(MsgKind::Contacts),
-            Topic::Report { .. } | Topic::LinkReport { .. } => Some(MsgKind::ContactReport),
+            Topic::Report { .. } | Topic::LinkReport { .. } | Topic::ModemReport { .. } => {
+                Some(MsgKind::ContactReport)
+            }
+            Topic::ModemStats { .. } => Some(MsgKind::ModemStats),
             Topic::Truth => Some(MsgKind::Truth),
             Topic::Summary { .. } => Some(MsgKind::FilterSummary),
             Topic::Plan { .. } => Some(MsgKind::Plan),
@@ -182,6 +223,10 @@ pub enum Pattern {
     AllAlive,
     /// `**`: everything of the run.
     Everything,
+    /// `modem/<to>/*/report`: what AUV `to`'s modem heard.
+    ModemReportsTo { to: u32 },
+    /// `modem/*/stats`: every bridge's counts (recorder).
+    AllModemStats,
 }
 
 impl Pattern {
@@ -198,6 +243,8 @@ impl Pattern {
             Pattern::AllSnapshots => "auv/*/snapshot".to_owned(),
             Pattern::AllAlive => "alive/*".to_owned(),
             Pattern::Everything => "**".to_owned(),
+            Pattern::ModemReportsTo { to } => format!("modem/{to}/*/report"),
+            Pattern::AllModemStats => "modem/*/stats".to_owned(),
         };
         format!("{ROOT}/{run}/{rest}")
     }
@@ -213,7 +260,9 @@ impl Pattern {
             | (Pattern::AllPlans, Topic::Plan { .. })
             | (Pattern::AllSnapshots, Topic::Snapshot { .. })
             | (Pattern::AllAlive, Topic::Alive { .. })
+            | (Pattern::AllModemStats, Topic::ModemStats { .. })
             | (Pattern::Everything, _) => true,
+            (Pattern::ModemReportsTo { to }, Topic::ModemReport { to: t, .. }) => to == t,
             (Pattern::LinkReportsTo { to }, Topic::LinkReport { to: t, .. }) => to == t,
             (Pattern::LinkReportsFrom { from }, Topic::LinkReport { from: f, .. }) => from == f,
             _ => false,
@@ -257,6 +306,14 @@ mod tests {
             (Topic::Plan { auv: 1 }, "auvnet/collab13-cnet-s1/auv/1/plan"),
             (Topic::LinkStats, "auvnet/collab13-cnet-s1/link/stats"),
             (Topic::End, "auvnet/collab13-cnet-s1/end"),
+            (
+                Topic::ModemReport { to: 2, from: 0 },
+                "auvnet/collab13-cnet-s1/modem/2/0/report",
+            ),
+            (
+                Topic::ModemStats { auv: 1 },
+                "auvnet/collab13-cnet-s1/modem/1/stats",
+            ),
             (
                 Topic::LinkClosed { to: 2 },
                 "auvnet/collab13-cnet-s1/link/2/closed",
@@ -370,6 +427,8 @@ mod tests {
             id.prop_map(|auv| Topic::Summary { auv }),
             id.prop_map(|auv| Topic::Plan { auv }),
             (id, id).prop_map(|(from, to)| Topic::LinkReport { from, to }),
+            (id, id).prop_map(|(to, from)| Topic::ModemReport { to, from }),
+            id.prop_map(|auv| Topic::ModemStats { auv }),
             "[A-Za-z0-9_.-]{1,64}".prop_map(|n| Topic::Alive {
                 node: NodeName::new(n).unwrap()
             }),
@@ -388,6 +447,8 @@ mod tests {
             Just(Pattern::Everything),
             (0u32..4).prop_map(|to| Pattern::LinkReportsTo { to }),
             (0u32..4).prop_map(|from| Pattern::LinkReportsFrom { from }),
+            (0u32..4).prop_map(|to| Pattern::ModemReportsTo { to }),
+            Just(Pattern::AllModemStats),
         ]
     }
 

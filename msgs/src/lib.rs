@@ -25,6 +25,6 @@ pub use keys::{KeyError, Pattern, Topic};
 pub use names::{NameError, NodeName, RunId};
 pub use types::{
     AuvMisses, BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterSummary,
-    Header, LinkClosed, LinkCounts, LinkStats, Message, MsgKind, Nav, Ping, Plan, Pose, Position,
-    ReportId, RunEnd, Snapshot, TargetContact, Truth,
+    Header, LinkClosed, LinkCounts, LinkStats, Message, ModemPeerCounts, ModemStats, MsgKind, Nav,
+    Ping, Plan, Pose, Position, ReportId, RunEnd, Snapshot, TargetContact, Truth,
 };

@@ -159,6 +159,11 @@ impl NodeName {
         Self(format!("auv-{id}"))
     }
 
+    /// The modem bridge on AUV `id`'s hull: `modem-<id>`.
+    pub fn modem(id: u32) -> Self {
+        Self(format!("modem-{id}"))
+    }
+
     /// The AUV id of an `auv-<id>` name in canonical decimal, if it is one.
     pub fn auv_id(&self) -> Option<u32> {
         let digits = self.0.strip_prefix("auv-")?;

@@ -207,6 +207,30 @@ pub struct LinkClosed {
     pub reports: Vec<ReportId>,
 }
 
+/// One modem bridge's counts for one peer: frames of its own AUV's reports sent to the
+/// peer (broadcast, so one per report for every peer), their fates, and the peer's frames
+/// it heard. Cumulative since the start of the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ModemPeerCounts {
+    pub peer: u32,
+    pub sent: u64,
+    pub acknowledged: u64,
+    pub failed: u64,
+    pub received: u64,
+    pub duplicate: u64,
+    pub undecodable: u64,
+    /// Contacts left out of the frames sent to the peer, the frame holding no more.
+    pub cut_contacts: u64,
+}
+
+/// A modem bridge's counts per peer (bridge of `auv` -> recorder).
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ModemStats {
+    pub auv: u32,
+    #[serde(with = "bounded::modem_peers")]
+    pub peers: Vec<ModemPeerCounts>,
+}
+
 /// One AUV's missed scans.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct AuvMisses {
@@ -240,10 +264,11 @@ pub enum MsgKind {
     Snapshot = 9,
     RunEnd = 10,
     LinkClosed = 11,
+    ModemStats = 12,
 }
 
 impl MsgKind {
-    pub const ALL: [MsgKind; 11] = [
+    pub const ALL: [MsgKind; 12] = [
         MsgKind::Ping,
         MsgKind::Nav,
         MsgKind::Contacts,
@@ -255,6 +280,7 @@ impl MsgKind {
         MsgKind::Snapshot,
         MsgKind::RunEnd,
         MsgKind::LinkClosed,
+        MsgKind::ModemStats,
     ];
 
     /// The kind of wire tag `tag`, if it is one.
@@ -308,7 +334,8 @@ messages!(
     LinkStats,
     Snapshot,
     RunEnd,
-    LinkClosed
+    LinkClosed,
+    ModemStats
 );
 
 /// What every message carries besides its body.

@@ -5,7 +5,7 @@
 //! - **The role**: each key has one rightful sender ([`rightful_sender`]): only the source
 //!   pings and ends the run, only the world publishes truth and contacts, only the channel
 //!   delivers reports, closes links and counts them, and only AUV `i` publishes under
-//!   `auv/<i>/`. A message whose header names anybody else is dropped, so a buggy or
+//!   `auv/<i>/`, and only the modem bridge on AUV `i`'s hull under `modem/<i>/`. A message whose header names anybody else is dropped, so a buggy or
 //!   misaddressed peer can never take the slot of the rightful sender's message.
 //! - **The ids**: an AUV id in a key or body must be in the fleet and agree with the key.
 //! - **The scan**: each state machine takes scans only within a window around its own
@@ -150,6 +150,8 @@ pub fn rightful_sender(topic: &Topic) -> Option<NodeName> {
         | Topic::Summary { auv }
         | Topic::Plan { auv }
         | Topic::Snapshot { auv } => NodeName::auv(*auv),
+        // What a modem heard for AUV `to` comes from the bridge on its hull, nobody else.
+        Topic::ModemReport { to: auv, .. } | Topic::ModemStats { auv } => NodeName::modem(*auv),
         Topic::Alive { .. } => return None,
     })
 }
@@ -163,7 +165,10 @@ fn key_ids(topic: &Topic) -> impl Iterator<Item = u32> {
         | Topic::Summary { auv }
         | Topic::Plan { auv }
         | Topic::Snapshot { auv } => (Some(*auv), None),
-        Topic::LinkReport { from, to } => (Some(*from), Some(*to)),
+        Topic::LinkReport { from, to } | Topic::ModemReport { to, from } => {
+            (Some(*from), Some(*to))
+        }
+        Topic::ModemStats { auv } => (Some(*auv), None),
         Topic::LinkClosed { to } => (Some(*to), None),
         Topic::Ping | Topic::End | Topic::Truth | Topic::LinkStats | Topic::Alive { .. } => {
             (None, None)

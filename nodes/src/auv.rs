@@ -4,6 +4,12 @@
 //! for it ([`crate::inbox::Inbox`]; a late one is folded in out of sequence by the agent),
 //! plans, and publishes its filter summary, plan and next pose. It waits for the channel's
 //! word on a scan at most half the scan deadline after its own report.
+//!
+//! Beside a modem bridge (`--modem`) there is no channel: its peers' reports come from the
+//! bridge on its hull (`modem/<id>/*/report`) when its modem hears them, and it fuses a
+//! scan as soon as every peer's report of it is in, or at the deadline with what arrived
+//! (`link.update_deadline_s`, scaled to the wall clock in real time, at most half the
+//! scan deadline); a later one is folded in out of sequence.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -68,23 +74,38 @@ pub async fn run(
     let mission = node.mission()?;
     let mut agent = AuvAgent::new(id, mission.clone(), node.strategy, node.seed)?;
     let speed = mission.fleet[id as usize].speed_mps;
-    let keys = [
-        Topic::Contacts { auv: id }.key(run),
-        Pattern::LinkReportsTo { to: id }.key_expr(run),
-        Topic::LinkClosed { to: id }.key(run),
-    ];
+    let keys = if node.modem {
+        vec![
+            Topic::Contacts { auv: id }.key(run),
+            Pattern::ModemReportsTo { to: id }.key_expr(run),
+        ]
+    } else {
+        vec![
+            Topic::Contacts { auv: id }.key(run),
+            Pattern::LinkReportsTo { to: id }.key_expr(run),
+            Topic::LinkClosed { to: id }.key(run),
+        ]
+    };
     let mut inbound = Inbound::declare(&session, run, &keys, &me, &node.members()).await?;
     let mut out = Outbox::new(session.clone(), node, me);
     let mut members = Membership::new(node.members());
     let mut intake = Intake::new(node);
     // Half the source's deadline: an AUV waiting for a silent peer must still be done
     // before the source gives up on the scan, or it would be charged a miss itself.
-    let mut inbox = Inbox::new(
-        id,
-        node.fleet(),
-        node.scan_deadline / 2,
-        mission.link.replay_depth(),
-    );
+    let half = node.scan_deadline / 2;
+    let depth = mission.link.replay_depth();
+    let mut inbox = if node.modem {
+        let update = mission
+            .link
+            .update_deadline_s
+            .filter(|_| node.realtime)
+            .map(|s| s * node.scan_deadline.as_secs_f64() / mission.period_s())
+            .and_then(|s| std::time::Duration::try_from_secs_f64(s).ok())
+            .unwrap_or(half);
+        Inbox::without_channel(id, node.fleet(), update.min(half), depth)
+    } else {
+        Inbox::new(id, node.fleet(), half, depth)
+    };
     let mut report = AuvReport::default();
     let scans = node.scenario.scans;
     loop {
@@ -192,6 +213,19 @@ pub async fn run(
                         continue;
                     }
                     intake.admit(inbox.on_peer(m.header.scan, report_from_wire(&m.body)));
+                }
+                Some(Event::Sample { topic: topic @ Topic::ModemReport { to, from }, bytes }) => {
+                    let Some(m) = intake.take::<wire::ContactReport>(&topic, &bytes) else {
+                        continue;
+                    };
+                    if m.body.auv != from || from == id || to != id {
+                        intake.refuse(Reason::WrongId);
+                        continue;
+                    }
+                    if intake.admit(intake.plausible.report(&m.body)).is_none() {
+                        continue;
+                    }
+                    intake.admit(inbox.on_arrival(report_from_wire(&m.body)));
                 }
                 Some(Event::Sample { topic: topic @ Topic::LinkClosed { to }, bytes }) => {
                     let Some(m) = intake.take::<wire::LinkClosed>(&topic, &bytes) else {

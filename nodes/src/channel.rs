@@ -50,7 +50,8 @@ pub async fn run(
         .map(|a| mission.start_pose(a).position)
         .collect();
     // Less than the AUVs wait for the channel's word (half the source's deadline).
-    let mut router = Router::new(link, start, config.scan_deadline * 2 / 5);
+    let mut router =
+        Router::new(link, start, config.scan_deadline * 2 / 5).carrying(mission.carrier.clone());
     let mut report = ChannelReport::default();
     loop {
         if members.complete() && !members.is_alive(&NodeName::recorder()) {

@@ -12,6 +12,11 @@
 //! next scan. The first closing of a scan stands (a different one is a conflict). So the
 //! inbox holds at most `(depth + SCAN_SLACK + 1) x peers x (depth + 1)` reports, whatever
 //! the network sends.
+//!
+//! Without a channel ([`Inbox::without_channel`], the AUV beside a modem bridge) nobody
+//! closes a scan: it is released when every peer's report of that very scan is in, or at
+//! the deadline with what arrived; a frame of a scan already released is fused at the
+//! next one, out of sequence, within the same depth.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
@@ -43,6 +48,8 @@ pub struct Inbox {
     misses: BTreeMap<u32, u64>,
     /// Scans released by the deadline before the channel closed them.
     unclosed: u64,
+    /// Whether a channel closes the scans.
+    channel: bool,
 }
 
 impl Inbox {
@@ -66,7 +73,34 @@ impl Inbox {
             closed: BTreeMap::new(),
             next: 1,
             unclosed: 0,
+            channel: true,
         }
+    }
+
+    /// The inbox of an AUV with no channel: scans are released when every peer's report
+    /// of the scan is in, or at the deadline.
+    pub fn without_channel(
+        own: u32,
+        fleet: impl IntoIterator<Item = u32>,
+        deadline: Duration,
+        depth: u64,
+    ) -> Self {
+        Self {
+            channel: false,
+            ..Self::new(own, fleet, deadline, depth)
+        }
+    }
+
+    /// The next scan to be released.
+    pub fn next_scan(&self) -> u64 {
+        self.next
+    }
+
+    /// Without a channel: a peer's report as it arrives, fused at its own scan, or at the
+    /// next one to release if its own was released already.
+    pub fn on_arrival(&mut self, report: ContactReport) -> Result<(), Reason> {
+        let fuse_at = report.scan.max(self.next);
+        self.on_peer(fuse_at, report)
     }
 
     /// The scans for which deliveries and closings are taken.
@@ -114,6 +148,9 @@ impl Inbox {
     /// The channel's word: at `scan`, fuse exactly the peer reports `reports` (sender,
     /// scan). The first word on a scan stands.
     pub fn on_closed(&mut self, scan: u64, mut reports: Vec<(u32, u64)>) -> Result<(), Reason> {
+        if !self.channel {
+            return Err(Reason::UnexpectedKey);
+        }
         self.window().check(scan)?;
         reports.sort_unstable();
         reports.dedup();
@@ -158,15 +195,21 @@ impl Inbox {
     pub fn poll(&mut self, now: Instant) -> Option<Ready> {
         let due = self.due()?;
         let scan = self.next;
-        let complete = self.closed.get(&scan).is_some_and(|listed| {
-            listed
+        let complete = if self.channel {
+            self.closed.get(&scan).is_some_and(|listed| {
+                listed
+                    .iter()
+                    .all(|&(auv, of)| self.delivered.contains_key(&(scan, auv, of)))
+            })
+        } else {
+            self.peers
                 .iter()
-                .all(|&(auv, of)| self.delivered.contains_key(&(scan, auv, of)))
-        });
+                .all(|&peer| self.delivered.contains_key(&(scan, peer, scan)))
+        };
         if !complete && now < due {
             return None;
         }
-        if !self.closed.contains_key(&scan) {
+        if self.channel && !self.closed.contains_key(&scan) {
             self.unclosed += 1;
         }
         self.closed.remove(&scan);
@@ -346,5 +389,39 @@ mod tests {
         assert_eq!(inbox.on_own(report(0, 2), t), Err(Reason::OutOfWindow));
         assert_eq!(inbox.on_own(report(1, 1), t), Err(Reason::WrongId));
         assert!(inbox.capacity() < 200, "{}", inbox.capacity());
+    }
+
+    #[test]
+    fn without_a_channel_a_scan_goes_when_every_peer_is_in_or_at_the_deadline() {
+        let t = Instant::now();
+        let mut inbox = Inbox::without_channel(0, [0, 1, 2], DEADLINE, 2);
+        inbox.on_own(report(0, 1), t).unwrap();
+        inbox.on_arrival(report(1, 1)).unwrap();
+        assert!(inbox.poll(t).is_none(), "AUV 2 not in yet");
+        inbox.on_arrival(report(2, 1)).unwrap();
+        let ready = inbox.poll(t).expect("everybody in: at once");
+        assert_eq!(ready.reports.len(), 3);
+        // Scan 2: AUV 2 is late; the deadline releases the scan without it.
+        inbox.on_own(report(0, 2), t).unwrap();
+        inbox.on_arrival(report(1, 2)).unwrap();
+        assert!(inbox.poll(t + DEADLINE / 2).is_none());
+        assert_eq!(inbox.poll(t + DEADLINE).unwrap().reports.len(), 2);
+        assert_eq!(inbox.misses()[&2], 1);
+        // Its report of scan 2 arrives now: fused at scan 3, out of sequence.
+        inbox.on_arrival(report(2, 2)).unwrap();
+        inbox.on_arrival(report(1, 3)).unwrap();
+        inbox.on_arrival(report(2, 3)).unwrap();
+        inbox.on_own(report(0, 3), t).unwrap();
+        let ready = inbox.poll(t).unwrap();
+        let got: Vec<(u32, u64)> = ready.reports.iter().map(|r| (r.auv, r.scan)).collect();
+        assert_eq!(got, [(0, 3), (1, 3), (2, 2), (2, 3)]);
+        // No channel: no closings, and nothing counted unclosed.
+        assert_eq!(inbox.on_closed(4, vec![]), Err(Reason::UnexpectedKey));
+        assert_eq!(inbox.unclosed(), 0);
+        // A peer ahead of it: held for its scan; one too old: refused; a repeat: duplicate.
+        inbox.on_arrival(report(1, 5)).unwrap();
+        assert_eq!(inbox.on_arrival(report(1, 5)), Err(Reason::Duplicate));
+        assert_eq!(inbox.on_arrival(report(2, 1)), Err(Reason::OutOfWindow));
+        assert!(inbox.held() <= inbox.capacity());
     }
 }

@@ -33,9 +33,11 @@
 pub mod admission;
 #[cfg(feature = "runtime")]
 pub mod auv;
+pub mod bridge;
 #[cfg(feature = "runtime")]
 pub mod channel;
 pub mod convert;
+pub mod frame;
 pub mod inbox;
 pub mod limits;
 #[cfg(feature = "runtime")]

@@ -158,6 +158,10 @@ pub struct NodeArgs {
     /// the scenario's [fleet] rule.
     #[arg(long)]
     pub auvs: Option<usize>,
+    /// Reports cross acoustic modems, one `auvnet-modem` bridge beside each AUV, instead
+    /// of the channel node: every node of the run must be given it.
+    #[arg(long)]
+    pub modem: bool,
 }
 
 impl NodeArgs {
@@ -182,6 +186,8 @@ pub struct NodeConfig {
     pub scan_deadline: Duration,
     /// Whether pings follow the clock (one `scan_deadline` apart).
     pub realtime: bool,
+    /// Reports cross modem bridges (`modem-<i>`), not the channel.
+    pub modem: bool,
 }
 
 impl NodeConfig {
@@ -200,6 +206,7 @@ impl NodeConfig {
             strategy: args.strategy,
             scan_deadline,
             realtime: args.realtime,
+            modem: args.modem,
             scenario,
         })
     }
@@ -209,20 +216,21 @@ impl NodeConfig {
     }
 
     pub fn mission(&self) -> Result<Arc<Mission>, NodeError> {
-        Ok(Arc::new(Mission::from_scenario(&self.scenario)?))
+        Ok(Arc::new(crate::frame::mission(&self.scenario)?))
     }
 
     /// Every node of the run.
     pub fn members(&self) -> BTreeSet<NodeName> {
-        let mut all: BTreeSet<NodeName> = [
-            NodeName::source(),
-            NodeName::world(),
-            NodeName::channel(),
-            NodeName::recorder(),
-        ]
-        .into_iter()
-        .collect();
+        let mut all: BTreeSet<NodeName> =
+            [NodeName::source(), NodeName::world(), NodeName::recorder()]
+                .into_iter()
+                .collect();
         all.extend(self.fleet().into_iter().map(NodeName::auv));
+        if self.modem {
+            all.extend(self.fleet().into_iter().map(NodeName::modem));
+        } else {
+            all.insert(NodeName::channel());
+        }
         all
     }
 

@@ -55,6 +55,9 @@ pub struct RecorderReport {
 /// on other links.
 const END_GRACE: Duration = Duration::from_millis(300);
 
+/// How long after the last records the recorder waits for the bridges' last counts.
+const MODEM_STATS_GRACE: Duration = Duration::from_millis(500);
+
 /// Runs the recorder until every scan is recorded, or the schedule is over, and then
 /// writes the files; at shutdown before either it writes nothing and reports the
 /// incomplete scans.
@@ -74,7 +77,11 @@ pub async fn run(
         Pattern::AllSummaries.key_expr(run),
         Pattern::AllPlans.key_expr(run),
         Pattern::AllSnapshots.key_expr(run),
-        Topic::LinkStats.key(run),
+        if node.modem {
+            Pattern::AllModemStats.key_expr(run)
+        } else {
+            Topic::LinkStats.key(run)
+        },
     ];
     let mut inbound = Inbound::declare(&session, run, &keys, &me, &node.members()).await?;
     let mut members = Membership::new(node.members());
@@ -92,10 +99,26 @@ pub async fn run(
     let mut links: Option<(u64, wire::LinkStats)> = None;
     let mut ended = false;
     let scans = node.scenario.scans;
+    let fleet = node.fleet().len() as u32;
     let links_final = |links: &Option<(u64, wire::LinkStats)>| {
         links.as_ref().is_some_and(|(scan, _)| *scan >= scans)
     };
-    while !(recording.is_complete() && links_final(&links)) {
+    // Over modems: every bridge's latest counts, and when the records were complete (the
+    // last fates and frames come a little after the last summaries).
+    let mut modem_stats: BTreeMap<u32, wire::ModemStats> = BTreeMap::new();
+    let mut complete_at: Option<Instant> = None;
+    loop {
+        if recording.is_complete() {
+            let done = if node.modem {
+                let at = *complete_at.get_or_insert_with(|| Instant::now() + MODEM_STATS_GRACE);
+                Instant::now() >= at
+            } else {
+                links_final(&links)
+            };
+            if done {
+                break;
+            }
+        }
         if end_due.is_some_and(|due| Instant::now() >= due) {
             recording.finish();
             ended = true;
@@ -104,6 +127,7 @@ pub async fn run(
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(end_due) => {}
+            _ = sleep_until(complete_at) => {}
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic, bytes }) => match topic {
@@ -122,6 +146,16 @@ pub async fn run(
                                 intake.refuse(Reason::OutOfWindow);
                             } else if links.as_ref().is_none_or(|(latest, _)| scan >= *latest) {
                                 links = Some((scan, m.body));
+                            }
+                        }
+                    }
+                    Topic::ModemStats { auv } => {
+                        if let Some(m) = intake.take::<wire::ModemStats>(&topic, &bytes) {
+                            if m.body.auv != auv || m.body.peers.iter().any(|p| p.peer >= fleet || p.peer == auv) {
+                                intake.refuse(Reason::WrongId);
+                            } else {
+                                // Cumulative: the latest stands.
+                                modem_stats.insert(auv, m.body);
                             }
                         }
                     }
@@ -206,13 +240,18 @@ pub async fn run(
     report.incomplete_scans = recording.incomplete_scans();
     report.missing = recording.missing().clone();
     if recording.is_complete() {
-        if links.is_none() {
-            tracing::warn!("no link counts from the channel: links.csv has no rows");
-        }
-        let links = links
-            .map(|(_, l)| link_stats_from_wire(&l))
-            .unwrap_or_default();
-        write_outputs(&config, &recording, &links_csv(&links))?;
+        let csv = if node.modem {
+            crate::bridge::modem_links_csv(fleet, &modem_stats)
+        } else {
+            if links.is_none() {
+                tracing::warn!("no link counts from the channel: links.csv has no rows");
+            }
+            let links = links
+                .map(|(_, l)| link_stats_from_wire(&l))
+                .unwrap_or_default();
+            links_csv(&links)
+        };
+        write_outputs(&config, &recording, &csv)?;
         report.complete = true;
         if report.missing.is_empty() {
             tracing::info!(scans = report.scans, out = %config.out.display(), "records written");

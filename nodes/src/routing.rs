@@ -18,9 +18,11 @@
 //! conflict), so it collects at most `(SCAN_SLACK + 1) x fleet` reports.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use auvnet_science::agent::ContactReport;
+use auvnet_science::carrier::ReportCarrier;
 use auvnet_science::link::{BlockReason, Fate, LinkCounts, LinkModel, Transmission};
 use auvnet_science::Vec2;
 
@@ -66,6 +68,8 @@ pub struct Router {
     /// The senders of the last [`SCAN_SLACK`] decided scans (in the decision, or counted
     /// late after it): a report of theirs for such a scan again is a duplicate.
     heard: BTreeMap<u64, BTreeSet<u32>>,
+    /// The link's encoding when it is not the full report (`link.encoding`).
+    carrier: Option<Arc<dyn ReportCarrier>>,
 }
 
 impl Router {
@@ -82,7 +86,15 @@ impl Router {
             next: 1,
             due: BTreeMap::new(),
             heard: BTreeMap::new(),
+            carrier: None,
         }
+    }
+
+    /// The same router, every report it delivers put through `carrier` first (the
+    /// mission's, as the in-process engine does).
+    pub fn carrying(mut self, carrier: Option<Arc<dyn ReportCarrier>>) -> Self {
+        self.carrier = carrier;
+        self
     }
 
     /// AUV `report.auv`'s report of `report.scan`; returns what can be published now.
@@ -159,18 +171,36 @@ impl Router {
         while self.heard.len() as u64 > SCAN_SLACK {
             self.heard.pop_first();
         }
-        let transmissions: Vec<Transmission> = reports
-            .values()
-            .map(|r| Transmission {
-                from: r.auv,
-                bytes: self.link.config().report_bytes(r.contacts.len()),
-                position: r.pose.position,
-            })
-            .collect();
+        // What the peers get of each report, as in the engine: itself, or its frame decoded.
+        let mut carried: BTreeMap<u32, ContactReport> = BTreeMap::new();
+        let mut transmissions = Vec::with_capacity(reports.len());
+        for r in reports.values() {
+            let (report, bytes) = match &self.carrier {
+                None => (
+                    Some(r.clone()),
+                    self.link.config().report_bytes(r.contacts.len()),
+                ),
+                Some(carrier) => {
+                    let c = carrier.carry(r);
+                    (c.report, c.bytes)
+                }
+            };
+            match report {
+                Some(report) => {
+                    carried.insert(r.auv, report);
+                    transmissions.push(Transmission {
+                        from: r.auv,
+                        bytes,
+                        position: r.pose.position,
+                    });
+                }
+                None => self.link.count_missed(r.auv, BlockReason::TooLong),
+            }
+        }
         for delivery in self.link.scan(scan, &transmissions, &self.positions) {
             if let Fate::Delivered { late_scans, .. } = delivery.fate {
                 let fuse_at = scan + late_scans;
-                let report = reports[&delivery.from].clone();
+                let report = carried[&delivery.from].clone();
                 self.due
                     .entry((delivery.to, fuse_at))
                     .or_default()

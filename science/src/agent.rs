@@ -52,6 +52,9 @@ pub struct Mission {
     pub detection: ScenarioDetection,
     /// The links between the AUVs (a perfect network by default).
     pub link: LinkConfig,
+    /// How reports cross the link when `link.encoding` is not `full`
+    /// ([`crate::carrier`]); `None` from [`Mission::from_scenario`].
+    pub carrier: Option<std::sync::Arc<dyn crate::carrier::ReportCarrier>>,
 }
 
 impl Mission {
@@ -71,6 +74,7 @@ impl Mission {
             declaration: scenario.declaration,
             detection: scenario.detection_model()?,
             link: scenario.link.clone().unwrap_or_default(),
+            carrier: None,
         })
     }
 

@@ -5,6 +5,9 @@
 //! Each scan, every AUV's report goes through [`LinkModel::scan`]: a report delivered in
 //! time is fused at its own scan, one delivered `n` scans late is handed to the receiver
 //! at scan + n (which folds it in out of sequence), and a blocked one never arrives.
+//! Each report first passes the link's encoding ([`crate::carrier`]): with the compact
+//! modem frame a peer fuses the decoded, quantised report, its cut contacts missing,
+//! while the sender fuses its own report as it heard it.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -16,7 +19,7 @@ use crate::config::ConfigError;
 use crate::declaration::DeclarationConfig;
 use crate::filter::ScanEstimate;
 use crate::geometry::Vec2;
-use crate::link::{Fate, LinkCounts, LinkModel, Transmission};
+use crate::link::{BlockReason, Fate, LinkCounts, LinkModel, Transmission};
 use crate::planner::{Pose, Strategy};
 use crate::scenario::Scenario;
 use crate::sensor::Contact;
@@ -105,6 +108,9 @@ pub struct RunOutcome {
     pub summary: RunSummary,
     /// Every directed link's counts.
     pub links: BTreeMap<(u32, u32), LinkCounts>,
+    /// Per AUV, contacts its reports lost because the link's frame held no more
+    /// (`link.encoding = "compact"`).
+    pub cut_contacts: Vec<u64>,
 }
 
 impl ScanRecord {
@@ -155,7 +161,9 @@ pub fn run_observed(
     let mut agents: Vec<AuvAgent> = (0..fleet as u32)
         .map(|id| AuvAgent::new(id, mission.clone(), strategy, seed))
         .collect::<Result<_, _>>()?;
+    mission.check_carrier()?;
     let mut link = LinkModel::new(mission.link.clone(), fleet, seed, mission.period_s())?;
+    let mut cut_contacts = vec![0u64; fleet];
     // Per receiver: the scan at which a peer's report is handed over -> the reports.
     let mut in_flight: Vec<BTreeMap<u64, Vec<ContactReport>>> = vec![BTreeMap::new(); fleet];
     let mut records = Vec::with_capacity(scenario.scans as usize);
@@ -175,21 +183,30 @@ pub fn run_observed(
                 contacts: d.contacts.clone(),
             })
             .collect();
-        let transmissions: Vec<Transmission> = reports
-            .iter()
-            .map(|r| Transmission {
-                from: r.auv,
-                bytes: mission.link.report_bytes(r.contacts.len()),
-                position: r.pose.position,
-            })
-            .collect();
+        // What the peers get of each report: itself, or its compact frame decoded.
+        let carried: Vec<_> = reports.iter().map(|r| mission.carry(r)).collect();
+        let mut transmissions = Vec::with_capacity(fleet);
+        for (r, c) in reports.iter().zip(&carried) {
+            cut_contacts[r.auv as usize] += c.cut.len() as u64;
+            if c.report.is_some() {
+                transmissions.push(Transmission {
+                    from: r.auv,
+                    bytes: c.bytes,
+                    position: r.pose.position,
+                });
+            } else {
+                // No frame holds it: nothing is sent, as for a report over the length.
+                link.count_missed(r.auv, BlockReason::TooLong);
+            }
+        }
         let receivers: Vec<Vec2> = reports.iter().map(|r| r.pose.position).collect();
         for delivery in link.scan(scan, &transmissions, &receivers) {
             if let Fate::Delivered { late_scans, .. } = delivery.fate {
+                let sent = carried[delivery.from as usize].report.clone();
                 in_flight[delivery.to as usize]
                     .entry(scan + late_scans)
                     .or_default()
-                    .push(reports[delivery.from as usize].clone());
+                    .extend(sent);
             }
         }
         let truth = world.truth(scan);
@@ -232,6 +249,7 @@ pub fn run_observed(
         snapshots,
         summary,
         links: link.counts().clone(),
+        cut_contacts,
     })
 }
 
@@ -563,5 +581,65 @@ mod tests {
             folded.summary.replica_presence_divergence_mean
                 < dropped.summary.replica_presence_divergence_mean
         );
+    }
+
+    /// A carrier that keeps only the first contact of each report and rounds its range
+    /// to 100 m: the peers fuse what it carries, the sender what it heard, and every
+    /// contact left out is counted.
+    #[derive(Debug)]
+    struct FirstContactOnly;
+
+    impl crate::carrier::ReportCarrier for FirstContactOnly {
+        fn encoding(&self) -> crate::link::Encoding {
+            crate::link::Encoding::Compact
+        }
+
+        fn carry(&self, report: &ContactReport) -> crate::carrier::Carried {
+            let mut kept = report.clone();
+            kept.contacts.truncate(1);
+            for c in &mut kept.contacts {
+                c.range_m = (c.range_m / 100.0).round() * 100.0;
+            }
+            crate::carrier::Carried {
+                report: Some(kept),
+                bytes: 10,
+                cut: (1..report.contacts.len()).collect(),
+            }
+        }
+    }
+
+    #[test]
+    fn the_link_encoding_is_what_the_peers_fuse_and_cut_contacts_are_counted() {
+        let scenario = short_scenario(&[("link.encoding", "compact")]);
+        let bare = Arc::new(Mission::from_scenario(&scenario).unwrap());
+        let refused = run(&scenario, bare, Strategy::Ncnet, 8, |_| {}).unwrap_err();
+        assert!(refused.to_string().contains("link.encoding"), "{refused}");
+
+        let mission = Mission::from_scenario(&scenario)
+            .unwrap()
+            .with_carrier(Arc::new(FirstContactOnly));
+        let out = run(&scenario, Arc::new(mission), Strategy::Ncnet, 8, |_| {}).unwrap();
+        let full = run_once(&short_scenario(&[]), Strategy::Ncnet, 8);
+        for auv in 0..2 {
+            let expected: u64 = out
+                .records
+                .iter()
+                .map(|r| r.auvs[auv].contacts.len().saturating_sub(1) as u64)
+                .sum();
+            assert!(expected > 0, "clutter gives several contacts a scan");
+            assert_eq!(out.cut_contacts[auv], expected);
+        }
+        assert_eq!(full.cut_contacts, vec![0, 0]);
+        // The same contacts heard, different data fused: the replicas part from the
+        // full-precision run's, and from each other (each fuses its own in full).
+        assert_eq!(
+            out.records[0].auvs[0].contacts,
+            full.records[0].auvs[0].contacts
+        );
+        assert_ne!(
+            out.records[0].auvs[0].estimate,
+            full.records[0].auvs[0].estimate
+        );
+        assert!(out.summary.replica_presence_divergence_max > 0.0);
     }
 }

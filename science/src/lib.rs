@@ -10,6 +10,7 @@
 pub mod acoustics;
 pub mod agent;
 pub mod budget;
+pub mod carrier;
 pub mod config;
 pub mod declaration;
 pub mod detection;

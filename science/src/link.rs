@@ -46,9 +46,30 @@ pub struct LinkConfig {
     /// up to 16 km square; a test in the nodes crate checks that they agree.
     pub report_header_bits: u64,
     pub report_contact_bits: u64,
+    /// What a report is on the link: `full` (every contact, sized by the two settings
+    /// above) or `compact` (the bit-packed modem frame, quantised, at most `frame_bytes`
+    /// long, contacts that do not fit cut), see [`crate::carrier`].
+    pub encoding: Encoding,
+    /// The modem's frame, bytes, with `encoding = "compact"`: 64 is an EvoLogics S2C
+    /// `AT*SENDIM` instant message, 256 a WHOI Micro-Modem rate 2-5 frame.
+    pub frame_bytes: u64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub acoustic: Option<AcousticLink>,
 }
+
+/// How a contact report crosses the link.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Encoding {
+    /// Every contact at full precision: what the Zenoh wire carries.
+    #[default]
+    Full,
+    /// The compact modem frame: what an acoustic modem carries.
+    Compact,
+}
+
+/// The largest `frame_bytes`: more than any acoustic modem's frame.
+pub const MAX_FRAME_BYTES: u64 = 4096;
 
 impl Default for LinkConfig {
     fn default() -> Self {
@@ -64,6 +85,8 @@ impl Default for LinkConfig {
             out_of_sequence_depth: 3,
             report_header_bits: 62,
             report_contact_bits: 26,
+            encoding: Encoding::Full,
+            frame_bytes: 64,
             acoustic: None,
         }
     }
@@ -154,6 +177,15 @@ impl LinkConfig {
         }
         if let Some(deadline) = self.update_deadline_s {
             non_negative("update_deadline_s", deadline)?;
+        }
+        if !(1..=MAX_FRAME_BYTES).contains(&self.frame_bytes) {
+            return Err(ConfigError::new(
+                "frame_bytes",
+                format!(
+                    "must be in [1, {MAX_FRAME_BYTES}], got {}",
+                    self.frame_bytes
+                ),
+            ));
         }
         if let Some(acoustic) = &self.acoustic {
             acoustic.validate().map_err(|e| e.within("acoustic"))?;

@@ -17,7 +17,9 @@ use serde::ser::{Error as _, Serializer};
 use serde::{Deserialize, Serialize};
 
 use super::{MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PLAN_POSES, MAX_SNAPSHOT_POSITIONS};
-use crate::types::{AuvMisses, Contact, LinkCounts, Pose, Position, ReportId, TargetContact};
+use crate::types::{
+    AuvMisses, Contact, LinkCounts, ModemPeerCounts, Pose, Position, ReportId, TargetContact,
+};
 
 pub(crate) const MARKER: &str = "auvnet-msgs bound: ";
 
@@ -113,3 +115,5 @@ bound!(snapshot_positions, Position, MAX_SNAPSHOT_POSITIONS);
 bound!(auv_misses, AuvMisses, MAX_FLEET);
 // A receiver fuses at most one report per peer and scan, over a few scans of lateness.
 bound!(report_ids, ReportId, MAX_FLEET * 16);
+
+bound!(modem_peers, ModemPeerCounts, MAX_FLEET);

@@ -201,7 +201,7 @@ fn wrong_version_is_named() {
             y_m: 6000.0,
         },
     };
-    for found in [0u16, 1, 3, 250, 251, 300, u16::MAX] {
+    for found in [0u16, 1, 2, 250, 251, 300, u16::MAX] {
         let bytes = raw((found, MsgKind::Ping as u8, header(), body));
         let expected = DecodeError::WrongVersion {
             found,
@@ -224,7 +224,7 @@ fn wrong_and_unknown_kinds() {
             expected: MsgKind::Nav
         })
     );
-    for tag in [0u8, 12, 200, 255] {
+    for tag in [0u8, 13, 200, 255] {
         let bytes = raw((SCHEMA_VERSION, tag, header(), Ping::default()));
         assert_eq!(decode_any(&bytes), Err(DecodeError::UnknownKind(tag)));
         assert_eq!(
