@@ -23,6 +23,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, ensure, Context, Result};
+use auvnet_modem::Protocol;
 use auvnet_science::planner::Strategy;
 use clap::Args;
 use serde::Serialize;
@@ -63,6 +64,14 @@ pub struct LaunchArgs {
     /// within this many seconds, naming the nodes that are missing.
     #[arg(long, default_value_t = DEFAULT_START_TIMEOUT_S)]
     pub start_timeout_s: f64,
+    /// Reports cross acoustic modems instead of the channel: one `auvnet-modem` bridge per
+    /// AUV, on emulated modems (`auvnet modem-sim`, at --warp) for evologics and whoi, or
+    /// on UDP datagrams between the bridges for udp.
+    #[arg(long)]
+    pub modem: Option<Protocol>,
+    /// With --modem: the TDMA slot of the bridges, milliseconds (default: theirs).
+    #[arg(long, requires = "modem")]
+    pub slot_ms: Option<u64>,
 }
 
 /// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
@@ -188,6 +197,9 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     if args.realtime {
         common.extend(["--realtime".into(), "--warp".into(), args.warp.to_string()]);
     }
+    if args.modem.is_some() {
+        common.push("--modem".into());
+    }
     let connect = vec![
         "-l".to_owned(),
         "tcp/127.0.0.1:0".to_owned(),
@@ -195,7 +207,8 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         seed_endpoint.clone(),
     ];
 
-    let mut specs: Vec<(String, String, Vec<String>)> = vec![(
+    // (name, binary, its own arguments, whether it takes the nodes' common ones).
+    let mut specs: Vec<(String, String, Vec<String>, bool)> = vec![(
         "recorder".into(),
         "auvnet-recorder".into(),
         [
@@ -203,33 +216,116 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             vec!["--out".into(), args.out.display().to_string()],
         ]
         .concat(),
+        true,
     )];
-    for kind in ["source", "world", "channel"] {
-        specs.push((kind.into(), format!("auvnet-{kind}"), connect.clone()));
+    let links = if args.modem.is_some() {
+        &["source", "world"][..]
+    } else {
+        &["source", "world", "channel"][..]
+    };
+    for kind in links {
+        specs.push((
+            kind.to_string(),
+            format!("auvnet-{kind}"),
+            connect.clone(),
+            true,
+        ));
     }
-    for auv in 0..scenario.auvs.len() {
+    let fleet = scenario.auvs.len();
+    if let Some(protocol) = args.modem {
+        let base = free_ports(fleet)?;
+        let devices: Vec<String> = match protocol {
+            Protocol::Udp => (0..fleet)
+                .map(|i| {
+                    let peers: Vec<String> = (0..fleet)
+                        .filter(|&j| j != i)
+                        .map(|j| format!("{}=127.0.0.1:{}", j + 1, usize::from(base) + j))
+                        .collect();
+                    format!(
+                        "udp:127.0.0.1:{},{}",
+                        usize::from(base) + i,
+                        peers.join(",")
+                    )
+                })
+                .collect(),
+            _ => (0..fleet)
+                .map(|i| format!("tcp:127.0.0.1:{}", usize::from(base) + i))
+                .collect(),
+        };
+        if protocol != Protocol::Udp {
+            let mut sim: Vec<String> = vec![
+                "modem-sim".into(),
+                args.scenario.scenario.display().to_string(),
+                "--protocol".into(),
+                protocol.to_string(),
+                "--listen".into(),
+                format!("127.0.0.1:{base}"),
+                "--warp".into(),
+                args.warp.to_string(),
+                "--seed".into(),
+                args.seed.to_string(),
+                "--run".into(),
+                run_id.to_string(),
+                "-e".into(),
+                seed_endpoint.clone(),
+                "--no-multicast-scouting".into(),
+            ];
+            for set in args.scenario.all_sets() {
+                sim.push("--set".into());
+                sim.push(set);
+            }
+            specs.push((MODEM_SIM.into(), "auvnet".into(), sim, false));
+        }
+        for (auv, device) in devices.into_iter().enumerate() {
+            let mut bridge = [
+                connect.clone(),
+                vec![
+                    "--auv".into(),
+                    auv.to_string(),
+                    "--protocol".into(),
+                    protocol.to_string(),
+                    "--device".into(),
+                    device,
+                ],
+            ]
+            .concat();
+            if let Some(ms) = args.slot_ms {
+                bridge.extend(["--slot-ms".into(), ms.to_string()]);
+            }
+            specs.push((format!("modem-{auv}"), "auvnet-modem".into(), bridge, true));
+        }
+    }
+    for auv in 0..fleet {
         specs.push((
             format!("auv-{auv}"),
             "auvnet-auv".into(),
             [connect.clone(), vec!["--auv".into(), auv.to_string()]].concat(),
+            true,
         ));
     }
 
     let stop = stop_on_signal();
     let started = Instant::now();
-    let expected: Vec<String> = specs.iter().map(|(name, _, _)| name.clone()).collect();
+    // The emulator is no member of the run: it has no token to wait for.
+    let expected: Vec<String> = specs
+        .iter()
+        .map(|(name, ..)| name.clone())
+        .filter(|name| name != MODEM_SIM)
+        .collect();
     // Listening before any node starts: every node connects to it, so it hears each one
     // directly, whatever the mesh does.
     let start = watch_start(&run_id, &seed_endpoint, &expected)?;
     let mut fleet = Fleet::default();
-    for (name, bin, extra) in specs {
+    for (name, bin, extra, takes_common) in specs {
         let log = logs.join(format!("{name}.log"));
         let file =
             std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
         let file = Arc::new(std::sync::Mutex::new(file));
         let mut command = Command::new(bin_dir.join(&bin));
+        if takes_common {
+            command.args(&common);
+        }
         command
-            .args(&common)
             .args(&extra)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -325,7 +421,9 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             fleet.terminate();
             leaving_since = Some(Instant::now());
         } else if recorder_done && leaving_since.is_none() {
-            // The others leave when they see the recorder's token go.
+            // The others leave when they see the recorder's token go; the emulator runs
+            // until it is stopped.
+            fleet.terminate_named(MODEM_SIM);
             leaving_since = Some(Instant::now());
         }
         if leaving_since.is_some_and(|t| t.elapsed() > LEAVE_GRACE) {
@@ -422,7 +520,16 @@ impl Fleet {
 
     /// SIGTERM to every running node: each stops cleanly and closes its session.
     fn terminate(&mut self) {
-        for node in self.nodes.iter().filter(|n| n.status.is_none()) {
+        self.signal(|_| true);
+    }
+
+    /// SIGTERM to the running node `name`.
+    fn terminate_named(&mut self, name: &str) {
+        self.signal(|n| n.name == name);
+    }
+
+    fn signal(&mut self, which: impl Fn(&Node) -> bool) {
+        for node in self.nodes.iter().filter(|n| n.status.is_none() && which(n)) {
             let Ok(pid) = i32::try_from(node.child.id()) else {
                 continue;
             };
@@ -497,6 +604,7 @@ fn node_bin_dir() -> Result<PathBuf> {
         "auvnet-channel",
         "auvnet-recorder",
         "auvnet-auv",
+        "auvnet-modem",
     ] {
         let path = dir.join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
         if !path.is_file() {
@@ -692,6 +800,33 @@ fn stop_with_parent(command: &mut Command) {
     let _ = command;
 }
 
+/// The emulator's name among the launched processes.
+const MODEM_SIM: &str = "modem-sim";
+
+/// The first of `n` consecutive ports free on loopback (bound, checked and released, as
+/// [`free_port`]).
+fn free_ports(n: usize) -> Result<u16> {
+    for _ in 0..64 {
+        let base = free_port()?;
+        let all: Option<Vec<std::net::TcpListener>> = (0..n)
+            .map(|i| {
+                let port = base.checked_add(u16::try_from(i).ok()?)?;
+                std::net::TcpListener::bind(("127.0.0.1", port)).ok()
+            })
+            .collect();
+        let udp_too = (0..n).all(|i| {
+            u16::try_from(i)
+                .ok()
+                .and_then(|i| base.checked_add(i))
+                .is_some_and(|port| std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok())
+        });
+        if all.is_some() && udp_too {
+            return Ok(base);
+        }
+    }
+    bail!("no {n} consecutive free ports on 127.0.0.1")
+}
+
 fn free_port() -> Result<u16> {
     // Bound and released: the launcher's peer binds it again at once. Another process
     // taking it in between makes that fail, which the launch reports.
@@ -793,6 +928,8 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 warp: 1.0,
                 timeout_s: Some(1800.0),
                 start_timeout_s: 600.0,
+                modem: None,
+                slot_ms: None,
             },
             false,
         )?;

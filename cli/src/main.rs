@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 mod acoustic;
 mod bench;
 mod launch;
+mod modem;
 mod pdmap;
 mod run;
 
@@ -38,6 +39,10 @@ enum Command {
     Sweep(run::SweepArgs),
     /// The P_D map of a scenario for one receiver pose, as PNG and CSV.
     Pdmap(pdmap::PdmapArgs),
+    /// Emulated acoustic modems (EvoLogics or WHOI) for a scenario's fleet, one per AUV on
+    /// consecutive TCP ports, carrying frames through the scenario's link model; runs until
+    /// killed.
+    ModemSim(modem::ModemSimArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -82,6 +87,7 @@ fn main() -> ExitCode {
         Command::Launch(args) => launch::launch(&args),
         Command::Sweep(args) => run::sweep(&args),
         Command::Pdmap(args) => pdmap::pdmap(&args),
+        Command::ModemSim(args) => modem::modem_sim(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,112 @@
+//! `auvnet modem-sim`: the modem emulator of a scenario's fleet (`auvnet_modem::emulator`),
+//! one emulated EvoLogics or WHOI modem per AUV on consecutive TCP ports, carrying frames
+//! through the scenario's link model. The vehicles are where the running fleet's
+//! navigation says (over Zenoh, with `--run`), else at the scenario's start positions.
+
+use std::net::SocketAddr;
+
+use anyhow::{bail, Context, Result};
+use auvnet_modem::emulator::Emulator;
+use auvnet_modem::Protocol;
+use auvnet_msgs::{self as wire, Pattern, RunId, Topic};
+use auvnet_nodes::ZenohArgs;
+use auvnet_science::Vec2;
+use clap::Args;
+
+use crate::run::ScenarioArgs;
+
+#[derive(Debug, Args)]
+pub struct ModemSimArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// evologics or whoi.
+    #[arg(long)]
+    pub protocol: Protocol,
+    /// HOST:PORT0: the modem of AUV i listens on PORT0 + i (address i + 1).
+    #[arg(long)]
+    pub listen: SocketAddr,
+    /// How many times faster than real time the water is.
+    #[arg(long, default_value_t = 1.0)]
+    pub warp: f64,
+    /// Seed of the link model's draws.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The run whose AUVs' navigation moves the modems (auvnet/<run>/auv/*/nav).
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Zenoh endpoints to connect to for --run, e.g. tcp/127.0.0.1:7447.
+    #[arg(short = 'e', long = "connect")]
+    pub connect: Vec<String>,
+    /// Turn Zenoh's multicast scouting off (advised on loopback).
+    #[arg(long = "no-multicast-scouting")]
+    pub no_multicast_scouting: bool,
+}
+
+pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
+    if args.protocol == Protocol::Udp {
+        bail!("--protocol udp: a UDP link has no modem to emulate (use evologics or whoi)");
+    }
+    let scenario = args.scenario.load()?;
+    let runtime = tokio::runtime::Runtime::new().context("starting the runtime")?;
+    runtime.block_on(async {
+        let emulator = Emulator::start_for_scenario(
+            &scenario,
+            args.protocol,
+            args.listen,
+            args.warp,
+            args.seed,
+        )
+        .await
+        .with_context(|| format!("starting the emulator on {}", args.listen))?;
+        for (i, at) in emulator.local_addrs().iter().enumerate() {
+            println!(
+                "modem of AUV {i} (address {}, {}) listening on {at}",
+                emulator.addresses()[i],
+                args.protocol
+            );
+        }
+        // Zenoh only to follow a fleet: its session lives as long as the emulator.
+        let mut _session = None;
+        if let Some(run) = &args.run {
+            let run = RunId::new(run.clone()).context("--run")?;
+            let zenoh = ZenohArgs {
+                mode: Some("peer".into()),
+                connect: args.connect.clone(),
+                no_multicast_scouting: args.no_multicast_scouting,
+                ..ZenohArgs::default()
+            };
+            let session = zenoh.open().await?;
+            let positions = emulator.positions().clone();
+            let fleet = scenario.auvs.len();
+            let key_run = run.clone();
+            let subscriber = session
+                .declare_subscriber(Pattern::AllNav.key_expr(&run))
+                .callback(move |sample| {
+                    let Ok((r, Topic::Nav { auv })) = Topic::parse(sample.key_expr().as_str())
+                    else {
+                        return;
+                    };
+                    let bytes = sample.payload().to_bytes();
+                    // A malformed or foreign one moves nothing.
+                    let Ok(m) = wire::decode::<wire::Nav>(&bytes) else {
+                        return;
+                    };
+                    let p = m.body.pose.position;
+                    if r == key_run
+                        && m.body.auv == auv
+                        && (auv as usize) < fleet
+                        && p.x_m.is_finite()
+                        && p.y_m.is_finite()
+                    {
+                        positions.set(auv as usize, Vec2::new(p.x_m, p.y_m));
+                    }
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribing to the fleet's navigation: {e}"))?;
+            _session = Some((session, subscriber));
+        }
+        auvnet_nodes::net::stop_signal().await;
+        emulator.shutdown().await;
+        Ok(())
+    })
+}
