@@ -72,6 +72,10 @@ pub struct LaunchArgs {
     /// With --modem: the TDMA slot of the bridges, milliseconds (default: theirs).
     #[arg(long, requires = "modem")]
     pub slot_ms: Option<u64>,
+    /// With --modem evologics|whoi: a fault for the emulator, MODEM:KIND:N (as
+    /// `auvnet modem-sim --fault`). Repeatable.
+    #[arg(long, value_name = "MODEM:KIND:N", requires = "modem", value_parser = crate::modem::parse_fault)]
+    pub modem_fault: Vec<(usize, auvnet_modem::emulator::Fault)>,
 }
 
 /// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
@@ -273,6 +277,10 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             for set in args.scenario.all_sets() {
                 sim.push("--set".into());
                 sim.push(set);
+            }
+            for (modem, fault) in &args.modem_fault {
+                sim.push("--fault".into());
+                sim.push(fault_arg(*modem, *fault));
             }
             specs.push((MODEM_SIM.into(), "auvnet".into(), sim, false));
         }
@@ -800,6 +808,19 @@ fn stop_with_parent(command: &mut Command) {
     let _ = command;
 }
 
+/// `MODEM:KIND:N` again, for the emulator's command line.
+fn fault_arg(modem: usize, fault: auvnet_modem::emulator::Fault) -> String {
+    use auvnet_modem::emulator::Fault;
+    let (kind, n) = match fault {
+        Fault::Error(n) => ("error", n),
+        Fault::Busy(n) => ("busy", n),
+        Fault::Duplicate(n) => ("duplicate", n),
+        Fault::Corrupt(n) => ("corrupt", n),
+        Fault::Garble(n) => ("garble", n),
+    };
+    format!("{modem}:{kind}:{n}")
+}
+
 /// The emulator's name among the launched processes.
 const MODEM_SIM: &str = "modem-sim";
 
@@ -930,6 +951,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 start_timeout_s: 600.0,
                 modem: None,
                 slot_ms: None,
+                modem_fault: Vec::new(),
             },
             false,
         )?;

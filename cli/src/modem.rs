@@ -6,7 +6,7 @@
 use std::net::SocketAddr;
 
 use anyhow::{bail, Context, Result};
-use auvnet_modem::emulator::Emulator;
+use auvnet_modem::emulator::{Emulator, Fault};
 use auvnet_modem::Protocol;
 use auvnet_msgs::{self as wire, Pattern, RunId, Topic};
 use auvnet_nodes::ZenohArgs;
@@ -40,6 +40,37 @@ pub struct ModemSimArgs {
     /// Turn Zenoh's multicast scouting off (advised on loopback).
     #[arg(long = "no-multicast-scouting")]
     pub no_multicast_scouting: bool,
+    /// A fault to inject at start, MODEM:KIND:N with KIND error, busy, duplicate, corrupt
+    /// or garble (see the emulator's `Faults`), e.g. 1:corrupt:2. Repeatable.
+    #[arg(long = "fault", value_name = "MODEM:KIND:N", value_parser = parse_fault)]
+    pub faults: Vec<(usize, Fault)>,
+}
+
+/// `MODEM:KIND:N`.
+pub fn parse_fault(text: &str) -> Result<(usize, Fault), String> {
+    let parts: Vec<&str> = text.split(':').collect();
+    let [modem, kind, n] = parts[..] else {
+        return Err(format!("{text:?}: expected MODEM:KIND:N"));
+    };
+    let modem: usize = modem
+        .parse()
+        .map_err(|_| format!("{text:?}: modem {modem:?} is not an index"))?;
+    let n: u32 = n
+        .parse()
+        .map_err(|_| format!("{text:?}: count {n:?} is not a number"))?;
+    let fault = match kind {
+        "error" => Fault::Error(n),
+        "busy" => Fault::Busy(n),
+        "duplicate" => Fault::Duplicate(n),
+        "corrupt" => Fault::Corrupt(n),
+        "garble" => Fault::Garble(n),
+        other => {
+            return Err(format!(
+                "{text:?}: kind {other:?} is none of error, busy, duplicate, corrupt, garble"
+            ))
+        }
+    };
+    Ok((modem, fault))
 }
 
 pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
@@ -58,6 +89,13 @@ pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
         )
         .await
         .with_context(|| format!("starting the emulator on {}", args.listen))?;
+        let modems = emulator.local_addrs().len();
+        for &(modem, fault) in &args.faults {
+            if modem >= modems {
+                bail!("--fault {modem}:...: the fleet has {modems} modems");
+            }
+            emulator.inject(modem, fault);
+        }
         for (i, at) in emulator.local_addrs().iter().enumerate() {
             println!(
                 "modem of AUV {i} (address {}, {}) listening on {at}",

@@ -1,0 +1,260 @@
+//! Multi-process tests of the acoustic modem path: `auvnet launch --modem` (the emulator,
+//! `auvnet modem-sim`, and one `auvnet-modem` bridge per AUV in place of the channel)
+//! against the in-process `auvnet run --set link.encoding=compact`. Every launch runs on
+//! loopback with a hard timeout, so a wedged node fails the test instead of hanging it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const HARD_TIMEOUT: Duration = Duration::from_secs(180);
+
+fn auvnet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_auvnet"))
+}
+
+fn scenario_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("auvnet-modem-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Small, fast runs of three AUVs, the compact frame cut to 32 bytes (7 contacts) so that
+/// the default clutter makes frames cut contacts.
+const SETS: [&str; 6] = [
+    "filter.particles=1000",
+    "filter.births=200",
+    "planner.planning_particles=200",
+    "fleet.size=3",
+    "link.encoding=compact",
+    "link.frame_bytes=32",
+];
+
+fn command(verb: &str, out: &Path, scans: u64, sets: &[&str], extra: &[&str]) -> Command {
+    let mut cmd = auvnet();
+    cmd.arg(verb).arg(scenario_path());
+    for set in SETS.iter().chain(sets) {
+        cmd.args(["--set", set]);
+    }
+    cmd.args(["--set", &format!("scans={scans}")])
+        .args(["--seed", "3", "--strategy", "cnet", "--out"])
+        .arg(out)
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    cmd
+}
+
+/// Runs `cmd` within the hard timeout, killing it (and failing) past it.
+fn finish(mut cmd: Command, what: &str) -> Output {
+    let mut child = cmd.spawn().unwrap();
+    let started = Instant::now();
+    // The pipes are read after the exit: keep them from filling with a log file instead.
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > HARD_TIMEOUT {
+            let _ = child.kill();
+            panic!("{what}: still running after {HARD_TIMEOUT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let output = child.wait_with_output().unwrap();
+    assert!(
+        output.status.success(),
+        "{what} failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+fn launch(out: &Path, scans: u64, sets: &[&str], extra: &[&str]) -> Output {
+    let mut base = vec!["--timeout-s", "170"];
+    if !extra.contains(&"--scan-deadline-ms") {
+        base.extend(["--scan-deadline-ms", "3000"]);
+    }
+    base.extend_from_slice(extra);
+    let mut cmd = command("launch", out, scans, sets, &base);
+    // The nodes' logs are in DIR/logs; stderr could fill its pipe on a long run.
+    cmd.stderr(Stdio::null());
+    finish(cmd, &format!("launch {extra:?}"))
+}
+
+fn run(out: &Path, scans: u64, sets: &[&str]) {
+    finish(command("run", out, scans, sets, &[]), "run");
+}
+
+fn read(dir: &Path, file: &str) -> String {
+    std::fs::read_to_string(dir.join(file))
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.join(file).display()))
+}
+
+/// links.csv as (from, to) -> column -> value.
+fn links(
+    dir: &Path,
+) -> std::collections::BTreeMap<(u32, u32), std::collections::BTreeMap<String, u64>> {
+    let text = read(dir, "links.csv");
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    lines
+        .map(|line| {
+            let values: Vec<u64> = line.split(',').map(|v| v.parse().unwrap()).collect();
+            let row = header.iter().cloned().zip(values.iter().copied()).collect();
+            ((values[0] as u32, values[1] as u32), row)
+        })
+        .collect()
+}
+
+/// At drop 0, with a deadline every frame meets, the fleet over emulated EvoLogics and
+/// WHOI modems (and over the channel) fuses exactly what the in-process run with the
+/// compact frame fuses: the same per-scan presence and estimates, and the same contacts
+/// cut, link by link.
+#[test]
+fn modem_launches_give_the_records_of_the_compact_run() {
+    let dir = scratch("same");
+    let scans = 6;
+    run(&dir.join("run"), scans, &[]);
+    run(&dir.join("full"), scans, &["link.encoding=full"]);
+    let expected = links(&dir.join("run"));
+    assert!(
+        expected.values().map(|r| r["cut_contacts"]).sum::<u64>() > 0,
+        "a 32-byte frame cuts contacts"
+    );
+    assert_ne!(
+        read(&dir.join("run"), "scans.csv"),
+        read(&dir.join("full"), "scans.csv"),
+        "the compact frame changes what the peers fuse"
+    );
+    for (name, extra) in [
+        (
+            "evologics",
+            &["--modem", "evologics", "--slot-ms", "100"][..],
+        ),
+        ("whoi", &["--modem", "whoi", "--slot-ms", "100"][..]),
+        ("channel", &[][..]),
+    ] {
+        let out = dir.join(name);
+        launch(&out, scans, &[], extra);
+        for file in ["scans.csv", "contacts.csv", "summary.json"] {
+            assert!(
+                read(&out, file) == read(&dir.join("run"), file),
+                "{name}: {file} differs from the run's ({})",
+                out.display()
+            );
+        }
+        if name == "channel" {
+            continue;
+        }
+        let got = links(&out);
+        assert_eq!(got.len(), 6);
+        for (link, row) in &got {
+            let want = &expected[link];
+            assert_eq!(row["sent"], scans, "{name} {link:?}");
+            assert_eq!(row["delivered"], want["delivered"], "{name} {link:?}");
+            assert_eq!(row["cut_contacts"], want["cut_contacts"], "{name} {link:?}");
+            assert_eq!(row["undecodable"] + row["duplicate"] + row["failed"], 0);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// 40% of frames lost on every link in the emulator: the run completes (every AUV fuses
+/// every scan at its deadline with what came), and the frames delivered agree with the
+/// link model's probability, and with the in-process run's count, within binomial error.
+#[test]
+fn under_forty_percent_drops_deliveries_agree_with_the_link_model_and_nothing_deadlocks() {
+    let dir = scratch("drop");
+    let scans = 20;
+    let drop = ["link.drop_percentage=40"];
+    run(&dir.join("run"), scans, &drop);
+    let out = dir.join("launch");
+    launch(
+        &out,
+        scans,
+        &drop,
+        &[
+            "--modem",
+            "evologics",
+            "--slot-ms",
+            "50",
+            "--scan-deadline-ms",
+            "1200",
+        ],
+    );
+    assert_eq!(
+        read(&out, "scans.csv").lines().count(),
+        1 + 3 * scans as usize
+    );
+    let total = |l: &std::collections::BTreeMap<_, std::collections::BTreeMap<String, u64>>,
+                 column: &str| l.values().map(|r| r[column]).sum::<u64>();
+    let (launched, ran) = (links(&out), links(&dir.join("run")));
+    let sent = total(&launched, "sent");
+    assert_eq!(sent, 6 * scans, "every frame on the water");
+    let n = sent as f64;
+    let (mean, sd) = (0.6 * n, (n * 0.6 * 0.4).sqrt());
+    let delivered = total(&launched, "delivered") as f64;
+    assert!(
+        (delivered - mean).abs() <= 3.5 * sd,
+        "{delivered} delivered of {n}: expected {mean} +- {sd}"
+    );
+    let in_process = total(&ran, "delivered") as f64;
+    eprintln!(
+        "40% drop: {delivered} of {n} frames delivered over the modems, {in_process} in process"
+    );
+    assert!(
+        (delivered - in_process).abs() <= 3.5 * sd * 2f64.sqrt(),
+        "{delivered} delivered against the run's {in_process}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Faults in the emulator: the first two frames AUV 1's modem hears reach its bridge with
+/// every bit flipped (they do not decode), and AUV 0's modem tells its host the first two
+/// frames it hears twice. The run completes and every case is counted where it happened.
+#[test]
+fn undecodable_and_repeated_frames_are_counted_and_the_run_completes() {
+    let dir = scratch("faults");
+    let scans = 6;
+    let out = dir.join("launch");
+    launch(
+        &out,
+        scans,
+        &[],
+        &[
+            "--modem",
+            "evologics",
+            "--slot-ms",
+            "100",
+            "--modem-fault",
+            "1:corrupt:2",
+            "--modem-fault",
+            "0:duplicate:2",
+        ],
+    );
+    assert_eq!(
+        read(&out, "scans.csv").lines().count(),
+        1 + 3 * scans as usize
+    );
+    let l = links(&out);
+    // Modem 1 hears AUVs 0 and 2: the next two frames it hears, from either.
+    let sum =
+        |links: &[(u32, u32)], column: &str| -> u64 { links.iter().map(|k| l[k][column]).sum() };
+    let into_1 = [(0, 1), (2, 1)];
+    assert_eq!(sum(&into_1, "undecodable"), 2);
+    assert_eq!(sum(&into_1, "delivered"), 2 * scans - 2);
+    assert_eq!(sum(&[(0, 2), (1, 0), (1, 2), (2, 0)], "undecodable"), 0);
+    assert_eq!(sum(&[(1, 0), (2, 0)], "duplicate"), 2);
+    for row in l.values() {
+        assert_eq!(row["sent"], scans);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
