@@ -326,3 +326,113 @@ pub fn planner(args: &PlannerBenchArgs) -> Result<()> {
     crate::print_json(&report)?;
     Ok(())
 }
+
+#[derive(Debug, Args)]
+pub struct ModemBenchArgs {
+    /// Unacknowledged frames timed for throughput, per driver.
+    #[arg(long, default_value_t = 2000)]
+    pub frames: usize,
+    /// Acknowledged frames timed one at a time for latency, per driver.
+    #[arg(long, default_value_t = 200)]
+    pub latency_frames: usize,
+    /// Payload of each frame, bytes (the compact report of a 64-byte SENDIM at most).
+    #[arg(long, default_value_t = 32)]
+    pub payload_bytes: usize,
+    /// Frames in flight at most in the throughput run.
+    #[arg(long, default_value_t = 8)]
+    pub window: usize,
+    /// Reports put through the bridge's core (encode in its slot, decode at the peer).
+    #[arg(long, default_value_t = 100_000)]
+    pub bridge_frames: usize,
+}
+
+/// What the bridge itself costs a frame, outside the modem: its core's encode, slot and
+/// decode of a full 64-byte report.
+#[derive(Debug, Serialize)]
+struct BridgeCoreBench {
+    frames: usize,
+    frame_bytes: usize,
+    contacts: usize,
+    ns_per_frame: f64,
+    frames_per_second: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ModemBench {
+    drivers: auvnet_modem::bench::BenchReport,
+    bridge_core: BridgeCoreBench,
+}
+
+/// `auvnet bench modem`: frames per second and added latency through each driver (and the
+/// emulator) on loopback, and the bridge core's cost per frame.
+pub fn modem(args: &ModemBenchArgs) -> Result<()> {
+    use auvnet_nodes::bridge::Bridge;
+    use auvnet_nodes::frame::CompactFrame;
+    use auvnet_science::agent::ContactReport;
+    use auvnet_science::scenario::Scenario;
+    use std::time::{Duration, Instant};
+
+    let config = auvnet_modem::bench::BenchConfig {
+        frames: args.frames,
+        latency_frames: args.latency_frames,
+        payload_bytes: args.payload_bytes,
+        window: args.window,
+        ..Default::default()
+    };
+    let runtime = tokio::runtime::Runtime::new().context("starting the runtime")?;
+    let drivers = runtime.block_on(auvnet_modem::bench::bench_modems(&config))?;
+
+    let scenario = Scenario::from_toml(auvnet_science::scenario::DEFAULT_SCENARIO_TOML, &[])
+        .context("the built-in collab13 scenario")?;
+    let frame = CompactFrame::for_scenario(&scenario, usize::MAX)?;
+    let contacts = frame.max_contacts();
+    let mut sender = Bridge::new(0, 0..2, frame.clone(), Duration::ZERO, 3);
+    let mut receiver = Bridge::new(1, 0..2, frame.clone(), Duration::ZERO, 3);
+    let report = |scan: u64, auv: u32| ContactReport {
+        auv,
+        scan,
+        pose: auvnet_science::planner::Pose {
+            position: auvnet_science::Vec2::new(4321.4, 5678.9),
+            heading_rad: 1.0,
+        },
+        contacts: (0..contacts)
+            .map(|i| auvnet_science::Contact {
+                range_m: 5000.0 + 31.7 * i as f64,
+                bearing_rad: 0.1 * i as f64,
+            })
+            .collect(),
+    };
+    let now = Instant::now();
+    let started = Instant::now();
+    let mut heard = 0usize;
+    for scan in 1..=args.bridge_frames as u64 {
+        sender
+            .on_report(report(scan, 0), now)
+            .map_err(|r| anyhow::anyhow!("{r}"))?;
+        receiver
+            .on_report(report(scan, 1), now)
+            .map_err(|r| anyhow::anyhow!("{r}"))?;
+        receiver.poll(now);
+        for send in sender.poll(now) {
+            heard += usize::from(receiver.on_frame(1, &send.frame).is_some());
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    ensure!(
+        heard == args.bridge_frames,
+        "the bridge core lost frames: {heard} of {}",
+        args.bridge_frames
+    );
+    let n = args.bridge_frames.max(1) as f64;
+    crate::print_json(&ModemBench {
+        drivers,
+        bridge_core: BridgeCoreBench {
+            frames: args.bridge_frames,
+            frame_bytes: frame.frame_bytes(),
+            contacts,
+            // Two reports encoded (sender's and receiver's own) and one decoded per frame.
+            ns_per_frame: seconds * 1e9 / n,
+            frames_per_second: n / seconds,
+        },
+    })
+}

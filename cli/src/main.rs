@@ -55,6 +55,9 @@ enum BenchCommand {
     Pd(acoustic::BenchPdArgs),
     /// `auvnet launch` against `auvnet run` for fleets of 2, 4, 8 and 16 AUVs.
     Fleet(launch::FleetBenchArgs),
+    /// Frames per second and added latency through each modem driver and the emulator on
+    /// loopback, and the bridge core's cost per frame.
+    Modem(bench::ModemBenchArgs),
 }
 
 /// Prints one JSON object on stdout. A reader that closes the pipe early (`| head`) is not
@@ -82,6 +85,7 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Planner(args)) => bench::planner(&args),
         Command::Bench(BenchCommand::Pd(args)) => acoustic::bench_pd(&args),
         Command::Bench(BenchCommand::Fleet(args)) => launch::bench_fleet(&args),
+        Command::Bench(BenchCommand::Modem(args)) => bench::modem(&args),
         Command::Tl(args) => acoustic::tl(&args),
         Command::Run(args) => run::run(&args),
         Command::Launch(args) => launch::launch(&args),

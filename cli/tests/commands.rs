@@ -451,3 +451,59 @@ fn run_with_the_compact_frame_counts_cut_contacts_and_refuses_a_frame_too_small(
         let _ = std::fs::remove_dir_all(dir);
     }
 }
+
+/// `auvnet bench modem`: one JSON object with every driver's throughput and latency on
+/// loopback and the bridge core's cost per frame; a sweep takes the compact frame too.
+#[test]
+fn bench_modem_reports_every_driver_and_a_sweep_takes_the_compact_frame() {
+    let output = auvnet()
+        .args([
+            "bench",
+            "modem",
+            "--frames",
+            "200",
+            "--latency-frames",
+            "20",
+        ])
+        .args(["--bridge-frames", "1000"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let bench: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let drivers = bench["drivers"]["results"].as_array().unwrap();
+    let names: Vec<&str> = drivers
+        .iter()
+        .map(|d| d["protocol"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["evologics", "whoi", "udp"]);
+    for d in drivers {
+        assert_eq!(d["received"], 200, "{d}");
+        assert!(d["frames_per_second"].as_f64().unwrap() > 0.0);
+        assert!(d["latency"]["p50_us"].as_f64().unwrap() > 0.0);
+    }
+    assert_eq!(bench["bridge_core"]["frames"], 1000);
+    assert_eq!(bench["bridge_core"]["contacts"], 17);
+
+    let out = scratch("sweep-compact");
+    let status = auvnet()
+        .arg("sweep")
+        .arg(scenario())
+        .args(SHORT)
+        .args([
+            "--set",
+            "link.encoding=compact",
+            "--set",
+            "link.frame_bytes=32",
+        ])
+        .args(["--runs", "2", "--strategies", "ncnet", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert!(out.join("sweep.json").is_file());
+    let _ = std::fs::remove_dir_all(&out);
+}
