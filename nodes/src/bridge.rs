@@ -156,7 +156,7 @@ impl Bridge {
                         c.cut_contacts += encoded.cut.len() as u64;
                     }
                     if !encoded.cut.is_empty() {
-                        tracing::info!(scan = report.scan, cut = ?encoded.cut, "contacts cut to fit the frame");
+                        tracing::debug!(scan = report.scan, cut = ?encoded.cut, "contacts cut to fit the frame");
                     }
                     out.push(Send {
                         scan: report.scan,

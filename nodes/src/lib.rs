@@ -11,8 +11,11 @@
 //! | auv | [`inbox`] + `auvnet_science::agent::AuvAgent` | [`auv`] |
 //! | channel | [`routing`]: the scenario's link model, decided scan by scan | [`channel`] |
 //! | recorder | [`recording`]: the engine's `ScanRecord`s | [`recorder`] |
+//! | modem bridge | [`bridge::Bridge`]: slots, compact frames, de-duplication, counts | `bridge::run` |
 //!
-//! [`convert`] maps the science's types to the wire's and back; `net` holds what the
+//! [`convert`] maps the science's types to the wire's and back, [`frame`] puts a report
+//! through the compact modem frame (the science's `ReportCarrier` for
+//! `link.encoding = "compact"`); `net` holds what the
 //! shells share (Zenoh configuration from the command line, the scenario arguments,
 //! publishing with sequence numbers, decoding with counters, membership by liveliness);
 //! [`admission`] is what every message is checked against before a core sees it, and
@@ -29,6 +32,9 @@
 //! plans, and publishes its summary, plan and navigation "done with scan k". The recorder
 //! writes the files when every scan is complete (or, with an AUV dead or behind, when the
 //! source announces the end of the schedule), and the other nodes stop when its token goes.
+//! With `--modem` a bridge per AUV (`modem-<i>`) takes the channel's place: each AUV's
+//! report goes out through its own modem, and each AUV fuses a scan when every peer's
+//! report of it came through its modem, or at its deadline.
 
 pub mod admission;
 #[cfg(feature = "runtime")]

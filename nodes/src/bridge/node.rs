@@ -31,7 +31,7 @@ pub struct BridgeArgs {
     /// evologics, whoi or udp.
     #[arg(long)]
     pub protocol: Protocol,
-    /// tcp:HOST:PORT, serial:PATH[:BAUD] or udp:BIND[,ADDR=HOST:PORT]...
+    /// `tcp:HOST:PORT`, `serial:PATH[:BAUD]` or `udp:BIND[,ADDR=HOST:PORT]...`.
     #[arg(long)]
     pub device: Device,
     /// The TDMA slot, milliseconds: AUV i sends i slots after its report of the scan.
