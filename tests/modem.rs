@@ -258,3 +258,140 @@ fn undecodable_and_repeated_frames_are_counted_and_the_run_completes() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The emulator killed mid-run and started again on the same ports: the bridges lose their
+/// modems, count the frames that could not go, reconnect with backoff, and the run
+/// completes with every scan of every AUV (those in between fused as under loss).
+#[test]
+fn the_emulator_killed_and_restarted_mid_run_costs_frames_not_the_run() {
+    let dir = scratch("restart");
+    let scans = 20;
+    let port = {
+        // Three consecutive free ports on loopback.
+        let mut base = 0;
+        for _ in 0..64 {
+            let first = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            let p = first.local_addr().unwrap().port();
+            let rest = (1..3).all(|i| {
+                p.checked_add(i)
+                    .is_some_and(|q| std::net::TcpListener::bind(("127.0.0.1", q)).is_ok())
+            });
+            if rest {
+                base = p;
+                break;
+            }
+        }
+        assert_ne!(base, 0, "three consecutive free ports");
+        base
+    };
+    let sim = |log: &str| {
+        let mut cmd = auvnet();
+        cmd.arg("modem-sim").arg(scenario_path());
+        for set in SETS {
+            cmd.args(["--set", set]);
+        }
+        cmd.args([
+            "--protocol",
+            "evologics",
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+        ])
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(dir.join(log)).unwrap())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+    };
+    let wait_listening = |log: &str| {
+        let started = Instant::now();
+        while read(&dir, log).lines().count() < 3 {
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "{log}: not listening"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    let mut first = sim("sim1.log");
+    wait_listening("sim1.log");
+    let out = dir.join("launch");
+    let mut cmd = command(
+        "launch",
+        &out,
+        scans,
+        &[],
+        &[
+            "--timeout-s",
+            "170",
+            "--scan-deadline-ms",
+            "800",
+            "--modem",
+            "evologics",
+            "--modem-at",
+            &format!("127.0.0.1:{port}"),
+            "--slot-ms",
+            "50",
+        ],
+    );
+    cmd.stderr(Stdio::null());
+    let mut launch = cmd.spawn().unwrap();
+    // Kill it once the fleet is a few scans in, and bring it back a second later.
+    let up = |dir: &Path| {
+        std::fs::read_to_string(dir.join("logs/source.log"))
+            .unwrap_or_default()
+            .contains("every node is up")
+    };
+    let started = Instant::now();
+    while !up(&out) {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "the fleet never got going"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(700));
+    first.kill().unwrap();
+    first.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    let mut second = sim("sim2.log");
+    wait_listening("sim2.log");
+    let started = Instant::now();
+    let status = loop {
+        if let Some(status) = launch.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > HARD_TIMEOUT {
+            let _ = launch.kill();
+            let _ = second.kill();
+            panic!("launch still running after {HARD_TIMEOUT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let _ = second.kill();
+    let _ = second.wait();
+    assert!(
+        status.success(),
+        "the launch failed; logs in {}",
+        out.display()
+    );
+    assert_eq!(
+        read(&out, "scans.csv").lines().count(),
+        1 + 3 * scans as usize
+    );
+    let l = links(&out);
+    let total = |column: &str| l.values().map(|r| r[column]).sum::<u64>();
+    eprintln!(
+        "emulator restarted: sent {}, failed {}, delivered {} of {} reports",
+        total("sent"),
+        total("failed"),
+        total("delivered"),
+        6 * scans
+    );
+    assert!(total("failed") > 0, "frames sent while the modem was gone");
+    // Every report is accounted for, on the water or failed, and at drop 0 whatever went
+    // on the water arrived: before the kill and after the restart alike.
+    assert_eq!(total("sent") + total("failed"), 6 * scans);
+    assert_eq!(total("delivered"), total("sent"));
+    assert!(total("sent") > 6 * 3, "frames went again after the restart");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -76,6 +76,16 @@ pub struct LaunchArgs {
     /// `auvnet modem-sim --fault`). Repeatable.
     #[arg(long, value_name = "MODEM:KIND:N", requires = "modem", value_parser = crate::modem::parse_fault)]
     pub modem_fault: Vec<(usize, auvnet_modem::emulator::Fault)>,
+    /// With --modem evologics|whoi: modems already listening at HOST:PORT0 (AUV i's on
+    /// PORT0 + i: an `auvnet modem-sim` of one's own, or real modems behind TCP), instead
+    /// of an emulator started by the launch.
+    #[arg(
+        long,
+        value_name = "HOST:PORT0",
+        requires = "modem",
+        conflicts_with = "modem_fault"
+    )]
+    pub modem_at: Option<std::net::SocketAddr>,
 }
 
 /// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
@@ -237,7 +247,15 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     }
     let fleet = scenario.auvs.len();
     if let Some(protocol) = args.modem {
-        let base = free_ports(fleet)?;
+        if protocol == Protocol::Udp && args.modem_at.is_some() {
+            bail!("--modem-at: a UDP link has no modems to reach");
+        }
+        let (host, base) = match args.modem_at {
+            // An IPv6 host in brackets, as the device syntax has it.
+            Some(std::net::SocketAddr::V6(at)) => (format!("[{}]", at.ip()), at.port()),
+            Some(at) => (at.ip().to_string(), at.port()),
+            None => ("127.0.0.1".to_owned(), free_ports(fleet)?),
+        };
         let devices: Vec<String> = match protocol {
             Protocol::Udp => (0..fleet)
                 .map(|i| {
@@ -253,10 +271,10 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
                 })
                 .collect(),
             _ => (0..fleet)
-                .map(|i| format!("tcp:127.0.0.1:{}", usize::from(base) + i))
+                .map(|i| format!("tcp:{host}:{}", usize::from(base) + i))
                 .collect(),
         };
-        if protocol != Protocol::Udp {
+        if protocol != Protocol::Udp && args.modem_at.is_none() {
             let mut sim: Vec<String> = vec![
                 "modem-sim".into(),
                 args.scenario.scenario.display().to_string(),
@@ -952,6 +970,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 modem: None,
                 slot_ms: None,
                 modem_fault: Vec::new(),
+                modem_at: None,
             },
             false,
         )?;
