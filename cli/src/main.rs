@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 mod acoustic;
 mod bench;
 mod launch;
+mod modem;
 mod pdmap;
 mod run;
 
@@ -38,6 +39,10 @@ enum Command {
     Sweep(run::SweepArgs),
     /// The P_D map of a scenario for one receiver pose, as PNG and CSV.
     Pdmap(pdmap::PdmapArgs),
+    /// Emulated acoustic modems (EvoLogics or WHOI) for a scenario's fleet, one per AUV on
+    /// consecutive TCP ports, carrying frames through the scenario's link model; runs until
+    /// killed.
+    ModemSim(modem::ModemSimArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -50,6 +55,9 @@ enum BenchCommand {
     Pd(acoustic::BenchPdArgs),
     /// `auvnet launch` against `auvnet run` for fleets of 2, 4, 8 and 16 AUVs.
     Fleet(launch::FleetBenchArgs),
+    /// Frames per second and added latency through each modem driver and the emulator on
+    /// loopback, and the bridge core's cost per frame.
+    Modem(bench::ModemBenchArgs),
 }
 
 /// Prints one JSON object on stdout. A reader that closes the pipe early (`| head`) is not
@@ -77,11 +85,13 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Planner(args)) => bench::planner(&args),
         Command::Bench(BenchCommand::Pd(args)) => acoustic::bench_pd(&args),
         Command::Bench(BenchCommand::Fleet(args)) => launch::bench_fleet(&args),
+        Command::Bench(BenchCommand::Modem(args)) => bench::modem(&args),
         Command::Tl(args) => acoustic::tl(&args),
         Command::Run(args) => run::run(&args),
         Command::Launch(args) => launch::launch(&args),
         Command::Sweep(args) => run::sweep(&args),
         Command::Pdmap(args) => pdmap::pdmap(&args),
+        Command::ModemSim(args) => modem::modem_sim(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
