@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::column::WaterColumn;
 use crate::config::{non_negative, positive, ConfigError};
 
 /// Density of the water column, g/cm^3. The bottom density is given relative to it, as in
@@ -50,8 +51,10 @@ impl BottomConfig {
 pub struct EnvironmentConfig {
     /// Water depth H, metres.
     pub water_depth_m: f64,
-    /// Sound speed against depth, depths increasing. Linear between points and constant
-    /// above the first and below the last; the models use its depth mean over [0, H].
+    /// Sound speed against depth, depths increasing, constant above the first point and
+    /// below the last. The flux model over a flat bottom uses its depth mean over [0, H]
+    /// (c linear between points); the profile normal modes use it with 1/c^2 linear
+    /// between points, as KRAKEN's `N` option.
     pub sound_speed_profile: Vec<SoundSpeedPoint>,
     pub bottom: BottomConfig,
     /// Whether sea water absorbs (Thorp's formula at the sonar frequency).
@@ -150,7 +153,7 @@ pub fn thorp_absorption_db_per_km(frequency_hz: f64) -> f64 {
 }
 
 /// The environment at one frequency, as the propagation models use it.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Waveguide {
     pub depth_m: f64,
     /// The depth-mean water sound speed, m/s.
@@ -159,6 +162,8 @@ pub struct Waveguide {
     pub frequency_hz: f64,
     /// Volume absorption, dB/m (zero when the environment turns it off).
     pub absorption_db_per_m: f64,
+    /// The profile's water column (1/c^2 linear between points) for the refracting models.
+    pub column: WaterColumn,
 }
 
 impl Waveguide {
@@ -178,6 +183,7 @@ impl Waveguide {
             bottom: environment.bottom,
             frequency_hz,
             absorption_db_per_m,
+            column: WaterColumn::new(&environment.sound_speed_profile, environment.water_depth_m),
         })
     }
 

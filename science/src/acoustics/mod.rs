@@ -5,6 +5,9 @@
 //! - [`reflection`]: the Rayleigh coefficient of the fluid half-space bottom;
 //! - [`flux`]: Harrison's energy-flux propagation and reverberation kernel (the default);
 //! - [`modes`]: Pekeris normal modes, validated against KRAKEN;
+//! - [`adiabatic`]: range dependence by adiabatic modes along a bathymetry;
+//! - [`column`] and [`profile_modes`]: the water column of a sound-speed profile and its
+//!   normal modes (finite differences with Richardson extrapolation, as KRAKEN);
 //! - [`propagation`]: the one interface over both;
 //! - [`sonar`]: the sonar equation and P_D, evaluated exactly;
 //! - [`table`]: the same P_D tabulated for the hot loops.
@@ -12,20 +15,26 @@
 //! [`AcousticModel`] is what a scenario builds: the exact model and its table, used as a
 //! [`DetectionModel`] through the table.
 
+pub mod adiabatic;
+pub mod column;
 pub mod environment;
 pub mod flux;
 pub mod modes;
+pub mod profile_modes;
 pub mod propagation;
 mod quadrature;
 pub mod reflection;
 pub mod sonar;
 pub mod table;
 
+pub use adiabatic::{AdiabaticModes, DepthAlongRange};
+pub use column::WaterColumn;
 pub use environment::{
     thorp_absorption_db_per_km, BottomConfig, EnvironmentConfig, SoundSpeedPoint, Waveguide,
 };
 pub use flux::FluxModel;
 pub use modes::{Mode, ModeSum, PekerisModes};
+pub use profile_modes::{ProfileMode, ProfileModes};
 pub use propagation::{Propagation, PropagationKind, PropagationModel};
 pub use reflection::BottomReflection;
 pub use sonar::{

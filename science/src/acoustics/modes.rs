@@ -223,6 +223,24 @@ pub struct ModeSum {
 }
 
 impl ModeSum {
+    /// A mode sum from (psi(z_s) psi(z_r) / sqrt(k_r), Re k_r, Im k_r) per mode and the
+    /// volume absorption, dB/m.
+    pub(crate) fn from_terms(
+        terms: impl Iterator<Item = (f64, f64, f64)>,
+        absorption_db_per_m: f64,
+    ) -> Self {
+        Self {
+            terms: terms
+                .map(|(excitation, wavenumber, attenuation)| ModeTerm {
+                    excitation,
+                    wavenumber,
+                    attenuation,
+                })
+                .collect(),
+            absorption_db_per_m,
+        }
+    }
+
     /// p(r) / p0 = (4 pi i e^(-i pi / 4) / (rho_s sqrt(8 pi r))) sum psi_s psi_r e^(i k_r r) /
     /// sqrt(k_r), with p0 = 1 / (4 pi) the free field at 1 m; the constant phase is dropped.
     pub fn pressure(&self, range_m: f64) -> Complex<f64> {

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::environment::Waveguide;
 use super::flux::FluxModel;
 use super::modes::PekerisModes;
+use super::profile_modes::ProfileModes;
 use crate::config::ConfigError;
 
 /// Which propagation model a scenario uses.
@@ -14,7 +15,8 @@ use crate::config::ConfigError;
 pub enum PropagationKind {
     /// Harrison's energy flux: depth-averaged, closed in angle, cheap.
     Flux,
-    /// Pekeris normal modes, incoherent sum (the coherent one is phase-fragile at kHz).
+    /// Normal modes, incoherent sum (the coherent one is phase-fragile at kHz): Pekeris
+    /// modes when the water is isovelocity, the profile's modes otherwise.
     Modes,
 }
 
@@ -50,25 +52,43 @@ impl Propagation for PekerisModes {
     }
 }
 
+impl Propagation for ProfileModes {
+    fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64 {
+        self.between(source_depth_m, receiver_depth_m)
+            .incoherent_intensity(range_m)
+    }
+}
+
 /// A propagation model chosen at run time.
 #[derive(Debug, Clone, PartialEq)]
 pub enum PropagationModel {
     Flux(FluxModel),
+    /// Isovelocity water: the exact Pekeris modes.
     Modes(PekerisModes),
+    /// A sound-speed profile: finite-difference modes.
+    ProfileModes(ProfileModes),
 }
 
 impl PropagationModel {
     pub fn new(kind: PropagationKind, waveguide: &Waveguide) -> Result<Self, ConfigError> {
         Ok(match kind {
             PropagationKind::Flux => Self::Flux(FluxModel::new(waveguide)),
-            PropagationKind::Modes => Self::Modes(PekerisModes::new(waveguide)?),
+            PropagationKind::Modes if waveguide.column.is_isovelocity() => {
+                Self::Modes(PekerisModes::new(waveguide)?)
+            }
+            PropagationKind::Modes => Self::ProfileModes(ProfileModes::new(
+                &waveguide.column,
+                &waveguide.bottom,
+                waveguide.frequency_hz,
+                waveguide.absorption_db_per_m,
+            )?),
         })
     }
 
     pub fn kind(&self) -> PropagationKind {
         match self {
             Self::Flux(_) => PropagationKind::Flux,
-            Self::Modes(_) => PropagationKind::Modes,
+            Self::Modes(_) | Self::ProfileModes(_) => PropagationKind::Modes,
         }
     }
 }
@@ -80,6 +100,9 @@ impl Propagation for PropagationModel {
                 Propagation::intensity(model, range_m, source_depth_m, receiver_depth_m)
             }
             Self::Modes(model) => model.intensity(range_m, source_depth_m, receiver_depth_m),
+            Self::ProfileModes(model) => {
+                Propagation::intensity(model, range_m, source_depth_m, receiver_depth_m)
+            }
         }
     }
 }

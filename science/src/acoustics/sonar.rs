@@ -226,6 +226,18 @@ enum LegModel {
     },
 }
 
+/// The two legs' mode sums: source to target and target to receiver (validate() made the
+/// depths present for modes).
+fn mode_legs(sonar: &SonarConfig, between: impl Fn(f64, f64) -> ModeSum) -> LegModel {
+    let zs = sonar.source_depth_m.unwrap_or_default();
+    let zr = sonar.receiver_depth_m.unwrap_or_default();
+    let zt = sonar.target_depth_m.unwrap_or_default();
+    LegModel::Modes {
+        source_leg: between(zs, zt),
+        receiver_leg: between(zt, zr),
+    }
+}
+
 /// Every term of the sonar equation for one geometry, dB (linear where named).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SonarBudget {
@@ -284,20 +296,14 @@ impl SonarModel {
             PropagationModel::new(sonar.propagation, &waveguide).map_err(|e| e.within("sonar"))?;
         let flux = match &propagation {
             PropagationModel::Flux(model) => model.clone(),
-            PropagationModel::Modes(_) => FluxModel::new(&waveguide),
+            PropagationModel::Modes(_) | PropagationModel::ProfileModes(_) => {
+                FluxModel::new(&waveguide)
+            }
         };
         let legs = match &propagation {
             PropagationModel::Flux(_) => LegModel::Flux,
-            PropagationModel::Modes(modes) => {
-                // validate() made the depths present for modes.
-                let zs = sonar.source_depth_m.unwrap_or_default();
-                let zr = sonar.receiver_depth_m.unwrap_or_default();
-                let zt = sonar.target_depth_m.unwrap_or_default();
-                LegModel::Modes {
-                    source_leg: modes.between(zs, zt),
-                    receiver_leg: modes.between(zt, zr),
-                }
-            }
+            PropagationModel::Modes(modes) => mode_legs(sonar, |a, b| modes.between(a, b)),
+            PropagationModel::ProfileModes(modes) => mode_legs(sonar, |a, b| modes.between(a, b)),
         };
         let db = |x: f64| 10f64.powf(0.1 * x);
         let c = waveguide.water_speed_m_s;

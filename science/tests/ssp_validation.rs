@@ -1,0 +1,148 @@
+//! Validation of the acoustics of a real sea against `tests/fixtures/ssp/` (a verbatim copy
+//! of `shared/reference/ssp/`, see its README): a Mediterranean summer profile at 1 kHz over
+//! a flat bottom (KRAKEN) and a sloping one (RAM).
+
+use auvnet_science::acoustics::{
+    BottomConfig, ModeSum, ProfileModes, SoundSpeedPoint, WaterColumn,
+};
+
+const FREQUENCY_HZ: f64 = 1000.0;
+const SOURCE_DEPTH_M: f64 = 30.0;
+
+/// The README's profile: 0:1536.0 12:1535.5 20:1528.0 30:1515.0 45:1508.5 120:1507.0.
+fn summer_profile() -> Vec<SoundSpeedPoint> {
+    [
+        (0.0, 1536.0),
+        (12.0, 1535.5),
+        (20.0, 1528.0),
+        (30.0, 1515.0),
+        (45.0, 1508.5),
+        (120.0, 1507.0),
+    ]
+    .into_iter()
+    .map(|(depth_m, speed_m_s)| SoundSpeedPoint { depth_m, speed_m_s })
+    .collect()
+}
+
+/// c_b 1600 m/s, 1.8 g/cm^3, 0.5 dB per wavelength.
+fn bottom() -> BottomConfig {
+    BottomConfig {
+        sound_speed_m_s: 1600.0,
+        density_g_cm3: 1.8,
+        attenuation_db_per_wavelength: 0.5,
+    }
+}
+
+/// The flat case's averaged TL (README), at 1..10 km.
+const KRAKEN_AVERAGED_TL: [f64; 10] = [
+    54.74, 56.72, 59.96, 60.37, 62.68, 63.23, 66.05, 65.22, 70.98, 67.74,
+];
+/// The sloping case's (README), RAM, at 1..10 km.
+const RAM_AVERAGED_TL: [f64; 10] = [
+    54.99, 55.71, 58.84, 61.49, 64.25, 64.45, 67.55, 67.40, 69.82, 71.92,
+];
+
+/// Rows of a two-column CSV with a header.
+fn csv(text: &str) -> Vec<(f64, f64)> {
+    text.lines()
+        .skip(1)
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let (a, b) = l.split_once(',').expect("two columns");
+            (a.parse().unwrap(), b.parse().unwrap())
+        })
+        .collect()
+}
+
+/// The intensity average of a TL curve (range km, TL dB) over +-250 m of `range_km`.
+fn averaged_reference(rows: &[(f64, f64)], range_km: f64) -> f64 {
+    let (sum, n) = rows
+        .iter()
+        .filter(|(r, _)| (r - range_km).abs() <= 0.25 + 1e-9)
+        .fold((0.0, 0usize), |(s, n), (_, tl)| {
+            (s + 10f64.powf(-0.1 * tl), n + 1)
+        });
+    -10.0 * (sum / n as f64).log10()
+}
+
+fn flat_modes() -> ProfileModes {
+    ProfileModes::new(
+        &WaterColumn::new(&summer_profile(), 120.0),
+        &bottom(),
+        FREQUENCY_HZ,
+        0.0,
+    )
+    .unwrap()
+}
+
+#[test]
+fn the_readme_averages_are_intensity_averages_over_500_m() {
+    // The check that our reading of "averaged in intensity over +-250 m" is the README's.
+    for (text, expected) in [
+        (
+            include_str!("fixtures/ssp/summer_shelf_1khz_tl.csv"),
+            KRAKEN_AVERAGED_TL,
+        ),
+        (
+            include_str!("fixtures/ssp/summer_upslope_1khz_tl.csv"),
+            RAM_AVERAGED_TL,
+        ),
+    ] {
+        let rows = csv(text);
+        for (i, want) in expected.iter().enumerate() {
+            let got = averaged_reference(&rows, (i + 1) as f64);
+            assert!((got - want).abs() < 0.011, "{} km: {got} vs {want}", i + 1);
+        }
+    }
+}
+
+#[test]
+fn summer_modes_match_kraken_wavenumbers() {
+    let reference = csv(include_str!("fixtures/ssp/summer_shelf_1khz_modes.csv"));
+    assert_eq!(reference.len(), 51);
+    let started = std::time::Instant::now();
+    let modes = flat_modes();
+    println!("solve: {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
+    assert_eq!(modes.mode_count(), reference.len());
+    let (mut worst, mut worst_imag) = (0.0f64, 0.0f64);
+    for (m, (mode, &(re, im))) in modes.modes().iter().zip(&reference).enumerate() {
+        let rel = (mode.horizontal_wavenumber / re - 1.0).abs();
+        // KRAKEN writes e^(-i k r): its Im k_r is minus our attenuation.
+        let rel_imag = (mode.attenuation_np_per_m / -im - 1.0).abs();
+        println!(
+            "mode {:2}: k_r {:.10} (KRAKEN {re:.10}, rel {rel:.1e}), Im {:.4e} (KRAKEN {:.4e}, rel {rel_imag:.1e})",
+            m + 1,
+            mode.horizontal_wavenumber,
+            mode.attenuation_np_per_m,
+            -im
+        );
+        worst = worst.max(rel);
+        worst_imag = worst_imag.max(rel_imag);
+    }
+    println!("worst relative error: Re k_r {worst:.2e}, Im k_r {worst_imag:.2e}");
+    assert!(worst < 1e-5, "worst relative error {worst:e}");
+    assert!(
+        worst_imag < 0.03,
+        "worst relative error of Im k_r {worst_imag:e}"
+    );
+}
+
+/// Our coherent TL averaged in intensity over +-250 m.
+fn averaged_tl(sum: &ModeSum, range_km: f64) -> f64 {
+    let r = range_km * 1000.0;
+    -10.0 * sum.range_averaged_intensity(r - 250.0, r + 250.0).log10()
+}
+
+#[test]
+fn summer_flat_averaged_tl_matches_kraken() {
+    let modes = flat_modes();
+    let sum = modes.between(SOURCE_DEPTH_M, 50.0);
+    let mut worst = 0.0f64;
+    for (i, want) in KRAKEN_AVERAGED_TL.iter().enumerate() {
+        let got = averaged_tl(&sum, (i + 1) as f64);
+        println!("flat {} km: ours {got:.2} dB, KRAKEN {want:.2} dB", i + 1);
+        worst = worst.max((got - want).abs());
+    }
+    println!("flat: worst {worst:.3} dB");
+    assert!(worst < 0.5, "worst {worst} dB");
+}
