@@ -3,7 +3,8 @@
 //! a flat bottom (KRAKEN) and a sloping one (RAM).
 
 use auvnet_science::acoustics::{
-    BottomConfig, ModeSum, ProfileModes, SoundSpeedPoint, WaterColumn,
+    AdiabaticModes, BottomConfig, DepthAlongRange, ModeSum, ProfileModes, SoundSpeedPoint,
+    WaterColumn,
 };
 
 const FREQUENCY_HZ: f64 = 1000.0;
@@ -145,4 +146,39 @@ fn summer_flat_averaged_tl_matches_kraken() {
     }
     println!("flat: worst {worst:.3} dB");
     assert!(worst < 0.5, "worst {worst} dB");
+}
+
+#[test]
+fn summer_upslope_averaged_tl_matches_ram_from_2_km() {
+    // 120 m at the source rising linearly to 57 m at 10.5 km; receiver at 40 m.
+    let path = DepthAlongRange::new(vec![(0.0, 120.0), (10_500.0, 57.0)]).unwrap();
+    let started = std::time::Instant::now();
+    let field = AdiabaticModes::new(
+        &summer_profile(),
+        &bottom(),
+        FREQUENCY_HZ,
+        0.0,
+        &path,
+        10_500.0,
+        SOURCE_DEPTH_M,
+        40.0,
+    )
+    .unwrap();
+    println!(
+        "adiabatic solve: {:.0} ms, {} modes at the source, {} at 10 km",
+        started.elapsed().as_secs_f64() * 1e3,
+        field.source_modes().mode_count(),
+        field.modes_alive_at(10_000.0)
+    );
+    let mut worst = 0.0f64;
+    for (i, want) in RAM_AVERAGED_TL.iter().enumerate() {
+        let r = (i + 1) as f64 * 1000.0;
+        let got = -10.0 * field.range_averaged_intensity(r - 250.0, r + 250.0).log10();
+        println!("upslope {} km: ours {got:.2} dB, RAM {want:.2} dB", i + 1);
+        if i >= 1 {
+            worst = worst.max((got - want).abs());
+        }
+    }
+    println!("upslope from 2 km: worst {worst:.3} dB");
+    assert!(worst < 1.0, "worst {worst} dB");
 }
