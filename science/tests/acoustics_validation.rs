@@ -387,9 +387,11 @@ fn model_for(
     use std::sync::OnceLock;
     static FLUX: OnceLock<AcousticModel> = OnceLock::new();
     static MODES: OnceLock<AcousticModel> = OnceLock::new();
+    static PROFILE_FLUX: OnceLock<AcousticModel> = OnceLock::new();
     let cell = match kind {
         PropagationKind::Flux => &FLUX,
         PropagationKind::Modes => &MODES,
+        PropagationKind::ProfileFlux => &PROFILE_FLUX,
     };
     cell.get_or_init(|| AcousticModel::new(environment, sonar, 20_000.0).unwrap())
 }

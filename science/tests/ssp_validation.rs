@@ -182,3 +182,57 @@ fn summer_upslope_averaged_tl_matches_ram_from_2_km() {
     println!("upslope from 2 km: worst {worst:.3} dB");
     assert!(worst < 1.0, "worst {worst} dB");
 }
+
+#[test]
+fn summer_ray_flux_follows_the_depth_averaged_mode_sum() {
+    use auvnet_science::acoustics::{EnvironmentConfig, FluxModel, Waveguide};
+    let environment = EnvironmentConfig {
+        water_depth_m: 120.0,
+        sound_speed_profile: summer_profile(),
+        bottom: bottom(),
+        volume_absorption: false,
+    };
+    let guide = Waveguide::new(&environment, FREQUENCY_HZ).unwrap();
+    let flux = FluxModel::refracting(&guide);
+    let mean_speed = FluxModel::new(&guide);
+    let modes = flat_modes();
+    // (1/H) int psi_m^2 dz per mode, by midpoints.
+    let n = 2400;
+    let dz = 120.0 / n as f64;
+    let weights: Vec<f64> = (0..modes.mode_count())
+        .map(|m| {
+            (0..n)
+                .map(|i| modes.mode_function(m, (i as f64 + 0.5) * dz).powi(2))
+                .sum::<f64>()
+                * dz
+                / 120.0
+        })
+        .collect();
+    let mut worst = 0.0f64;
+    for km in [1.0, 2.0, 4.0, 6.0, 8.0, 10.0] {
+        let r = km * 1000.0;
+        let averaged: f64 = modes
+            .modes()
+            .iter()
+            .zip(&weights)
+            .map(|(mode, w)| {
+                w * w * (-2.0 * mode.attenuation_np_per_m * r).exp() / mode.horizontal_wavenumber
+            })
+            .sum::<f64>()
+            * std::f64::consts::TAU
+            / r;
+        let (ours, modal, iso) = (
+            flux.transmission_loss_db(r),
+            -10.0 * averaged.log10(),
+            mean_speed.transmission_loss_db(r),
+        );
+        println!("{km} km: ray flux {ours:.2} dB, depth-averaged modes {modal:.2} dB, mean-speed flux {iso:.2} dB");
+        // Inside ~2 km the flux's missing near-field structure shows (0.4 dB at 1 km).
+        assert!((ours - modal).abs() < 0.5, "{km} km");
+        if km >= 2.0 {
+            worst = worst.max((ours - modal).abs());
+        }
+    }
+    println!("ray flux vs modes from 2 km: worst {worst:.3} dB");
+    assert!(worst < 0.2, "worst {worst} dB");
+}

@@ -47,34 +47,7 @@ pub struct FluxModel {
 impl FluxModel {
     pub fn new(waveguide: &Waveguide) -> Self {
         let reflection = BottomReflection::new(waveguide.water_speed_m_s, &waveguide.bottom);
-        let critical = reflection.critical_angle_rad();
-        let rule = gauss_legendre(NODES_PER_PANEL);
-        let mut abscissae = Vec::new();
-        let below = critical / PANELS_BELOW_CRITICAL as f64;
-        for i in 0..PANELS_BELOW_CRITICAL {
-            push_panel(
-                &rule,
-                i as f64 * below,
-                (i + 1) as f64 * below,
-                &mut abscissae,
-            );
-        }
-        let middle = 0.5 * (critical + std::f64::consts::FRAC_PI_2);
-        let half = middle - critical;
-        // Edges at distance half * ratio^-k from each end, k = n-1 .. 0.
-        let graded = |k: usize| half * GRADING_RATIO.powi(-(k as i32));
-        let mut edges = vec![critical];
-        edges.extend(
-            (1..PANELS_PER_GRADED_HALF)
-                .rev()
-                .map(|k| critical + graded(k)),
-        );
-        edges.push(middle);
-        edges.extend((1..PANELS_PER_GRADED_HALF).map(|k| std::f64::consts::FRAC_PI_2 - graded(k)));
-        edges.push(std::f64::consts::FRAC_PI_2);
-        for pair in edges.windows(2) {
-            push_panel(&rule, pair[0], pair[1], &mut abscissae);
-        }
+        let abscissae = angle_abscissae(reflection.critical_angle_rad());
         let depth = waveguide.depth_m;
         let nodes = abscissae
             .into_iter()
@@ -86,6 +59,72 @@ impl FluxModel {
                 decay: (theta.tan() * reflection.magnitude(theta).ln() / depth).min(0.0),
             })
             .collect();
+        Self {
+            depth_m: depth,
+            absorption_db_per_m: waveguide.absorption_db_per_m,
+            loss_rate: reflection.small_angle_loss_rate(),
+            reflection,
+            nodes,
+        }
+    }
+
+    /// The flux of a refracting water column (Weston's ray invariants): rays are labelled
+    /// by their horizontal slowness u = cos(theta(z)) / c(z), the same all along them. For
+    /// each, the cycle distance D(u) = 2 int cot(theta) dz over the ray's span, and the
+    /// depth averages over source and receiver J1 = int c cot(theta) dz and
+    /// J2 = int dz / sin(theta), give the depth-averaged intensity and kernel
+    ///
+    ///   I(r) = (4 / (r H^2)) int du (J1 J2 / D) |R(theta_b)|^(2 r / D),
+    ///   K(r) = (2 / (r H)) int du (J1 / D) |R(theta_b)|^(2 r / D),
+    ///
+    /// which are the isovelocity formulas when c is constant (D = 2 H cot(theta),
+    /// J1 = c H cot(theta), J2 = H / sin(theta)). With 1/c^2 linear in each layer the three
+    /// integrals are closed-form, turning points included. The bottom-reaching rays are
+    /// integrated over the grazing angle at the bottom theta_b (cos(theta_b) = c(H) u) on the
+    /// isovelocity panels; rays that never reach the bottom (u > 1/c(H), ducted where the
+    /// water is slower than at the bottom) keep their energy and add to I only.
+    pub fn refracting(waveguide: &Waveguide) -> Self {
+        let column = &waveguide.column;
+        let depth = column.depth_m();
+        let c_bottom = column.bottom_speed();
+        let reflection = BottomReflection::new(c_bottom, &waveguide.bottom);
+        let mut nodes = Vec::new();
+        let mut push = |weight: f64, u: f64, bottom_loss: Option<f64>| {
+            for span in ray_spans(column, u) {
+                let shape = 2.0 * span.j1 / span.cycle_m;
+                let (decay, kernel_weight) = match bottom_loss {
+                    Some(ln_r) if span.touches_bottom => {
+                        ((2.0 * ln_r / span.cycle_m).min(0.0), weight * shape)
+                    }
+                    _ => (0.0, 0.0),
+                };
+                nodes.push(AngleNode {
+                    weight: weight * shape * span.j2 / depth,
+                    kernel_weight,
+                    decay,
+                });
+            }
+        };
+        for (theta, weight) in angle_abscissae(reflection.critical_angle_rad()) {
+            let u = theta.cos() / c_bottom;
+            // du = sin(theta_b) d theta_b / c(H).
+            let jacobian = theta.sin() / c_bottom;
+            push(weight * jacobian, u, Some(reflection.magnitude(theta).ln()));
+        }
+        let u_max = 1.0 / column.min_speed();
+        let u_bottom = 1.0 / c_bottom;
+        if u_max > u_bottom * (1.0 + 1e-12) {
+            let rule = gauss_legendre(NODES_PER_PANEL);
+            let mut abscissae = Vec::new();
+            let step = (u_max - u_bottom) / PANELS_BELOW_CRITICAL as f64;
+            for i in 0..PANELS_BELOW_CRITICAL {
+                let a = u_bottom + i as f64 * step;
+                push_panel(&rule, a, a + step, &mut abscissae);
+            }
+            for (u, weight) in abscissae {
+                push(weight, u, None);
+            }
+        }
         Self {
             depth_m: depth,
             absorption_db_per_m: waveguide.absorption_db_per_m,
@@ -207,6 +246,130 @@ impl FluxModel {
     }
 }
 
+/// One connected vertical span of a ray (where it is not evanescent) and its integrals.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RaySpan {
+    /// D = 2 int cot(theta) dz, m.
+    cycle_m: f64,
+    /// int c cot(theta) dz, m^2/s.
+    j1: f64,
+    /// int dz / sin(theta), m.
+    j2: f64,
+    touches_bottom: bool,
+}
+
+/// The spans of the ray of horizontal slowness `u` in `column`, with the closed-form
+/// integrals: with w = 1/c^2 - u^2 linear in z within a layer (slope b),
+/// cot(theta) = u / sqrt(w), c cot(theta) = u / (s sqrt(w)), 1 / sin(theta) = s / sqrt(w),
+/// s = sqrt(w + u^2), and their antiderivatives in w are 2 u sqrt(w), 2 u ln(sqrt(w) + s)
+/// and sqrt(w) s + u^2 ln(sqrt(w) + s), each over b.
+fn ray_spans(column: &super::column::WaterColumn, u: f64) -> Vec<RaySpan> {
+    let u2 = u * u;
+    let mut spans = Vec::new();
+    let mut current: Option<RaySpan> = None;
+    let nodes = column.nodes();
+    let log_term = |w: f64| (w.sqrt() + (w + u2).sqrt()).ln();
+    let f_j2 = |w: f64| (w * (w + u2)).sqrt() + u2 * log_term(w);
+    for pair in nodes.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let dz = b.depth_m - a.depth_m;
+        let (wa, wb) = (a.slowness_sq - u2, b.slowness_sq - u2);
+        let slope = (wb - wa) / dz;
+        // The part of the layer where the ray propagates (w >= 0), and whether it
+        // reaches the layer's ends.
+        let (w0, w1, reaches_top, reaches_bottom) = match (wa >= 0.0, wb >= 0.0) {
+            (true, true) => (wa, wb, true, true),
+            (true, false) => (wa, 0.0, true, false),
+            (false, true) => (0.0, wb, false, true),
+            (false, false) => {
+                if let Some(span) = current.take() {
+                    spans.push(span);
+                }
+                continue;
+            }
+        };
+        let (d, j1, j2) = if (w1 - w0).abs() <= 1e-12 * (w0 + w1 + u2) {
+            // Constant w over the layer (part).
+            let w = 0.5 * (w0 + w1);
+            let length = if reaches_top && reaches_bottom {
+                dz
+            } else {
+                0.0
+            };
+            let root = w.sqrt();
+            (
+                2.0 * length * u / root,
+                length * u / (root * (w + u2).sqrt()),
+                length * (w + u2).sqrt() / root,
+            )
+        } else {
+            (
+                2.0 * 2.0 * u * (w1.sqrt() - w0.sqrt()) / slope,
+                2.0 * u * (log_term(w1) - log_term(w0)) / slope,
+                (f_j2(w1) - f_j2(w0)) / slope,
+            )
+        };
+        if !reaches_top {
+            if let Some(span) = current.take() {
+                spans.push(span);
+            }
+        }
+        let span = current.get_or_insert(RaySpan {
+            cycle_m: 0.0,
+            j1: 0.0,
+            j2: 0.0,
+            touches_bottom: false,
+        });
+        span.cycle_m += d;
+        span.j1 += j1;
+        span.j2 += j2;
+        if !reaches_bottom {
+            if let Some(span) = current.take() {
+                spans.push(span);
+            }
+        }
+    }
+    if let Some(mut span) = current.take() {
+        span.touches_bottom = true;
+        spans.push(span);
+    }
+    spans.retain(|s| s.cycle_m > 0.0 && s.cycle_m.is_finite());
+    spans
+}
+
+/// Gauss-Legendre nodes (angle, weight) over [0, pi/2] for grazing angles at the bottom:
+/// uniform panels below the critical angle, geometrically graded ones above it.
+fn angle_abscissae(critical: f64) -> Vec<(f64, f64)> {
+    let rule = gauss_legendre(NODES_PER_PANEL);
+    let mut abscissae = Vec::new();
+    let below = critical / PANELS_BELOW_CRITICAL as f64;
+    for i in 0..PANELS_BELOW_CRITICAL {
+        push_panel(
+            &rule,
+            i as f64 * below,
+            (i + 1) as f64 * below,
+            &mut abscissae,
+        );
+    }
+    let middle = 0.5 * (critical + std::f64::consts::FRAC_PI_2);
+    let half = middle - critical;
+    // Edges at distance half * ratio^-k from each end, k = n-1 .. 0.
+    let graded = |k: usize| half * GRADING_RATIO.powi(-(k as i32));
+    let mut edges = vec![critical];
+    edges.extend(
+        (1..PANELS_PER_GRADED_HALF)
+            .rev()
+            .map(|k| critical + graded(k)),
+    );
+    edges.push(middle);
+    edges.extend((1..PANELS_PER_GRADED_HALF).map(|k| std::f64::consts::FRAC_PI_2 - graded(k)));
+    edges.push(std::f64::consts::FRAC_PI_2);
+    for pair in edges.windows(2) {
+        push_panel(&rule, pair[0], pair[1], &mut abscissae);
+    }
+    abscissae
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -250,6 +413,85 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn refracting_flux_of_isovelocity_water_is_the_isovelocity_flux() {
+        for attenuation in [0.8, 0.0] {
+            let guide = Waveguide::new(&shelf_environment(attenuation, true), 3000.0).unwrap();
+            let (iso, rays) = (FluxModel::new(&guide), FluxModel::refracting(&guide));
+            for range in [1.0, 300.0, 3000.0, 30_000.0] {
+                let (a, b) = (iso.intensity(range), rays.intensity(range));
+                assert!((a / b - 1.0).abs() < 1e-9, "r {range}: {a} vs {b}");
+                let (a, b) = (
+                    iso.reverberation_kernel(range),
+                    rays.reverberation_kernel(range),
+                );
+                assert!((a / b - 1.0).abs() < 1e-9, "r {range}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn ray_spans_turn_where_the_water_is_too_slow() {
+        use crate::acoustics::column::WaterColumn;
+        use crate::acoustics::environment::SoundSpeedPoint;
+        let point = |depth_m, speed_m_s| SoundSpeedPoint { depth_m, speed_m_s };
+        // Downward refracting: a ray with phase speed 1510 m/s turns where c = 1510.
+        let column = WaterColumn::new(&[point(0.0, 1530.0), point(100.0, 1500.0)], 100.0);
+        let spans = ray_spans(&column, 1.0 / 1510.0);
+        assert_eq!(spans.len(), 1);
+        assert!(spans[0].touches_bottom);
+        // The cycle distance against a fine midpoint sum of 2 cot(theta) dz.
+        let n = 2_000_000;
+        let u = 1.0 / 1510.0;
+        let numeric: f64 = (0..n)
+            .map(|i| {
+                let z = (i as f64 + 0.5) * 100.0 / n as f64;
+                let w = column.slowness_sq(z) - u * u;
+                if w > 0.0 {
+                    2.0 * u / w.sqrt() * 100.0 / n as f64
+                } else {
+                    0.0
+                }
+            })
+            .sum();
+        assert!(
+            (spans[0].cycle_m / numeric - 1.0).abs() < 1e-3,
+            "{} vs {numeric}",
+            spans[0].cycle_m
+        );
+        // A sound channel: slow in the middle, a ray slower than both ends is ducted.
+        let channel = WaterColumn::new(
+            &[
+                point(0.0, 1520.0),
+                point(50.0, 1500.0),
+                point(100.0, 1520.0),
+            ],
+            100.0,
+        );
+        let spans = ray_spans(&channel, 1.0 / 1510.0);
+        assert_eq!(spans.len(), 1);
+        assert!(!spans[0].touches_bottom);
+        let model = FluxModel::refracting(
+            &Waveguide::new(
+                &crate::acoustics::EnvironmentConfig {
+                    water_depth_m: 100.0,
+                    sound_speed_profile: vec![
+                        point(0.0, 1520.0),
+                        point(50.0, 1500.0),
+                        point(100.0, 1520.0),
+                    ],
+                    bottom: crate::acoustics::fixtures::sand(0.8),
+                    volume_absorption: false,
+                },
+                3000.0,
+            )
+            .unwrap(),
+        );
+        // The ducted energy never meets the bottom: far out it dominates, falling as 1/r.
+        let (i1, i2) = (model.intensity(100_000.0), model.intensity(200_000.0));
+        assert!((i1 / i2 - 2.0).abs() < 0.05, "{i1} {i2}");
     }
 
     #[test]

@@ -13,8 +13,12 @@ use crate::config::ConfigError;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PropagationKind {
-    /// Harrison's energy flux: depth-averaged, closed in angle, cheap.
+    /// Harrison's energy flux: depth-averaged, closed in angle, cheap; the water at the
+    /// profile's depth-mean sound speed.
     Flux,
+    /// The same flux with Weston's ray invariants through the sound-speed profile (1/c^2
+    /// linear between points): for a refracting sea where modes are too many.
+    ProfileFlux,
     /// Normal modes, incoherent sum (the coherent one is phase-fragile at kHz): Pekeris
     /// modes when the water is isovelocity, the profile's modes otherwise.
     Modes,
@@ -63,6 +67,8 @@ impl Propagation for ProfileModes {
 #[derive(Debug, Clone, PartialEq)]
 pub enum PropagationModel {
     Flux(FluxModel),
+    /// The ray-invariant flux of the profile.
+    ProfileFlux(FluxModel),
     /// Isovelocity water: the exact Pekeris modes.
     Modes(PekerisModes),
     /// A sound-speed profile: finite-difference modes.
@@ -73,6 +79,7 @@ impl PropagationModel {
     pub fn new(kind: PropagationKind, waveguide: &Waveguide) -> Result<Self, ConfigError> {
         Ok(match kind {
             PropagationKind::Flux => Self::Flux(FluxModel::new(waveguide)),
+            PropagationKind::ProfileFlux => Self::ProfileFlux(FluxModel::refracting(waveguide)),
             PropagationKind::Modes if waveguide.column.is_isovelocity() => {
                 Self::Modes(PekerisModes::new(waveguide)?)
             }
@@ -88,6 +95,7 @@ impl PropagationModel {
     pub fn kind(&self) -> PropagationKind {
         match self {
             Self::Flux(_) => PropagationKind::Flux,
+            Self::ProfileFlux(_) => PropagationKind::ProfileFlux,
             Self::Modes(_) | Self::ProfileModes(_) => PropagationKind::Modes,
         }
     }
@@ -96,7 +104,7 @@ impl PropagationModel {
 impl Propagation for PropagationModel {
     fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64 {
         match self {
-            Self::Flux(model) => {
+            Self::Flux(model) | Self::ProfileFlux(model) => {
                 Propagation::intensity(model, range_m, source_depth_m, receiver_depth_m)
             }
             Self::Modes(model) => model.intensity(range_m, source_depth_m, receiver_depth_m),

@@ -295,13 +295,13 @@ impl SonarModel {
         let propagation =
             PropagationModel::new(sonar.propagation, &waveguide).map_err(|e| e.within("sonar"))?;
         let flux = match &propagation {
-            PropagationModel::Flux(model) => model.clone(),
-            PropagationModel::Modes(_) | PropagationModel::ProfileModes(_) => {
-                FluxModel::new(&waveguide)
-            }
+            PropagationModel::Flux(model) | PropagationModel::ProfileFlux(model) => model.clone(),
+            PropagationModel::Modes(_) => FluxModel::new(&waveguide),
+            // Through the same profile as the signal.
+            PropagationModel::ProfileModes(_) => FluxModel::refracting(&waveguide),
         };
         let legs = match &propagation {
-            PropagationModel::Flux(_) => LegModel::Flux,
+            PropagationModel::Flux(_) | PropagationModel::ProfileFlux(_) => LegModel::Flux,
             PropagationModel::Modes(modes) => mode_legs(sonar, |a, b| modes.between(a, b)),
             PropagationModel::ProfileModes(modes) => mode_legs(sonar, |a, b| modes.between(a, b)),
         };
