@@ -1,5 +1,6 @@
-//! The acoustic tools of the command line: `auvnet tl` (transmission loss of an isovelocity
-//! waveguide by the flux or the normal-mode model, as JSON), `auvnet bench pd` (cost and
+//! The acoustic tools of the command line: `auvnet tl` (transmission loss by the flux or
+//! the normal-mode model, isovelocity or through a sound-speed profile, over a flat bottom
+//! or along a bathymetry by adiabatic modes, as JSON), `auvnet bench pd` (cost and
 //! accuracy of the tabulated detection probability, as JSON), and the renderer behind
 //! `auvnet pdmap` (a P_D heat map as PNG with a CSV of the same grid beside it).
 
@@ -11,8 +12,8 @@ use std::time::Instant;
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use auvnet_science::acoustics::{
-    AcousticModel, BottomConfig, EnvironmentConfig, FluxModel, PekerisModes, PropagationKind,
-    SonarConfig, Waveguide,
+    AcousticModel, AdiabaticModes, BottomConfig, DepthAlongRange, EnvironmentConfig, FluxModel,
+    PekerisModes, ProfileModes, PropagationKind, SonarConfig, SoundSpeedPoint, Waveguide,
 };
 use auvnet_science::{Area, ArrayKind, ConfigError, DetectionModel, Receiver, State, Vec2};
 use clap::{Args, ValueEnum};
@@ -31,8 +32,58 @@ use auvnet_report::figures::register_font;
 pub enum TlModel {
     /// Harrison's energy-flux integral with the exact bottom reflection coefficient.
     Flux,
-    /// Pekeris normal modes: coherent TL, with the incoherent sum alongside.
+    /// Normal modes (Pekeris when isovelocity, the profile's otherwise, adiabatic along a
+    /// bathymetry): coherent TL, with the incoherent sum alongside.
     Modes,
+}
+
+/// Pairs `A:B,...` of finite numbers (a sound-speed profile, a bathymetry).
+fn parse_pairs(text: &str, what: &str) -> Result<Vec<(f64, f64)>, String> {
+    let number = |s: &str| {
+        let v = s
+            .trim()
+            .parse::<f64>()
+            .map_err(|e| format!("{s:?} is not a number: {e}"))?;
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(format!("{s:?} is not finite"))
+        }
+    };
+    let pairs = text
+        .split(',')
+        .map(|item| {
+            let (a, b) = item
+                .split_once(':')
+                .ok_or_else(|| format!("expected {what} pairs, got {item:?}"))?;
+            Ok((number(a)?, number(b)?))
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    if pairs.is_empty() {
+        return Err(format!("no {what} pairs given"));
+    }
+    Ok(pairs)
+}
+
+/// A sound-speed profile: `Z:C,...` (depth m, speed m/s).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SspArg(pub Vec<SoundSpeedPoint>);
+
+pub fn parse_ssp(text: &str) -> Result<SspArg, String> {
+    Ok(SspArg(
+        parse_pairs(text, "DEPTH_M:SPEED_M_S")?
+            .into_iter()
+            .map(|(depth_m, speed_m_s)| SoundSpeedPoint { depth_m, speed_m_s })
+            .collect(),
+    ))
+}
+
+/// Depth along the range: `R_KM:D_M,...`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BathymetryArg(pub Vec<(f64, f64)>);
+
+pub fn parse_bathymetry(text: &str) -> Result<BathymetryArg, String> {
+    parse_pairs(text, "RANGE_KM:DEPTH_M").map(BathymetryArg)
 }
 
 /// Ranges in km: a comma-separated list, or START:STOP:STEP (STOP included).
@@ -86,12 +137,25 @@ pub struct TlArgs {
     /// Frequency, Hz.
     #[arg(long, value_name = "HZ")]
     pub frequency: f64,
-    /// Water depth, m.
+    /// Water depth, m (at the source when --bathymetry is given).
     #[arg(long, value_name = "M")]
     pub depth: f64,
     /// Water sound speed, m/s (isovelocity).
-    #[arg(long, value_name = "M_PER_S")]
-    pub sound_speed: f64,
+    #[arg(
+        long,
+        value_name = "M_PER_S",
+        required_unless_present = "ssp",
+        conflicts_with = "ssp"
+    )]
+    pub sound_speed: Option<f64>,
+    /// Sound-speed profile, depth m : speed m/s pairs (1/c^2 linear between points,
+    /// constant beyond): `--ssp 0:1536,20:1528,120:1507`.
+    #[arg(long, value_name = "Z:C,...", value_parser = parse_ssp)]
+    pub ssp: Option<SspArg>,
+    /// Depth along the range, km : m pairs, linear between points and constant beyond
+    /// (`--model modes`: adiabatic modes); `--depth` is the depth at the source.
+    #[arg(long, value_name = "R_KM:D_M,...", value_parser = parse_bathymetry)]
+    pub bathymetry: Option<BathymetryArg>,
     /// Bottom sound speed, m/s.
     #[arg(long, value_name = "M_PER_S")]
     pub bottom_speed: f64,
@@ -125,6 +189,9 @@ pub struct TlOutput {
     pub tl_incoherent_db: Option<Vec<f64>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub modes: Option<usize>,
+    /// Re k_r of the modes at the source, rad/m, largest first.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wavenumbers: Option<Vec<f64>>,
 }
 
 /// The command-line flag behind a field of the environment, for error messages.
@@ -132,6 +199,8 @@ fn flag_for(field: &str) -> &'static str {
     match field {
         "water_depth_m" => "--depth",
         "sound_speed_profile[0].speed_m_s" => "--sound-speed",
+        f if f.starts_with("sound_speed_profile") => "--ssp",
+        f if f.starts_with("bathymetry") => "--bathymetry",
         "bottom.sound_speed_m_s" => "--bottom-speed",
         "bottom.density_g_cm3" => "--bottom-density",
         "bottom.attenuation_db_per_wavelength" => "--bottom-attenuation",
@@ -145,27 +214,80 @@ fn flag_error(error: ConfigError) -> anyhow::Error {
 }
 
 pub fn transmission_loss(args: &TlArgs) -> Result<TlOutput> {
-    let environment = EnvironmentConfig::isovelocity(
-        args.depth,
-        args.sound_speed,
-        BottomConfig {
-            sound_speed_m_s: args.bottom_speed,
-            density_g_cm3: args.bottom_density,
-            attenuation_db_per_wavelength: args.bottom_attenuation,
-        },
-        args.volume_absorption,
-    );
-    let waveguide = Waveguide::new(&environment, args.frequency).map_err(flag_error)?;
+    let bottom = BottomConfig {
+        sound_speed_m_s: args.bottom_speed,
+        density_g_cm3: args.bottom_density,
+        attenuation_db_per_wavelength: args.bottom_attenuation,
+    };
+    let profile = match (&args.ssp, args.sound_speed) {
+        (Some(ssp), _) => ssp.0.clone(),
+        (None, Some(c)) => vec![SoundSpeedPoint {
+            depth_m: 0.0,
+            speed_m_s: c,
+        }],
+        (None, None) => bail!("give --sound-speed or --ssp"),
+    };
+    let path = match &args.bathymetry {
+        Some(points) => Some(bathymetry_path(args.depth, &points.0)?),
+        None => None,
+    };
+    // The profile is checked over the deepest water of the path (it may reach below the
+    // source's depth when the bottom deepens).
+    let deepest = path.as_ref().map_or(args.depth, |p| {
+        p.points()
+            .iter()
+            .fold(args.depth, |acc, &(_, d)| acc.max(d))
+    });
+    let environment = EnvironmentConfig {
+        water_depth_m: deepest,
+        sound_speed_profile: profile.clone(),
+        bottom,
+        volume_absorption: args.volume_absorption,
+    };
+    environment.validate().map_err(flag_error)?;
+    let at_source = EnvironmentConfig {
+        water_depth_m: args.depth,
+        sound_speed_profile: profile
+            .iter()
+            .copied()
+            .filter(|p| p.depth_m <= args.depth)
+            .collect(),
+        ..environment.clone()
+    };
+    let at_source = if at_source.sound_speed_profile.is_empty() {
+        // Every point below the source's bottom: the water there is the first point's.
+        EnvironmentConfig {
+            sound_speed_profile: vec![SoundSpeedPoint {
+                depth_m: 0.0,
+                speed_m_s: profile[0].speed_m_s,
+            }],
+            ..at_source
+        }
+    } else {
+        at_source
+    };
+    let waveguide = Waveguide::new(&at_source, args.frequency).map_err(flag_error)?;
     let ranges_m = args.ranges_km.0.iter().map(|r| r * 1000.0);
+    let tl = |i: f64| -10.0 * i.log10();
     Ok(match args.model {
         TlModel::Flux => {
-            let flux = FluxModel::new(&waveguide);
+            ensure!(
+                path.is_none(),
+                "--bathymetry needs --model modes (the flux model is range-independent)"
+            );
+            // Through the profile when one is given, as today at one speed otherwise.
+            let flux = if args.ssp.is_some() {
+                FluxModel::refracting(&waveguide)
+            } else {
+                FluxModel::new(&waveguide)
+            };
             TlOutput {
                 model: "flux",
                 range_km: args.ranges_km.0.clone(),
                 tl_db: ranges_m.map(|r| flux.transmission_loss_db(r)).collect(),
                 tl_incoherent_db: None,
                 modes: None,
+                wavenumbers: None,
             }
         }
         TlModel::Modes => {
@@ -179,22 +301,105 @@ pub fn transmission_loss(args: &TlArgs) -> Result<TlOutput> {
                 Ok(z)
             };
             let zs = depth(args.source_depth, "--source-depth")?;
-            let zr = depth(args.receiver_depth, "--receiver-depth")?;
-            let modes = PekerisModes::new(&waveguide).map_err(flag_error)?;
-            let sum = modes.between(zs, zr);
-            let tl = |i: f64| -10.0 * i.log10();
-            TlOutput {
+            let zr = value_positive(args.receiver_depth, "--receiver-depth")?;
+            if path.is_none() {
+                depth(Some(zr), "--receiver-depth")?;
+            }
+            let output = |coherent: Vec<f64>, incoherent: Vec<f64>, count, wavenumbers| TlOutput {
                 model: "modes",
                 range_km: args.ranges_km.0.clone(),
-                tl_db: ranges_m
-                    .clone()
-                    .map(|r| tl(sum.coherent_intensity(r)))
-                    .collect(),
-                tl_incoherent_db: Some(ranges_m.map(|r| tl(sum.incoherent_intensity(r))).collect()),
-                modes: Some(modes.mode_count()),
+                tl_db: coherent,
+                tl_incoherent_db: Some(incoherent),
+                modes: Some(count),
+                wavenumbers: Some(wavenumbers),
+            };
+            match path {
+                Some(path) => {
+                    let max_range = args.ranges_km.0.iter().fold(0.0f64, |a, &r| a.max(r)) * 1000.0;
+                    let field = AdiabaticModes::new(
+                        &profile,
+                        &bottom,
+                        args.frequency,
+                        waveguide.absorption_db_per_m,
+                        &path,
+                        max_range,
+                        zs,
+                        zr,
+                    )
+                    .map_err(flag_error)?;
+                    let source = field.source_modes();
+                    output(
+                        ranges_m
+                            .clone()
+                            .map(|r| tl(field.coherent_intensity(r)))
+                            .collect(),
+                        ranges_m
+                            .map(|r| tl(field.incoherent_intensity(r)))
+                            .collect(),
+                        source.mode_count(),
+                        source.wavenumbers(),
+                    )
+                }
+                None if waveguide.column.is_isovelocity() => {
+                    let modes = PekerisModes::new(&waveguide).map_err(flag_error)?;
+                    let sum = modes.between(zs, zr);
+                    output(
+                        ranges_m
+                            .clone()
+                            .map(|r| tl(sum.coherent_intensity(r)))
+                            .collect(),
+                        ranges_m.map(|r| tl(sum.incoherent_intensity(r))).collect(),
+                        modes.mode_count(),
+                        modes
+                            .modes()
+                            .iter()
+                            .map(|m| m.horizontal_wavenumber)
+                            .collect(),
+                    )
+                }
+                None => {
+                    let modes = ProfileModes::new(
+                        &waveguide.column,
+                        &bottom,
+                        args.frequency,
+                        waveguide.absorption_db_per_m,
+                    )
+                    .map_err(flag_error)?;
+                    let sum = modes.between(zs, zr);
+                    output(
+                        ranges_m
+                            .clone()
+                            .map(|r| tl(sum.coherent_intensity(r)))
+                            .collect(),
+                        ranges_m.map(|r| tl(sum.incoherent_intensity(r))).collect(),
+                        modes.mode_count(),
+                        modes.wavenumbers(),
+                    )
+                }
             }
         }
     })
+}
+
+/// A depth flag that must be given and positive.
+fn value_positive(value: Option<f64>, flag: &str) -> Result<f64> {
+    let z = value.with_context(|| format!("--model modes needs {flag}"))?;
+    ensure!(z.is_finite() && z > 0.0, "{flag} must be > 0 m, got {z}");
+    Ok(z)
+}
+
+/// The path of `--bathymetry` (km, m) from the source at `depth_m`: a point at range 0 must
+/// agree with --depth, and one is added there if absent.
+fn bathymetry_path(depth_m: f64, points_km: &[(f64, f64)]) -> Result<DepthAlongRange> {
+    let mut points: Vec<(f64, f64)> = points_km.iter().map(|&(r, d)| (r * 1000.0, d)).collect();
+    match points.first() {
+        Some(&(r, d)) if r == 0.0 => ensure!(
+            d == depth_m,
+            "--bathymetry starts at 0 km with {d} m but --depth is {depth_m} m"
+        ),
+        _ => points.insert(0, (0.0, depth_m)),
+    }
+    DepthAlongRange::new(points).map_err(flag_error)
 }
 
 /// `auvnet tl`: prints one JSON object.
@@ -693,7 +898,9 @@ mod tests {
             model,
             frequency: 3000.0,
             depth: 100.0,
-            sound_speed: 1500.0,
+            sound_speed: Some(1500.0),
+            ssp: None,
+            bathymetry: None,
             bottom_speed: 1650.0,
             bottom_density: 1.9,
             bottom_attenuation: 0.8,
@@ -729,6 +936,79 @@ mod tests {
         absorbing.volume_absorption = true;
         let wet = transmission_loss(&absorbing).unwrap();
         assert!((wet.tl_db[2] - flux.tl_db[2] - 2.009).abs() < 0.01);
+    }
+
+    fn summer_args() -> TlArgs {
+        TlArgs {
+            frequency: 1000.0,
+            depth: 120.0,
+            sound_speed: None,
+            ssp: Some(parse_ssp("0:1536,12:1535.5,20:1528,30:1515,45:1508.5,120:1507").unwrap()),
+            bottom_speed: 1600.0,
+            bottom_density: 1.8,
+            bottom_attenuation: 0.5,
+            source_depth: Some(30.0),
+            receiver_depth: Some(50.0),
+            ranges_km: parse_ranges_km("1,5").unwrap(),
+            ..shelf_args(TlModel::Modes)
+        }
+    }
+
+    #[test]
+    fn tl_follows_a_profile_and_a_bathymetry() {
+        // reference/ssp: KRAKEN's first and last of 51 wavenumbers.
+        let flat = transmission_loss(&summer_args()).unwrap();
+        assert_eq!(flat.modes, Some(51));
+        let k = flat.wavenumbers.as_ref().unwrap();
+        assert!((k[0] / 4.1677308802 - 1.0).abs() < 1e-5, "{}", k[0]);
+        assert!((k[50] / 3.9332511957 - 1.0).abs() < 1e-5, "{}", k[50]);
+        assert!(k.windows(2).all(|w| w[0] > w[1]));
+        let json = serde_json::to_value(&flat).unwrap();
+        for key in [
+            "model",
+            "range_km",
+            "tl_db",
+            "tl_incoherent_db",
+            "modes",
+            "wavenumbers",
+        ] {
+            assert!(json.get(key).is_some(), "{key} missing");
+        }
+        // A bathymetry that stays at 120 m is the flat case; one rising to 57 m loses modes
+        // and energy.
+        let mut level = summer_args();
+        level.bathymetry = Some(parse_bathymetry("10.5:120").unwrap());
+        let same = transmission_loss(&level).unwrap();
+        for (a, b) in same.tl_db.iter().zip(&flat.tl_db) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        let mut upslope = summer_args();
+        upslope.receiver_depth = Some(40.0);
+        upslope.bathymetry = Some(parse_bathymetry("0:120,10.5:57").unwrap());
+        let slope = transmission_loss(&upslope).unwrap();
+        assert_eq!(slope.modes, Some(51));
+        // The flux model through the profile.
+        let mut flux = summer_args();
+        flux.model = TlModel::Flux;
+        let rays = transmission_loss(&flux).unwrap();
+        assert!(rays.wavenumbers.is_none() && rays.tl_db[1] > rays.tl_db[0]);
+        flux.bathymetry = Some(parse_bathymetry("10:60").unwrap());
+        assert!(transmission_loss(&flux)
+            .unwrap_err()
+            .to_string()
+            .contains("--model modes"));
+        let mut bad = summer_args();
+        bad.bathymetry = Some(parse_bathymetry("0:100,5:60").unwrap());
+        assert!(transmission_loss(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("--depth"));
+        bad.bathymetry = Some(parse_bathymetry("5:60,4:50").unwrap());
+        let err = transmission_loss(&bad).unwrap_err().to_string();
+        assert!(err.contains("--bathymetry"), "{err}");
+        for text in ["", "1", "1:2:3", "a:1", "1:inf"] {
+            assert!(parse_ssp(text).is_err(), "{text:?} parsed");
+        }
     }
 
     #[test]
