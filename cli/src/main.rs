@@ -27,7 +27,7 @@ enum Command {
     /// Benchmarks; each prints one JSON object on stdout.
     #[command(subcommand)]
     Bench(BenchCommand),
-    /// Transmission loss of an isovelocity waveguide (flux or normal modes), as JSON.
+    /// Transmission loss (flux or normal modes; isovelocity or a profile; flat or along a bathymetry), as JSON.
     Tl(acoustic::TlArgs),
     /// One in-process run of a scenario: records, summary and figures in a folder.
     Run(run::RunArgs),

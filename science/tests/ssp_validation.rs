@@ -236,3 +236,39 @@ fn summer_ray_flux_follows_the_depth_averaged_mode_sum() {
     println!("ray flux vs modes from 2 km: worst {worst:.3} dB");
     assert!(worst < 0.2, "worst {worst} dB");
 }
+
+#[test]
+fn the_summer_scenario_builds_profile_modes_and_pd_depends_on_depth() {
+    use auvnet_science::acoustics::PropagationModel;
+    use auvnet_science::scenario::{Scenario, ScenarioDetection};
+    use auvnet_science::{ArrayKind, DetectionModel, Receiver, State, Vec2};
+    let text = include_str!("../../launch/scenarios/collab13_summer.toml");
+    let receiver = Receiver {
+        position: Vec2::new(6500.0, 6500.0),
+        heading_rad: 0.0,
+        kind: ArrayKind::TowedLine,
+    };
+    let source = Vec2::new(7000.0, 6000.0);
+    let pd_at = |target_depth: &str| {
+        let overrides = [("sonar.target_depth_m".to_string(), target_depth.to_string())];
+        let scenario = Scenario::from_toml(text, &overrides).unwrap();
+        let ScenarioDetection::Acoustic(model) = scenario.detection_model().unwrap() else {
+            panic!("the summer scenario's detection is acoustic");
+        };
+        assert!(matches!(
+            model.exact().propagation(),
+            PropagationModel::ProfileModes(_)
+        ));
+        // A target 3 km out, across the thermocline from the source or under it with it.
+        (0..=10)
+            .map(|i| {
+                let target = State::new(3000.0 + 300.0 * i as f64, 0.0, 3000.0, 0.0);
+                model.detection_probability(&target, &receiver, source)
+            })
+            .collect::<Vec<_>>()
+    };
+    let (deep, shallow) = (pd_at("60.0"), pd_at("8.0"));
+    println!("P_D target at 60 m: {deep:.3?}\nP_D target at 8 m:  {shallow:.3?}");
+    let differs = deep.iter().zip(&shallow).any(|(a, b)| (a - b).abs() > 0.05);
+    assert!(differs, "P_D does not depend on the target's depth");
+}
