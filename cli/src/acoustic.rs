@@ -393,7 +393,7 @@ fn value_positive(value: Option<f64>, flag: &str) -> Result<f64> {
 fn bathymetry_path(depth_m: f64, points_km: &[(f64, f64)]) -> Result<DepthAlongRange> {
     let mut points: Vec<(f64, f64)> = points_km.iter().map(|&(r, d)| (r * 1000.0, d)).collect();
     match points.first() {
-        Some(&(r, d)) if r == 0.0 => ensure!(
+        Some(&(0.0, d)) => ensure!(
             d == depth_m,
             "--bathymetry starts at 0 km with {d} m but --depth is {depth_m} m"
         ),
