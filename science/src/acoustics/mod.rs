@@ -3,7 +3,8 @@
 //!
 //! - [`environment`]: the scenario's environment table and the waveguide derived from it;
 //! - [`reflection`]: the Rayleigh coefficient of the fluid half-space bottom;
-//! - [`flux`]: Harrison's energy-flux propagation and reverberation kernel (the default);
+//! - [`flux`]: Harrison's energy-flux propagation and reverberation kernel (the default),
+//!   at the mean sound speed or through the profile by Weston's ray invariants;
 //! - [`modes`]: Pekeris normal modes, validated against KRAKEN;
 //! - [`adiabatic`]: range dependence by adiabatic modes along a bathymetry;
 //! - [`column`] and [`profile_modes`]: the water column of a sound-speed profile and its
