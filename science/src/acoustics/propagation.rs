@@ -6,15 +6,21 @@ use serde::{Deserialize, Serialize};
 use super::environment::Waveguide;
 use super::flux::FluxModel;
 use super::modes::PekerisModes;
+use super::profile_modes::ProfileModes;
 use crate::config::ConfigError;
 
 /// Which propagation model a scenario uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PropagationKind {
-    /// Harrison's energy flux: depth-averaged, closed in angle, cheap.
+    /// Harrison's energy flux: depth-averaged, closed in angle, cheap; the water at the
+    /// profile's depth-mean sound speed.
     Flux,
-    /// Pekeris normal modes, incoherent sum (the coherent one is phase-fragile at kHz).
+    /// The same flux with Weston's ray invariants through the sound-speed profile (1/c^2
+    /// linear between points): for a refracting sea where modes are too many.
+    ProfileFlux,
+    /// Normal modes, incoherent sum (the coherent one is phase-fragile at kHz): Pekeris
+    /// modes when the water is isovelocity, the profile's modes otherwise.
     Modes,
 }
 
@@ -50,25 +56,47 @@ impl Propagation for PekerisModes {
     }
 }
 
+impl Propagation for ProfileModes {
+    fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64 {
+        self.between(source_depth_m, receiver_depth_m)
+            .incoherent_intensity(range_m)
+    }
+}
+
 /// A propagation model chosen at run time.
 #[derive(Debug, Clone, PartialEq)]
 pub enum PropagationModel {
     Flux(FluxModel),
+    /// The ray-invariant flux of the profile.
+    ProfileFlux(FluxModel),
+    /// Isovelocity water: the exact Pekeris modes.
     Modes(PekerisModes),
+    /// A sound-speed profile: finite-difference modes.
+    ProfileModes(ProfileModes),
 }
 
 impl PropagationModel {
     pub fn new(kind: PropagationKind, waveguide: &Waveguide) -> Result<Self, ConfigError> {
         Ok(match kind {
             PropagationKind::Flux => Self::Flux(FluxModel::new(waveguide)),
-            PropagationKind::Modes => Self::Modes(PekerisModes::new(waveguide)?),
+            PropagationKind::ProfileFlux => Self::ProfileFlux(FluxModel::refracting(waveguide)),
+            PropagationKind::Modes if waveguide.column.is_isovelocity() => {
+                Self::Modes(PekerisModes::new(waveguide)?)
+            }
+            PropagationKind::Modes => Self::ProfileModes(ProfileModes::new(
+                &waveguide.column,
+                &waveguide.bottom,
+                waveguide.frequency_hz,
+                waveguide.absorption_db_per_m,
+            )?),
         })
     }
 
     pub fn kind(&self) -> PropagationKind {
         match self {
             Self::Flux(_) => PropagationKind::Flux,
-            Self::Modes(_) => PropagationKind::Modes,
+            Self::ProfileFlux(_) => PropagationKind::ProfileFlux,
+            Self::Modes(_) | Self::ProfileModes(_) => PropagationKind::Modes,
         }
     }
 }
@@ -76,10 +104,13 @@ impl PropagationModel {
 impl Propagation for PropagationModel {
     fn intensity(&self, range_m: f64, source_depth_m: f64, receiver_depth_m: f64) -> f64 {
         match self {
-            Self::Flux(model) => {
+            Self::Flux(model) | Self::ProfileFlux(model) => {
                 Propagation::intensity(model, range_m, source_depth_m, receiver_depth_m)
             }
             Self::Modes(model) => model.intensity(range_m, source_depth_m, receiver_depth_m),
+            Self::ProfileModes(model) => {
+                Propagation::intensity(model, range_m, source_depth_m, receiver_depth_m)
+            }
         }
     }
 }
