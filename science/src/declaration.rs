@@ -53,10 +53,11 @@ pub struct DeclarationConfig {
 
 impl Default for DeclarationConfig {
     /// Sustained: one replica above 0.9 for 3 consecutive scans. Chosen from target-absent
-    /// twins (README, "Declaration rules"): on the default scenario (60 seeds) and under
-    /// 60% loss (40 seeds), for C-NET, CM-NET and NC-NET, no twin declared under it, while
-    /// every present target was declared on the target, 1-2 scans later than the paper's
-    /// rule at 0.9 (which 3-7% of the twins trip, and 40% at 0.5).
+    /// twins (README, "Declaration rules, false declarations and paired statistics"): on
+    /// the default scenario (60 seeds) and under 60% loss (40 seeds), for C-NET, CM-NET and
+    /// NC-NET, no twin declared under it, while the cognitive networks declared every
+    /// present target on the target, 2-3 scans later than the paper's rule at 0.9 (which
+    /// 3-7% of the twins trip, and 35-40% at 0.5).
     fn default() -> Self {
         Self {
             rule: Rule::Sustained,
