@@ -287,7 +287,12 @@ fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() 
     assert!(!stopped.contains("misses: {1: 0}"), "{stopped}");
     let recorder = log_of(&dir, "recorder");
     assert!(recorder.contains("without the rows"), "{recorder}");
-    assert!(out.join("summary.json").is_file());
+    // The summary says so too: AUV 1's rows are missing from the scans after its death.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let missing = summary["missing_rows"]["1"].as_u64().unwrap_or(0);
+    assert!(missing > 0, "{summary}");
+    assert!(summary["missing_rows"].get("0").is_none(), "{summary}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -492,7 +492,14 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                     .all
                     .iter()
                     .map(|d| {
-                        engine::summarize(&scenario.name, job.strategy, job.seed, d, &o.records)
+                        engine::summarize(
+                            &scenario.name,
+                            job.strategy,
+                            job.seed,
+                            d,
+                            scenario.auvs.len(),
+                            &o.records,
+                        )
                     })
                     .collect()
             })

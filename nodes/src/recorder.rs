@@ -287,6 +287,7 @@ fn write_outputs(
         node.strategy,
         node.seed,
         &node.scenario.declaration,
+        node.scenario.auvs.len(),
         records,
     );
     write_run(

@@ -343,6 +343,7 @@ mod tests {
                 strategy,
                 3,
                 &mission.declaration,
+                mission.fleet.len(),
                 rec.records(),
             );
             assert_eq!(summary, out.summary);

@@ -66,6 +66,7 @@ pub struct RunSummary {
     pub strategy: Strategy,
     pub seed: u64,
     pub scans: u64,
+    /// The fleet's size (every AUV, whether or not it has rows).
     pub auvs: usize,
     /// The first scan at which any AUV's replica declares the target; `None` if never.
     pub declared_scan: Option<u64>,
@@ -77,6 +78,10 @@ pub struct RunSummary {
     pub first_detection_scan: Option<u64>,
     /// Scans at which two or more AUVs had a contact from the target.
     pub multiple_detection_scans: usize,
+    /// Scans without a row of an AUV's (it died, or was late past the run's end), per AUV
+    /// that has any; empty when every AUV has a row at every scan. `final_presence` and
+    /// the divergences are then over the rows there are.
+    pub missing_rows: std::collections::BTreeMap<u32, u64>,
     /// Presence of the lowest-numbered AUV's replica at the last scan it reported.
     pub final_presence: f64,
     pub final_presence_per_auv: Vec<f64>,
@@ -242,6 +247,7 @@ pub fn run_observed(
         strategy,
         seed,
         &mission.declaration,
+        mission.fleet.len(),
         &records,
     );
     Ok(RunOutcome {
@@ -273,6 +279,7 @@ pub fn summarize(
     strategy: Strategy,
     seed: u64,
     declaration: &DeclarationConfig,
+    fleet: usize,
     records: &[ScanRecord],
 ) -> RunSummary {
     // Replicas are looked up by AUV id, and one may be missing from some scans (a node
@@ -346,7 +353,19 @@ pub fn summarize(
         n if n % 2 == 1 => Some(v[n / 2]),
         n => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
     };
+    // Over the whole fleet: an AUV that never reported a row is missing from every scan.
+    let missing_rows = (0..fleet as u32)
+        .chain(ids.iter().copied())
+        .collect::<std::collections::BTreeSet<u32>>()
+        .into_iter()
+        .map(|id| {
+            let missing = records.iter().filter(|r| replica(r, id).is_none()).count();
+            (id, missing as u64)
+        })
+        .filter(|&(_, missing)| missing > 0)
+        .collect();
     RunSummary {
+        missing_rows,
         replica_presence_divergence_mean: if records.is_empty() {
             0.0
         } else {
@@ -358,7 +377,7 @@ pub fn summarize(
         strategy,
         seed,
         scans: records.len() as u64,
-        auvs: ids.len(),
+        auvs: fleet.max(ids.len()),
         declared_scan: first.map(|(s, _)| s),
         declared_by: first.map(|(_, id)| id),
         declaration_correct: first
@@ -486,7 +505,7 @@ mod tests {
         records[2].auvs[0].target_contact = Some(0);
         records[2].auvs[1].target_contact = Some(0);
         let first = DeclarationConfig::paper();
-        let s = summarize("t", Strategy::Cnet, 9, &first, &records);
+        let s = summarize("t", Strategy::Cnet, 9, &first, 2, &records);
         assert_eq!(s.declared_scan, Some(2));
         assert_eq!(s.declared_by, Some(1));
         assert_eq!(s.declaration_correct, Some(true));
@@ -499,16 +518,23 @@ mod tests {
         );
         assert_eq!(s.final_presence, 0.8);
         // A replica missing from later scans (its node died) is judged on what it reported.
+        assert_eq!(
+            summarize("t", Strategy::Cnet, 9, &first, 3, &records).missing_rows,
+            [(2, 4)].into_iter().collect(),
+            "an AUV with no row at all is missing from every scan"
+        );
         let mut partial = records.clone();
         partial[3].auvs.remove(1);
         partial[2].auvs.remove(0);
-        let p = summarize("t", Strategy::Cnet, 9, &first, &partial);
+        let p = summarize("t", Strategy::Cnet, 9, &first, 2, &partial);
         assert_eq!(
             (p.auvs, p.declared_scan, p.declared_by),
             (2, Some(2), Some(1))
         );
         assert_eq!(p.final_presence_per_auv, vec![0.8, 0.9]);
-        let never = summarize("t", Strategy::Ncnet, 9, &first.at(0.95), &records);
+        assert!(s.missing_rows.is_empty());
+        assert_eq!(p.missing_rows, [(0, 1), (1, 1)].into_iter().collect());
+        let never = summarize("t", Strategy::Ncnet, 9, &first.at(0.95), 2, &records);
         assert_eq!(
             (
                 never.declared_scan,
