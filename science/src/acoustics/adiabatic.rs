@@ -27,7 +27,7 @@ use nalgebra::Complex;
 use super::column::WaterColumn;
 use super::environment::{BottomConfig, SoundSpeedPoint, WATER_DENSITY_G_CM3};
 use super::profile_modes::ProfileModes;
-use super::quadrature::{gauss_legendre, push_panel};
+use super::quadrature::beat_resolved_mean;
 use crate::config::ConfigError;
 
 /// Largest change of depth between two range nodes, m: kr depends smoothly on depth, and
@@ -331,23 +331,9 @@ impl AdiabaticModes {
     /// shortest modal beat length at the source.
     pub fn range_averaged_intensity(&self, from_m: f64, to_m: f64) -> f64 {
         let k = self.source.wavenumbers();
-        let spread = (k[0] - k[k.len() - 1]).max(f64::MIN_POSITIVE);
-        let half_beat = std::f64::consts::PI / spread;
-        let panels = ((to_m - from_m) / half_beat).ceil().clamp(4.0, 1e6) as usize;
-        let rule = gauss_legendre(8);
-        let width = (to_m - from_m) / panels as f64;
-        let mut nodes = Vec::with_capacity(8);
-        let mut total = 0.0;
-        for p in 0..panels {
-            nodes.clear();
-            let a = from_m + p as f64 * width;
-            push_panel(&rule, a, a + width, &mut nodes);
-            total += nodes
-                .iter()
-                .map(|&(r, w)| w * self.coherent_intensity(r))
-                .sum::<f64>();
-        }
-        total / (to_m - from_m)
+        beat_resolved_mean(from_m, to_m, k[0] - k[k.len() - 1], |r| {
+            self.coherent_intensity(r)
+        })
     }
 }
 

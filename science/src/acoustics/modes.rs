@@ -9,7 +9,7 @@
 use nalgebra::Complex;
 
 use super::environment::{Waveguide, WATER_DENSITY_G_CM3};
-use super::quadrature::{gauss_legendre, push_panel};
+use super::quadrature::beat_resolved_mean;
 use super::reflection::loss_tangent;
 use crate::config::ConfigError;
 
@@ -293,23 +293,7 @@ impl ModeSum {
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
                 (lo.min(t.wavenumber), hi.max(t.wavenumber))
             });
-        let spread = (max_k - min_k).max(f64::MIN_POSITIVE);
-        let half_beat = std::f64::consts::PI / spread;
-        let panels = ((to_m - from_m) / half_beat).ceil().clamp(4.0, 1e6) as usize;
-        let rule = gauss_legendre(8);
-        let width = (to_m - from_m) / panels as f64;
-        let mut nodes = Vec::with_capacity(8);
-        let mut total = 0.0;
-        for p in 0..panels {
-            nodes.clear();
-            let a = from_m + p as f64 * width;
-            push_panel(&rule, a, a + width, &mut nodes);
-            total += nodes
-                .iter()
-                .map(|&(r, w)| w * self.coherent_intensity(r))
-                .sum::<f64>();
-        }
-        total / (to_m - from_m)
+        beat_resolved_mean(from_m, to_m, max_k - min_k, |r| self.coherent_intensity(r))
     }
 }
 
