@@ -46,6 +46,30 @@ pub(crate) fn push_panel(rule: &[(f64, f64)], a: f64, b: f64, out: &mut Vec<(f64
     out.extend(rule.iter().map(|&(x, w)| (mid + half * x, half * w)));
 }
 
+/// The mean of `intensity` over [from, to] for a mode sum whose wavenumbers span
+/// `spread` rad/m: 8-point Gauss-Legendre panels of half the shortest modal beat length, so
+/// every beat is resolved.
+pub(crate) fn beat_resolved_mean(
+    from_m: f64,
+    to_m: f64,
+    spread: f64,
+    intensity: impl Fn(f64) -> f64,
+) -> f64 {
+    let half_beat = std::f64::consts::PI / spread.max(f64::MIN_POSITIVE);
+    let panels = ((to_m - from_m) / half_beat).ceil().clamp(4.0, 1e6) as usize;
+    let rule = gauss_legendre(8);
+    let width = (to_m - from_m) / panels as f64;
+    let mut nodes = Vec::with_capacity(8);
+    let mut total = 0.0;
+    for p in 0..panels {
+        nodes.clear();
+        let a = from_m + p as f64 * width;
+        push_panel(&rule, a, a + width, &mut nodes);
+        total += nodes.iter().map(|&(r, w)| w * intensity(r)).sum::<f64>();
+    }
+    total / (to_m - from_m)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -87,28 +111,4 @@ mod tests {
         let integral: f64 = nodes.iter().map(|&(x, w)| w * x.exp()).sum();
         assert!((integral - (3.0f64.exp() - 1.0)).abs() < 1e-12);
     }
-}
-
-/// The mean of `intensity` over [from, to] for a mode sum whose wavenumbers span
-/// `spread` rad/m: 8-point Gauss-Legendre panels of half the shortest modal beat length, so
-/// every beat is resolved.
-pub(crate) fn beat_resolved_mean(
-    from_m: f64,
-    to_m: f64,
-    spread: f64,
-    intensity: impl Fn(f64) -> f64,
-) -> f64 {
-    let half_beat = std::f64::consts::PI / spread.max(f64::MIN_POSITIVE);
-    let panels = ((to_m - from_m) / half_beat).ceil().clamp(4.0, 1e6) as usize;
-    let rule = gauss_legendre(8);
-    let width = (to_m - from_m) / panels as f64;
-    let mut nodes = Vec::with_capacity(8);
-    let mut total = 0.0;
-    for p in 0..panels {
-        nodes.clear();
-        let a = from_m + p as f64 * width;
-        push_panel(&rule, a, a + width, &mut nodes);
-        total += nodes.iter().map(|&(r, w)| w * intensity(r)).sum::<f64>();
-    }
-    total / (to_m - from_m)
 }
