@@ -546,22 +546,9 @@ fn a_bad_scenario_fails_the_launch_before_any_node_starts() {
 /// Deployment beyond one machine: `tests/netns.sh` puts the source, world, channel and
 /// recorder in one network namespace and the AUVs in another, joined by a veth pair, with
 /// Zenoh over TCP between them; the run must equal the in-process one. Skips (saying so)
-/// where unprivileged user and network namespaces cannot be made.
+/// where unprivileged user and network namespaces cannot be made (the script exits 77).
 #[test]
 fn a_fleet_split_over_two_network_namespaces_completes_the_run() {
-    let probe = Command::new("unshare")
-        .args([
-            "-Urn", "ip", "link", "add", "probe0", "type", "veth", "peer", "name", "probe1",
-        ])
-        .stderr(Stdio::null())
-        .status();
-    if !probe.is_ok_and(|s| s.success()) {
-        eprintln!(
-            "SKIPPED: cannot create a user and network namespace with a veth pair here \
-             (unshare -Urn, iproute2); the two-namespace deployment was not tested"
-        );
-        return;
-    }
     let dir = scratch("netns");
     let bin_dir = Path::new(env!("CARGO_BIN_EXE_auvnet")).parent().unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/netns.sh");
@@ -579,6 +566,11 @@ fn a_fleet_split_over_two_network_namespaces_completes_the_run() {
         .spawn()
         .unwrap();
     let output = wait_with_timeout(child, "netns.sh");
+    if output.status.code() == Some(77) {
+        // The script's own probe failed; it says why.
+        eprintln!("{}the two-namespace deployment was not tested", stderr(&output));
+        return;
+    }
     assert!(output.status.success(), "{}", stderr(&output));
     let ran = dir.join("run");
     run_in_process(&ran, 5, &[]);

@@ -395,3 +395,76 @@ fn the_emulator_killed_and_restarted_mid_run_costs_frames_not_the_run() {
     assert!(total("sent") > 6 * 3, "frames went again after the restart");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The UDP driver across hosts: `tests/netns.sh --modem udp` puts the source, world and
+/// recorder in one network namespace and the AUVs, each with its `auvnet-modem` bridge on
+/// the UDP driver, in another, joined by a veth pair, with no channel node. At drop 0 it
+/// must give the records of the in-process compact run, every frame counted sent and
+/// delivered. Skips (saying so) where the namespaces cannot be made (the script exits 77).
+#[test]
+fn a_udp_fleet_split_over_two_network_namespaces_gives_the_compact_run() {
+    let dir = scratch("netns-udp");
+    let scans = 5;
+    let bin_dir = Path::new(env!("CARGO_BIN_EXE_auvnet")).parent().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/netns.sh");
+    let out = dir.join("out");
+    let mut cmd = Command::new("bash");
+    cmd.arg(&script)
+        .arg(bin_dir)
+        .arg(&out)
+        .arg(scenario_path())
+        .args(["--modem", "udp", "--slot-ms", "100"]);
+    for set in SETS {
+        cmd.args(["--set", set]);
+    }
+    cmd.args(["--set", &format!("scans={scans}")])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let mut child = cmd.spawn().unwrap();
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > HARD_TIMEOUT {
+            let _ = child.kill();
+            panic!("netns.sh: still running after {HARD_TIMEOUT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let output = child.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&output.stderr);
+    if output.status.code() == Some(77) {
+        eprintln!("{log}the UDP fleet over two namespaces was not tested");
+        return;
+    }
+    assert!(output.status.success(), "netns.sh --modem udp: {log}");
+    // The same sets and the script's seed, in process.
+    let ran = dir.join("run");
+    let mut run = auvnet();
+    run.arg("run").arg(scenario_path());
+    for set in SETS {
+        run.args(["--set", set]);
+    }
+    run.args(["--set", &format!("scans={scans}")])
+        .args(["--seed", "1", "--strategy", "cnet", "--out"])
+        .arg(&ran)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    finish(run, "run");
+    for file in ["scans.csv", "contacts.csv", "summary.json"] {
+        assert!(
+            read(&out, file) == read(&ran, file),
+            "{file} differs from the run's ({})",
+            out.display()
+        );
+    }
+    let (got, want) = (links(&out), links(&ran));
+    assert_eq!(got.len(), 6);
+    for (link, row) in &got {
+        assert_eq!(row["sent"], scans, "{link:?}");
+        assert_eq!(row["delivered"], scans, "{link:?}");
+        assert_eq!(row["cut_contacts"], want[link]["cut_contacts"], "{link:?}");
+        assert_eq!(row["undecodable"] + row["duplicate"] + row["failed"], 0);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
