@@ -832,6 +832,8 @@ fn fault_arg(modem: usize, fault: auvnet_modem::emulator::Fault) -> String {
     let (kind, n) = match fault {
         Fault::Error(n) => ("error", n),
         Fault::Busy(n) => ("busy", n),
+        Fault::SendError(n) => ("send-error", n),
+        Fault::SendBusy(n) => ("send-busy", n),
         Fault::Duplicate(n) => ("duplicate", n),
         Fault::Corrupt(n) => ("corrupt", n),
         Fault::Garble(n) => ("garble", n),

@@ -85,6 +85,12 @@ pub struct Faults {
     /// Answer the next N host commands as busy (EvoLogics `BUSY`; a WHOI modem stays
     /// silent, so its host must resend).
     pub busy: u32,
+    /// Answer the next N sends (EvoLogics `AT*SENDIM`, WHOI `$CCCYC` or `$CCTDP`) with an
+    /// error, other commands untouched: a modem that takes its settings at start and then
+    /// refuses data.
+    pub send_error: u32,
+    /// Answer the next N sends as busy (as `busy`, for sends only).
+    pub send_busy: u32,
     /// Tell the host each of the next N received frames twice.
     pub duplicate: u32,
     /// Flip every bit of the payload of the next N received frames.
@@ -99,6 +105,8 @@ pub struct Faults {
 pub enum Fault {
     Error(u32),
     Busy(u32),
+    SendError(u32),
+    SendBusy(u32),
     Duplicate(u32),
     Corrupt(u32),
     Garble(u32),
@@ -109,6 +117,8 @@ impl Faults {
         let (slot, n) = match fault {
             Fault::Error(n) => (&mut self.error, n),
             Fault::Busy(n) => (&mut self.busy, n),
+            Fault::SendError(n) => (&mut self.send_error, n),
+            Fault::SendBusy(n) => (&mut self.send_busy, n),
             Fault::Duplicate(n) => (&mut self.duplicate, n),
             Fault::Corrupt(n) => (&mut self.corrupt, n),
             Fault::Garble(n) => (&mut self.garble, n),
@@ -124,6 +134,18 @@ impl Faults {
             Some(RejectKind::Busy)
         } else {
             None
+        }
+    }
+
+    /// For a send: uses one send-only error or busy answer if any is due (errors first),
+    /// else one of any command's.
+    pub fn take_send_reject(&mut self) -> Option<RejectKind> {
+        if take(&mut self.send_error) {
+            Some(RejectKind::Error)
+        } else if take(&mut self.send_busy) {
+            Some(RejectKind::Busy)
+        } else {
+            self.take_reject()
         }
     }
 

@@ -128,7 +128,12 @@ impl EmulatedModem {
 
     fn command(&mut self, ties: bool, command: Command, cx: &mut SideContext<'_>) {
         let name = command.name().to_string();
-        if let Some(kind) = cx.faults.take_reject() {
+        let reject = if matches!(command, Command::Send { .. }) {
+            cx.faults.take_send_reject()
+        } else {
+            cx.faults.take_reject()
+        };
+        if let Some(kind) = reject {
             let reply = match kind {
                 RejectKind::Error => Reply::Error("INTERNAL".to_string()),
                 RejectKind::Busy => Reply::Busy("BACKOFF STATE".to_string()),

@@ -137,7 +137,11 @@ impl EmulatedModem {
                 return;
             }
         };
-        match cx.faults.take_reject() {
+        let reject = match command {
+            HostSentence::Cyc { .. } | HostSentence::Tdp { .. } => cx.faults.take_send_reject(),
+            _ => cx.faults.take_reject(),
+        };
+        match reject {
             Some(RejectKind::Error) => {
                 self.error(cx, "NMEA", 1, "command refused");
                 return;
