@@ -6,7 +6,7 @@
 use std::net::SocketAddr;
 
 use anyhow::{bail, Context, Result};
-use auvnet_modem::emulator::{Emulator, Fault};
+use auvnet_modem::emulator::{Emulator, Fault, Positions};
 use auvnet_modem::Protocol;
 use auvnet_msgs::{self as wire, Pattern, RunId, Topic};
 use auvnet_nodes::ZenohArgs;
@@ -40,8 +40,9 @@ pub struct ModemSimArgs {
     /// Turn Zenoh's multicast scouting off (advised on loopback).
     #[arg(long = "no-multicast-scouting")]
     pub no_multicast_scouting: bool,
-    /// A fault to inject at start, MODEM:KIND:N with KIND error, busy, duplicate, corrupt
-    /// or garble (see the emulator's `Faults`), e.g. 1:corrupt:2. Repeatable.
+    /// A fault to inject at start, MODEM:KIND:N with KIND error, busy (the next N
+    /// commands), send-error, send-busy (the next N sends), duplicate, corrupt or garble
+    /// (see the emulator's `Faults`), e.g. 1:corrupt:2. Repeatable.
     #[arg(long = "fault", value_name = "MODEM:KIND:N", value_parser = parse_fault)]
     pub faults: Vec<(usize, Fault)>,
 }
@@ -61,16 +62,47 @@ pub fn parse_fault(text: &str) -> Result<(usize, Fault), String> {
     let fault = match kind {
         "error" => Fault::Error(n),
         "busy" => Fault::Busy(n),
+        "send-error" => Fault::SendError(n),
+        "send-busy" => Fault::SendBusy(n),
         "duplicate" => Fault::Duplicate(n),
         "corrupt" => Fault::Corrupt(n),
         "garble" => Fault::Garble(n),
         other => {
             return Err(format!(
-                "{text:?}: kind {other:?} is none of error, busy, duplicate, corrupt, garble"
+                "{text:?}: kind {other:?} is none of error, busy, send-error, send-busy, duplicate, corrupt, garble"
             ))
         }
     };
     Ok((modem, fault))
+}
+
+/// One navigation sample of the fleet (key `key`, payload `bytes`): moves AUV `i`'s
+/// modem to where its `Nav` says it is, if the sample is run `run`'s, names an AUV of the
+/// `fleet` under its own key, and holds a finite position. Anything else (a malformed,
+/// foreign or mislabelled sample) moves nothing; returns whether it moved a modem.
+pub fn follow_nav(
+    positions: &Positions,
+    run: &RunId,
+    fleet: usize,
+    key: &str,
+    bytes: &[u8],
+) -> bool {
+    let Ok((r, Topic::Nav { auv })) = Topic::parse(key) else {
+        return false;
+    };
+    let Ok(m) = wire::decode::<wire::Nav>(bytes) else {
+        return false;
+    };
+    let p = m.body.pose.position;
+    let ok = r == *run
+        && m.body.auv == auv
+        && (auv as usize) < fleet
+        && p.x_m.is_finite()
+        && p.y_m.is_finite();
+    if ok {
+        positions.set(auv as usize, Vec2::new(p.x_m, p.y_m));
+    }
+    ok
 }
 
 pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
@@ -120,24 +152,14 @@ pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
             let subscriber = session
                 .declare_subscriber(Pattern::AllNav.key_expr(&run))
                 .callback(move |sample| {
-                    let Ok((r, Topic::Nav { auv })) = Topic::parse(sample.key_expr().as_str())
-                    else {
-                        return;
-                    };
                     let bytes = sample.payload().to_bytes();
-                    // A malformed or foreign one moves nothing.
-                    let Ok(m) = wire::decode::<wire::Nav>(&bytes) else {
-                        return;
-                    };
-                    let p = m.body.pose.position;
-                    if r == key_run
-                        && m.body.auv == auv
-                        && (auv as usize) < fleet
-                        && p.x_m.is_finite()
-                        && p.y_m.is_finite()
-                    {
-                        positions.set(auv as usize, Vec2::new(p.x_m, p.y_m));
-                    }
+                    follow_nav(
+                        &positions,
+                        &key_run,
+                        fleet,
+                        sample.key_expr().as_str(),
+                        &bytes,
+                    );
                 })
                 .await
                 .map_err(|e| anyhow::anyhow!("subscribing to the fleet's navigation: {e}"))?;
@@ -147,4 +169,66 @@ pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
         emulator.shutdown().await;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auvnet_msgs::{Envelope, Header, NodeName};
+    use auvnet_science::scenario::Scenario;
+
+    fn nav(run: &RunId, auv: u32, x_m: f64, y_m: f64) -> Vec<u8> {
+        let header = Header {
+            run: run.clone(),
+            sender: NodeName::auv(auv),
+            seq: 0,
+            scan: 1,
+            sim_time_s: 60.0,
+        };
+        let body = wire::Nav {
+            auv,
+            pose: wire::Pose {
+                position: wire::Position { x_m, y_m },
+                heading_rad: 0.0,
+            },
+            speed_mps: 2.0,
+        };
+        wire::encode(&Envelope::new(header, body)).unwrap()
+    }
+
+    /// With no fleet the modems are at the scenario's start positions; each AUV's
+    /// navigation then moves its own modem, and nothing else does.
+    #[test]
+    fn the_modems_start_where_the_scenario_puts_the_auvs_and_follow_their_navigation() {
+        let scenario = Scenario::default_collab13(&[("fleet.size", "3")]).unwrap();
+        let positions = Positions::from_scenario(&scenario);
+        let start: Vec<Vec2> = scenario.auvs.iter().map(|a| a.start()).collect();
+        assert_eq!(positions.snapshot(), start);
+        let run = RunId::new("r1").unwrap();
+        let key = |auv: u32| Topic::Nav { auv }.key(&run);
+        assert!(follow_nav(
+            &positions,
+            &run,
+            3,
+            &key(1),
+            &nav(&run, 1, 100.0, -50.0)
+        ));
+        let mut expected = start.clone();
+        expected[1] = Vec2::new(100.0, -50.0);
+        assert_eq!(positions.snapshot(), expected);
+        // Another run's, under another AUV's key, beyond the fleet, not finite, garbage,
+        // or not navigation at all: nothing moves.
+        let other = RunId::new("r2").unwrap();
+        for (k, bytes) in [
+            (Topic::Nav { auv: 1 }.key(&other), nav(&other, 1, 1.0, 1.0)),
+            (key(2), nav(&run, 1, 1.0, 1.0)),
+            (key(3), nav(&run, 3, 1.0, 1.0)),
+            (key(0), nav(&run, 0, f64::NAN, 1.0)),
+            (key(0), vec![0xff; 7]),
+            (Topic::Report { auv: 0 }.key(&run), nav(&run, 0, 1.0, 1.0)),
+        ] {
+            assert!(!follow_nav(&positions, &run, 3, &k, &bytes), "{k}");
+        }
+        assert_eq!(positions.snapshot(), expected);
+    }
 }

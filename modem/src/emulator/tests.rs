@@ -111,6 +111,39 @@ fn an_emulated_s2c_answers_error_and_busy_when_told() {
     );
 }
 
+/// Send-only faults pass the settings a host gives at start and refuse the data after.
+#[test]
+fn send_faults_refuse_sends_and_leave_other_commands_alone() {
+    let mut c = core(Protocol::Evologics, Box::new(PerfectMedium::new(0.0)), 2);
+    c.inject(0, Fault::SendError(1));
+    c.inject(0, Fault::SendBusy(1));
+    c.host_input(
+        0,
+        b"+++AT!AL1\n+++AT*SENDIM,1,2,noack,a\n+++AT*SENDIM,1,2,noack,b\n+++AT?AL\n",
+        0.0,
+    );
+    c.host_input(0, b"+++AT*SENDIM,1,2,noack,c\n", 0.0);
+    assert_eq!(
+        show(&c.take_output(0)),
+        show(
+            b"+++AT!AL:2:OK\r\n+++AT*SENDIM:14:ERROR INTERNAL\r\n\
+              +++AT*SENDIM:18:BUSY BACKOFF STATE\r\n+++AT?AL:1:1\r\n\
+              +++AT*SENDIM:2:OK\r\n"
+        )
+    );
+    let mut w = core(Protocol::Whoi, Box::new(PerfectMedium::new(0.0)), 2);
+    w.inject(0, Fault::SendError(1));
+    w.host_input(0, b"$CCCFQ,SRC*3A\r\n$CCCYC,0,1,2,1,0,1*5A\r\n", 0.0);
+    let out = show(&w.take_output(0));
+    assert!(
+        out.starts_with("$CACFG,SRC,1*33\\r\\n$CAERR,000000,NMEA,1,command refused*"),
+        "{out}"
+    );
+    w.host_input(0, b"$CCCYC,0,1,2,1,0,1*5A\r\n", 0.0);
+    assert!(show(&w.take_output(0)).starts_with("$CACYC,0,1,2,1,0,1*58"));
+    assert_eq!(w.faults(0), Some(Faults::default()));
+}
+
 #[test]
 fn an_emulated_micro_modem_runs_the_cycle() {
     let mut c = core(Protocol::Whoi, Box::new(PerfectMedium::new(0.0)), 2);
@@ -634,4 +667,50 @@ fn the_same_seed_and_sends_give_the_same_fates() {
         a.contains(&Some(SendFate::Delivered)) && a.contains(&Some(SendFate::Failed)),
         "{a:?}"
     );
+}
+
+/// The medium reads where the vehicles are at each transmission from the shared
+/// `Positions` (which `auvnet modem-sim` moves with the fleet's navigation): a frame
+/// crosses 1500 m within a 2000 m range, is lost as too far once the receiver has moved
+/// 5 km off, and crosses again when it comes back.
+#[test]
+fn range_dependent_loss_follows_the_vehicles_as_they_move() {
+    let positions = line(2, 1500.0);
+    let config = LinkConfig {
+        comms_range: Some(2000.0),
+        ..sonar()
+    };
+    let medium = LinkMedium::new(config, 2, 11).unwrap();
+    let mut c = EmulatorCore::new(
+        sides(Protocol::Evologics, 2),
+        Box::new(medium),
+        positions.clone(),
+        WorldConfig::default(),
+    );
+    for i in 0..2 {
+        c.host_connected(i, 0.0);
+        c.take_output(i);
+    }
+    let mut net = Net::new(Protocol::Evologics, c, |_| {});
+    let too_far = |net: &Net| {
+        net.core.stats().links[&(0, 1)]
+            .lost
+            .get(&LossReason::TooFar)
+            .copied()
+            .unwrap_or(0)
+    };
+    let first = net.send(0, Destination::Unicast(2), b"near", true);
+    net.run_until(20.0);
+    assert_eq!(net.fate(0, first), Some(SendFate::Delivered));
+    positions.set(1, Vec2::new(5000.0, 0.0));
+    let second = net.send(0, Destination::Unicast(2), b"far", true);
+    net.run_until(40.0);
+    assert_eq!(net.fate(0, second), Some(SendFate::Failed));
+    assert_eq!(too_far(&net), 1);
+    positions.set(1, Vec2::new(0.0, 1000.0));
+    let third = net.send(0, Destination::Unicast(2), b"back", true);
+    net.run_until(60.0);
+    assert_eq!(net.fate(0, third), Some(SendFate::Delivered));
+    assert_eq!(too_far(&net), 1);
+    assert_eq!(net.received(1).len(), 2);
 }
