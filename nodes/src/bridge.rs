@@ -248,6 +248,34 @@ impl Bridge {
     }
 }
 
+/// The bridge's TDMA slot on the wall clock (AUV `i` sends `i` slots after its report):
+/// `slot_ms` when given; else the scenario's `link.acoustic.tdma` slot plus guard, scaled
+/// as the scan is, by `scan_deadline / scan_period_s` (the ping period over the scan
+/// period in real time, the wall-clock budget of a scan in lockstep), so that a slot
+/// takes the share of a scan on the wall clock that the scenario gives it; else an
+/// eighth of the scan deadline shared by the fleet.
+pub fn tdma_slot(
+    slot_ms: Option<u64>,
+    tdma: Option<auvnet_science::link::Tdma>,
+    scan_deadline: Duration,
+    scan_period_s: f64,
+    fleet: u32,
+) -> Result<Duration, String> {
+    match (slot_ms, tdma) {
+        (Some(ms), _) => Ok(Duration::from_millis(ms)),
+        (None, Some(t)) => {
+            let scale = scan_deadline.as_secs_f64() / scan_period_s;
+            Duration::try_from_secs_f64((t.slot_s + t.guard_s) * scale).map_err(|e| {
+                format!(
+                    "link.acoustic.tdma: slot {} s + guard {} s, scaled by {scale}: {e}",
+                    t.slot_s, t.guard_s
+                )
+            })
+        }
+        (None, None) => Ok(scan_deadline / (8 * fleet.max(1))),
+    }
+}
+
 /// `links.csv` of a run over modems, from every bridge's latest counts: one row per
 /// directed link, `from,to,sent,delivered` as with the channel (sent by `from`'s bridge,
 /// received and published by `to`'s), then `acknowledged,failed` (of `from`'s sends) and
@@ -371,6 +399,29 @@ mod tests {
         assert_eq!(b.on_frame(3, &frame), None);
         assert_eq!(b.on_frame(9, &frame), None);
         assert_eq!(b.strangers, 2);
+    }
+
+    #[test]
+    fn the_slot_is_the_scenarios_tdma_scaled_as_the_scan_in_lockstep_and_in_real_time() {
+        use auvnet_science::link::Tdma;
+        let tdma = Some(Tdma {
+            slot_s: 4.0,
+            guard_s: 0.5,
+        });
+        let ms = Duration::from_millis;
+        // Lockstep: a 60 s scan in a 3 s deadline, so 4.5 s of slot and guard are 225 ms.
+        assert_eq!(tdma_slot(None, tdma, ms(3000), 60.0, 3), Ok(ms(225)));
+        // Real time at warp 10: a ping every 6 s, a slot of 450 ms.
+        assert_eq!(tdma_slot(None, tdma, ms(6000), 60.0, 3), Ok(ms(450)));
+        // --slot-ms wins; without TDMA an eighth of the deadline over the fleet.
+        assert_eq!(tdma_slot(Some(100), tdma, ms(3000), 60.0, 3), Ok(ms(100)));
+        assert_eq!(tdma_slot(None, None, ms(2400), 60.0, 3), Ok(ms(100)));
+        let bad = Some(Tdma {
+            slot_s: f64::MAX,
+            guard_s: 0.0,
+        });
+        let err = tdma_slot(None, bad, ms(3000), 1e-3, 3).unwrap_err();
+        assert!(err.starts_with("link.acoustic.tdma"), "{err}");
     }
 
     #[test]

@@ -35,8 +35,10 @@ pub struct BridgeArgs {
     #[arg(long)]
     pub device: Device,
     /// The TDMA slot, milliseconds: AUV i sends i slots after its report of the scan.
-    /// Default: the scenario's `link.acoustic.tdma` slot and guard (divided by --warp in
-    /// real time), else an eighth of the scan deadline shared by the fleet.
+    /// Default: the scenario's `link.acoustic.tdma` slot and guard, scaled as the scan is
+    /// to the wall clock (divided by --warp in real time; by the scan period over
+    /// --scan-deadline-ms in lockstep), else an eighth of the scan deadline shared by the
+    /// fleet.
     #[arg(long)]
     pub slot_ms: Option<u64>,
 }
@@ -69,19 +71,14 @@ impl BridgeConfig {
             .as_ref()
             .and_then(|l| l.acoustic.as_ref())
             .and_then(|a| a.tdma);
-        let slot = match (args.slot_ms, tdma) {
-            (Some(ms), _) => Duration::from_millis(ms),
-            (None, Some(t)) => {
-                let warp = if node.realtime {
-                    node.scenario.target.scan_period_s / node.scan_deadline.as_secs_f64()
-                } else {
-                    1.0
-                };
-                Duration::try_from_secs_f64((t.slot_s + t.guard_s) / warp)
-                    .map_err(|e| NodeError::Output(format!("link.acoustic.tdma: {e}")))?
-            }
-            (None, None) => node.scan_deadline / (8 * fleet),
-        };
+        let slot = super::tdma_slot(
+            args.slot_ms,
+            tdma,
+            node.scan_deadline,
+            node.scenario.target.scan_period_s,
+            fleet,
+        )
+        .map_err(NodeError::Output)?;
         Ok(Self {
             offset: slot * args.auv,
             auv: args.auv,
@@ -256,4 +253,66 @@ pub async fn run(
         rejected: intake.rejected,
         overflowed: inbound.overflowed(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Flags {
+        #[command(flatten)]
+        node: NodeArgs,
+        #[command(flatten)]
+        bridge: BridgeArgs,
+    }
+
+    fn offset(extra: &[&str]) -> Duration {
+        let scenario = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../launch/scenarios/collab13.toml"
+        );
+        let mut argv = vec![
+            "auvnet-modem",
+            "--scenario",
+            scenario,
+            "--auv",
+            "2",
+            "--protocol",
+            "udp",
+            "--device",
+            "udp:127.0.0.1:1",
+            "--set",
+            "fleet.size=3",
+        ];
+        argv.extend_from_slice(extra);
+        let flags = Flags::try_parse_from(argv).unwrap();
+        BridgeConfig::load(&flags.node, &flags.bridge)
+            .unwrap()
+            .offset
+    }
+
+    /// The scenario's `link.acoustic.tdma` sets AUV 2's send offset, two slots, in
+    /// lockstep (the 60 s scan in --scan-deadline-ms) and in real time (over --warp).
+    #[test]
+    fn the_send_offset_comes_from_the_scenarios_tdma_in_lockstep_and_real_time() {
+        let tdma = [
+            "--set",
+            "link.acoustic.tdma.slot_s=4.0",
+            "--set",
+            "link.acoustic.tdma.guard_s=0.5",
+        ];
+        let lockstep = [&tdma[..], &["--scan-deadline-ms", "3000"]].concat();
+        assert_eq!(offset(&lockstep), Duration::from_millis(2 * 225));
+        let realtime = [&tdma[..], &["--realtime", "--warp", "10"]].concat();
+        assert_eq!(offset(&realtime), Duration::from_millis(2 * 450));
+        let given = [&lockstep[..], &["--slot-ms", "100"]].concat();
+        assert_eq!(offset(&given), Duration::from_millis(200));
+        // No TDMA: an eighth of the 2.4 s deadline over three AUVs, twice.
+        assert_eq!(
+            offset(&["--scan-deadline-ms", "2400"]),
+            Duration::from_millis(200)
+        );
+    }
 }
