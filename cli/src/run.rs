@@ -116,28 +116,18 @@ pub fn run(args: &RunArgs) -> Result<()> {
 }
 
 /// `links.csv`; with the compact frame, each link's row also says how many contacts
-/// the sender's frames cut (every peer of a sender gets the same frames).
+/// the sender's frames cut.
 fn links_csv(scenario: &Scenario, outcome: &engine::RunOutcome) -> String {
-    use auvnet_science::link::Encoding;
-    let plain = auvnet_science::link::links_csv(&outcome.links);
+    use auvnet_science::link::{self, Encoding};
     let compact = scenario
         .link
         .as_ref()
         .is_some_and(|l| l.encoding == Encoding::Compact);
-    if !compact {
-        return plain;
+    if compact {
+        link::links_csv_with_cut(&outcome.links, &outcome.cut_contacts)
+    } else {
+        link::links_csv(&outcome.links)
     }
-    let mut rows = plain.lines();
-    let mut csv = format!("{},cut_contacts\n", rows.next().unwrap_or_default());
-    for (row, &(from, _)) in rows.zip(outcome.links.keys()) {
-        let cut = outcome
-            .cut_contacts
-            .get(from as usize)
-            .copied()
-            .unwrap_or(0);
-        let _ = writeln!(csv, "{row},{cut}");
-    }
-    csv
 }
 
 fn progress_bar(length: u64, unit: &str) -> ProgressBar {

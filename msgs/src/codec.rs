@@ -31,11 +31,11 @@ use crate::types::{
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
-pub const SCHEMA_VERSION: u16 = 3;
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// The largest message, in bytes, that is encoded or decoded: 512 KiB. The largest
 /// legitimate message is a [`LinkStats`] of [`MAX_LINKS`] links with every counter at
-/// u64::MAX, about 330 KB; everything else is far smaller (a contact report of
+/// u64::MAX, about 370 KB; everything else is far smaller (a contact report of
 /// [`MAX_CONTACTS`] contacts is about 16.5 KB).
 pub const MAX_MESSAGE_BYTES: usize = 512 * 1024;
 

@@ -147,14 +147,18 @@ pub fn link_stats() -> impl Strategy<Value = LinkStats> {
         any::<u64>(),
         any::<u64>(),
         blocked,
+        any::<u64>(),
     )
-        .prop_map(|(from, to, sent, delivered, blocked)| LinkCounts {
-            from,
-            to,
-            sent,
-            delivered,
-            blocked,
-        });
+        .prop_map(
+            |(from, to, sent, delivered, blocked, cut_contacts)| LinkCounts {
+                from,
+                to,
+                sent,
+                delivered,
+                blocked,
+                cut_contacts,
+            },
+        );
     vec(link, 0..30).prop_map(|links| LinkStats { links })
 }
 

@@ -170,6 +170,9 @@ pub struct LinkCounts {
     pub sent: u64,
     pub delivered: u64,
     pub blocked: BlockCounts,
+    /// Contacts the sender's frames left out (`link.encoding = "compact"`): every frame
+    /// goes to every peer, so each of a sender's links carries its total.
+    pub cut_contacts: u64,
 }
 
 /// Every link's counts (channel -> recorder). Cumulative since the start of the run, so a

@@ -118,12 +118,12 @@ pub async fn run(
             }
         }
         if decided {
-            let stats = link_stats_to_wire(router.counts());
+            let stats = link_stats_to_wire(router.counts(), router.cut_contacts());
             // Stamped with the last scan decided: the recorder waits for the last one.
             out.put(&Topic::LinkStats, router.decided(), stats).await?;
         }
     }
-    report.links = link_stats_to_wire(router.counts());
+    report.links = link_stats_to_wire(router.counts(), router.cut_contacts());
     report.overflowed = inbound.overflowed();
     inbound.add_door_counts(&mut intake);
     report.decode = intake.decode;

@@ -130,11 +130,16 @@ pub fn plan_to_wire(auv: u32, plan: &Plan) -> wire::Plan {
     }
 }
 
-/// Every directed link's counts on the wire, in (from, to) order.
-pub fn link_stats_to_wire(counts: &BTreeMap<(u32, u32), LinkCounts>) -> wire::LinkStats {
+/// Every directed link's counts on the wire, in (from, to) order, each with the contacts
+/// its sender's frames cut (`cut_contacts[from]`, 0 for a sender not in it).
+pub fn link_stats_to_wire(
+    counts: &BTreeMap<(u32, u32), LinkCounts>,
+    cut_contacts: &[u64],
+) -> wire::LinkStats {
     let links = counts
         .iter()
         .map(|(&(from, to), c)| wire::LinkCounts {
+            cut_contacts: cut_contacts.get(from as usize).copied().unwrap_or(0),
             from,
             to,
             sent: c.sent,
@@ -177,6 +182,18 @@ pub fn link_stats_from_wire(stats: &wire::LinkStats) -> BTreeMap<(u32, u32), Lin
             ((l.from, l.to), counts)
         })
         .collect()
+}
+
+/// Per sender of a fleet of `fleet`, the contacts its frames cut, as its links on the
+/// wire say (the largest, should they disagree; a sender beyond the fleet is ignored).
+pub fn cut_contacts_from_wire(stats: &wire::LinkStats, fleet: usize) -> Vec<u64> {
+    let mut cut = vec![0; fleet];
+    for l in &stats.links {
+        if let Some(c) = cut.get_mut(l.from as usize) {
+            *c = (*c).max(l.cut_contacts);
+        }
+    }
+    cut
 }
 
 #[cfg(test)]

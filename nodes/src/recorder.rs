@@ -13,14 +13,14 @@ use std::time::{Duration, Instant};
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
 use auvnet_report::{write_run, RunFiles};
 use auvnet_science::engine::summarize;
-use auvnet_science::link::links_csv;
+use auvnet_science::link::{links_csv, links_csv_with_cut, Encoding};
 use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, estimate_from_wire, link_stats_from_wire, pose_from_wire,
-    position_from_wire, state_from_wire,
+    contacts_from_wire, cut_contacts_from_wire, estimate_from_wire, link_stats_from_wire,
+    pose_from_wire, position_from_wire, state_from_wire,
 };
 use crate::net::{
     shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
@@ -240,16 +240,27 @@ pub async fn run(
     report.incomplete_scans = recording.incomplete_scans();
     report.missing = recording.missing().clone();
     if recording.is_complete() {
+        let compact = node
+            .scenario
+            .link
+            .as_ref()
+            .is_some_and(|l| l.encoding == Encoding::Compact);
         let csv = if node.modem {
             crate::bridge::modem_links_csv(fleet, &modem_stats)
         } else {
             if links.is_none() {
                 tracing::warn!("no link counts from the channel: links.csv has no rows");
             }
-            let links = links
-                .map(|(_, l)| link_stats_from_wire(&l))
-                .unwrap_or_default();
-            links_csv(&links)
+            match links {
+                // With the compact frame the channel also says what its frames cut.
+                Some((_, l)) if compact => links_csv_with_cut(
+                    &link_stats_from_wire(&l),
+                    &cut_contacts_from_wire(&l, fleet as usize),
+                ),
+                Some((_, l)) => links_csv(&link_stats_from_wire(&l)),
+                None if compact => links_csv_with_cut(&Default::default(), &[]),
+                None => links_csv(&Default::default()),
+            }
         };
         write_outputs(&config, &recording, &csv)?;
         report.complete = true;

@@ -70,6 +70,8 @@ pub struct Router {
     heard: BTreeMap<u64, BTreeSet<u32>>,
     /// The link's encoding when it is not the full report (`link.encoding`).
     carrier: Option<Arc<dyn ReportCarrier>>,
+    /// Per sender, the contacts its carried frames left out.
+    cut_contacts: Vec<u64>,
 }
 
 impl Router {
@@ -87,6 +89,7 @@ impl Router {
             due: BTreeMap::new(),
             heard: BTreeMap::new(),
             carrier: None,
+            cut_contacts: vec![0; fleet as usize],
         }
     }
 
@@ -182,6 +185,7 @@ impl Router {
                 ),
                 Some(carrier) => {
                     let c = carrier.carry(r);
+                    self.cut_contacts[r.auv as usize] += c.cut.len() as u64;
                     (c.report, c.bytes)
                 }
             };
@@ -224,6 +228,12 @@ impl Router {
     /// The last scan decided (0 before the first).
     pub fn decided(&self) -> u64 {
         self.next - 1
+    }
+
+    /// Per sender, the contacts the link's encoding cut from its reports (as the engine's
+    /// `RunOutcome::cut_contacts`).
+    pub fn cut_contacts(&self) -> &[u64] {
+        &self.cut_contacts
     }
 
     /// Every directed link's counts.

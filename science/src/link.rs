@@ -239,6 +239,25 @@ pub fn links_csv(counts: &BTreeMap<(u32, u32), LinkCounts>) -> String {
     csv
 }
 
+/// `links.csv` of a run with the compact frame: [`links_csv`]'s rows, each followed by
+/// `cut_contacts`, the contacts its sender's frames left out (`cut_contacts[from]`; every
+/// peer of a sender gets the same frames). The in-process run and the channel's recorder
+/// both write it.
+pub fn links_csv_with_cut(
+    counts: &BTreeMap<(u32, u32), LinkCounts>,
+    cut_contacts: &[u64],
+) -> String {
+    use std::fmt::Write as _;
+    let plain = links_csv(counts);
+    let mut rows = plain.lines();
+    let mut csv = format!("{},cut_contacts\n", rows.next().unwrap_or_default());
+    for (row, &(from, _)) in rows.zip(counts.keys()) {
+        let cut = cut_contacts.get(from as usize).copied().unwrap_or(0);
+        let _ = writeln!(csv, "{row},{cut}");
+    }
+    csv
+}
+
 /// Thorp's absorption, dB/km, at `frequency_khz`.
 pub fn thorp_absorption_db_per_km(frequency_khz: f64) -> f64 {
     let f2 = frequency_khz * frequency_khz;

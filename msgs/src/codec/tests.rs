@@ -371,6 +371,7 @@ fn worst_cases() -> Vec<Envelope<Body>> {
             collided: u64::MAX,
             late: u64::MAX,
         },
+        cut_contacts: u64::MAX,
     };
     let bodies: Vec<Body> = vec![
         Contacts {
