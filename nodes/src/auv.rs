@@ -9,7 +9,9 @@
 //! bridge on its hull (`modem/<id>/*/report`) when its modem hears them, and it fuses a
 //! scan as soon as every peer's report of it is in, or at the deadline with what arrived
 //! (`link.update_deadline_s`, scaled to the wall clock in real time, at most half the
-//! scan deadline); a later one is folded in out of sequence.
+//! scan deadline); a later one is folded in out of sequence, within the replay depth
+//! (`link.out_of_sequence_depth` with `link.acoustic`, else 0), and past it refused and
+//! counted (`late_refused`).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -47,6 +49,10 @@ pub struct AuvReport {
     pub misses: BTreeMap<u32, u64>,
     /// Late reports folded in out of sequence.
     pub replayed: u64,
+    /// Beside a modem: peer frames that came after their scan was fused and could not be
+    /// folded in (later than the replay depth; with no `link.acoustic` that depth is 0,
+    /// so every late frame). Each is also counted `out_of_window` in `rejected`.
+    pub late_refused: u64,
     /// Reports the agent could not use (older than its stored scans).
     pub unusable: u64,
     /// Scans fused at the deadline, before the channel's word.
@@ -228,7 +234,16 @@ pub async fn run(
                     if intake.admit(intake.plausible.report(&m.body)).is_none() {
                         continue;
                     }
-                    intake.admit(inbox.on_arrival(report_from_wire(&m.body)));
+                    let peer = report_from_wire(&m.body);
+                    let late = peer.scan < inbox.next_scan();
+                    let (from, scan) = (peer.auv, peer.scan);
+                    let taken = inbox.on_arrival(peer);
+                    if late && taken == Err(Reason::OutOfWindow) {
+                        report.late_refused += 1;
+                        tracing::debug!(from, scan, late_refused = report.late_refused,
+                            "a peer frame too late to fold in");
+                    }
+                    intake.admit(taken);
                 }
                 Some(Event::Sample { topic: topic @ Topic::LinkClosed { to }, bytes }) => {
                     let Some(m) = intake.take::<wire::LinkClosed>(&topic, &bytes) else {

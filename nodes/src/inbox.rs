@@ -391,6 +391,30 @@ mod tests {
         assert!(inbox.capacity() < 200, "{}", inbox.capacity());
     }
 
+    /// Replay depth 0 (a modem run with no `link.acoustic`): a frame that comes after its
+    /// scan was fused cannot be folded in. It is refused as out of the window, holds no
+    /// memory, and the next scan is fused without it; an on-time one still goes in.
+    #[test]
+    fn without_a_channel_and_no_replay_a_late_frame_is_refused() {
+        let t = Instant::now();
+        let mut inbox = Inbox::without_channel(0, [0, 1], DEADLINE, 0);
+        inbox.on_own(report(0, 1), t).unwrap();
+        let ready = inbox
+            .poll(t + DEADLINE)
+            .expect("the deadline releases scan 1");
+        assert_eq!(ready.reports.len(), 1);
+        assert_eq!(inbox.misses()[&1], 1);
+        let held = inbox.held();
+        assert_eq!(inbox.on_arrival(report(1, 1)), Err(Reason::OutOfWindow));
+        assert_eq!(inbox.held(), held, "nothing kept of it");
+        inbox.on_own(report(0, 2), t).unwrap();
+        inbox.on_arrival(report(1, 2)).unwrap();
+        let ready = inbox.poll(t).expect("every peer's scan 2 in: at once");
+        let got: Vec<(u32, u64)> = ready.reports.iter().map(|r| (r.auv, r.scan)).collect();
+        assert_eq!(got, [(0, 2), (1, 2)]);
+        assert_eq!(inbox.misses()[&1], 1);
+    }
+
     #[test]
     fn without_a_channel_a_scan_goes_when_every_peer_is_in_or_at_the_deadline() {
         let t = Instant::now();
