@@ -117,7 +117,7 @@ fn links(
 /// At drop 0, with a deadline every frame meets, the fleet over emulated EvoLogics and
 /// WHOI modems (and over the channel) fuses exactly what the in-process run with the
 /// compact frame fuses: the same per-scan presence and estimates, and the same contacts
-/// cut, link by link.
+/// cut, link by link (over the channel, the run's very links.csv).
 #[test]
 fn modem_launches_give_the_records_of_the_compact_run() {
     let dir = scratch("same");
@@ -152,6 +152,8 @@ fn modem_launches_give_the_records_of_the_compact_run() {
             );
         }
         if name == "channel" {
+            // The channel's recorder writes the run's links.csv, cut contacts included.
+            assert_eq!(read(&out, "links.csv"), read(&dir.join("run"), "links.csv"));
             continue;
         }
         let got = links(&out);
@@ -256,6 +258,116 @@ fn undecodable_and_repeated_frames_are_counted_and_the_run_completes() {
     for row in l.values() {
         assert_eq!(row["sent"], scans);
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Modems that refuse sends: AUV 0's answers its next two sends with an error
+/// (EvoLogics `ERROR`, WHOI `$CAERR`), AUV 1's its next one as busy (EvoLogics `BUSY`; a
+/// busy Micro-Modem says nothing, and its host writes the command again), both after
+/// taking their settings at start. The run completes; each refused frame is counted
+/// failed on every link of its sender, and nothing else is lost.
+#[test]
+fn sends_refused_with_error_or_busy_are_counted_failed_and_the_run_completes() {
+    let dir = scratch("refused");
+    let scans = 6;
+    for protocol in ["evologics", "whoi"] {
+        let out = dir.join(protocol);
+        launch(
+            &out,
+            scans,
+            &[],
+            &[
+                "--modem",
+                protocol,
+                "--slot-ms",
+                "100",
+                "--modem-fault",
+                "0:send-error:2",
+                "--modem-fault",
+                "1:send-busy:1",
+            ],
+        );
+        assert_eq!(
+            read(&out, "scans.csv").lines().count(),
+            1 + 3 * scans as usize,
+            "{protocol}"
+        );
+        // A WHOI host resends what a busy modem ignored: nothing refused for AUV 1.
+        let busy_refused = if protocol == "evologics" { 1 } else { 0 };
+        let refused = [2, busy_refused, 0];
+        for ((from, to), row) in &links(&out) {
+            let failed = refused[*from as usize];
+            assert_eq!(row["failed"], failed, "{protocol} {from}->{to}");
+            assert_eq!(row["sent"], scans - failed, "{protocol} {from}->{to}");
+            assert_eq!(row["delivered"], row["sent"], "{protocol} {from}->{to}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The number after `name: ` in the AUV's closing report (its log's `stopped` line).
+fn reported(log: &str, name: &str) -> u64 {
+    let line = log
+        .lines()
+        .rev()
+        .find(|l| l.contains("stopped"))
+        .unwrap_or_else(|| panic!("no closing report in {log}"));
+    let at = line.find(&format!("{name}: ")).expect(name) + name.len() + 2;
+    line[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{name} in {line}"))
+}
+
+/// Frames later than their scan with no replay: the scenario has no `link.acoustic`, so
+/// the AUVs' replay depth is 0, and with 1 s TDMA slots against a 600 ms update deadline
+/// (half the 1.2 s scan deadline) AUVs 1 and 2's frames come after their scan was fused.
+/// Each AUV refuses them and counts them; none is folded in; the run completes.
+#[test]
+fn late_frames_with_no_replay_depth_are_refused_and_counted() {
+    let dir = scratch("late");
+    let scans = 6;
+    let out = dir.join("launch");
+    launch(
+        &out,
+        scans,
+        &[],
+        &[
+            "--modem",
+            "evologics",
+            "--slot-ms",
+            "1000",
+            "--scan-deadline-ms",
+            "1200",
+        ],
+    );
+    assert_eq!(
+        read(&out, "scans.csv").lines().count(),
+        1 + 3 * scans as usize
+    );
+    let l = links(&out);
+    let mut refused = 0;
+    for auv in 0..3u32 {
+        let log = read(&out.join("logs"), &format!("auv-{auv}.log"));
+        assert_eq!(
+            reported(&log, "replayed"),
+            0,
+            "AUV {auv}: depth 0 replays nothing"
+        );
+        let late = reported(&log, "late_refused");
+        let delivered: u64 = (0..3)
+            .filter(|&from| from != auv)
+            .map(|from| l[&(from, auv)]["delivered"])
+            .sum();
+        assert!(late <= delivered, "AUV {auv}: {late} late of {delivered}");
+        refused += late;
+    }
+    eprintln!("late frames refused: {refused}");
+    assert!(
+        refused >= scans,
+        "AUV 2's frames, 2 s after its report, are all late"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
