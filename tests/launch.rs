@@ -568,7 +568,10 @@ fn a_fleet_split_over_two_network_namespaces_completes_the_run() {
     let output = wait_with_timeout(child, "netns.sh");
     if output.status.code() == Some(77) {
         // The script's own probe failed; it says why.
-        eprintln!("{}the two-namespace deployment was not tested", stderr(&output));
+        eprintln!(
+            "{}the two-namespace deployment was not tested",
+            stderr(&output)
+        );
         return;
     }
     assert!(output.status.success(), "{}", stderr(&output));
