@@ -11,6 +11,7 @@ mod launch;
 mod modem;
 mod pdmap;
 mod run;
+mod shard;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -37,6 +38,9 @@ enum Command {
     Launch(launch::LaunchArgs),
     /// Monte Carlo runs over seeds and strategies on every core, with a table and a figure.
     Sweep(run::SweepArgs),
+    /// Joins the shards of `sweep --shard I/N` (every part once, of one sweep) into the
+    /// same sweep.json, runs.csv and figures as the unsplit sweep.
+    SweepMerge(shard::MergeArgs),
     /// The P_D map of a scenario for one receiver pose, as PNG and CSV.
     Pdmap(pdmap::PdmapArgs),
     /// Emulated acoustic modems (EvoLogics or WHOI) for a scenario's fleet, one per AUV on
@@ -90,6 +94,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run::run(&args),
         Command::Launch(args) => launch::launch(&args),
         Command::Sweep(args) => run::sweep(&args),
+        Command::SweepMerge(args) => shard::merge(&args),
         Command::Pdmap(args) => pdmap::pdmap(&args),
         Command::ModemSim(args) => modem::modem_sim(&args),
     };

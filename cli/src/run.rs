@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use auvnet_science::declaration::DeclarationConfig;
 use auvnet_science::engine::{self, RunSummary};
 use auvnet_science::planner::Strategy;
@@ -15,7 +15,7 @@ use auvnet_science::stats::{self, PairedComparison};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use auvnet_report::{figures, write_file, write_json, RunFiles};
 
@@ -177,7 +177,12 @@ pub struct SweepArgs {
     /// `vary_*.png` show the statistics against the setting.
     #[arg(long, value_name = "KEY=V1,V2,...")]
     pub vary: Option<String>,
-    /// Folder for sweep.json, runs.csv and the figures.
+    /// Runs only the I-th of N disjoint parts of the sweep (0 <= I < N; run k of the run
+    /// list, see runs.csv's order, is in part k mod N) and writes them to shard.json in
+    /// --out; `auvnet sweep-merge` joins the N parts into the sweep's files.
+    #[arg(long, value_name = "I/N", value_parser = crate::shard::parse_part)]
+    pub shard: Option<crate::shard::Part>,
+    /// Folder for sweep.json, runs.csv, timing.json and the figures (with --shard, shard.json).
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -241,8 +246,6 @@ struct SweepReport {
     runs: u64,
     first_seed: u64,
     scans: u64,
-    elapsed_s: f64,
-    threads: usize,
     /// The scenario's rule, which `strategies` is computed with.
     declaration: DeclarationConfig,
     /// Its threshold (also in `declaration`).
@@ -324,7 +327,7 @@ struct Judges {
 }
 
 impl Judges {
-    fn new(scenario: &Scenario, args: &SweepArgs) -> Result<Self> {
+    fn new(scenario: &Scenario, args: &SweepPlan) -> Result<Self> {
         let own = scenario.declaration;
         let mut all = vec![own];
         let mut index_of = |config: DeclarationConfig| match all.iter().position(|c| *c == config) {
@@ -369,72 +372,184 @@ impl Judges {
 
 /// One run of a sweep: its scenario, strategy, seed, and whether it is a target-absent twin.
 #[derive(Debug, Clone, Copy)]
-struct Job {
-    scenario: usize,
-    strategy: Strategy,
-    seed: u64,
-    absent: bool,
+pub(crate) struct Job {
+    pub scenario: usize,
+    pub strategy: Strategy,
+    pub seed: u64,
+    pub absent: bool,
 }
 
-pub fn sweep(args: &SweepArgs) -> Result<()> {
-    if args.runs == 0 {
-        bail!("--runs must be at least 1");
-    }
-    if args.strategies.is_empty() {
-        bail!("--strategies needs at least one strategy");
-    }
-    if args.runs > MAX_SWEEP_RUNS {
-        bail!(
-            "--runs {}: at most {MAX_SWEEP_RUNS} runs per strategy",
-            args.runs
-        );
-    }
-    let last_seed = args.seed.checked_add(args.runs - 1).with_context(|| {
-        format!(
-            "--seed {} --runs {}: the last seed would be past {}",
-            args.seed,
-            args.runs,
-            u64::MAX
-        )
-    })?;
-    for &t in &args.thresholds {
-        if !(0.0..1.0).contains(&t) {
-            bail!("--thresholds: {t} is not a probability in [0, 1)");
-        }
-    }
-    let base = args.scenario.load()?;
-    let started = Instant::now();
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+/// Everything a sweep's results depend on, and nothing else: the resolved scenarios (not
+/// the file's path or the --set spelling, so that the same sweep launched from two
+/// machines' checkouts is the same sweep), the seeds, strategies and judgements. Its shards
+/// carry it, and `sweep-merge` works from it alone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct SweepPlan {
+    /// The auvnet version that ran the sweep: another build may give other bits.
+    pub version: String,
+    pub runs: u64,
+    pub first_seed: u64,
+    pub strategies: Vec<Strategy>,
+    pub thresholds: Vec<f64>,
+    pub rules: Vec<String>,
+    pub absent: bool,
+    /// The key of --vary.
+    pub vary_key: Option<String>,
+    /// One scenario per value of --vary, then the scenario as given (value `None`) unless
+    /// one of them is it.
+    pub scenarios: Vec<(Option<String>, Scenario)>,
+    /// Which of `scenarios` is the scenario as given.
+    pub base_index: usize,
+}
 
-    // The scenarios to run: one per value of --vary (each failing at start, naming the
-    // value, if bad), and the scenario as given unless one of them is it.
-    let vary = args.vary.as_deref().map(parse_vary).transpose()?;
-    let mut scenarios: Vec<(Option<String>, Scenario)> = Vec::new();
-    if let Some((key, values)) = &vary {
-        for value in values {
-            let mut sets = args.scenario.all_sets();
-            sets.push(format!("{key}={value}"));
-            let scenario = load_scenario(&args.scenario.scenario, &sets)
-                .with_context(|| format!("--vary {key}={value}"))?;
-            scenarios.push((Some(value.clone()), scenario));
+impl SweepPlan {
+    /// Checks the arguments and loads every scenario of the sweep, each failing at start
+    /// (naming the --vary value) if bad.
+    fn from_args(args: &SweepArgs) -> Result<Self> {
+        if args.runs == 0 {
+            bail!("--runs must be at least 1");
         }
+        if args.strategies.is_empty() {
+            bail!("--strategies needs at least one strategy");
+        }
+        if args.runs > MAX_SWEEP_RUNS {
+            bail!(
+                "--runs {}: at most {MAX_SWEEP_RUNS} runs per strategy",
+                args.runs
+            );
+        }
+        args.seed.checked_add(args.runs - 1).with_context(|| {
+            format!(
+                "--seed {} --runs {}: the last seed would be past {}",
+                args.seed,
+                args.runs,
+                u64::MAX
+            )
+        })?;
+        for &t in &args.thresholds {
+            if !(0.0..1.0).contains(&t) {
+                bail!("--thresholds: {t} is not a probability in [0, 1)");
+            }
+        }
+        let base = args.scenario.load()?;
+        let vary = args.vary.as_deref().map(parse_vary).transpose()?;
+        let mut scenarios: Vec<(Option<String>, Scenario)> = Vec::new();
+        if let Some((key, values)) = &vary {
+            for value in values {
+                let mut sets = args.scenario.all_sets();
+                sets.push(format!("{key}={value}"));
+                let scenario = load_scenario(&args.scenario.scenario, &sets)
+                    .with_context(|| format!("--vary {key}={value}"))?;
+                scenarios.push((Some(value.clone()), scenario));
+            }
+        }
+        let base_index = match scenarios.iter().position(|(_, s)| *s == base) {
+            Some(i) => i,
+            None => {
+                scenarios.push((None, base));
+                scenarios.len() - 1
+            }
+        };
+        let plan = Self {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            runs: args.runs,
+            first_seed: args.seed,
+            strategies: args.strategies.clone(),
+            thresholds: args.thresholds.clone(),
+            rules: args.rules.clone(),
+            absent: args.absent,
+            vary_key: vary.map(|(key, _)| key),
+            scenarios,
+            base_index,
+        };
+        plan.judges()?;
+        Ok(plan)
     }
-    let base_index = match scenarios.iter().position(|(_, s)| *s == base) {
-        Some(i) => i,
-        None => {
-            scenarios.push((None, base.clone()));
-            scenarios.len() - 1
-        }
-    };
-    let missions = scenarios
+
+    /// What `from_args` checks of the numbers, for a plan read back from a shard.
+    pub fn check(&self) -> Result<()> {
+        ensure!(
+            (1..=MAX_SWEEP_RUNS).contains(&self.runs),
+            "runs {} is not in 1..={MAX_SWEEP_RUNS}",
+            self.runs
+        );
+        ensure!(
+            self.first_seed.checked_add(self.runs - 1).is_some(),
+            "first_seed {} with {} runs goes past {}",
+            self.first_seed,
+            self.runs,
+            u64::MAX
+        );
+        ensure!(!self.strategies.is_empty(), "strategies is empty");
+        ensure!(
+            self.base_index < self.scenarios.len(),
+            "base_index {} with {} scenarios",
+            self.base_index,
+            self.scenarios.len()
+        );
+        self.judges().map(|_| ())
+    }
+
+    fn base(&self) -> &Scenario {
+        &self.scenarios[self.base_index].1
+    }
+
+    fn judges(&self) -> Result<Vec<Judges>> {
+        self.scenarios
+            .iter()
+            .map(|(_, s)| Judges::new(s, self))
+            .collect()
+    }
+
+    /// The sweep's run list, in the order of runs.csv: by scenario, strategy, seed, and
+    /// each run before its twin. Shards split this list.
+    pub fn jobs(&self) -> Vec<Job> {
+        let last_seed = self.first_seed + (self.runs - 1); // checked in from_args
+        (0..self.scenarios.len())
+            .flat_map(|scenario| {
+                self.strategies.iter().flat_map(move |&strategy| {
+                    (self.first_seed..=last_seed).flat_map(move |seed| {
+                        [false, true]
+                            .into_iter()
+                            .filter(|&absent| !absent || self.absent)
+                            .map(move |absent| Job {
+                                scenario,
+                                strategy,
+                                seed,
+                                absent,
+                            })
+                    })
+                })
+            })
+            .collect()
+    }
+
+    /// How many ways run `job` is judged (one summary each).
+    pub fn judgements(&self, job: &Job) -> Result<usize> {
+        Ok(Judges::new(&self.scenarios[job.scenario].1, self)?
+            .all
+            .len())
+    }
+
+    /// Whether `summary` is of run `job` (its strategy and seed).
+    pub fn is_of(job: &Job, summary: &RunSummary) -> bool {
+        summary.strategy == job.strategy && summary.seed == job.seed
+    }
+}
+
+/// Runs `jobs` of `plan` on every core; for each, one summary per judge, all from the
+/// same records.
+fn run_jobs(plan: &SweepPlan, jobs: &[Job]) -> Result<Vec<Vec<RunSummary>>> {
+    let missions = plan
+        .scenarios
         .iter()
         .map(|(_, s)| auvnet_nodes::frame::mission(s).map(Arc::new))
         .collect::<Result<Vec<_>, _>>()
         .context("building the mission")?;
     // Each twin is its scenario with no target: the world draws the same clutter from the
     // same seed, and the mission (what the AUVs know) is the same.
-    let twins: Vec<Scenario> = scenarios
+    let twins: Vec<Scenario> = plan
+        .scenarios
         .iter()
         .map(|(_, s)| {
             let mut twin = s.clone();
@@ -442,37 +557,15 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             twin
         })
         .collect();
-    let judges = scenarios
-        .iter()
-        .map(|(_, s)| Judges::new(s, args))
-        .collect::<Result<Vec<_>>>()?;
-
-    let jobs: Vec<Job> = (0..scenarios.len())
-        .flat_map(|scenario| {
-            args.strategies.iter().flat_map(move |&strategy| {
-                (args.seed..=last_seed).flat_map(move |seed| {
-                    [false, true]
-                        .into_iter()
-                        .filter(|&absent| !absent || args.absent)
-                        .map(move |absent| Job {
-                            scenario,
-                            strategy,
-                            seed,
-                            absent,
-                        })
-                })
-            })
-        })
-        .collect();
+    let judges = plan.judges()?;
     let progress = progress_bar(jobs.len() as u64, "runs");
-    // One summary per judge for every run, all from the same records.
-    let summaries: Vec<Vec<RunSummary>> = jobs
+    let summaries = jobs
         .par_iter()
         .map(|job| {
             let scenario = if job.absent {
                 &twins[job.scenario]
             } else {
-                &scenarios[job.scenario].1
+                &plan.scenarios[job.scenario].1
             };
             let mission = missions[job.scenario].clone();
             let outcome = engine::run(scenario, mission, job.strategy, job.seed, |_| {});
@@ -496,11 +589,82 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         })
         .collect::<Result<_, _>>()?;
     progress.finish_and_clear();
+    Ok(summaries)
+}
 
+/// How long a sweep's runs took, on how many threads: `timing.json`, apart from
+/// sweep.json so that sweep.json is the same file however and wherever the sweep ran.
+#[derive(Debug, Serialize)]
+pub(crate) struct Timing {
+    /// Wall time of the runs (for a merged sweep, the sum over its shards).
+    pub elapsed_s: f64,
+    /// Threads of the run pool (for a merged sweep, its shards' largest).
+    pub threads: usize,
+    /// For a merged sweep, each shard's.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub shards: Vec<ShardTiming>,
+}
+
+#[derive(Debug, Serialize)]
+pub(crate) struct ShardTiming {
+    pub shard: usize,
+    pub runs: usize,
+    pub elapsed_s: f64,
+    pub threads: usize,
+}
+
+pub fn sweep(args: &SweepArgs) -> Result<()> {
+    let plan = SweepPlan::from_args(args)?;
+    let started = Instant::now();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let jobs = plan.jobs();
+    if let Some(part) = args.shard {
+        let indices = part.indices(jobs.len());
+        let mine: Vec<Job> = indices.iter().map(|&k| jobs[k]).collect();
+        let summaries = run_jobs(&plan, &mine)?;
+        let path = crate::shard::write(
+            &args.out,
+            part,
+            &plan,
+            indices.into_iter().zip(summaries).collect(),
+            started.elapsed().as_secs_f64(),
+            rayon::current_num_threads(),
+        )?;
+        eprintln!(
+            "shard {part}: {} of the sweep's {} runs -> {} (join the shards with auvnet sweep-merge)",
+            mine.len(),
+            jobs.len(),
+            path.display()
+        );
+        return Ok(());
+    }
+    let summaries = run_jobs(&plan, &jobs)?;
+    let timing = Timing {
+        elapsed_s: started.elapsed().as_secs_f64(),
+        threads: rayon::current_num_threads(),
+        shards: Vec::new(),
+    };
+    write_sweep(&plan, &jobs, &summaries, &timing, &args.out)
+}
+
+/// sweep.json, runs.csv, timing.json and the figures of the runs `jobs` of `plan` (the whole
+/// run list, in its order) with their `summaries`; prints the table.
+pub(crate) fn write_sweep(
+    plan: &SweepPlan,
+    jobs: &[Job],
+    summaries: &[Vec<RunSummary>],
+    timing: &Timing,
+    out: &Path,
+) -> Result<()> {
+    let judges = plan.judges()?;
+    let scenarios = &plan.scenarios;
+    let base_index = plan.base_index;
+    let base = plan.base();
     // The summaries of one scenario's runs of one strategy under judge `j`, seed by seed.
     let runs_of = |index: usize, strategy: Strategy, j: usize, absent: bool| -> Vec<&RunSummary> {
         jobs.iter()
-            .zip(&summaries)
+            .zip(summaries)
             .filter(|(job, _)| {
                 job.scenario == index && job.strategy == strategy && job.absent == absent
             })
@@ -509,11 +673,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     };
     let stats_of = |index: usize, j: usize| -> StatsByStrategy {
         let scenario = &scenarios[index].1;
-        args.strategies
+        plan.strategies
             .iter()
             .map(|&strategy| {
                 let present = runs_of(index, strategy, j, false);
-                let twins = args.absent.then(|| runs_of(index, strategy, j, true));
+                let twins = plan.absent.then(|| runs_of(index, strategy, j, true));
                 let stats = strategy_stats(
                     &present,
                     twins.as_deref(),
@@ -540,10 +704,10 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                 .collect()
         };
         let mut paired = Vec::new();
-        for (i, &a) in args.strategies.iter().enumerate() {
-            for &b in &args.strategies[i + 1..] {
+        for (i, &a) in plan.strategies.iter().enumerate() {
+            for &b in &plan.strategies[i + 1..] {
                 let pairs: Vec<(f64, f64)> = measure(a).into_iter().zip(measure(b)).collect();
-                paired.push(stats::compare(a.name(), b.name(), &pairs, args.seed));
+                paired.push(stats::compare(a.name(), b.name(), &pairs, plan.first_seed));
             }
         }
         paired
@@ -559,7 +723,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             .map(|(t, j)| (format!("_q{t}"), *j)),
     );
     for (suffix, j) in &figure_judges {
-        let curves: Vec<(String, Vec<f64>)> = args
+        let curves: Vec<(String, Vec<f64>)> = plan
             .strategies
             .iter()
             .map(|&strategy| {
@@ -577,14 +741,14 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         figures::declared_fraction(
             &curves,
             base.scans,
-            &format!("{}: {} runs per strategy{title}", base.name, args.runs),
-            &args.out.join(format!("declared_fraction{suffix}.png")),
+            &format!("{}: {} runs per strategy{title}", base.name, plan.runs),
+            &out.join(format!("declared_fraction{suffix}.png")),
         )?;
     }
 
     // The operating characteristic: each strategy's curve over the thresholds.
-    let operating: std::collections::BTreeMap<String, Vec<OperatingPoint>> = if args.absent {
-        args.strategies
+    let operating: std::collections::BTreeMap<String, Vec<OperatingPoint>> = if plan.absent {
+        plan.strategies
             .iter()
             .map(|&strategy| {
                 let points = base_judges
@@ -613,7 +777,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     } else {
         Default::default()
     };
-    if args.absent {
+    if plan.absent {
         let curves: Vec<figures::Curve> = operating
             .iter()
             .map(|(name, points)| {
@@ -638,18 +802,18 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             &format!(
                 "{}: {} runs per strategy, rule {}, thresholds {} to {}",
                 base.name,
-                args.runs,
+                plan.runs,
                 base.declaration.label(),
                 OPERATING_THRESHOLDS[0],
                 OPERATING_THRESHOLDS[OPERATING_THRESHOLDS.len() - 1]
             ),
-            &args.out.join("operating.png"),
+            &out.join("operating.png"),
         )?;
     }
 
-    let points: Vec<PointReport> = match &vary {
+    let points: Vec<PointReport> = match &plan.vary_key {
         None => Vec::new(),
-        Some((key, _)) => scenarios
+        Some(key) => scenarios
             .iter()
             .enumerate()
             .filter_map(|(i, (value, _))| value.as_ref().map(|v| (i, v)))
@@ -667,26 +831,17 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             })
             .collect(),
     };
-    if let Some((key, _)) = &vary {
-        vary_figures(
-            key,
-            &points,
-            &args.strategies,
-            &base.name,
-            args.runs,
-            &args.out,
-        )?;
+    if let Some(key) = &plan.vary_key {
+        vary_figures(key, &points, &plan.strategies, &base.name, plan.runs, out)?;
     }
     let report = SweepReport {
         scenario: base.name.clone(),
-        runs: args.runs,
-        first_seed: args.seed,
+        runs: plan.runs,
+        first_seed: plan.first_seed,
         scans: base.scans,
-        elapsed_s: started.elapsed().as_secs_f64(),
-        threads: rayon::current_num_threads(),
         declaration: base.declaration,
         declaration_threshold: base.declaration.threshold,
-        absent_twins: args.absent,
+        absent_twins: plan.absent,
         strategies: stats_of(base_index, 0),
         by_threshold: named(base_index, &base_judges.thresholds),
         by_rule: named(base_index, &base_judges.rules),
@@ -700,10 +855,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         operating,
         points,
     };
-    write_json(&args.out.join("sweep.json"), &report)?;
+    write_json(&out.join("sweep.json"), &report)?;
+    write_json(&out.join("timing.json"), timing)?;
     let values: Vec<Option<&str>> = scenarios.iter().map(|(v, _)| v.as_deref()).collect();
     let mut all: Vec<(Option<&str>, &Job, &RunSummary)> = Vec::new();
-    for (job, per_judge) in jobs.iter().zip(&summaries) {
+    for (job, per_judge) in jobs.iter().zip(summaries) {
         let judged = &judges[job.scenario];
         let listed = std::iter::once(0)
             .chain(judged.thresholds.iter().map(|(_, j)| *j))
@@ -712,8 +868,8 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             all.push((values[job.scenario], job, &per_judge[j]));
         }
     }
-    write_file(&args.out.join("runs.csv"), &runs_csv(&all))?;
-    print!("{}", sweep_table(&report));
+    write_file(&out.join("runs.csv"), &runs_csv(&all))?;
+    print!("{}", sweep_table(&report, timing));
     Ok(())
 }
 
@@ -953,10 +1109,14 @@ fn runs_csv(summaries: &[(Option<&str>, &Job, &RunSummary)]) -> String {
     csv
 }
 
-fn sweep_table(report: &SweepReport) -> String {
+fn sweep_table(report: &SweepReport, timing: &Timing) -> String {
+    let shards = match timing.shards.len() {
+        0 => String::new(),
+        n => format!(" in {n} shards"),
+    };
     let mut text = format!(
-        "{} runs per strategy of {} ({:.0} s on {} threads)\n",
-        report.runs, report.scenario, report.elapsed_s, report.threads
+        "{} runs per strategy of {} ({:.0} s on {} threads{shards})\n",
+        report.runs, report.scenario, timing.elapsed_s, timing.threads
     );
     let own = format!(
         "{} at q > {}",
