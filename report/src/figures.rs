@@ -1,6 +1,7 @@
 //! The figures of a run and of a sweep, as PNG: presence against scan (the paper's Fig. 5),
 //! AUV and target trajectories (Fig. 6), posterior particle snapshots (Fig. 4), and the
-//! fraction of runs declared against scan. Text uses an embedded font so that a figure does
+//! fraction of runs declared against scan. Figures over the area shade the water too shallow
+//! for the AUVs (land, from the scenario's bathymetry). Text uses an embedded font so that a figure does
 //! not depend on the fonts of the machine that draws it.
 
 use std::path::Path;
@@ -8,7 +9,8 @@ use std::sync::OnceLock;
 
 use crate::{ReportError, Result};
 use auvnet_science::engine::{AuvScanRecord, ScanRecord, Snapshot};
-use auvnet_science::{Area, Vec2};
+use auvnet_science::terrain::Terrain;
+use auvnet_science::Vec2;
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -191,13 +193,17 @@ fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
 type AreaChart<'a, 'b> =
     ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
+/// Cells per side of the grid on which a figure samples the terrain.
+const TERRAIN_CELLS: usize = 200;
+
 fn area_chart<'a, 'b>(
     root: &'a DrawingArea<BitMapBackend<'b>, Shift>,
-    area: &Area,
+    terrain: &Terrain,
     source: Vec2,
     title: &str,
 ) -> Result<AreaChart<'a, 'b>> {
     let err = drawing_error("an area figure");
+    let area = terrain.area();
     let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 20))
         .margin(12)
@@ -217,6 +223,28 @@ fn area_chart<'a, 'b>(
         .light_line_style(RGBColor(240, 240, 240))
         .draw()
         .map_err(&err)?;
+    // Where the AUVs may not go for want of depth, sampled at cell centres (nothing on a
+    // uniformly deep area, so such figures are unchanged).
+    let (cw, ch) = (
+        area.width_m() / TERRAIN_CELLS as f64,
+        area.height_m() / TERRAIN_CELLS as f64,
+    );
+    let land: Vec<[(f64, f64); 2]> = (0..TERRAIN_CELLS)
+        .flat_map(|j| (0..TERRAIN_CELLS).map(move |i| (i, j)))
+        .filter_map(|(i, j)| {
+            let (x, y) = (area.x_min_m + i as f64 * cw, area.y_min_m + j as f64 * ch);
+            let centre = Vec2::new(x + 0.5 * cw, y + 0.5 * ch);
+            (!terrain.admissible(centre)).then(|| [(km(x), km(y)), (km(x + cw), km(y + ch))])
+        })
+        .collect();
+    if !land.is_empty() {
+        let shade = RGBColor(205, 190, 160);
+        chart
+            .draw_series(land.into_iter().map(|c| Rectangle::new(c, shade.filled())))
+            .map_err(&err)?
+            .label("too shallow (land)")
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], shade.filled()));
+    }
     let s = (km(source.x), km(source.y));
     let d = km(area.width_m().max(area.height_m())) / 60.0;
     chart
@@ -243,7 +271,7 @@ fn area_chart<'a, 'b>(
 /// AUV and target trajectories over the area.
 pub fn trajectories(
     records: &[ScanRecord],
-    area: &Area,
+    terrain: &Terrain,
     source: Vec2,
     title: &str,
     path: &Path,
@@ -252,7 +280,7 @@ pub fn trajectories(
     let err = drawing_error("the trajectory figure");
     let root = BitMapBackend::new(path, (760, 760)).into_drawing_area();
     root.fill(&WHITE).map_err(&err)?;
-    let mut chart = area_chart(&root, area, source, title)?;
+    let mut chart = area_chart(&root, terrain, source, title)?;
     let truth: Vec<(f64, f64)> = records
         .iter()
         .filter_map(|r| r.truth.map(|x| (km(x[0]), km(x[2]))))
@@ -314,10 +342,11 @@ pub fn trajectories(
 pub fn snapshot(
     snapshot: &Snapshot,
     record: Option<&ScanRecord>,
-    area: &Area,
+    terrain: &Terrain,
     source: Vec2,
     path: &Path,
 ) -> Result<()> {
+    let area = terrain.area();
     register_font()?;
     let err = drawing_error("a posterior snapshot");
     let root = BitMapBackend::new(path, (700, 700)).into_drawing_area();
@@ -338,7 +367,7 @@ pub fn snapshot(
         "AUV {} replica, k = {}, q = {:.3}, {:.1}% outside the frame",
         snapshot.auv, snapshot.scan, snapshot.presence, outside_percent
     );
-    let mut chart = area_chart(&root, area, source, &title)?;
+    let mut chart = area_chart(&root, terrain, source, &title)?;
     chart
         .draw_series(
             snapshot

@@ -90,6 +90,7 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
         )
     };
     let source = scenario.source_position();
+    let terrain = scenario.terrain();
     figures::presence(
         run.records,
         scenario.declaration.threshold,
@@ -98,7 +99,7 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     )?;
     figures::trajectories(
         run.records,
-        &scenario.area,
+        &terrain,
         source,
         &title("Trajectories"),
         &out.join("trajectories.png"),
@@ -114,7 +115,7 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
         }
         let record = run.records.iter().find(|r| r.scan == snapshot.scan);
         let path = out.join(format!("posterior_k{:03}.png", snapshot.scan));
-        figures::snapshot(snapshot, record, &scenario.area, source, &path)?;
+        figures::snapshot(snapshot, record, &terrain, source, &path)?;
     }
     Ok(())
 }
