@@ -202,15 +202,24 @@ struct StrategyStats {
     declared_scan_median: Option<f64>,
     declared_scan_q1: Option<f64>,
     declared_scan_q3: Option<f64>,
+    /// The percentile-bootstrap 95% interval of that median (a bound of `null`: never).
+    declared_scan_median_ci95: Option<[Option<f64>; 2]>,
+    /// The Wilson 95% interval of `declared_fraction`.
+    declared_fraction_ci95: Option<[f64; 2]>,
     /// Median over the declaring runs of their mean position error after declaration.
     position_error_median_m: Option<f64>,
     /// Runs whose declaration was within report.on_target_radius_m of the target, over all
     /// runs (absent without a radius).
     #[serde(skip_serializing_if = "Option::is_none")]
     declared_on_target_fraction: Option<f64>,
+    /// The Wilson 95% interval of `declared_on_target_fraction`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    declared_on_target_fraction_ci95: Option<[f64; 2]>,
     /// The median over all runs of the scan of a declaration on the target (within the
     /// radius, while present), a run without one counting as later than any scan.
     correct_declaration_scan_median: Option<f64>,
+    /// The percentile-bootstrap 95% interval of that median (a bound of `null`: never).
+    correct_declaration_scan_median_ci95: Option<[Option<f64>; 2]>,
     /// Median over all runs of the first scan at which any AUV heard the target.
     first_detection_scan_median: Option<f64>,
     /// Mean number of scans at which two or more AUVs heard the target.
@@ -228,6 +237,9 @@ struct StrategyStats {
     /// twins.
     #[serde(skip_serializing_if = "Option::is_none")]
     false_declaration_fraction: Option<f64>,
+    /// With --absent: the Wilson 95% interval of `false_declaration_fraction`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    false_declaration_fraction_ci95: Option<[f64; 2]>,
     /// With --absent: the twins that declared by each scan 1, 2, ..., over all twins.
     #[serde(skip_serializing_if = "Option::is_none")]
     false_declaration_by_scan: Option<Vec<f64>>,
@@ -529,6 +541,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                     twins.as_deref(),
                     scenario.report.on_target_radius_m,
                     scenario.scans,
+                    args.seed,
                 );
                 (strategy.name().to_string(), stats)
             })
@@ -608,6 +621,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                             Some(&twins),
                             base.report.on_target_radius_m,
                             base.scans,
+                            args.seed,
                         );
                         OperatingPoint {
                             threshold: base_judges.all[j].threshold,
@@ -838,6 +852,7 @@ fn strategy_stats(
     twins: Option<&[&RunSummary]>,
     on_target_radius_m: Option<f64>,
     scans_per_run: u64,
+    seed: u64,
 ) -> StrategyStats {
     let mut scans: Vec<f64> = runs
         .iter()
@@ -862,19 +877,30 @@ fn strategy_stats(
         .collect();
     errors.sort_by(f64::total_cmp);
     let declared = runs.iter().filter(|r| r.declared_scan.is_some()).count();
+    let on_target = on_target_radius_m.map(|radius| {
+        runs.iter()
+            .filter(|r| r.declaration_error_m.is_some_and(|e| e <= radius))
+            .count()
+    });
+    let false_declared = twins.map(|t| {
+        (
+            t.iter().filter(|r| r.declared_scan.is_some()).count(),
+            t.len(),
+        )
+    });
     StrategyStats {
         declared_fraction: declared as f64 / runs.len().max(1) as f64,
         declared_scan_median: quantile(&scans, 0.5),
+        declared_scan_median_ci95: median_interval(&scans, seed),
+        declared_fraction_ci95: stats::wilson_interval95(declared, runs.len()),
         declared_scan_q1: quantile(&scans, 0.25),
         declared_scan_q3: quantile(&scans, 0.75),
         position_error_median_m: quantile(&errors, 0.5),
-        declared_on_target_fraction: on_target_radius_m.map(|radius| {
-            runs.iter()
-                .filter(|r| r.declaration_error_m.is_some_and(|e| e <= radius))
-                .count() as f64
-                / runs.len().max(1) as f64
-        }),
+        declared_on_target_fraction: on_target.map(|k| k as f64 / runs.len().max(1) as f64),
+        declared_on_target_fraction_ci95: on_target
+            .and_then(|k| stats::wilson_interval95(k, runs.len())),
         correct_declaration_scan_median: quantile(&correct, 0.5),
+        correct_declaration_scan_median_ci95: median_interval(&correct, seed),
         first_detection_scan_median: {
             let mut first: Vec<f64> = runs
                 .iter()
@@ -910,11 +936,18 @@ fn strategy_stats(
             .filter(|r| r.declaration_correct == Some(false))
             .count(),
         runs: runs.len(),
-        false_declaration_fraction: twins.map(|t| {
-            t.iter().filter(|r| r.declared_scan.is_some()).count() as f64 / t.len().max(1) as f64
-        }),
+        false_declaration_fraction: false_declared.map(|(k, n)| k as f64 / n.max(1) as f64),
+        false_declaration_fraction_ci95: false_declared
+            .and_then(|(k, n)| stats::wilson_interval95(k, n)),
         false_declaration_by_scan: twins.map(|t| declared_by_scan(t, scans_per_run)),
     }
+}
+
+/// The percentile-bootstrap 95% interval of the median of `values` (never as infinity),
+/// each bound `None` where it falls on never.
+fn median_interval(values: &[f64], seed: u64) -> Option<[Option<f64>; 2]> {
+    stats::bootstrap_median_interval(values, 0.95, stats::BOOTSTRAP_RESAMPLES, seed)
+        .map(|(lo, hi)| [lo.is_finite().then_some(lo), hi.is_finite().then_some(hi)])
 }
 
 /// The fraction of runs declared at or before each scan 1..=scans.

@@ -51,6 +51,23 @@ pub fn bootstrap_median_interval(
     Some((at(tail), at(1.0 - tail)))
 }
 
+/// The Wilson score interval at 95% of a proportion of `successes` in `trials`: unlike the
+/// normal approximation or a percentile bootstrap, it does not collapse to a point at 0 or
+/// 1 of 200 runs. `None` without trials.
+pub fn wilson_interval95(successes: usize, trials: usize) -> Option<[f64; 2]> {
+    if trials == 0 {
+        return None;
+    }
+    // The 97.5% quantile of the standard normal.
+    const Z: f64 = 1.959_963_984_540_054;
+    let n = trials as f64;
+    let p = successes as f64 / n;
+    let z2 = Z * Z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = Z / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    Some([(centre - half).max(0.0), (centre + half).min(1.0)])
+}
+
 /// The two-sided p-value of the Wilcoxon signed-rank test that `differences` are
 /// symmetric about 0. Zero differences are dropped (Wilcoxon's treatment), tied absolute
 /// values share their mean rank, and the p-value is exact: the distribution of the sum of
@@ -147,6 +164,26 @@ pub fn compare(a: &str, b: &str, pairs: &[(f64, f64)], seed: u64) -> PairedCompa
 mod tests {
     use super::*;
     use rand_distr::{Distribution, Normal};
+
+    /// Against Newcombe (1998), "Two-sided confidence intervals for the single proportion",
+    /// Table I, method 3 (the score interval without continuity correction), to 4 decimals.
+    #[test]
+    fn wilson_intervals_match_newcombes_table() {
+        for (k, n, lo, hi) in [
+            (81, 263, 0.2553, 0.3662),
+            (15, 148, 0.0624, 0.1605),
+            (0, 20, 0.0, 0.1611),
+            (1, 29, 0.0061, 0.1718),
+        ] {
+            let [l, h] = wilson_interval95(k, n).unwrap();
+            assert!(
+                (l - lo).abs() < 5e-5 && (h - hi).abs() < 5e-5,
+                "{k}/{n}: [{l}, {h}]"
+            );
+        }
+        assert_eq!(wilson_interval95(20, 20).unwrap()[1], 1.0);
+        assert_eq!(wilson_interval95(0, 0), None);
+    }
 
     #[test]
     fn medians_of_odd_even_and_empty_lists() {
