@@ -2,7 +2,10 @@
 //! over the horizon), their cost-to-go under the posterior predicted along the horizon, and
 //! the choice of the cheapest admissible arc, replanned every scan (receding horizon).
 //! Independent planning scores one AUV (C = 1 - P_D); coordinated planning scores the
-//! network (C = prod_s (1 - P_D,s)) given the plans of the AUVs before it.
+//! network (C = prod_s (1 - P_D,s)) given the plans of the AUVs before it. Optionally
+//! (`turn_then_straight_scans`) the family also holds arcs that turn for a few scans and
+//! then go straight, so that a long horizon can score "round the headland, then down the
+//! channel", which no arc of one constant turn is.
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -37,6 +40,11 @@ pub struct PlannerConfig {
     /// longest horizon and at least a full turning circle ([`Self::admissible_scans`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub admissible_window_scans: Option<usize>,
+    /// Besides the arcs that hold their turn over the whole horizon: for each entry m, an
+    /// arc per speed and non-zero heading change that turns for m scans and then holds its
+    /// heading. Empty (the default): only constant-turn arcs, as the paper's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub turn_then_straight_scans: Vec<usize>,
 }
 
 impl PlannerConfig {
@@ -88,6 +96,18 @@ impl PlannerConfig {
         if self.planning_particles == 0 {
             return Err(ConfigError::new("planning_particles", "must be at least 1"));
         }
+        for (i, &m) in self.turn_then_straight_scans.iter().enumerate() {
+            if m == 0 || m >= self.cnet_horizon_scans.max(self.cmnet_horizon_scans) {
+                // 0 is the straight arc, and a turn held to the horizon is the plain arc.
+                return Err(ConfigError::new(
+                    format!("turn_then_straight_scans[{i}]"),
+                    format!(
+                        "must be at least 1 and shorter than the longest horizon ({}), got {m}",
+                        self.cnet_horizon_scans.max(self.cmnet_horizon_scans)
+                    ),
+                ));
+            }
+        }
         if self.admissible_window_scans == Some(0) {
             return Err(ConfigError::new(
                 "admissible_window_scans",
@@ -124,18 +144,31 @@ impl PlannerConfig {
         })
     }
 
-    /// Every arc of V x H, speeds outermost, in the order of the scenario lists: the order
-    /// in which ties are broken (the first arc of equal cost wins).
+    /// Every arc of V x H, speeds outermost, in the order of the scenario lists, then the
+    /// turn-then-straight arcs (by m, speed, heading change): the order in which ties are
+    /// broken (the first arc of equal cost wins), so that an arc whose plain twin scores the
+    /// same, as over a horizon of one scan, loses to it.
     pub fn arcs(&self) -> Vec<ArcChoice> {
-        self.speeds_mps
-            .iter()
-            .flat_map(|&speed_mps| {
-                self.heading_changes_deg.iter().map(move |&dh| ArcChoice {
-                    speed_mps,
-                    heading_change_rad: dh.to_radians(),
-                })
+        let plain = self.speeds_mps.iter().flat_map(|&speed_mps| {
+            self.heading_changes_deg.iter().map(move |&dh| ArcChoice {
+                speed_mps,
+                heading_change_rad: dh.to_radians(),
+                turn_scans: None,
             })
-            .collect()
+        });
+        let bent = self.turn_then_straight_scans.iter().flat_map(|&m| {
+            self.speeds_mps.iter().flat_map(move |&speed_mps| {
+                self.heading_changes_deg
+                    .iter()
+                    .filter(|dh| **dh != 0.0)
+                    .map(move |&dh| ArcChoice {
+                        speed_mps,
+                        heading_change_rad: dh.to_radians(),
+                        turn_scans: Some(m),
+                    })
+            })
+        });
+        plain.chain(bent).collect()
     }
 }
 
@@ -157,22 +190,32 @@ impl Pose {
     }
 }
 
-/// A smooth arc: a speed and a heading change per scan, held over the horizon.
+/// A smooth arc: a speed and a heading change per scan, held over the horizon, or for
+/// `turn_scans` scans and then straight.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ArcChoice {
     pub speed_mps: f64,
     pub heading_change_rad: f64,
+    /// Scans the turn lasts before the arc goes straight; `None`: the whole horizon.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn_scans: Option<usize>,
 }
 
 impl ArcChoice {
-    /// The poses at the next `horizon` scans: h_{n+1} = h_n + dh,
-    /// p_{n+1} = p_n + v T [cos h_{n+1}, sin h_{n+1}].
+    /// The poses at the next `horizon` scans: h_{n+1} = h_n + dh (dh = 0 from scan
+    /// `turn_scans` on), p_{n+1} = p_n + v T [cos h_{n+1}, sin h_{n+1}].
     pub fn poses(&self, from: Pose, period_s: f64, horizon: usize) -> Vec<Pose> {
         let step = self.speed_mps * period_s;
+        let turning = self.turn_scans.unwrap_or(usize::MAX);
         let mut pose = from;
         (0..horizon)
-            .map(|_| {
-                let heading_rad = wrap_angle(pose.heading_rad + self.heading_change_rad);
+            .map(|n| {
+                let dh = if n < turning {
+                    self.heading_change_rad
+                } else {
+                    0.0
+                };
+                let heading_rad = wrap_angle(pose.heading_rad + dh);
                 let position =
                     pose.position + step * Vec2::new(heading_rad.cos(), heading_rad.sin());
                 pose = Pose {

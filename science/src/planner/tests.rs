@@ -13,6 +13,7 @@ fn config() -> PlannerConfig {
         cmnet_horizon_scans: 1,
         planning_particles: 400,
         admissible_window_scans: None,
+        turn_then_straight_scans: Vec::new(),
     }
 }
 
@@ -70,11 +71,20 @@ fn cloud(at: Vec2, horizon: usize) -> PredictedDensity {
 }
 
 fn plan_with(density: &PredictedDensity, terrain: &Terrain, from: Pose, source: Vec2) -> Plan {
-    let config = config();
+    plan_with_config(&config(), density, terrain, from, source)
+}
+
+fn plan_with_config(
+    config: &PlannerConfig,
+    density: &PredictedDensity,
+    terrain: &Terrain,
+    from: Pose,
+    source: Vec2,
+) -> Plan {
     let arcs = config.arcs();
     let detection = detection();
     PlanningContext {
-        config: &config,
+        config,
         arcs: &arcs,
         density,
         detection: &detection,
@@ -90,6 +100,7 @@ fn arcs_follow_the_kinematics() {
     let arc = ArcChoice {
         speed_mps: 2.0,
         heading_change_rad: 10f64.to_radians(),
+        turn_scans: None,
     };
     let from = Pose {
         position: Vec2::new(100.0, -50.0),
@@ -148,6 +159,95 @@ fn a_turn_that_pays_off_only_later_separates_l1_from_l15() {
     assert_eq!(myopic.arc.speed_mps, 1.0, "{:?}", myopic.arc);
     let end_of = |arc: ArcChoice| arc.poses(from, 60.0, 15).last().unwrap().position;
     assert!((end_of(long.arc) - mass).norm() < (end_of(myopic.arc) - mass).norm());
+}
+
+#[test]
+fn turn_then_straight_arcs_turn_for_their_scans_then_hold_the_heading() {
+    let arc = ArcChoice {
+        speed_mps: 3.0,
+        heading_change_rad: (-20f64).to_radians(),
+        turn_scans: Some(4),
+    };
+    let from = Pose {
+        position: Vec2::new(-40.0, 70.0),
+        heading_rad: 1.0,
+    };
+    let poses = arc.poses(from, 60.0, 15);
+    let plain = ArcChoice {
+        turn_scans: None,
+        ..arc
+    }
+    .poses(from, 60.0, 15);
+    assert_eq!(
+        poses[..4],
+        plain[..4],
+        "the same as the plain arc while it turns"
+    );
+    let held = wrap_angle(1.0 - 4.0 * 20f64.to_radians());
+    for (n, pose) in poses.iter().enumerate().skip(4) {
+        assert!((pose.heading_rad - held).abs() < 1e-12, "scan {n}");
+        let step = pose.position - poses[n - 1].position;
+        assert!((step - 180.0 * Vec2::new(held.cos(), held.sin())).norm() < 1e-9);
+    }
+    // The family: 5 x 7 plain arcs, then 5 speeds x 6 turns per entry (no straight twin).
+    let mut c = config();
+    c.turn_then_straight_scans = vec![3, 6];
+    c.validate().unwrap();
+    let arcs = c.arcs();
+    assert_eq!(arcs.len(), 35 + 2 * 30);
+    assert_eq!(arcs[..35], config().arcs()[..]);
+    assert!(arcs[35..].iter().all(|a| a.heading_change_rad != 0.0));
+    for bad in [0, 15, 40] {
+        let mut c = config();
+        c.turn_then_straight_scans = vec![3, bad];
+        assert_eq!(
+            c.validate().unwrap_err().field,
+            "turn_then_straight_scans[1]"
+        );
+    }
+}
+
+#[test]
+fn mass_off_abeam_is_reached_only_by_a_turn_then_a_straight_leg() {
+    // Heading north with the mass 4 km due west: a constant turn that points the AUV west
+    // keeps turning and curls back south within the horizon, so no plain arc ends near the
+    // mass; a quarter turn and then a straight leg runs onto it.
+    let mass = Vec2::new(-4000.0, 600.0);
+    let from = Pose {
+        position: Vec2::zeros(),
+        heading_rad: FRAC_PI_2,
+    };
+    let terrain = open_sea();
+    let density = cloud(mass, 15);
+    let plain = plan_with(&density, &terrain, from, Vec2::zeros());
+    let mut bent_config = config();
+    bent_config.turn_then_straight_scans = vec![3, 6];
+    let bent = plan_with_config(&bent_config, &density, &terrain, from, Vec2::zeros());
+    assert!(bent.admissible && plain.admissible);
+    assert!(bent.arc.turn_scans.is_some(), "{:?}", bent.arc);
+    assert!(
+        bent.arc.heading_change_rad > 0.0,
+        "a left turn: {:?}",
+        bent.arc
+    );
+    assert!(
+        bent.cost < plain.cost,
+        "{} against {}",
+        bent.cost,
+        plain.cost
+    );
+    let end = |p: &Plan| (p.poses.last().unwrap().position - mass).norm();
+    // Closer by more than a scan's run at full speed (300 m).
+    assert!(
+        end(&bent) + 300.0 < end(&plain),
+        "{} against {}",
+        end(&bent),
+        end(&plain)
+    );
+    // Over one scan the bent arcs add nothing: their first pose is their plain twin's.
+    let myopic =
+        |c: &PlannerConfig| plan_with_config(c, &cloud(mass, 1), &terrain, from, Vec2::zeros()).arc;
+    assert_eq!(myopic(&bent_config), myopic(&config()));
 }
 
 #[test]
