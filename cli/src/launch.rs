@@ -86,6 +86,11 @@ pub struct LaunchArgs {
         conflicts_with = "modem_fault"
     )]
     pub modem_at: Option<std::net::SocketAddr>,
+    /// A credentials folder (`auvnet keys init DIR --auvs N`): every node, the launcher's
+    /// own peer and the modem emulator on mutual TLS (tls/127.0.0.1 endpoints) with their
+    /// own certificates, the folder's access-control policy enforced by each.
+    #[arg(long, value_name = "DIR")]
+    pub secure: Option<PathBuf>,
 }
 
 /// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
@@ -187,7 +192,9 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         .unwrap_or_else(|| format!("launch-{}", std::process::id()));
     let run_id = auvnet_msgs::RunId::new(run.clone()).context("--run")?;
     let port = free_port()?;
-    let seed_endpoint = format!("tcp/127.0.0.1:{port}");
+    // With credentials every link is mutual TLS; the certificates name 127.0.0.1.
+    let protocol = if args.secure.is_some() { "tls" } else { "tcp" };
+    let seed_endpoint = format!("{protocol}/127.0.0.1:{port}");
 
     let mut common: Vec<String> = vec![
         "-m".into(),
@@ -214,9 +221,11 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     if args.modem.is_some() {
         common.push("--modem".into());
     }
+    let secure = secure_args(args.secure.as_deref())?;
+    common.extend(secure.iter().cloned());
     let connect = vec![
         "-l".to_owned(),
-        "tcp/127.0.0.1:0".to_owned(),
+        format!("{protocol}/127.0.0.1:0"),
         "-e".to_owned(),
         seed_endpoint.clone(),
     ];
@@ -292,6 +301,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
                 seed_endpoint.clone(),
                 "--no-multicast-scouting".into(),
             ];
+            sim.extend(secure.iter().cloned());
             for set in args.scenario.all_sets() {
                 sim.push("--set".into());
                 sim.push(set);
@@ -340,7 +350,16 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         .collect();
     // Listening before any node starts: every node connects to it, so it hears each one
     // directly, whatever the mesh does.
-    let start = watch_start(&run_id, &seed_endpoint, &expected)?;
+    if let Some(dir) = &args.secure {
+        // Every certificate there before any node starts, or the one missing named.
+        for name in expected.iter().map(String::as_str).chain([
+            auvnet_msgs::NodeName::LAUNCHER,
+            auvnet_nodes::secure::MODEM_SIM,
+        ]) {
+            auvnet_nodes::secure::Credentials::load(dir, name)?;
+        }
+    }
+    let start = watch_start(&run_id, &seed_endpoint, &expected, args.secure.as_deref())?;
     let mut fleet = Fleet::default();
     for (name, bin, extra, takes_common) in specs {
         let log = logs.join(format!("{name}.log"));
@@ -686,10 +705,21 @@ impl StartState {
 /// Watches a fleet's start with a Zenoh peer of the launcher's own, listening on `endpoint`
 /// (the one every node connects to): liveliness tokens, the AUVs' first navigation, the
 /// first ping.
+/// `--secure DIR` for every node, DIR made absolute (the nodes may resolve paths
+/// elsewhere), or nothing.
+fn secure_args(dir: Option<&Path>) -> Result<Vec<String>> {
+    let Some(dir) = dir else {
+        return Ok(Vec::new());
+    };
+    let dir = std::fs::canonicalize(dir).with_context(|| format!("--secure {}", dir.display()))?;
+    Ok(vec!["--secure".into(), dir.display().to_string()])
+}
+
 fn watch_start(
     run: &auvnet_msgs::RunId,
     endpoint: &str,
     expected: &[String],
+    secure: Option<&Path>,
 ) -> Result<Arc<std::sync::Mutex<StartState>>> {
     // Only the run's own nodes are noted, so that strangers cannot grow the sets.
     let expected: Arc<std::collections::BTreeSet<String>> =
@@ -700,9 +730,10 @@ fn watch_start(
         mode: Some("peer".into()),
         listen: vec![endpoint.to_owned()],
         no_multicast_scouting: true,
+        secure: secure.map(Path::to_path_buf),
         ..Default::default()
     };
-    let config = zenoh.to_config()?;
+    let config = zenoh.to_config(auvnet_msgs::NodeName::LAUNCHER)?;
     let run = run.clone();
     let sink = state.clone();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
@@ -971,6 +1002,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 slot_ms: None,
                 modem_fault: Vec::new(),
                 modem_at: None,
+                secure: None,
             },
             false,
         )?;

@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod acoustic;
 mod bench;
+mod keys;
 mod launch;
 mod modem;
 mod pdmap;
@@ -43,6 +44,10 @@ enum Command {
     /// consecutive TCP ports, carrying frames through the scenario's link model; runs until
     /// killed.
     ModemSim(modem::ModemSimArgs),
+    /// Credentials for secure runs (`--secure DIR`): a certificate authority, one
+    /// certificate per node, and the access-control policy.
+    #[command(subcommand)]
+    Keys(keys::KeysCommand),
 }
 
 #[derive(Debug, Subcommand)]
@@ -92,6 +97,7 @@ fn main() -> ExitCode {
         Command::Sweep(args) => run::sweep(&args),
         Command::Pdmap(args) => pdmap::pdmap(&args),
         Command::ModemSim(args) => modem::modem_sim(&args),
+        Command::Keys(command) => keys::keys(&command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -40,6 +40,10 @@ pub struct ModemSimArgs {
     /// Turn Zenoh's multicast scouting off (advised on loopback).
     #[arg(long = "no-multicast-scouting")]
     pub no_multicast_scouting: bool,
+    /// With --run: a credentials folder (`auvnet keys init`) to join a secure run with
+    /// (mutual TLS as `modem-sim`; every -e must be tls/HOST:PORT).
+    #[arg(long, value_name = "DIR", requires = "run")]
+    pub secure: Option<std::path::PathBuf>,
     /// A fault to inject at start, MODEM:KIND:N with KIND error, busy, duplicate, corrupt
     /// or garble (see the emulator's `Faults`), e.g. 1:corrupt:2. Repeatable.
     #[arg(long = "fault", value_name = "MODEM:KIND:N", value_parser = parse_fault)]
@@ -111,9 +115,10 @@ pub fn modem_sim(args: &ModemSimArgs) -> Result<()> {
                 mode: Some("peer".into()),
                 connect: args.connect.clone(),
                 no_multicast_scouting: args.no_multicast_scouting,
+                secure: args.secure.clone(),
                 ..ZenohArgs::default()
             };
-            let session = zenoh.open().await?;
+            let session = zenoh.open(auvnet_nodes::secure::MODEM_SIM).await?;
             let positions = emulator.positions().clone();
             let fleet = scenario.auvs.len();
             let key_run = run.clone();

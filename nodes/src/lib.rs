@@ -19,7 +19,8 @@
 //! shells share (Zenoh configuration from the command line, the scenario arguments,
 //! publishing with sequence numbers, decoding with counters, membership by liveliness);
 //! [`admission`] is what every message is checked against before a core sees it, and
-//! [`limits`] what a scenario is checked against before any node starts. The shells are
+//! [`limits`] what a scenario is checked against before any node starts; `secure` the
+//! credentials, access-control policy and mutual TLS of `--secure` runs. The shells are
 //! behind the default `runtime` feature: without it the crate is the cores alone.
 //!
 //! The scan protocol: every node declares its subscribers, then its liveliness token, and
@@ -53,6 +54,8 @@ pub mod recorder;
 pub mod recording;
 pub mod routing;
 pub mod schedule;
+#[cfg(feature = "runtime")]
+pub mod secure;
 pub mod sensing;
 #[cfg(feature = "runtime")]
 pub mod source;

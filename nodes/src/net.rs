@@ -73,10 +73,16 @@ pub struct ZenohArgs {
     /// Turn multicast scouting off (advised on loopback).
     #[arg(long = "no-multicast-scouting")]
     pub no_multicast_scouting: bool,
+    /// A credentials folder (`auvnet keys init`): mutual TLS on every link with this
+    /// node's certificate, and the folder's access-control policy enforced on what the
+    /// node receives. Every endpoint must then be tls/HOST:PORT.
+    #[arg(long = "secure", value_name = "DIR")]
+    pub secure: Option<PathBuf>,
 }
 
 impl ZenohArgs {
-    pub fn to_config(&self) -> Result<zenoh::Config, NodeError> {
+    /// The Zenoh configuration of node `node` (whose certificate `--secure` takes).
+    pub fn to_config(&self, node: &str) -> Result<zenoh::Config, NodeError> {
         let mut config = match &self.config {
             Some(path) => zenoh::Config::from_file(path).map_err(|e| NodeError::ZenohConfig {
                 key: path.display().to_string(),
@@ -110,12 +116,22 @@ impl ZenohArgs {
             "transport/link/rx/max_message_size",
             (2 * auvnet_msgs::MAX_MESSAGE_BYTES).to_string(),
         )?;
+        if let Some(dir) = &self.secure {
+            for endpoint in &self.connect {
+                crate::secure::check_endpoint("--connect", endpoint)?;
+            }
+            for endpoint in &self.listen {
+                crate::secure::check_endpoint("--listen", endpoint)?;
+            }
+            crate::secure::Credentials::load(dir, node)?
+                .apply(&mut config, !self.listen.is_empty())?;
+        }
         Ok(config)
     }
 
-    /// Opens a session with this configuration.
-    pub async fn open(&self) -> Result<Session, NodeError> {
-        zenoh::open(self.to_config()?).await.map_err(zerr)
+    /// Opens a session of node `node` with this configuration.
+    pub async fn open(&self, node: &str) -> Result<Session, NodeError> {
+        zenoh::open(self.to_config(node)?).await.map_err(zerr)
     }
 }
 
@@ -700,7 +716,7 @@ where
     init_tracing(name);
     let outcome = async {
         let config = config()?;
-        let session = zenoh.open().await?;
+        let session = zenoh.open(name).await?;
         let result = run(config, session.clone(), shutdown_on_signal()).await;
         let closed = session
             .close()
@@ -818,7 +834,7 @@ mod tests {
             no_multicast_scouting: true,
             ..ZenohArgs::default()
         };
-        let config = args.to_config().unwrap();
+        let config = args.to_config("source").unwrap();
         assert_eq!(config.get_json("mode").unwrap(), "\"peer\"");
         assert!(config
             .get_json("connect/endpoints")
@@ -832,7 +848,7 @@ mod tests {
             mode: Some("boat".into()),
             ..ZenohArgs::default()
         };
-        assert!(bad.to_config().is_err());
+        assert!(bad.to_config("source").is_err());
     }
 
     #[test]
