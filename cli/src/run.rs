@@ -695,7 +695,7 @@ pub(crate) fn write_sweep(
                     twins.as_deref(),
                     scenario.report.on_target_radius_m,
                     scenario.scans,
-                    args.seed,
+                    plan.first_seed,
                 );
                 (strategy.name().to_string(), stats)
             })
@@ -775,7 +775,7 @@ pub(crate) fn write_sweep(
                             Some(&twins),
                             base.report.on_target_radius_m,
                             base.scans,
-                            args.seed,
+                            plan.first_seed,
                         );
                         OperatingPoint {
                             threshold: base_judges.all[j].threshold,
