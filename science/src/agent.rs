@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::ConfigError;
 use crate::declaration::DeclarationConfig;
-use crate::filter::{BernoulliFilter, FilterConfig, ReceiverScan, ScanEstimate};
+use crate::filter::{BernoulliFilter, FilterConfig, FilterState, ReceiverScan, ScanEstimate};
 use crate::geometry::{Area, Vec2};
 use crate::link::LinkConfig;
 use crate::planner::{
@@ -117,6 +117,32 @@ struct Fused {
     reports: Vec<ContactReport>,
 }
 
+/// One stored scan of a replica, as [`ReplicaState`] carries it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FusedState {
+    pub scan: u64,
+    pub before: FilterState,
+    pub reports: Vec<ContactReport>,
+}
+
+/// A replica as it stands after fusing `scan`: its filter and the scans it keeps for
+/// out-of-sequence work. Every replica of a run fed the same reports holds the same one,
+/// so a peer's is what an AUV that missed the scans since would have had; with the run's
+/// seed it is all the randomness there is (draws are keyed by seed, scan and purpose).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReplicaState {
+    pub scan: u64,
+    pub filter: FilterState,
+    pub history: Vec<FusedState>,
+}
+
+/// Where an AUV is after fusing `scan`: the pose it pings scan + 1 from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NavState {
+    pub scan: u64,
+    pub pose: Pose,
+}
+
 /// One AUV: filter replica, planner, pose.
 #[derive(Debug, Clone)]
 pub struct AuvAgent {
@@ -176,6 +202,102 @@ impl AuvAgent {
 
     pub fn filter(&self) -> &BernoulliFilter {
         &self.filter
+    }
+
+    /// This replica's state after fusing `scan` (the caller counts the scans).
+    pub fn replica(&self, scan: u64) -> ReplicaState {
+        ReplicaState {
+            scan,
+            filter: self.filter.state(),
+            history: self
+                .history
+                .iter()
+                .map(|f| FusedState {
+                    scan: f.scan,
+                    before: f.before.state(),
+                    reports: f.reports.clone(),
+                })
+                .collect(),
+        }
+    }
+
+    /// AUV `id` rejoining a run: its replica is `replica` (a peer's, or its own from a
+    /// checkpoint) and it stands where `nav` says (none: at its start). Refused, naming the
+    /// field, if the state could not come from a replica of this run: a scan stored after
+    /// the replica's own or out of order, more stored scans than the replay depth, a filter
+    /// that does not fit ([`BernoulliFilter::restored`]).
+    ///
+    /// NC-NET's waypoint index is not part of the state: its paths do not depend on the
+    /// data, so it is found by following the path from the start for `nav.scan` scans.
+    pub fn rejoin(
+        id: u32,
+        mission: Arc<Mission>,
+        strategy: Strategy,
+        seed: u64,
+        replica: ReplicaState,
+        nav: Option<NavState>,
+    ) -> Result<Self, ConfigError> {
+        let mut agent = Self::new(id, mission, strategy, seed)?;
+        let depth = agent.mission.link.replay_depth() as usize;
+        if replica.history.len() > depth {
+            return Err(ConfigError::new(
+                "history",
+                format!(
+                    "{} stored scans, the replay depth is {depth}",
+                    replica.history.len()
+                ),
+            ));
+        }
+        let mut last = None;
+        for (i, fused) in replica.history.iter().enumerate() {
+            if fused.scan > replica.scan || last.is_some_and(|l| fused.scan <= l) {
+                return Err(ConfigError::new(
+                    format!("history[{i}].scan"),
+                    format!(
+                        "{} is out of order or after the replica's scan {}",
+                        fused.scan, replica.scan
+                    ),
+                ));
+            }
+            last = Some(fused.scan);
+        }
+        let fresh = agent.filter.clone();
+        agent.filter = fresh
+            .restored(replica.filter)
+            .map_err(|e| e.within("filter"))?;
+        agent.history = replica
+            .history
+            .into_iter()
+            .enumerate()
+            .map(|(i, f)| {
+                Ok(Fused {
+                    scan: f.scan,
+                    before: fresh
+                        .restored(f.before)
+                        .map_err(|e| e.within(&format!("history[{i}].before")))?,
+                    reports: f.reports,
+                })
+            })
+            .collect::<Result<_, ConfigError>>()?;
+        if let Some(nav) = nav {
+            if agent.strategy.horizon(&agent.mission.planner).is_none() {
+                let config = &agent.mission.fleet[id as usize];
+                let path = config.path();
+                for _ in 0..nav.scan {
+                    let (pose, next) = follow_path(
+                        agent.pose,
+                        &path,
+                        agent.path_next,
+                        config.speed_mps,
+                        agent.mission.period_s(),
+                    );
+                    agent.pose = pose;
+                    agent.path_next = next;
+                }
+            }
+            agent.pose = nav.pose;
+        }
+        Ok(agent)
     }
 
     fn data(&self, reports: &[&ContactReport]) -> Vec<ReceiverScan> {
@@ -419,5 +541,95 @@ mod tests {
             assert_eq!(step.unusable, if scan == 5 { 2 } else { 0 });
             assert_eq!(step.replayed, 0);
         }
+    }
+
+    /// AUV 1 dies after scan 3; AUV 0 goes on to scan 5. AUV 1 rejoined from AUV 0's
+    /// replica and the pose it would be at is the AUV that never died, bit for bit, over
+    /// the scans that follow: estimates, poses, particles, and the stored scans that
+    /// out-of-sequence work re-runs.
+    #[test]
+    fn a_replica_rejoined_from_a_peers_state_goes_on_bit_identical() {
+        let (scenario, mission) = mission();
+        let all = reports(&scenario, &mission, 13);
+        let mut peer = AuvAgent::new(0, mission.clone(), Strategy::Ncnet, 13).unwrap();
+        let mut never_died = AuvAgent::new(1, mission.clone(), Strategy::Ncnet, 13).unwrap();
+        for (i, pair) in all.iter().enumerate().take(5) {
+            peer.step(i as u64 + 1, pair);
+            never_died.step(i as u64 + 1, pair);
+        }
+        let state = peer.replica(5);
+        assert_eq!(
+            state.history.len(),
+            2,
+            "the replay depth's scans are carried"
+        );
+        let nav = NavState {
+            scan: 5,
+            pose: never_died.pose(),
+        };
+        let mut rejoined =
+            AuvAgent::rejoin(1, mission.clone(), Strategy::Ncnet, 13, state, Some(nav)).unwrap();
+        assert_eq!(rejoined.path_next, never_died.path_next);
+        assert_eq!(rejoined.replica(5), never_died.replica(5));
+        for (i, pair) in all.iter().enumerate().skip(5) {
+            let scan = i as u64 + 1;
+            // A late report at scan 7 exercises the stored scans too.
+            let heard: Vec<ContactReport> = if scan == 6 {
+                vec![pair[1].clone()]
+            } else if scan == 7 {
+                vec![pair[0].clone(), pair[1].clone(), all[5][0].clone()]
+            } else {
+                pair.to_vec()
+            };
+            let a = never_died.step(scan, &heard);
+            let b = rejoined.step(scan, &heard);
+            assert_eq!(a, b, "scan {scan}");
+            assert_eq!(
+                never_died.replica(scan),
+                rejoined.replica(scan),
+                "scan {scan}"
+            );
+        }
+    }
+
+    /// A state that could not come from this run's replicas is refused with its field.
+    #[test]
+    fn a_state_that_does_not_fit_the_run_is_refused() {
+        let (scenario, mission) = mission();
+        let all = reports(&scenario, &mission, 14);
+        let mut agent = AuvAgent::new(0, mission.clone(), Strategy::Ncnet, 14).unwrap();
+        for (i, pair) in all.iter().enumerate().take(4) {
+            agent.step(i as u64 + 1, pair);
+        }
+        let rejoin = |state: ReplicaState| {
+            AuvAgent::rejoin(0, mission.clone(), Strategy::Ncnet, 14, state, None)
+                .unwrap_err()
+                .to_string()
+        };
+        let mut short = agent.replica(4);
+        short.filter.weights.pop();
+        assert!(rejoin(short).contains("filter.particles"));
+        let mut nan = agent.replica(4);
+        nan.filter.particles[3][1] = f64::NAN;
+        assert!(rejoin(nan).contains("filter.particles[3]"));
+        let mut deep = agent.replica(4);
+        deep.history.push(deep.history[0].clone());
+        assert!(rejoin(deep).contains("history"));
+        let mut ahead = agent.replica(4);
+        ahead.scan = 2;
+        assert!(rejoin(ahead).contains("history[0].scan"));
+        // From the prior: the fresh agent.
+        let prior = AuvAgent::new(0, mission.clone(), Strategy::Ncnet, 14).unwrap();
+        let again = AuvAgent::rejoin(
+            0,
+            mission.clone(),
+            Strategy::Ncnet,
+            14,
+            prior.replica(0),
+            None,
+        )
+        .unwrap();
+        assert_eq!(again.replica(0), prior.replica(0));
+        assert_eq!(again.pose(), prior.pose());
     }
 }

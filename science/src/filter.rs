@@ -148,6 +148,20 @@ pub struct BernoulliFilter {
     resampled_buffer: Vec<State>,
 }
 
+/// What a replica's filter holds between scans, all of it: with the run's seed (every draw
+/// is keyed by (seed, scan, purpose), so the generators have no other state) a filter
+/// restored from it goes on bit for bit as the one it was taken from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FilterState {
+    pub presence: f64,
+    /// Whether the particles have been resampled (they then move with the jitter).
+    pub resampled: bool,
+    pub particles: Vec<State>,
+    pub weights: Vec<f64>,
+    /// The data of the last processed scan, from which the next births are drawn.
+    pub previous: Vec<ReceiverScan>,
+}
+
 /// How the config pieces failed validation, with the table they belong to.
 fn validated(
     target: &TargetModel,
@@ -239,6 +253,57 @@ impl BernoulliFilter {
             ratio: Vec::new(),
             resampled_buffer: Vec::new(),
         }
+    }
+
+    /// Everything that decides the next scans' outcome ([`FilterState`]).
+    pub fn state(&self) -> FilterState {
+        FilterState {
+            presence: self.presence,
+            resampled: self.resampled,
+            particles: self.particles.clone(),
+            weights: self.weights.clone(),
+            previous: self.previous.clone(),
+        }
+    }
+
+    /// This filter (its models, configuration and seed) holding `state` instead: refused,
+    /// naming the field, if the state could not come from a filter of this run (empty or
+    /// mismatched particles and weights, a presence outside [0, 1], a number not finite).
+    pub fn restored(&self, state: FilterState) -> Result<Self, ConfigError> {
+        if !(0.0..=1.0).contains(&state.presence) {
+            return Err(ConfigError::new("presence", "outside [0, 1]"));
+        }
+        if state.particles.is_empty() || state.particles.len() != state.weights.len() {
+            return Err(ConfigError::new(
+                "particles",
+                format!(
+                    "{} particles and {} weights",
+                    state.particles.len(),
+                    state.weights.len()
+                ),
+            ));
+        }
+        if let Some(i) = state
+            .particles
+            .iter()
+            .position(|x| !x.iter().all(|v| v.is_finite()))
+        {
+            return Err(ConfigError::new(format!("particles[{i}]"), "not finite"));
+        }
+        if let Some(i) = state
+            .weights
+            .iter()
+            .position(|w| !(w.is_finite() && *w >= 0.0))
+        {
+            return Err(ConfigError::new(format!("weights[{i}]"), "not a weight"));
+        }
+        let mut filter = self.clone();
+        filter.presence = state.presence;
+        filter.resampled = state.resampled;
+        filter.particles = state.particles;
+        filter.weights = state.weights;
+        filter.previous = state.previous;
+        Ok(filter)
     }
 
     pub fn presence(&self) -> f64 {
