@@ -27,11 +27,11 @@ use thiserror::Error;
 
 use crate::types::{
     Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkClosed, LinkStats, Message,
-    ModemStats, MsgKind, Nav, Ping, Plan, RunEnd, Snapshot, Truth,
+    ModemStats, MsgKind, Nav, Ping, Plan, Rejoin, Replica, RunEnd, Snapshot, Truth,
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
-pub const SCHEMA_VERSION: u16 = 3;
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// The largest message, in bytes, that is encoded or decoded: 512 KiB. The largest
 /// legitimate message is a [`LinkStats`] of [`MAX_LINKS`] links with every counter at
@@ -53,6 +53,18 @@ pub const MAX_PLAN_POSES: usize = 256;
 /// Particle positions in one [`Snapshot`]: enough to show the shape of a posterior (64 KiB).
 pub const MAX_SNAPSHOT_POSITIONS: usize = 4096;
 
+/// The largest [`Replica`], in bytes: 32 MiB. A replica of the default scenario (10,000
+/// particles, 1,000 births, 3 stored scans) is about 2 MB; only this kind may exceed
+/// [`MAX_MESSAGE_BYTES`].
+pub const MAX_REPLICA_BYTES: usize = 32 * 1024 * 1024;
+
+/// Particles (and weights) in one filter of a [`Replica`]: the particles and births of
+/// any scenario the nodes accept.
+pub const MAX_PARTICLES: usize = 1 << 18;
+
+/// Stored scans in one [`Replica`]: the deepest out-of-sequence processing.
+pub const MAX_REPLAY_SCANS: usize = 32;
+
 /// Directed links in one [`LinkStats`]: every ordered pair of a full fleet.
 pub const MAX_LINKS: usize = MAX_FLEET * (MAX_FLEET - 1);
 
@@ -62,6 +74,19 @@ type Wire = Configuration<LittleEndian, Varint, Limit<MAX_MESSAGE_BYTES>>;
 /// (bincode's standard configuration has none: a length prefix of 2^62 would abort the
 /// process); encoding checks the size itself.
 const WIRE: Wire = bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>();
+
+/// The configuration of [`Message::LARGE`] kinds.
+const WIRE_LARGE: Configuration<LittleEndian, Varint, Limit<MAX_REPLICA_BYTES>> =
+    bincode::config::standard().with_limit::<MAX_REPLICA_BYTES>();
+
+/// The size limit of kind `T`.
+fn max_bytes<T: Message>() -> usize {
+    if T::LARGE {
+        MAX_REPLICA_BYTES
+    } else {
+        MAX_MESSAGE_BYTES
+    }
+}
 
 /// Why a message could not be encoded.
 #[derive(Debug, Error)]
@@ -167,9 +192,9 @@ impl From<bincode::error::DecodeError> for DecodeError {
         match error {
             B::UnexpectedEnd { .. } => DecodeError::Truncated,
             // The input is within the limit, so only a claimed length can pass it.
-            B::LimitExceeded => DecodeError::LengthLimit(format!(
-                "a length prefix claims more than the {MAX_MESSAGE_BYTES}-byte limit"
-            )),
+            B::LimitExceeded => DecodeError::LengthLimit(
+                "a length prefix claims more than the message's size limit".to_owned(),
+            ),
             B::OutsideUsizeRange(len) => {
                 DecodeError::LengthLimit(format!("a length prefix of {len} exceeds usize"))
             }
@@ -187,11 +212,16 @@ pub fn encode<T: Message>(envelope: &Envelope<T>) -> Result<Vec<u8>, EncodeError
 }
 
 fn encode_parts<T: Message>(header: &Header, body: &T) -> Result<Vec<u8>, EncodeError> {
-    let bytes = bincode::serde::encode_to_vec((SCHEMA_VERSION, T::KIND as u8, header, body), WIRE)?;
-    if bytes.len() > MAX_MESSAGE_BYTES {
+    let parts = (SCHEMA_VERSION, T::KIND as u8, header, body);
+    let bytes = if T::LARGE {
+        bincode::serde::encode_to_vec(parts, WIRE_LARGE)?
+    } else {
+        bincode::serde::encode_to_vec(parts, WIRE)?
+    };
+    if bytes.len() > max_bytes::<T>() {
         return Err(EncodeError::TooLarge {
             len: bytes.len(),
-            max: MAX_MESSAGE_BYTES,
+            max: max_bytes::<T>(),
         });
     }
     Ok(bytes)
@@ -199,15 +229,19 @@ fn encode_parts<T: Message>(header: &Header, body: &T) -> Result<Vec<u8>, Encode
 
 /// Decodes a message of type `T`, with every check of the module's doc.
 pub fn decode<T: Message>(bytes: &[u8]) -> Result<Envelope<T>, DecodeError> {
-    let tag = kind_tag(bytes)?;
+    let tag = kind_tag(bytes, max_bytes::<T>())?;
     if tag != T::KIND as u8 {
         return Err(DecodeError::WrongKind {
             found: tag,
             expected: T::KIND,
         });
     }
-    let ((_, _, header, body), used): ((u16, u8, Header, T), usize) =
-        bincode::serde::decode_from_slice(bytes, WIRE)?;
+    type Parts<T> = (u16, u8, Header, T);
+    let ((_, _, header, body), used): (Parts<T>, usize) = if T::LARGE {
+        bincode::serde::decode_from_slice(bytes, WIRE_LARGE)?
+    } else {
+        bincode::serde::decode_from_slice(bytes, WIRE)?
+    };
     if used != bytes.len() {
         return Err(DecodeError::TrailingBytes {
             used,
@@ -226,7 +260,8 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
             body: body.into(),
         })
     }
-    let tag = kind_tag(bytes)?;
+    // The largest limit first; each kind's own is checked by `decode`.
+    let tag = kind_tag(bytes, MAX_REPLICA_BYTES)?;
     match MsgKind::from_tag(tag).ok_or(DecodeError::UnknownKind(tag))? {
         MsgKind::Ping => wrap::<Ping>(bytes),
         MsgKind::Nav => wrap::<Nav>(bytes),
@@ -240,6 +275,8 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
         MsgKind::RunEnd => wrap::<RunEnd>(bytes),
         MsgKind::LinkClosed => wrap::<LinkClosed>(bytes),
         MsgKind::ModemStats => wrap::<ModemStats>(bytes),
+        MsgKind::Replica => wrap::<Replica>(bytes),
+        MsgKind::Rejoin => wrap::<Rejoin>(bytes),
     }
 }
 
@@ -259,15 +296,17 @@ pub fn encode_any(envelope: &Envelope<Body>) -> Result<Vec<u8>, EncodeError> {
         Body::RunEnd(body) => encode_parts(header, body),
         Body::LinkClosed(body) => encode_parts(header, body),
         Body::ModemStats(body) => encode_parts(header, body),
+        Body::Replica(body) => encode_parts(header, body),
+        Body::Rejoin(body) => encode_parts(header, body),
     }
 }
 
 /// Checks the size and the schema version, and returns the kind tag that follows.
-fn kind_tag(bytes: &[u8]) -> Result<u8, DecodeError> {
-    if bytes.len() > MAX_MESSAGE_BYTES {
+fn kind_tag(bytes: &[u8], max: usize) -> Result<u8, DecodeError> {
+    if bytes.len() > max {
         return Err(DecodeError::TooLarge {
             len: bytes.len(),
-            max: MAX_MESSAGE_BYTES,
+            max,
         });
     }
     let (found, used): (u16, usize) = bincode::serde::decode_from_slice(bytes, WIRE)?;

@@ -15,6 +15,8 @@
 //! auvnet/<run>/end                       source -> all           RunEnd
 //! auvnet/<run>/modem/<to>/<from>/report  bridge of <to> -> <to>  ContactReport
 //! auvnet/<run>/modem/<id>/stats          bridge of <id> -> rec.  ModemStats
+//! auvnet/<run>/auv/<id>/replica          AUV <id>'s queryable    Replica (reply)
+//! auvnet/<run>/auv/<id>/rejoin           AUV -> recorder         Rejoin
 //! auvnet/<run>/alive/<node>              liveliness token of each node
 //! ```
 //!
@@ -76,6 +78,14 @@ pub enum Topic {
     ModemStats {
         auv: u32,
     },
+    /// AUV `auv`'s replica, which it serves to a rejoining peer (a queryable).
+    Replica {
+        auv: u32,
+    },
+    /// AUV `auv` rejoined the run.
+    Rejoin {
+        auv: u32,
+    },
 }
 
 /// Why a key is not one of auvnet's.
@@ -112,6 +122,8 @@ impl Topic {
             Topic::Alive { node } => format!("alive/{node}"),
             Topic::ModemReport { to, from } => format!("modem/{to}/{from}/report"),
             Topic::ModemStats { auv } => format!("modem/{auv}/stats"),
+            Topic::Replica { auv } => format!("auv/{auv}/replica"),
+            Topic::Rejoin { auv } => format!("auv/{auv}/rejoin"),
         };
         format!("{ROOT}/{run}/{rest}")
     }
@@ -152,6 +164,8 @@ impl Topic {
                     "summary" => Topic::Summary { auv },
                     "plan" => Topic::Plan { auv },
                     "snapshot" => Topic::Snapshot { auv },
+                    "replica" => Topic::Replica { auv },
+                    "rejoin" => Topic::Rejoin { auv },
                     _ => return Err(KeyError::UnknownTopic { key: err_key() }),
                 }
             }
@@ -193,6 +207,8 @@ impl Topic {
             Topic::Snapshot { .. } => Some(MsgKind::Snapshot),
             Topic::LinkClosed { .. } => Some(MsgKind::LinkClosed),
             Topic::End => Some(MsgKind::RunEnd),
+            Topic::Replica { .. } => Some(MsgKind::Replica),
+            Topic::Rejoin { .. } => Some(MsgKind::Rejoin),
             Topic::Alive { .. } => None,
         }
     }
@@ -227,6 +243,10 @@ pub enum Pattern {
     ModemReportsTo { to: u32 },
     /// `modem/*/stats`: every bridge's counts (recorder).
     AllModemStats,
+    /// `auv/*/replica`: every AUV's replica (a rejoining AUV's query).
+    AllReplicas,
+    /// `auv/*/rejoin`: the AUVs that rejoined (recorder).
+    AllRejoins,
 }
 
 impl Pattern {
@@ -245,6 +265,8 @@ impl Pattern {
             Pattern::Everything => "**".to_owned(),
             Pattern::ModemReportsTo { to } => format!("modem/{to}/*/report"),
             Pattern::AllModemStats => "modem/*/stats".to_owned(),
+            Pattern::AllReplicas => "auv/*/replica".to_owned(),
+            Pattern::AllRejoins => "auv/*/rejoin".to_owned(),
         };
         format!("{ROOT}/{run}/{rest}")
     }
@@ -261,6 +283,8 @@ impl Pattern {
             | (Pattern::AllSnapshots, Topic::Snapshot { .. })
             | (Pattern::AllAlive, Topic::Alive { .. })
             | (Pattern::AllModemStats, Topic::ModemStats { .. })
+            | (Pattern::AllReplicas, Topic::Replica { .. })
+            | (Pattern::AllRejoins, Topic::Rejoin { .. })
             | (Pattern::Everything, _) => true,
             (Pattern::ModemReportsTo { to }, Topic::ModemReport { to: t, .. }) => to == t,
             (Pattern::LinkReportsTo { to }, Topic::LinkReport { to: t, .. }) => to == t,
@@ -317,6 +341,14 @@ mod tests {
             (
                 Topic::LinkClosed { to: 2 },
                 "auvnet/collab13-cnet-s1/link/2/closed",
+            ),
+            (
+                Topic::Replica { auv: 5 },
+                "auvnet/collab13-cnet-s1/auv/5/replica",
+            ),
+            (
+                Topic::Rejoin { auv: 5 },
+                "auvnet/collab13-cnet-s1/auv/5/rejoin",
             ),
             (
                 Topic::Snapshot { auv: 3 },
@@ -429,6 +461,8 @@ mod tests {
             (id, id).prop_map(|(from, to)| Topic::LinkReport { from, to }),
             (id, id).prop_map(|(to, from)| Topic::ModemReport { to, from }),
             id.prop_map(|auv| Topic::ModemStats { auv }),
+            id.prop_map(|auv| Topic::Replica { auv }),
+            id.prop_map(|auv| Topic::Rejoin { auv }),
             "[A-Za-z0-9_.-]{1,64}".prop_map(|n| Topic::Alive {
                 node: NodeName::new(n).unwrap()
             }),
@@ -444,6 +478,8 @@ mod tests {
             Just(Pattern::AllSummaries),
             Just(Pattern::AllPlans),
             Just(Pattern::AllAlive),
+            Just(Pattern::AllReplicas),
+            Just(Pattern::AllRejoins),
             Just(Pattern::Everything),
             (0u32..4).prop_map(|to| Pattern::LinkReportsTo { to }),
             (0u32..4).prop_map(|from| Pattern::LinkReportsFrom { from }),

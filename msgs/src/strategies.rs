@@ -178,6 +178,71 @@ pub fn link_closed() -> impl Strategy<Value = LinkClosed> {
     (any::<u32>(), vec(id, 0..20)).prop_map(|(to, reports)| LinkClosed { to, reports })
 }
 
+pub fn filter_state() -> impl Strategy<Value = FilterState> {
+    let receiver = (pose(), any::<bool>(), position(), vec(contact(), 0..4)).prop_map(
+        |(pose, towed_line, source, contacts)| ReceiverData {
+            pose,
+            towed_line,
+            source,
+            contacts,
+        },
+    );
+    (
+        float(),
+        any::<bool>(),
+        vec([float(), float(), float(), float()], 1..20),
+        vec(float(), 0..20),
+        vec(receiver, 0..3),
+    )
+        .prop_map(
+            |(presence, resampled, particles, weights, previous)| FilterState {
+                presence,
+                resampled,
+                particles,
+                weights,
+                previous,
+            },
+        )
+}
+
+pub fn replica() -> impl Strategy<Value = Replica> {
+    let fused = (any::<u64>(), filter_state(), vec(contact_report(), 0..3))
+        .prop_map(|(scan, before, reports)| FusedScan { scan, before, reports });
+    let fix = (any::<u64>(), nav()).prop_map(|(scan, nav)| NavFix { scan, nav });
+    (
+        any::<u32>(),
+        any::<u64>(),
+        any::<bool>(),
+        filter_state(),
+        vec(fused, 0..3),
+        proptest::option::of(fix),
+    )
+        .prop_map(|(auv, seed, busy, filter, history, nav)| Replica {
+            auv,
+            seed,
+            busy,
+            filter,
+            history,
+            nav,
+        })
+}
+
+pub fn rejoin() -> impl Strategy<Value = Rejoin> {
+    let from = prop_oneof![
+        Just(RejoinFrom::Peer),
+        Just(RejoinFrom::Checkpoint),
+        Just(RejoinFrom::Prior)
+    ];
+    (any::<u32>(), from, proptest::option::of(any::<u32>()), any::<u64>()).prop_map(
+        |(auv, from, peer, replica_scan)| Rejoin {
+            auv,
+            from,
+            peer,
+            replica_scan,
+        },
+    )
+}
+
 pub fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         ping().prop_map(Body::from),
@@ -191,5 +256,7 @@ pub fn body() -> impl Strategy<Value = Body> {
         snapshot().prop_map(Body::from),
         run_end().prop_map(Body::from),
         link_closed().prop_map(Body::from),
+        replica().prop_map(Body::from),
+        rejoin().prop_map(Body::from),
     ]
 }

@@ -247,6 +247,101 @@ pub struct RunEnd {
     pub misses: Vec<AuvMisses>,
 }
 
+/// One receiver's data of a scan as a replica's filter keeps it (for its next births):
+/// the array's pose and kind, the source, the contacts.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ReceiverData {
+    pub pose: Pose,
+    /// A towed line array (port bearing only) or, if false, a full-circle sensor.
+    pub towed_line: bool,
+    pub source: Position,
+    #[serde(with = "bounded::contacts")]
+    pub contacts: Vec<Contact>,
+}
+
+/// A replica's particle filter between two scans, every bit of it: particles `[x, vx,
+/// y, vy]` with their weights, the presence, whether they have been resampled, and the
+/// last scan's data.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct FilterState {
+    pub presence: f64,
+    pub resampled: bool,
+    #[serde(with = "bounded::particles")]
+    pub particles: Vec<[f64; 4]>,
+    #[serde(with = "bounded::weights")]
+    pub weights: Vec<f64>,
+    #[serde(with = "bounded::receivers")]
+    pub previous: Vec<ReceiverData>,
+}
+
+/// One scan a replica keeps for out-of-sequence work: its filter before the scan's
+/// update and the reports fused then.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct FusedScan {
+    pub scan: u64,
+    pub before: FilterState,
+    #[serde(with = "bounded::fused_reports")]
+    pub reports: Vec<ContactReport>,
+}
+
+/// Where an AUV was after fusing `scan`, as its last navigation said.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct NavFix {
+    pub scan: u64,
+    pub nav: Nav,
+}
+
+/// AUV `auv`'s replica after fusing the header's scan (AUV -> a rejoining AUV, as the
+/// reply to its query on `auv/<auv>/replica`; and an AUV's own checkpoint file). With the
+/// run's `seed` it is the whole of the replica's randomness: every draw is keyed by (seed,
+/// scan, purpose). `busy`: the replica holds its own contacts of a later scan not fused
+/// yet, so that the fleet is mid-scan and a rejoining AUV should ask again. `nav` is the
+/// asker's last navigation as `auv` heard it (in a checkpoint, the AUV's own).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Replica {
+    pub auv: u32,
+    pub seed: u64,
+    pub busy: bool,
+    pub filter: FilterState,
+    #[serde(with = "bounded::history")]
+    pub history: Vec<FusedScan>,
+    pub nav: Option<NavFix>,
+}
+
+/// Where a rejoining AUV's replica came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum RejoinFrom {
+    /// A peer's replica, by query.
+    Peer,
+    /// Its own last checkpoint.
+    Checkpoint,
+    /// Nothing: a fresh filter, the prior.
+    #[default]
+    Prior,
+}
+
+impl RejoinFrom {
+    /// The name `summary.json` and the logs use.
+    pub fn name(self) -> &'static str {
+        match self {
+            RejoinFrom::Peer => "peer",
+            RejoinFrom::Checkpoint => "checkpoint",
+            RejoinFrom::Prior => "prior",
+        }
+    }
+}
+
+/// AUV `auv` restarted and rejoined the run (AUV -> recorder): its first scan fused after
+/// rejoining is the header's scan; its replica came `from` there (`peer`: which one).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Rejoin {
+    pub auv: u32,
+    pub from: RejoinFrom,
+    pub peer: Option<u32>,
+    /// The scan its replica had fused when restored.
+    pub replica_scan: u64,
+}
+
 /// Which body an envelope carries: the second field on the wire, after the schema
 /// version, so that a message published on the wrong key is recognised as such instead of
 /// being decoded as something it is not.
@@ -265,10 +360,12 @@ pub enum MsgKind {
     RunEnd = 10,
     LinkClosed = 11,
     ModemStats = 12,
+    Replica = 13,
+    Rejoin = 14,
 }
 
 impl MsgKind {
-    pub const ALL: [MsgKind; 12] = [
+    pub const ALL: [MsgKind; 14] = [
         MsgKind::Ping,
         MsgKind::Nav,
         MsgKind::Contacts,
@@ -281,6 +378,8 @@ impl MsgKind {
         MsgKind::RunEnd,
         MsgKind::LinkClosed,
         MsgKind::ModemStats,
+        MsgKind::Replica,
+        MsgKind::Rejoin,
     ];
 
     /// The kind of wire tag `tag`, if it is one.
@@ -292,12 +391,16 @@ impl MsgKind {
 /// A message body: a wire type with its kind tag.
 pub trait Message: Serialize + serde::de::DeserializeOwned {
     const KIND: MsgKind;
+    /// Whether messages of this kind may be up to [`crate::codec::MAX_REPLICA_BYTES`]
+    /// rather than [`crate::codec::MAX_MESSAGE_BYTES`] (a whole replica).
+    const LARGE: bool = false;
 }
 
 macro_rules! messages {
     ($($ty:ident),* $(,)?) => {
         $(impl Message for $ty {
             const KIND: MsgKind = MsgKind::$ty;
+            const LARGE: bool = matches!(MsgKind::$ty, MsgKind::Replica);
         })*
 
         /// Any message body, for a subscriber that takes several kinds on one key
@@ -335,7 +438,9 @@ messages!(
     Snapshot,
     RunEnd,
     LinkClosed,
-    ModemStats
+    ModemStats,
+    Replica,
+    Rejoin
 );
 
 /// What every message carries besides its body.

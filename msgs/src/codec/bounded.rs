@@ -16,10 +16,17 @@ use serde::de::{Deserializer, SeqAccess, Visitor};
 use serde::ser::{Error as _, Serializer};
 use serde::{Deserialize, Serialize};
 
-use super::{MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PLAN_POSES, MAX_SNAPSHOT_POSITIONS};
-use crate::types::{
-    AuvMisses, Contact, LinkCounts, ModemPeerCounts, Pose, Position, ReportId, TargetContact,
+use super::{
+    MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PARTICLES, MAX_PLAN_POSES, MAX_REPLAY_SCANS,
+    MAX_SNAPSHOT_POSITIONS,
 };
+use crate::types::{
+    AuvMisses, Contact, ContactReport, FusedScan, LinkCounts, ModemPeerCounts, Pose, Position,
+    ReceiverData, ReportId, TargetContact,
+};
+
+/// Elements reserved ahead of a sequence at most; it grows with what is really there.
+const PREALLOCATE: usize = 1024;
 
 pub(crate) const MARKER: &str = "auvnet-msgs bound: ";
 
@@ -63,7 +70,9 @@ fn deserialize<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
             if claimed > self.max {
                 return Err(A::Error::custom(too_many(self.what, claimed, self.max)));
             }
-            let mut items = Vec::with_capacity(claimed);
+            // Room for what the bytes can hold, not what the prefix claims: a few bytes
+            // claiming a million particles must not allocate for them.
+            let mut items = Vec::with_capacity(claimed.min(PREALLOCATE));
             while let Some(item) = seq.next_element()? {
                 // Formats without a length prefix give no hint; the bound holds anyway.
                 if items.len() == self.max {
@@ -117,3 +126,9 @@ bound!(auv_misses, AuvMisses, MAX_FLEET);
 bound!(report_ids, ReportId, MAX_FLEET * 16);
 
 bound!(modem_peers, ModemPeerCounts, MAX_FLEET);
+
+bound!(particles, [f64; 4], MAX_PARTICLES);
+bound!(weights, f64, MAX_PARTICLES);
+bound!(receivers, ReceiverData, MAX_FLEET);
+bound!(fused_reports, ContactReport, MAX_FLEET);
+bound!(history, FusedScan, MAX_REPLAY_SCANS);

@@ -85,6 +85,8 @@ fn decode_everything(bytes: &[u8], stats: &mut DecodeStats) {
     stats.record(&decode::<Snapshot>(bytes));
     stats.record(&decode::<RunEnd>(bytes));
     stats.record(&decode::<LinkClosed>(bytes));
+    stats.record(&decode::<Replica>(bytes));
+    stats.record(&decode::<Rejoin>(bytes));
     stats.record(&decode_any(bytes));
 }
 
@@ -119,6 +121,8 @@ round_trips!(
     snapshot_round_trips: Snapshot from snapshot,
     run_end_round_trips: RunEnd from run_end,
     link_closed_round_trips: LinkClosed from link_closed,
+    replica_round_trips: Replica from replica,
+    rejoin_round_trips: Rejoin from rejoin,
 );
 
 proptest! {
@@ -133,19 +137,19 @@ proptest! {
     fn random_bytes_never_panic_nor_allocate_much(bytes in vec(any::<u8>(), 0..4096)) {
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 12);
+        prop_assert_eq!(stats.decoded + stats.failures(), 14);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
     /// Random bytes behind a valid version and kind, so that the header and body decoders
     /// see them rather than the version check.
     #[test]
-    fn random_bodies_never_panic(kind in 0u8..=12, rest in vec(any::<u8>(), 0..4096)) {
+    fn random_bodies_never_panic(kind in 0u8..=15, rest in vec(any::<u8>(), 0..4096)) {
         let mut bytes = vec![SCHEMA_VERSION as u8, kind];
         bytes.extend(rest);
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 12);
+        prop_assert_eq!(stats.decoded + stats.failures(), 14);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
@@ -224,7 +228,7 @@ fn wrong_and_unknown_kinds() {
             expected: MsgKind::Nav
         })
     );
-    for tag in [0u8, 13, 200, 255] {
+    for tag in [0u8, 15, 200, 255] {
         let bytes = raw((SCHEMA_VERSION, tag, header(), Ping::default()));
         assert_eq!(decode_any(&bytes), Err(DecodeError::UnknownKind(tag)));
         assert_eq!(
@@ -263,7 +267,14 @@ fn oversized_input_is_refused_unread() {
         max: MAX_MESSAGE_BYTES,
     };
     assert_eq!(decode::<Ping>(&bytes).unwrap_err(), expected);
+    // Any kind may be a replica, up to its own limit.
+    let bytes = vec![0u8; MAX_REPLICA_BYTES + 1];
+    let expected = DecodeError::TooLarge {
+        len: MAX_REPLICA_BYTES + 1,
+        max: MAX_REPLICA_BYTES,
+    };
     assert_eq!(decode_any(&bytes).unwrap_err(), expected);
+    assert_eq!(decode::<Replica>(&bytes).unwrap_err(), expected);
 }
 
 /// `prefix` (everything before a length-prefixed field), then a length prefix of `len`
@@ -512,4 +523,50 @@ fn stats_count_by_kind() {
     total.merge(&stats);
     assert_eq!(total.decoded, 4);
     assert_eq!(total.failures_of(DecodeErrorKind::Malformed), 2);
+}
+
+/// A replica of the default scenario (10,000 particles and 1,000 births, 3 stored scans)
+/// goes through the codec, above the ordinary message limit and within its own.
+#[test]
+fn a_default_scenarios_replica_fits_its_limit() {
+    let filter = FilterState {
+        presence: 0.5,
+        resampled: true,
+        particles: vec![[1.0e5, -3.2, 2.0e4, 1.1]; 11_000],
+        weights: vec![1.0 / 11_000.0; 11_000],
+        previous: Vec::new(),
+    };
+    let replica = Replica {
+        auv: 3,
+        seed: 1,
+        busy: false,
+        filter: filter.clone(),
+        history: (0..3)
+            .map(|scan| FusedScan {
+                scan,
+                before: filter.clone(),
+                reports: Vec::new(),
+            })
+            .collect(),
+        nav: None,
+    };
+    let envelope = Envelope::new(header(), replica);
+    let bytes = encode(&envelope).unwrap();
+    assert!(bytes.len() > MAX_MESSAGE_BYTES && bytes.len() < MAX_REPLICA_BYTES);
+    assert_eq!(decode::<Replica>(&bytes).unwrap(), envelope);
+}
+
+/// A few bytes claiming the most particles there may be allocate for what is there, not
+/// for the claim.
+#[test]
+fn a_replica_claiming_many_particles_allocates_little() {
+    let mut bytes = encode(&Envelope::new(header(), Replica::default())).unwrap();
+    // The body ends with the particles', weights', previous data's and history's length
+    // prefixes (0 each) and the absent navigation: the particles' is 5 bytes from the end.
+    let at = bytes.len() - 5;
+    assert_eq!(bytes[at], 0);
+    bytes.splice(at..=at, [0xFC, 0x00, 0x00, 0x04, 0x00]); // varint u32 2^18
+    let (result, allocated) = allocated_by(|| decode::<Replica>(&bytes));
+    assert!(result.is_err());
+    assert!(allocated < 256 * 1024, "{allocated} bytes");
 }
