@@ -156,7 +156,9 @@ pub fn rightful_sender(topic: &Topic) -> Option<NodeName> {
         | Topic::Report { auv }
         | Topic::Summary { auv }
         | Topic::Plan { auv }
-        | Topic::Snapshot { auv } => NodeName::auv(*auv),
+        | Topic::Snapshot { auv }
+        | Topic::Replica { auv }
+        | Topic::Rejoin { auv } => NodeName::auv(*auv),
         // What a modem heard for AUV `to` comes from the bridge on its hull, nobody else.
         Topic::ModemReport { to: auv, .. } | Topic::ModemStats { auv } => NodeName::modem(*auv),
         Topic::Alive { .. } => return None,
@@ -171,7 +173,9 @@ fn key_ids(topic: &Topic) -> impl Iterator<Item = u32> {
         | Topic::Report { auv }
         | Topic::Summary { auv }
         | Topic::Plan { auv }
-        | Topic::Snapshot { auv } => (Some(*auv), None),
+        | Topic::Snapshot { auv }
+        | Topic::Replica { auv }
+        | Topic::Rejoin { auv } => (Some(*auv), None),
         Topic::LinkReport { from, to } | Topic::ModemReport { to, from } => {
             (Some(*from), Some(*to))
         }

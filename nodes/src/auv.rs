@@ -10,21 +10,33 @@
 //! scan as soon as every peer's report of it is in, or at the deadline with what arrived
 //! (`link.update_deadline_s`, scaled to the wall clock in real time, at most half the
 //! scan deadline); a later one is folded in out of sequence.
+//!
+//! Rejoining: every AUV serves its replica on `auv/<id>/replica` (a queryable; the reply
+//! carries the asker's last navigation, which it hears on `auv/*/nav`) and, with
+//! `--checkpoint DIR`, writes it after every scan to `DIR/auv-<id>.replica` (a temporary
+//! file renamed over the last). Started with `--rejoin`, an AUV comes up in a running
+//! fleet: its token is up at once (the source then waits for it), it asks its peers for
+//! their replicas ([`crate::rejoin::choose`] picks one), takes its own checkpoint where
+//! no peer answers or the prior without one, says which on `auv/<id>/rejoin`, and goes on
+//! from the scan after its replica's. A checkpoint older than the fleet is brought to the
+//! fleet's scan (the last its peers' navigation named) by coasting over the gap.
 
-use std::collections::BTreeMap;
-use std::time::Instant;
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
-use auvnet_science::agent::{AuvAgent, ContactReport};
+use auvnet_science::agent::{AuvAgent, ContactReport, Mission, NavState};
 use auvnet_science::engine;
 use tokio::sync::watch;
 use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_to_wire, position_to_wire,
-    report_from_wire, report_to_wire,
+    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_from_wire, pose_to_wire,
+    position_to_wire, replica_from_wire, replica_to_wire, report_from_wire, report_to_wire,
 };
+use crate::rejoin::{choose, Choice, Offer};
 use crate::inbox::Inbox;
 use crate::net::{
     shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
@@ -36,6 +48,26 @@ use crate::net::{
 pub struct AuvConfig {
     pub node: NodeConfig,
     pub auv: u32,
+    /// Where its replica is written after every scan (and read from on a rejoin).
+    pub checkpoint: Option<PathBuf>,
+    /// It was restarted: it joins the fleet where it is instead of at scan 0.
+    pub rejoin: bool,
+    /// Whether it answers a rejoining peer's query for its replica.
+    pub serve_replica: bool,
+}
+
+/// How long a rejoining AUV waits for its peers' replicas per query, and how many times
+/// it asks while they are all mid-scan.
+const REPLICA_WAIT: Duration = Duration::from_millis(1500);
+const REPLICA_TRIES: u32 = 20;
+
+/// How long a rejoining AUV from a checkpoint listens for its peers' navigation to learn
+/// the fleet's scan.
+const FLEET_SCAN_WAIT: Duration = Duration::from_secs(3);
+
+/// The checkpoint file of AUV `auv` in `dir`.
+pub fn checkpoint_path(dir: &std::path::Path, auv: u32) -> PathBuf {
+    dir.join(format!("auv-{auv}.replica"))
 }
 
 /// What the AUV did.
@@ -59,6 +91,10 @@ pub struct AuvReport {
     /// Contacts left out of the world's lists (not the whole list) as not finite or not
     /// plausible; each also counted `implausible` in `rejected`.
     pub implausible_contacts: u64,
+    /// Where its replica came from, if it rejoined.
+    pub rejoined: Option<wire::RejoinFrom>,
+    /// Replica queries it answered.
+    pub served: u64,
 }
 
 /// Runs AUV `config.auv` until it has fused the last scan and the recorder is gone, or
@@ -74,6 +110,8 @@ pub async fn run(
     let me = NodeName::auv(id);
     let mission = node.mission()?;
     let mut agent = AuvAgent::new(id, mission.clone(), node.strategy, node.seed)?;
+    // The last navigation of every AUV, as heard: what a rejoining peer is told of its own.
+    let mut navs: BTreeMap<u32, wire::NavFix> = BTreeMap::new();
     let speed = mission.fleet[id as usize].speed_mps;
     let keys = if node.modem {
         vec![
@@ -87,6 +125,8 @@ pub async fn run(
             Topic::LinkClosed { to: id }.key(run),
         ]
     };
+    let mut keys = keys;
+    keys.push(Pattern::AllNav.key_expr(run));
     let mut inbound = Inbound::declare(&session, run, &keys, &me, &node.members()).await?;
     let mut out = Outbox::new(session.clone(), node, me);
     let mut members = Membership::new(node.members());
@@ -109,6 +149,50 @@ pub async fn run(
     };
     let mut report = AuvReport::default();
     let scans = node.scenario.scans;
+    let mut deferred: VecDeque<Event> = VecDeque::new();
+    if config.rejoin {
+        let rejoined = rejoin(
+            &config,
+            &session,
+            &mission,
+            &mut inbound,
+            &mut intake,
+            &mut navs,
+            &mut deferred,
+        )
+        .await?;
+        agent = rejoined.agent;
+        report.scans = rejoined.scan;
+        report.rejoined = Some(rejoined.from);
+        inbox = inbox.resuming_at(rejoined.scan + 1);
+        members = Membership::new(node.members());
+        let body = wire::Rejoin {
+            auv: id,
+            from: rejoined.from,
+            peer: rejoined.peer,
+            replica_scan: rejoined.replica_scan,
+        };
+        out.put(&Topic::Rejoin { auv: id }, rejoined.scan + 1, body)
+            .await?;
+        let nav = wire::Nav {
+            auv: id,
+            pose: pose_to_wire(agent.pose()),
+            speed_mps: speed,
+        };
+        out.put(&Topic::Nav { auv: id }, rejoined.scan, nav).await?;
+        tracing::info!(from = rejoined.from.name(), peer = ?rejoined.peer, scan = rejoined.scan,
+            replica_scan = rejoined.replica_scan, "rejoined");
+    }
+    let queryable = if config.serve_replica {
+        Some(
+            session
+                .declare_queryable(Topic::Replica { auv: id }.key(run))
+                .await
+                .map_err(crate::net::zerr)?,
+        )
+    } else {
+        None
+    };
     loop {
         while let Some(ready) = inbox.poll(Instant::now()) {
             let step = agent.step(ready.scan, &ready.reports);
@@ -149,6 +233,11 @@ pub async fn run(
             }
             out.put(&Topic::Nav { auv: id }, ready.scan, nav).await?;
             report.scans = ready.scan;
+            if let Some(dir) = &config.checkpoint {
+                let fix = wire::NavFix { scan: ready.scan, nav };
+                let body = replica_to_wire(id, node.seed, false, &agent.replica(ready.scan), Some(fix));
+                write_checkpoint(&checkpoint_path(dir, id), node, id, ready.scan, body)?;
+            }
             tracing::debug!(
                 scan = ready.scan,
                 presence = step.estimate.presence,
@@ -168,7 +257,28 @@ pub async fn run(
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(inbox.due()) => {}
-            event = inbound.next() => match event {
+            query = next_query(queryable.as_ref()) => {
+                let Some(query) = query else { continue };
+                let asker = query
+                    .parameters()
+                    .get("for")
+                    .and_then(|a| a.parse::<u32>().ok());
+                let nav = asker.and_then(|a| navs.get(&a).copied());
+                let body = replica_to_wire(id, node.seed, inbox.busy(), &agent.replica(report.scans), nav);
+                let header = wire::Header {
+                    run: run.clone(),
+                    sender: NodeName::auv(id),
+                    seq: report.served,
+                    scan: report.scans,
+                    sim_time_s: node.sim_time_s(report.scans),
+                };
+                let bytes = wire::encode(&wire::Envelope::new(header, body))?;
+                if let Err(e) = query.reply(Topic::Replica { auv: id }.key(run), bytes).await {
+                    tracing::warn!(error = %e, "could not answer a replica query");
+                }
+                report.served += 1;
+            }
+            event = next_event(&mut deferred, &mut inbound) => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Contacts { .. }, bytes }) => {
                     let Some(m) = intake.take::<wire::Contacts>(&topic, &bytes) else {
@@ -241,6 +351,9 @@ pub async fn run(
                     let listed = m.body.reports.iter().map(|r| (r.auv, r.scan)).collect();
                     intake.admit(inbox.on_closed(m.header.scan, listed));
                 }
+                Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
+                    take_nav(&mut intake, &mut navs, &topic, auv, &bytes);
+                }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
                     intake.refuse(Reason::UnexpectedKey);
                 }
@@ -249,7 +362,7 @@ pub async fn run(
                         tracing::info!(node = %who, "gone");
 
                     }
-                    if members.on_member(who, alive) {
+                    if members.on_member(who, alive) && !config.rejoin {
                         let nav = wire::Nav { auv: id, pose: pose_to_wire(agent.pose()), speed_mps: speed };
                         out.put(&Topic::Nav { auv: id }, 0, nav).await?;
                         tracing::info!("every node is up: ready");
@@ -265,4 +378,270 @@ pub async fn run(
     report.decode = intake.decode;
     report.rejected = intake.rejected;
     Ok(report)
+}
+
+/// The next event: one put aside while rejoining first.
+async fn next_event(deferred: &mut VecDeque<Event>, inbound: &mut Inbound) -> Option<Event> {
+    match deferred.pop_front() {
+        Some(event) => Some(event),
+        None => inbound.next().await,
+    }
+}
+
+/// The next replica query, or never without a queryable.
+async fn next_query(
+    queryable: Option<&zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>>,
+) -> Option<zenoh::query::Query> {
+    match queryable {
+        Some(q) => q.recv_async().await.ok(),
+        None => std::future::pending().await,
+    }
+}
+
+/// A peer's navigation, kept as the last heard of it (checked and counted like the rest).
+fn take_nav(
+    intake: &mut Intake,
+    navs: &mut BTreeMap<u32, wire::NavFix>,
+    topic: &Topic,
+    auv: u32,
+    bytes: &[u8],
+) {
+    let Some(m) = intake.take::<wire::Nav>(topic, bytes) else {
+        return;
+    };
+    if m.body.auv != auv {
+        intake.refuse(Reason::WrongId);
+        return;
+    }
+    if intake.admit(intake.plausible.pose(&m.body.pose)).is_none() {
+        return;
+    }
+    let fix = wire::NavFix {
+        scan: m.header.scan,
+        nav: m.body,
+    };
+    let newer = navs.get(&auv).is_none_or(|n| n.scan <= fix.scan);
+    if newer {
+        navs.insert(auv, fix);
+    }
+}
+
+/// Writes AUV `auv`'s replica after `scan` to `path`: a temporary file beside it, then a
+/// rename over the last, so that a crash leaves the old checkpoint or the new, never half.
+fn write_checkpoint(
+    path: &std::path::Path,
+    node: &NodeConfig,
+    auv: u32,
+    scan: u64,
+    body: wire::Replica,
+) -> Result<(), NodeError> {
+    let header = wire::Header {
+        run: node.run.clone(),
+        sender: NodeName::auv(auv),
+        seq: scan,
+        scan,
+        sim_time_s: node.sim_time_s(scan),
+    };
+    let bytes = wire::encode(&wire::Envelope::new(header, body))?;
+    let err = |source| NodeError::Write {
+        path: path.to_owned(),
+        source,
+    };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(err)?;
+    }
+    let tmp = path.with_extension("replica.tmp");
+    std::fs::write(&tmp, &bytes).map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(err)
+}
+
+/// AUV `auv`'s checkpoint in `path`, if there is one of this run: (scan, replica). A file
+/// that is not one (undecodable, another run's, another AUV's, another seed's) is logged
+/// and left aside.
+fn read_checkpoint(path: &std::path::Path, node: &NodeConfig, auv: u32) -> Option<(u64, wire::Replica)> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "checkpoint unreadable");
+            return None;
+        }
+    };
+    match wire::decode::<wire::Replica>(&bytes) {
+        Ok(m) if m.header.run == node.run
+            && m.header.sender == NodeName::auv(auv)
+            && m.body.auv == auv
+            && m.body.seed == node.seed =>
+        {
+            Some((m.header.scan, m.body))
+        }
+        Ok(m) => {
+            tracing::warn!(path = %path.display(), sender = %m.header.sender, "a checkpoint of another run or AUV: left aside");
+            None
+        }
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "checkpoint undecodable: left aside");
+            None
+        }
+    }
+}
+
+/// What a rejoin came to.
+struct Rejoined {
+    agent: AuvAgent,
+    /// The scan its replica stands at now (it fuses the next).
+    scan: u64,
+    replica_scan: u64,
+    from: wire::RejoinFrom,
+    peer: Option<u32>,
+}
+
+/// Asks the peers for their replicas and makes this AUV's agent from the best answer, its
+/// checkpoint, or the prior ([`crate::rejoin::choose`]). Events that arrive meanwhile are
+/// put aside for the main loop, the navigation taken in.
+async fn rejoin(
+    config: &AuvConfig,
+    session: &Session,
+    mission: &std::sync::Arc<Mission>,
+    inbound: &mut Inbound,
+    intake: &mut Intake,
+    navs: &mut BTreeMap<u32, wire::NavFix>,
+    deferred: &mut VecDeque<Event>,
+) -> Result<Rejoined, NodeError> {
+    let node = &config.node;
+    let id = config.auv;
+    let run = &node.run;
+    let checkpoint = config
+        .checkpoint
+        .as_ref()
+        .and_then(|dir| read_checkpoint(&checkpoint_path(dir, id), node, id));
+    let selector = format!("{}?for={id}", Pattern::AllReplicas.key_expr(run));
+    let mut tries = 0;
+    let choice = loop {
+        tries += 1;
+        let replies = session
+            .get(selector.as_str())
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(REPLICA_WAIT)
+            .await
+            .map_err(crate::net::zerr)?;
+        let mut offers = Vec::new();
+        while let Ok(reply) = replies.recv_async().await {
+            let Ok(sample) = reply.result() else { continue };
+            let topic = match Topic::parse(sample.key_expr().as_str()) {
+                Ok((r, topic @ Topic::Replica { .. })) if &r == run => topic,
+                _ => {
+                    intake.refuse(Reason::UnexpectedKey);
+                    continue;
+                }
+            };
+            let Topic::Replica { auv: peer } = topic else { continue };
+            let bytes = sample.payload().to_bytes();
+            let Some(m) = intake.take::<wire::Replica>(&topic, &bytes) else {
+                continue;
+            };
+            if m.body.auv != peer || peer == id || m.body.seed != node.seed {
+                intake.refuse(Reason::WrongId);
+                continue;
+            }
+            offers.push(Offer {
+                peer,
+                scan: m.header.scan,
+                replica: m.body,
+            });
+        }
+        match choose(&offers, checkpoint.clone(), tries >= REPLICA_TRIES) {
+            Choice::AskAgain => {
+                tracing::debug!(offers = offers.len(), "peers mid-scan: asking again");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            other => break other,
+        }
+    };
+    let (from, peer, replica_scan, agent, nav) = match choice {
+        Choice::Take {
+            from,
+            peer,
+            scan,
+            replica,
+        } => {
+            let state = replica_from_wire(scan, &replica);
+            // The navigation: the peer's word of it, else the checkpoint's.
+            let fix = replica
+                .nav
+                .filter(|n| n.nav.auv == id)
+                .or_else(|| checkpoint.as_ref().and_then(|(_, c)| c.nav));
+            let nav = fix.map(|f| NavState {
+                scan: f.scan,
+                pose: pose_from_wire(f.nav.pose),
+            });
+            match AuvAgent::rejoin(id, mission.clone(), node.strategy, node.seed, state, nav) {
+                Ok(agent) => (from, peer, scan, agent, nav),
+                Err(error) => {
+                    tracing::warn!(%error, from = from.name(), "a replica that does not fit: from the prior");
+                    let agent = AuvAgent::new(id, mission.clone(), node.strategy, node.seed)?;
+                    (wire::RejoinFrom::Prior, None, 0, agent, None)
+                }
+            }
+        }
+        Choice::AskAgain | Choice::Prior => {
+            let agent = AuvAgent::new(id, mission.clone(), node.strategy, node.seed)?;
+            (wire::RejoinFrom::Prior, None, 0, agent, None)
+        }
+    };
+    let _ = nav;
+    let mut agent = agent;
+    let mut scan = replica_scan;
+    if from != wire::RejoinFrom::Peer {
+        // The fleet went on meanwhile: its scan is the last its peers' navigation names.
+        let fleet = fleet_scan(node, id, inbound, intake, navs, deferred).await;
+        if let Some(fleet) = fleet.filter(|&f| f > scan) {
+            for gap in scan + 1..=fleet {
+                agent.coast(gap);
+            }
+            tracing::info!(from = scan, to = fleet, "coasted over the scans it was down");
+            scan = fleet;
+        }
+    }
+    Ok(Rejoined {
+        agent,
+        scan,
+        replica_scan,
+        from,
+        peer,
+    })
+}
+
+/// The last scan a peer's navigation says it is done with, heard within
+/// [`FLEET_SCAN_WAIT`] (none in a fleet of one, or if nobody moves).
+async fn fleet_scan(
+    node: &NodeConfig,
+    id: u32,
+    inbound: &mut Inbound,
+    intake: &mut Intake,
+    navs: &mut BTreeMap<u32, wire::NavFix>,
+    deferred: &mut VecDeque<Event>,
+) -> Option<u64> {
+    let peers = |navs: &BTreeMap<u32, wire::NavFix>| {
+        navs.iter()
+            .filter(|(&a, _)| a != id)
+            .map(|(_, n)| n.scan)
+            .max()
+    };
+    let until = tokio::time::Instant::now() + FLEET_SCAN_WAIT;
+    while peers(navs).is_none() && node.fleet().len() > 1 {
+        let event = match tokio::time::timeout_at(until, inbound.next()).await {
+            Ok(Some(event)) => event,
+            _ => break,
+        };
+        match event {
+            Event::Sample {
+                topic: topic @ Topic::Nav { auv },
+                bytes,
+            } => take_nav(intake, navs, &topic, auv, &bytes),
+            other => deferred.push_back(other),
+        }
+    }
+    peers(navs)
 }

@@ -5,12 +5,12 @@
 use std::collections::BTreeMap;
 
 use auvnet_msgs as wire;
-use auvnet_science::agent::ContactReport;
-use auvnet_science::filter::ScanEstimate;
+use auvnet_science::agent::{ContactReport, FusedState, ReplicaState};
+use auvnet_science::filter::{FilterState, ReceiverScan, ScanEstimate};
 use auvnet_science::geometry::Vec2;
 use auvnet_science::link::{BlockReason, LinkCounts};
 use auvnet_science::planner::{Plan, Pose};
-use auvnet_science::sensor::Contact;
+use auvnet_science::sensor::{ArrayKind, Contact, Receiver};
 use auvnet_science::target::State;
 use nalgebra::Matrix4;
 
@@ -177,6 +177,97 @@ pub fn link_stats_from_wire(stats: &wire::LinkStats) -> BTreeMap<(u32, u32), Lin
             ((l.from, l.to), counts)
         })
         .collect()
+}
+
+fn receiver_to_wire(r: &ReceiverScan) -> wire::ReceiverData {
+    wire::ReceiverData {
+        pose: pose_to_wire(Pose {
+            position: r.receiver.position,
+            heading_rad: r.receiver.heading_rad,
+        }),
+        towed_line: r.receiver.kind == ArrayKind::TowedLine,
+        source: position_to_wire(r.source),
+        contacts: contacts_to_wire(&r.contacts),
+    }
+}
+
+fn receiver_from_wire(r: &wire::ReceiverData) -> ReceiverScan {
+    ReceiverScan {
+        receiver: Receiver {
+            position: position_from_wire(r.pose.position),
+            heading_rad: r.pose.heading_rad,
+            kind: if r.towed_line {
+                ArrayKind::TowedLine
+            } else {
+                ArrayKind::RangeBearing
+            },
+        },
+        source: position_from_wire(r.source),
+        contacts: contacts_from_wire(&r.contacts),
+    }
+}
+
+pub fn filter_state_to_wire(f: &FilterState) -> wire::FilterState {
+    wire::FilterState {
+        presence: f.presence,
+        resampled: f.resampled,
+        particles: f.particles.iter().map(state_to_wire).collect(),
+        weights: f.weights.clone(),
+        previous: f.previous.iter().map(receiver_to_wire).collect(),
+    }
+}
+
+pub fn filter_state_from_wire(f: &wire::FilterState) -> FilterState {
+    FilterState {
+        presence: f.presence,
+        resampled: f.resampled,
+        particles: f.particles.iter().map(|&x| state_from_wire(x)).collect(),
+        weights: f.weights.clone(),
+        previous: f.previous.iter().map(receiver_from_wire).collect(),
+    }
+}
+
+/// A replica's state as AUV `auv` serves it (`nav`: the asker's last navigation).
+pub fn replica_to_wire(
+    auv: u32,
+    seed: u64,
+    busy: bool,
+    state: &ReplicaState,
+    nav: Option<wire::NavFix>,
+) -> wire::Replica {
+    wire::Replica {
+        auv,
+        seed,
+        busy,
+        filter: filter_state_to_wire(&state.filter),
+        history: state
+            .history
+            .iter()
+            .map(|f| wire::FusedScan {
+                scan: f.scan,
+                before: filter_state_to_wire(&f.before),
+                reports: f.reports.iter().map(report_to_wire).collect(),
+            })
+            .collect(),
+        nav,
+    }
+}
+
+/// The science's replica state of a wire replica fused up to `scan` (its header's).
+pub fn replica_from_wire(scan: u64, r: &wire::Replica) -> ReplicaState {
+    ReplicaState {
+        scan,
+        filter: filter_state_from_wire(&r.filter),
+        history: r
+            .history
+            .iter()
+            .map(|f| FusedState {
+                scan: f.scan,
+                before: filter_state_from_wire(&f.before),
+                reports: f.reports.iter().map(report_from_wire).collect(),
+            })
+            .collect(),
+    }
 }
 
 #[cfg(test)]

@@ -91,6 +91,19 @@ impl Inbox {
         }
     }
 
+    /// The same inbox releasing scans from `next` on: an AUV that rejoined a run with a
+    /// replica fused up to `next - 1`.
+    pub fn resuming_at(mut self, next: u64) -> Self {
+        self.next = next.max(1);
+        self
+    }
+
+    /// Whether its own report of a scan is in and the scan not released yet: the fleet is
+    /// in the middle of a scan.
+    pub fn busy(&self) -> bool {
+        !self.own_reports.is_empty()
+    }
+
     /// The next scan to be released.
     pub fn next_scan(&self) -> u64 {
         self.next

@@ -51,6 +51,7 @@ pub mod net;
 #[cfg(feature = "runtime")]
 pub mod recorder;
 pub mod recording;
+pub mod rejoin;
 pub mod routing;
 pub mod schedule;
 pub mod sensing;

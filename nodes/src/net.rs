@@ -104,11 +104,12 @@ impl ZenohArgs {
         if self.no_multicast_scouting {
             set("scouting/multicast/enabled", "false".to_owned())?;
         }
-        // No auvnet message is larger than the codec's limit: Zenoh need not reassemble
-        // anything larger (its default is 1 GiB) before the codec refuses it.
+        // No auvnet message is larger than the codec's limit (a replica's, the largest):
+        // Zenoh need not reassemble anything larger (its default is 1 GiB) before the
+        // codec refuses it.
         set(
             "transport/link/rx/max_message_size",
-            (2 * auvnet_msgs::MAX_MESSAGE_BYTES).to_string(),
+            (2 * auvnet_msgs::MAX_REPLICA_BYTES).to_string(),
         )?;
         Ok(config)
     }

@@ -48,6 +48,8 @@ pub struct RecorderReport {
     pub rejected: Rejections,
     /// Per AUV, scans written without its row (it was dead or late at the end).
     pub missing: BTreeMap<u32, u64>,
+    /// The AUVs that rejoined, as `summary.json` lists them.
+    pub rejoins: Vec<auvnet_science::engine::RejoinRecord>,
 }
 
 /// How long after the end of the schedule the recorder still takes messages: the AUVs'
@@ -77,6 +79,7 @@ pub async fn run(
         Pattern::AllSummaries.key_expr(run),
         Pattern::AllPlans.key_expr(run),
         Pattern::AllSnapshots.key_expr(run),
+        Pattern::AllRejoins.key_expr(run),
         if node.modem {
             Pattern::AllModemStats.key_expr(run)
         } else {
@@ -131,6 +134,23 @@ pub async fn run(
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic, bytes }) => match topic {
+                    Topic::Rejoin { auv } => {
+                        if let Some(m) = intake.take::<wire::Rejoin>(&topic, &bytes) {
+                            if m.body.auv != auv {
+                                intake.refuse(Reason::WrongId);
+                            } else if m.header.scan > scans + 1 {
+                                intake.refuse(Reason::OutOfWindow);
+                            } else {
+                                tracing::info!(auv, scan = m.header.scan, from = m.body.from.name(),
+                                    peer = ?m.body.peer, "an AUV rejoined");
+                                report.rejoins.push(auvnet_science::engine::RejoinRecord {
+                                    auv,
+                                    scan: m.header.scan,
+                                    from: m.body.from.name().to_owned(),
+                                });
+                            }
+                        }
+                    }
                     Topic::Truth => {
                         if let Some(m) = intake.take::<wire::Truth>(&topic, &bytes) {
                             let hits = m.body.target_contacts.iter().map(|t| (t.auv, t.contact as usize));
@@ -251,7 +271,7 @@ pub async fn run(
                 .unwrap_or_default();
             links_csv(&links)
         };
-        write_outputs(&config, &recording, &csv)?;
+        write_outputs(&config, &recording, &csv, &report.rejoins)?;
         report.complete = true;
         if report.missing.is_empty() {
             tracing::info!(scans = report.scans, out = %config.out.display(), "records written");
@@ -279,10 +299,11 @@ fn write_outputs(
     config: &RecorderConfig,
     recording: &Recording,
     links_csv: &str,
+    rejoins: &[auvnet_science::engine::RejoinRecord],
 ) -> Result<(), NodeError> {
     let node = &config.node;
     let records = recording.records();
-    let summary = summarize(
+    let mut summary = summarize(
         &node.scenario.name,
         node.strategy,
         node.seed,
@@ -290,6 +311,7 @@ fn write_outputs(
         node.scenario.auvs.len(),
         records,
     );
+    summary.rejoins = rejoins.to_vec();
     write_run(
         &config.out,
         &RunFiles {

@@ -105,6 +105,14 @@ impl Schedule {
         self.live.remove(&auv);
     }
 
+    /// AUV `auv`'s token is back (it was restarted and is rejoining): the next ping waits
+    /// for it again, up to the deadline, so that it can take a peer's replica between scans.
+    pub fn on_back(&mut self, auv: u32) {
+        if self.fleet.contains(&auv) {
+            self.live.insert(auv);
+        }
+    }
+
     /// The last scan pinged, 0 before the first.
     pub fn pinged(&self) -> u64 {
         self.pinged
@@ -180,6 +188,25 @@ mod tests {
     use super::*;
 
     const DEADLINE: Duration = Duration::from_secs(2);
+
+    #[test]
+    fn an_auv_back_after_it_was_gone_is_waited_for_again() {
+        let t0 = Instant::now();
+        let mut s = Schedule::new(5, DEADLINE, [0, 1]);
+        s.on_done(0, 0).unwrap();
+        s.on_done(1, 0).unwrap();
+        assert_eq!(s.poll(t0), Action::Ping(1));
+        s.on_gone(1);
+        s.on_done(0, 1).unwrap();
+        assert_eq!(s.poll(t0), Action::Ping(2));
+        s.on_back(1);
+        s.on_done(0, 2).unwrap();
+        assert_eq!(s.poll(t0), Action::Wait(Some(t0 + DEADLINE)));
+        s.on_done(1, 2).unwrap();
+        assert_eq!(s.poll(t0), Action::Ping(3));
+        s.on_back(9);
+        assert!(!s.live().contains(&9));
+    }
 
     #[test]
     fn the_first_ping_waits_for_the_whole_fleet_without_a_deadline() {

@@ -116,6 +116,9 @@ pub async fn run(
                         if let Some(auv) = node.auv_id() {
                             schedule.on_gone(auv);
                         }
+                    } else if let Some(auv) = node.auv_id().filter(|_| members.complete()) {
+                        tracing::info!(%node, "back");
+                        schedule.on_back(auv);
                     }
                     if members.on_member(node, alive) {
                         tracing::info!("every node is up");

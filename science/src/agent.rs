@@ -405,6 +405,14 @@ impl AuvAgent {
         }
     }
 
+    /// A scan this AUV was not there for (it was down): its filter predicts and takes an
+    /// update without data, as a replica that heard nothing would, and it stays where it
+    /// is. The stored scans are dropped: no late report can be folded in across the gap.
+    pub fn coast(&mut self, scan: u64) -> ScanEstimate {
+        self.history.clear();
+        self.filter.step(scan, &[], &self.mission.detection)
+    }
+
     /// The plan this AUV would choose at `scan` over `horizon` scans from its current
     /// posterior and pose; `reports` (in AUV order) give the poses of the AUVs planned
     /// before it under coordinated planning.

@@ -59,6 +59,15 @@ pub struct Snapshot {
     pub truth: Option<Vec2>,
 }
 
+/// One AUV's rejoin: from `scan` on it fused again, its replica taken `from` a `peer`, its
+/// `checkpoint`, or the `prior` (a fresh filter).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RejoinRecord {
+    pub auv: u32,
+    pub scan: u64,
+    pub from: String,
+}
+
 /// What a run amounts to.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSummary {
@@ -82,6 +91,10 @@ pub struct RunSummary {
     /// that has any; empty when every AUV has a row at every scan. `final_presence` and
     /// the divergences are then over the rows there are.
     pub missing_rows: std::collections::BTreeMap<u32, u64>,
+    /// AUVs that were restarted and rejoined the run (the distributed runtime only), in
+    /// the order the recorder heard them.
+    #[serde(default)]
+    pub rejoins: Vec<RejoinRecord>,
     /// Presence of the lowest-numbered AUV's replica at the last scan it reported.
     pub final_presence: f64,
     pub final_presence_per_auv: Vec<f64>,
@@ -366,6 +379,7 @@ pub fn summarize(
         .collect();
     RunSummary {
         missing_rows,
+        rejoins: Vec::new(),
         replica_presence_divergence_mean: if records.is_empty() {
             0.0
         } else {

@@ -21,6 +21,17 @@ struct Args {
     /// Which AUV of the scenario's fleet this is.
     #[arg(long)]
     auv: u32,
+    /// A folder where its replica is written after every scan (DIR/auv-<id>.replica), and
+    /// read from on a --rejoin where no peer answers.
+    #[arg(long, value_name = "DIR")]
+    checkpoint: Option<std::path::PathBuf>,
+    /// It was restarted mid-run: it asks a peer for its replica (or takes its checkpoint,
+    /// or the prior) and goes on from the scan the fleet is at.
+    #[arg(long)]
+    rejoin: bool,
+    /// Do not answer rejoining peers' queries for this AUV's replica.
+    #[arg(long)]
+    no_serve_replica: bool,
 }
 
 #[tokio::main]
@@ -33,6 +44,9 @@ async fn main() -> ExitCode {
             Ok(AuvConfig {
                 node: NodeConfig::load(&args.node)?,
                 auv: args.auv,
+                checkpoint: args.checkpoint.clone(),
+                rejoin: args.rejoin,
+                serve_replica: !args.no_serve_replica,
             })
         },
         |config, session, shutdown| async move {

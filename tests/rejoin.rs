@@ -1,0 +1,114 @@
+//! Multi-process tests of an AUV killed mid-run and started again with `--rejoin`: from
+//! a peer's replica it is bit-identical to its peer again (a perfect network); with no
+//! peer answering it resumes from its own checkpoint; either way the run completes and
+//! `summary.json` lists the rejoin.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use auvnet_msgs::{decode, FilterSummary};
+use auvnet_science::planner::Strategy;
+use common::*;
+
+const SCANS: u64 = 60;
+const KILL_AT: u64 = 6;
+
+type Summaries = Arc<Mutex<BTreeMap<(u32, u64), FilterSummary>>>;
+
+/// Runs a 2-AUV fleet, kills AUV 1 after it fused scan `KILL_AT` and restarts it with
+/// `--rejoin`; `peer_args` go to AUV 0. Returns every summary heard (AUV, scan) and
+/// `summary.json`.
+async fn kill_and_rejoin(name: &str, peer_args: &[String]) -> (Summaries, serde_json::Value) {
+    let strategy = Strategy::Ncnet;
+    let dir = scratch(name);
+    let checkpoints = dir.join("checkpoints");
+    let mut sets = vec!["--set".to_owned(), format!("scans={SCANS}")];
+    sets.extend(["--scan-deadline-ms".to_owned(), "8000".to_owned()]);
+    let (mut fleet, out, connect) = start(strategy, &dir, &[], &sets);
+    let mut auv0 = sets.clone();
+    auv0.extend_from_slice(peer_args);
+    spawn_auv_with(&mut fleet, 0, &connect, strategy, &dir, &auv0);
+    let mut auv1 = sets.clone();
+    auv1.extend(["--checkpoint".to_owned(), checkpoints.display().to_string()]);
+    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &auv1);
+
+    let session = test_session(&connect).await;
+    let heard: Summaries = Arc::default();
+    let sink = heard.clone();
+    let _sub = session
+        .declare_subscriber(format!("auvnet/test-{strategy}/auv/*/summary"))
+        .callback(move |sample| {
+            if let Ok(m) = decode::<FilterSummary>(&sample.payload().to_bytes()) {
+                let mut map = sink.lock().unwrap();
+                map.insert((m.body.auv, m.header.scan), m.body);
+            }
+        })
+        .await
+        .unwrap();
+    let started = Instant::now();
+    while !heard.lock().unwrap().contains_key(&(1, KILL_AT)) {
+        assert!(started.elapsed() < HARD_TIMEOUT, "AUV 1 never fused scan {KILL_AT}");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let at = fleet.0.iter().position(|(n, _)| n == "auv-1").unwrap();
+    let (_, mut victim) = fleet.0.remove(at);
+    victim.kill().unwrap(); // SIGKILL
+    victim.wait().unwrap();
+    std::fs::rename(dir.join("auv-1.log"), dir.join("auv-1-first.log")).unwrap();
+    let mut again = auv1.clone();
+    again.push("--rejoin".to_owned());
+    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &again);
+    wait(fleet, strategy, &dir);
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    (heard, summary)
+}
+
+fn rejoin_scan(summary: &serde_json::Value, from: &str) -> u64 {
+    let rejoins = summary["rejoins"].as_array().expect("rejoins listed");
+    assert_eq!(rejoins.len(), 1, "{summary}");
+    assert_eq!(rejoins[0]["auv"], 1, "{summary}");
+    assert_eq!(rejoins[0]["from"], from, "{summary}");
+    rejoins[0]["scan"].as_u64().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
+    let (heard, summary) = kill_and_rejoin("rejoin-peer", &[]).await;
+    let first = rejoin_scan(&summary, "peer");
+    assert!(first > KILL_AT && first <= SCANS, "{summary}");
+    let heard = heard.lock().unwrap();
+    // From its first scan after rejoining to the end, its replica's summary is its peer's,
+    // bit for bit.
+    for scan in first..=SCANS {
+        let (a, b) = (&heard[&(0, scan)], &heard[&(1, scan)]);
+        assert_eq!(a.presence.to_bits(), b.presence.to_bits(), "scan {scan}");
+        let (mut a, mut b) = (a.clone(), b.clone());
+        a.auv = 1;
+        b.auv = 1;
+        assert_eq!(a, b, "scan {scan}");
+    }
+    // The gap: no rows for the scans it was down, and only those.
+    let missing = summary["missing_rows"]["1"].as_u64().unwrap_or(0);
+    assert_eq!(missing, first - KILL_AT - 1, "{summary}");
+    assert_eq!(summary["scans"], SCANS, "{summary}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_no_peer_answering_it_resumes_from_its_checkpoint() {
+    let (heard, summary) = kill_and_rejoin("rejoin-checkpoint", &["--no-serve-replica".to_owned()]).await;
+    let first = rejoin_scan(&summary, "checkpoint");
+    assert!(first > KILL_AT && first <= SCANS, "{summary}");
+    let heard = heard.lock().unwrap();
+    for scan in first..=SCANS {
+        assert!(heard.contains_key(&(1, scan)), "scan {scan}: no summary of AUV 1");
+    }
+    // Its replica went on from its own scan-KILL_AT filter, coasting over the gap: not its
+    // peer's any more (which the peer case shows the comparison would catch).
+    let differs = (first..=SCANS).any(|s| heard[&(0, s)].presence != heard[&(1, s)].presence);
+    assert!(differs, "the checkpointed replica equals the peer's: the test would not tell");
+    assert_eq!(summary["scans"], SCANS, "{summary}");
+}
