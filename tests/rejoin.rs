@@ -50,7 +50,10 @@ async fn kill_and_rejoin(name: &str, peer_args: &[String]) -> (Summaries, serde_
         .unwrap();
     let started = Instant::now();
     while !heard.lock().unwrap().contains_key(&(1, KILL_AT)) {
-        assert!(started.elapsed() < HARD_TIMEOUT, "AUV 1 never fused scan {KILL_AT}");
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "AUV 1 never fused scan {KILL_AT}"
+        );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
     let at = fleet.0.iter().position(|(n, _)| n == "auv-1").unwrap();
@@ -99,16 +102,23 @@ async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_no_peer_answering_it_resumes_from_its_checkpoint() {
-    let (heard, summary) = kill_and_rejoin("rejoin-checkpoint", &["--no-serve-replica".to_owned()]).await;
+    let (heard, summary) =
+        kill_and_rejoin("rejoin-checkpoint", &["--no-serve-replica".to_owned()]).await;
     let first = rejoin_scan(&summary, "checkpoint");
     assert!(first > KILL_AT && first <= SCANS, "{summary}");
     let heard = heard.lock().unwrap();
     for scan in first..=SCANS {
-        assert!(heard.contains_key(&(1, scan)), "scan {scan}: no summary of AUV 1");
+        assert!(
+            heard.contains_key(&(1, scan)),
+            "scan {scan}: no summary of AUV 1"
+        );
     }
     // Its replica went on from its own scan-KILL_AT filter, coasting over the gap: not its
     // peer's any more (which the peer case shows the comparison would catch).
     let differs = (first..=SCANS).any(|s| heard[&(0, s)].presence != heard[&(1, s)].presence);
-    assert!(differs, "the checkpointed replica equals the peer's: the test would not tell");
+    assert!(
+        differs,
+        "the checkpointed replica equals the peer's: the test would not tell"
+    );
     assert_eq!(summary["scans"], SCANS, "{summary}");
 }

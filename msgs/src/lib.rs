@@ -19,14 +19,13 @@ mod strategies;
 pub use codec::{
     decode, decode_any, encode, encode_any, DecodeError, DecodeErrorKind, DecodeStats, EncodeError,
     MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_MESSAGE_BYTES, MAX_PARTICLES, MAX_PLAN_POSES,
-    MAX_REPLAY_SCANS, MAX_REPLICA_BYTES, MAX_SNAPSHOT_POSITIONS,
-    SCHEMA_VERSION,
+    MAX_REPLAY_SCANS, MAX_REPLICA_BYTES, MAX_SNAPSHOT_POSITIONS, SCHEMA_VERSION,
 };
 pub use keys::{KeyError, Pattern, Topic};
 pub use names::{NameError, NodeName, RunId};
 pub use types::{
-    AuvMisses, BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterSummary,
-    Header, LinkClosed, LinkCounts, LinkStats, Message, ModemPeerCounts, ModemStats, MsgKind, Nav,
-    Ping, Plan, Pose, Position, ReceiverData, Rejoin, RejoinFrom, Replica, ReportId, RunEnd,
-    Snapshot, TargetContact, Truth, FilterState, FusedScan, NavFix,
+    AuvMisses, BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterState,
+    FilterSummary, FusedScan, Header, LinkClosed, LinkCounts, LinkStats, Message, ModemPeerCounts,
+    ModemStats, MsgKind, Nav, NavFix, Ping, Plan, Pose, Position, ReceiverData, Rejoin, RejoinFrom,
+    Replica, ReportId, RunEnd, Snapshot, TargetContact, Truth,
 };

@@ -206,8 +206,13 @@ pub fn filter_state() -> impl Strategy<Value = FilterState> {
 }
 
 pub fn replica() -> impl Strategy<Value = Replica> {
-    let fused = (any::<u64>(), filter_state(), vec(contact_report(), 0..3))
-        .prop_map(|(scan, before, reports)| FusedScan { scan, before, reports });
+    let fused = (any::<u64>(), filter_state(), vec(contact_report(), 0..3)).prop_map(
+        |(scan, before, reports)| FusedScan {
+            scan,
+            before,
+            reports,
+        },
+    );
     let fix = (any::<u64>(), nav()).prop_map(|(scan, nav)| NavFix { scan, nav });
     (
         any::<u32>(),
@@ -233,14 +238,18 @@ pub fn rejoin() -> impl Strategy<Value = Rejoin> {
         Just(RejoinFrom::Checkpoint),
         Just(RejoinFrom::Prior)
     ];
-    (any::<u32>(), from, proptest::option::of(any::<u32>()), any::<u64>()).prop_map(
-        |(auv, from, peer, replica_scan)| Rejoin {
+    (
+        any::<u32>(),
+        from,
+        proptest::option::of(any::<u32>()),
+        any::<u64>(),
+    )
+        .prop_map(|(auv, from, peer, replica_scan)| Rejoin {
             auv,
             from,
             peer,
             replica_scan,
-        },
-    )
+        })
 }
 
 pub fn body() -> impl Strategy<Value = Body> {

@@ -36,12 +36,12 @@ use crate::convert::{
     contacts_from_wire, estimate_to_wire, plan_to_wire, pose_from_wire, pose_to_wire,
     position_to_wire, replica_from_wire, replica_to_wire, report_from_wire, report_to_wire,
 };
-use crate::rejoin::{choose, Choice, Offer};
 use crate::inbox::Inbox;
 use crate::net::{
     shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
     Outbox,
 };
+use crate::rejoin::{choose, Choice, Offer};
 
 /// The AUV node's configuration: the run and which AUV it is.
 #[derive(Debug, Clone)]
@@ -234,8 +234,12 @@ pub async fn run(
             out.put(&Topic::Nav { auv: id }, ready.scan, nav).await?;
             report.scans = ready.scan;
             if let Some(dir) = &config.checkpoint {
-                let fix = wire::NavFix { scan: ready.scan, nav };
-                let body = replica_to_wire(id, node.seed, false, &agent.replica(ready.scan), Some(fix));
+                let fix = wire::NavFix {
+                    scan: ready.scan,
+                    nav,
+                };
+                let body =
+                    replica_to_wire(id, node.seed, false, &agent.replica(ready.scan), Some(fix));
                 write_checkpoint(&checkpoint_path(dir, id), node, id, ready.scan, body)?;
             }
             tracing::debug!(
@@ -390,7 +394,9 @@ async fn next_event(deferred: &mut VecDeque<Event>, inbound: &mut Inbound) -> Op
 
 /// The next replica query, or never without a queryable.
 async fn next_query(
-    queryable: Option<&zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>>,
+    queryable: Option<
+        &zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    >,
 ) -> Option<zenoh::query::Query> {
     match queryable {
         Some(q) => q.recv_async().await.ok(),
@@ -458,7 +464,11 @@ fn write_checkpoint(
 /// AUV `auv`'s checkpoint in `path`, if there is one of this run: (scan, replica). A file
 /// that is not one (undecodable, another run's, another AUV's, another seed's) is logged
 /// and left aside.
-fn read_checkpoint(path: &std::path::Path, node: &NodeConfig, auv: u32) -> Option<(u64, wire::Replica)> {
+fn read_checkpoint(
+    path: &std::path::Path,
+    node: &NodeConfig,
+    auv: u32,
+) -> Option<(u64, wire::Replica)> {
     let bytes = match std::fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
@@ -468,10 +478,11 @@ fn read_checkpoint(path: &std::path::Path, node: &NodeConfig, auv: u32) -> Optio
         }
     };
     match wire::decode::<wire::Replica>(&bytes) {
-        Ok(m) if m.header.run == node.run
-            && m.header.sender == NodeName::auv(auv)
-            && m.body.auv == auv
-            && m.body.seed == node.seed =>
+        Ok(m)
+            if m.header.run == node.run
+                && m.header.sender == NodeName::auv(auv)
+                && m.body.auv == auv
+                && m.body.seed == node.seed =>
         {
             Some((m.header.scan, m.body))
         }
@@ -536,7 +547,9 @@ async fn rejoin(
                     continue;
                 }
             };
-            let Topic::Replica { auv: peer } = topic else { continue };
+            let Topic::Replica { auv: peer } = topic else {
+                continue;
+            };
             let bytes = sample.payload().to_bytes();
             let Some(m) = intake.take::<wire::Replica>(&topic, &bytes) else {
                 continue;
@@ -600,7 +613,11 @@ async fn rejoin(
             for gap in scan + 1..=fleet {
                 agent.coast(gap);
             }
-            tracing::info!(from = scan, to = fleet, "coasted over the scans it was down");
+            tracing::info!(
+                from = scan,
+                to = fleet,
+                "coasted over the scans it was down"
+            );
             scan = fleet;
         }
     }

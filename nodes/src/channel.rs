@@ -84,6 +84,11 @@ pub async fn run(
                 }
                 Some(Event::Member { node, alive }) => {
                     let gone = (!alive).then(|| node.auv_id()).flatten();
+                    // A token back after the start: a restarted AUV rejoining, whose next
+                    // report the scans wait for again.
+                    if let Some(auv) = node.auv_id().filter(|_| alive && members.complete()) {
+                        router.on_back(auv);
+                    }
                     members.on_member(node, alive);
                     match gone {
                         Some(auv) => router.on_gone(auv, Instant::now()),

@@ -135,6 +135,14 @@ impl Router {
         self.collecting.values().map(|c| c.reports.len()).sum()
     }
 
+    /// AUV `auv`'s liveliness token is back (a restarted AUV rejoining): the scans not
+    /// decided yet wait for its report again, up to the wait.
+    pub fn on_back(&mut self, auv: u32) {
+        if auv < self.fleet {
+            self.live.insert(auv);
+        }
+    }
+
     /// AUV `auv`'s liveliness token went away: no scan waits for it any more.
     pub fn on_gone(&mut self, auv: u32, now: Instant) -> Vec<Route> {
         self.live.remove(&auv);
