@@ -89,7 +89,7 @@ async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
     for scan in first..=SCANS {
         let (a, b) = (&heard[&(0, scan)], &heard[&(1, scan)]);
         assert_eq!(a.presence.to_bits(), b.presence.to_bits(), "scan {scan}");
-        let (mut a, mut b) = (a.clone(), b.clone());
+        let (mut a, mut b) = (*a, *b);
         a.auv = 1;
         b.auv = 1;
         assert_eq!(a, b, "scan {scan}");
