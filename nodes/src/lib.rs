@@ -52,6 +52,7 @@ pub mod net;
 #[cfg(feature = "runtime")]
 pub mod recorder;
 pub mod recording;
+pub mod rejoin;
 pub mod routing;
 pub mod schedule;
 #[cfg(feature = "runtime")]
