@@ -170,7 +170,7 @@ async fn nodes_fed_garbage_keep_running_and_count_it() {
         ("world", 3),
         ("channel", 1),
         ("recorder", 7),
-        ("auv-0", 3),
+        ("auv-0", 4),
     ] {
         let log = std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap();
         assert!(

@@ -88,6 +88,15 @@ fn max_bytes<T: Message>() -> usize {
     }
 }
 
+/// The size limit of a message of `kind` (what its decode allows).
+pub fn max_bytes_of(kind: MsgKind) -> usize {
+    if kind == MsgKind::Replica {
+        MAX_REPLICA_BYTES
+    } else {
+        MAX_MESSAGE_BYTES
+    }
+}
+
 /// Why a message could not be encoded.
 #[derive(Debug, Error)]
 pub enum EncodeError {

@@ -17,9 +17,9 @@ pub mod types;
 mod strategies;
 
 pub use codec::{
-    decode, decode_any, encode, encode_any, DecodeError, DecodeErrorKind, DecodeStats, EncodeError,
-    MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_MESSAGE_BYTES, MAX_PARTICLES, MAX_PLAN_POSES,
-    MAX_REPLAY_SCANS, MAX_REPLICA_BYTES, MAX_SNAPSHOT_POSITIONS, SCHEMA_VERSION,
+    decode, decode_any, encode, encode_any, max_bytes_of, DecodeError, DecodeErrorKind,
+    DecodeStats, EncodeError, MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_MESSAGE_BYTES, MAX_PARTICLES,
+    MAX_PLAN_POSES, MAX_REPLAY_SCANS, MAX_REPLICA_BYTES, MAX_SNAPSHOT_POSITIONS, SCHEMA_VERSION,
 };
 pub use keys::{KeyError, Pattern, Topic};
 pub use names::{NameError, NodeName, RunId};

@@ -661,8 +661,12 @@ async fn fleet_scan(
             .map(|(_, n)| n.scan)
             .max()
     };
-    let until = tokio::time::Instant::now() + FLEET_SCAN_WAIT;
-    while peers(navs).is_none() && node.fleet().len() > 1 {
+    // A peer is quiet while the source waits (up to a scan deadline) for this AUV, so
+    // the wait covers two deadlines; the world's next contacts for this AUV also name
+    // the fleet's scan (the one before theirs), and are kept for the scan loop.
+    let until = tokio::time::Instant::now() + FLEET_SCAN_WAIT.max(2 * node.scan_deadline);
+    let mut own_contacts: Option<u64> = None;
+    while peers(navs).is_none() && own_contacts.is_none() && node.fleet().len() > 1 {
         let event = match tokio::time::timeout_at(until, inbound.next()).await {
             Ok(Some(event)) => event,
             _ => break,
@@ -672,8 +676,17 @@ async fn fleet_scan(
                 topic: topic @ Topic::Nav { auv },
                 bytes,
             } => take_nav(intake, navs, &topic, auv, &bytes),
+            Event::Sample {
+                topic: topic @ Topic::Contacts { auv },
+                bytes,
+            } if auv == id => {
+                if let Ok(m) = auvnet_msgs::decode::<wire::Contacts>(&bytes) {
+                    own_contacts = m.header.scan.checked_sub(1);
+                }
+                deferred.push_back(Event::Sample { topic, bytes });
+            }
             other => deferred.push_back(other),
         }
     }
-    peers(navs)
+    peers(navs).max(own_contacts)
 }

@@ -458,6 +458,17 @@ fn at_the_door(
     run: &RunId,
     fleet: u32,
 ) -> Result<NodeName, Result<auvnet_msgs::DecodeError, Reason>> {
+    // The key's kind bounds the size first: a subscriber never takes a replica-sized
+    // message (replicas come as query replies), so a key's garbage counts as oversized.
+    if let Some(kind) = topic.message_kind() {
+        let max = auvnet_msgs::max_bytes_of(kind);
+        if bytes.len() > max {
+            return Err(Ok(auvnet_msgs::DecodeError::TooLarge {
+                len: bytes.len(),
+                max,
+            }));
+        }
+    }
     let envelope = auvnet_msgs::decode_any(bytes).map_err(Ok)?;
     if topic.message_kind() != Some(envelope.body.kind()) {
         return Err(Ok(auvnet_msgs::DecodeError::WrongKind {
