@@ -79,8 +79,14 @@ impl BridgeConfig {
             fleet,
         )
         .map_err(NodeError::Output)?;
+        let offset = slot.checked_mul(args.auv).ok_or_else(|| {
+            NodeError::Output(format!(
+                "link.acoustic.tdma / --slot-ms: a slot of {slot:?} times --auv {} overflows",
+                args.auv
+            ))
+        })?;
         Ok(Self {
-            offset: slot * args.auv,
+            offset,
             auv: args.auv,
             protocol: args.protocol,
             device: args.device.clone(),
