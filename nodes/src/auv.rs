@@ -325,30 +325,15 @@ pub async fn run(
                     }
                 }
                 Some(Event::Sample { topic: topic @ Topic::LinkReport { from, to }, bytes }) => {
-                    let Some(m) = intake.take::<wire::ContactReport>(&topic, &bytes) else {
+                    let Some((delivered, peer)) = take_peer_report(&mut intake, &topic, &bytes, from, to, id) else {
                         continue;
                     };
-                    if m.body.auv != from || from == id || to != id {
-                        intake.refuse(Reason::WrongId);
-                        continue;
-                    }
-                    if intake.admit(intake.plausible.report(&m.body)).is_none() {
-                        continue;
-                    }
-                    intake.admit(inbox.on_peer(m.header.scan, report_from_wire(&m.body)));
+                    intake.admit(inbox.on_peer(delivered, peer));
                 }
                 Some(Event::Sample { topic: topic @ Topic::ModemReport { to, from }, bytes }) => {
-                    let Some(m) = intake.take::<wire::ContactReport>(&topic, &bytes) else {
+                    let Some((_, peer)) = take_peer_report(&mut intake, &topic, &bytes, from, to, id) else {
                         continue;
                     };
-                    if m.body.auv != from || from == id || to != id {
-                        intake.refuse(Reason::WrongId);
-                        continue;
-                    }
-                    if intake.admit(intake.plausible.report(&m.body)).is_none() {
-                        continue;
-                    }
-                    let peer = report_from_wire(&m.body);
                     let late = peer.scan < inbox.next_scan();
                     let (from, scan) = (peer.auv, peer.scan);
                     let taken = inbox.on_arrival(peer);
@@ -417,6 +402,25 @@ async fn next_query(
         Some(q) => q.recv_async().await.ok(),
         None => std::future::pending().await,
     }
+}
+
+/// A peer's report delivered to AUV `id` on a link or modem key from `from` to `to`:
+/// decoded, its ids against the key's, its numbers plausible; with the header's scan.
+fn take_peer_report(
+    intake: &mut Intake,
+    topic: &Topic,
+    bytes: &[u8],
+    from: u32,
+    to: u32,
+    id: u32,
+) -> Option<(u64, ContactReport)> {
+    let m = intake.take::<wire::ContactReport>(topic, bytes)?;
+    if m.body.auv != from || from == id || to != id {
+        intake.refuse(Reason::WrongId);
+        return None;
+    }
+    intake.admit(intake.plausible.report(&m.body))?;
+    Some((m.header.scan, report_from_wire(&m.body)))
 }
 
 /// A peer's navigation, kept as the last heard of it (checked and counted like the rest).
