@@ -33,6 +33,9 @@ pub struct FilterBenchArgs {
     /// Timed runs of the same workload; the median throughput is reported.
     #[arg(long, default_value_t = 5)]
     pub repeat: usize,
+    /// Threads the particles are split over (filter.threads): the same results for any.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 /// The Stone Soup workload in auvnet's terms. Stone Soup's sensor measures one-way range r
@@ -86,6 +89,7 @@ impl Workload {
                 birth_velocity_std_mps: 2.0,
                 resample_jitter: 0.2,
                 gate_sigmas: 6.0,
+                threads: args.threads,
             },
             area: Area::new(
                 -ONE_WAY_MAX_RANGE_M,
@@ -212,7 +216,7 @@ pub fn filter(args: &FilterBenchArgs) -> Result<()> {
         births: args.births,
         scans: args.scans,
         seed: args.seed,
-        threads: 1,
+        threads: args.threads,
         repeats: args.repeat,
         elapsed_s_per_run: elapsed,
     };

@@ -985,6 +985,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
             scenario: args.scenario.clone(),
             sets: args.sets.clone(),
             auvs: Some(auvs),
+            threads: None,
         };
         let scans = scenario.load()?.scans;
         let launched = root.join(format!("launch-{auvs}"));

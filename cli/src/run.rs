@@ -32,6 +32,10 @@ pub struct ScenarioArgs {
     /// placed by the scenario's [fleet] rule.
     #[arg(long)]
     pub auvs: Option<usize>,
+    /// Threads each replica's filter splits its particles over (the same as --set
+    /// filter.threads=N); the results are the same bits for any N.
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 impl ScenarioArgs {
@@ -39,11 +43,14 @@ impl ScenarioArgs {
         load_scenario(&self.scenario, &self.all_sets())
     }
 
-    /// The --set overrides, with --auvs last so that it wins.
+    /// The --set overrides, with --auvs and --threads last so that they win.
     pub fn all_sets(&self) -> Vec<String> {
         let mut sets = self.sets.clone();
         if let Some(n) = self.auvs {
             sets.push(format!("fleet.size={n}"));
+        }
+        if let Some(n) = self.threads {
+            sets.push(format!("filter.threads={n}"));
         }
         sets
     }

@@ -5,6 +5,13 @@
 //! Every random draw comes from a stream keyed by (seed, scan, purpose), so a replica fed
 //! the same data produces the same bits, wherever it runs.
 //!
+//! **Threads.** With `filter.threads` above 1 the prediction's motion draws and the
+//! likelihood are computed over chunks of [`CHUNK`] particles on that many threads. The
+//! chunks, not the threads, are the unit: each chunk's motion draws come from its own
+//! stream, seeded from the scan's prediction stream, and every sum over particles is taken
+//! in particle order on the calling thread, so the posterior is the same bits for any
+//! number of threads (threads = 1 runs the same chunks one after the other).
+//!
 //! **The surveillance area is the target's support.** SPEC section 1's Bernoulli model is
 //! read with a state-dependent survival: p_s(x) = p_s inside the area and 0 outside, so a
 //! target that leaves the area is no longer "present" (it is not the target being searched
@@ -20,9 +27,12 @@
 //! a target outside the area. The planner's prediction ([`crate::planner`]) uses the same
 //! support, and out-of-sequence re-runs repeat these same steps.
 
+use std::sync::{Arc, Mutex, OnceLock};
+
 use nalgebra::Matrix4;
-use rand::Rng;
+use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::StandardNormal;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{non_negative, positive, probability, ConfigError};
@@ -55,7 +65,23 @@ pub struct FilterConfig {
     /// Contacts farther than this many standard deviations from a particle's predicted
     /// measurement are skipped in the likelihood (their term is below exp(-gate^2/2)).
     pub gate_sigmas: f64,
+    /// Threads the particles are split over (see the module's docs): the same posterior,
+    /// bit for bit, for any number. 1 (the default) keeps the filter on the calling thread.
+    #[serde(default = "one_thread")]
+    pub threads: usize,
 }
+
+fn one_thread() -> usize {
+    1
+}
+
+/// The most threads a filter takes: far more than the particles of one scan can use.
+pub const MAX_FILTER_THREADS: usize = 256;
+
+/// Particles per chunk of the parallel passes, whatever the number of threads: small
+/// enough to share 10,000 particles fairly between a few threads, large enough that a
+/// chunk's own random stream and its scheduling cost nothing against its work.
+pub const CHUNK: usize = 1024;
 
 impl FilterConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -66,6 +92,12 @@ impl FilterConfig {
         non_negative("birth_velocity_std_mps", self.birth_velocity_std_mps)?;
         non_negative("resample_jitter", self.resample_jitter)?;
         positive("gate_sigmas", self.gate_sigmas)?;
+        if !(1..=MAX_FILTER_THREADS).contains(&self.threads) {
+            return Err(ConfigError::new(
+                "threads",
+                format!("must be 1 to {MAX_FILTER_THREADS}, got {}", self.threads),
+            ));
+        }
         if self.gate_sigmas < 3.0 {
             return Err(ConfigError::new(
                 "gate_sigmas",
@@ -362,15 +394,23 @@ impl BernoulliFilter {
     /// share p_b (1 - q). Returns q-.
     pub fn predict(&mut self, scan: u64) -> f64 {
         let q = self.presence;
-        let mut rng = stream(self.seed, scan, Purpose::FilterPredict);
         let motion = if self.resampled {
             self.jittered_motion
         } else {
             self.motion
         };
-        for x in &mut self.particles {
-            *x = motion.sample(x, &mut rng);
-        }
+        // One stream per chunk, seeded from successive draws of the scan's prediction
+        // stream: the draws of a particle depend on its chunk, not on the thread count.
+        let mut rng = stream(self.seed, scan, Purpose::FilterPredict);
+        let keys: Vec<u64> = (0..self.particles.len().div_ceil(CHUNK))
+            .map(|_| rng.next_u64())
+            .collect();
+        for_each_chunk(self.config.threads, &mut self.particles, |c, chunk| {
+            let mut rng = StreamRng::seed_from_u64(keys[c]);
+            for x in chunk {
+                *x = motion.sample(x, &mut rng);
+            }
+        });
         let total_before: f64 = self.weights.iter().sum();
         let inside = retain_inside(&self.area, &mut self.particles, &mut self.weights);
         let staying = if total_before > 0.0 {
@@ -524,13 +564,20 @@ impl BernoulliFilter {
             })
             .collect();
         self.ratio.clear();
-        self.ratio.reserve(self.particles.len());
-        let mut needs_logs = false;
-        for x in &self.particles {
-            let ratio = likelihood_ratio(x, data, &terms, detection);
-            needs_logs |= ratio.log_scale != 0.0;
-            self.ratio.push(ratio);
-        }
+        self.ratio.resize(
+            self.particles.len(),
+            ScaledRatio {
+                product: 1.0,
+                log_scale: 0.0,
+            },
+        );
+        let particles = &self.particles;
+        for_each_chunk(self.config.threads, &mut self.ratio, |c, ratios| {
+            for (r, x) in ratios.iter_mut().zip(&particles[c * CHUNK..]) {
+                *r = likelihood_ratio(x, data, &terms, detection);
+            }
+        });
+        let needs_logs = self.ratio.iter().any(|r| r.log_scale != 0.0);
 
         // I is taken relative to the predicted weights' own total, so that data carrying no
         // information (l = 1 everywhere) give I = 1 exactly, not 1 plus rounding.
@@ -624,6 +671,52 @@ impl BernoulliFilter {
         self.weights.resize(n, step);
         self.resampled = true;
     }
+}
+
+/// Runs `work(c, chunk)` on every chunk `c` of [`CHUNK`] items of `items`, on `threads`
+/// threads (the caller's alone for 1). Each chunk is worked on by one thread, which must
+/// not depend on which; so the results are the same for any `threads`.
+fn for_each_chunk<T: Send>(threads: usize, items: &mut [T], work: impl Fn(usize, &mut [T]) + Sync) {
+    let pool = if threads > 1 && items.len() > CHUNK {
+        pool(threads)
+    } else {
+        None
+    };
+    match pool {
+        Some(pool) => pool.install(|| {
+            items
+                .par_chunks_mut(CHUNK)
+                .enumerate()
+                .for_each(|(c, chunk)| work(c, chunk))
+        }),
+        None => items
+            .chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| work(c, chunk)),
+    }
+}
+
+/// The process's pool of `threads` threads, built at first use and shared by every filter
+/// (the replicas of a fleet in one process take turns on it rather than each starting its
+/// own). `None` if the threads cannot be started: the chunks then run on the caller, with
+/// the same results.
+fn pool(threads: usize) -> Option<Arc<rayon::ThreadPool>> {
+    static POOLS: OnceLock<Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>>> = OnceLock::new();
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((_, pool)) = pools.iter().find(|(n, _)| *n == threads) {
+        return Some(pool.clone());
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("auvnet-filter-{i}"))
+        .build()
+        .ok()
+        .map(Arc::new)?;
+    pools.push((threads, pool.clone()));
+    Some(pool)
 }
 
 /// Keeps the particles inside `area` (and their weights), in order; returns the weight kept.

@@ -31,6 +31,7 @@ fn config() -> FilterConfig {
         birth_velocity_std_mps: 1.5,
         resample_jitter: 0.2,
         gate_sigmas: 6.0,
+        threads: 1,
     }
 }
 
@@ -647,4 +648,58 @@ fn a_bad_config_names_its_field() {
         err.to_string(),
         "sensor.clutter.mean_count: must be a finite number > 0, got 0"
     );
+}
+
+#[test]
+fn threads_1_2_and_3_give_the_same_posterior_bit_for_bit() {
+    // 10,000 particles and 1,000 births: eleven chunks, the last one partial, shared
+    // unevenly by 2 and 3 threads.
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    let run = |threads| {
+        let cfg = FilterConfig {
+            threads,
+            ..config()
+        };
+        let mut filter =
+            BernoulliFilter::new(target_model(), scenario.sensor, cfg, area(), 21).unwrap();
+        let estimates: Vec<ScanEstimate> = (1..=6)
+            .map(|k| filter.step(k, &scenario.data(21, k), &scenario.detection))
+            .collect();
+        (estimates, filter)
+    };
+    let (one, f1) = run(1);
+    assert!(
+        one.last().unwrap().presence > 0.5,
+        "the filter saw the target"
+    );
+    for threads in [2, 3] {
+        let (many, f) = run(threads);
+        for (a, b) in one.iter().zip(&many) {
+            assert_eq!(
+                a.presence.to_bits(),
+                b.presence.to_bits(),
+                "{threads} threads"
+            );
+            assert_eq!(a.mean, b.mean, "{threads} threads, scan {}", a.scan);
+            assert_eq!(a.covariance, b.covariance);
+            assert_eq!(
+                a.log_likelihood_ratio.to_bits(),
+                b.log_likelihood_ratio.to_bits()
+            );
+        }
+        assert_eq!(f1.particles(), f.particles(), "{threads} threads");
+        assert_eq!(f1.weights(), f.weights(), "{threads} threads");
+    }
+}
+
+#[test]
+fn threads_out_of_range_are_refused_naming_the_field() {
+    for threads in [0, MAX_FILTER_THREADS + 1] {
+        let cfg = FilterConfig {
+            threads,
+            ..config()
+        };
+        let err = BernoulliFilter::new(target_model(), sensor(10.0), cfg, area(), 1).unwrap_err();
+        assert_eq!(err.field, "filter.threads");
+    }
 }
