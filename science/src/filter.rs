@@ -701,7 +701,9 @@ fn for_each_chunk<T: Send>(threads: usize, items: &mut [T], work: impl Fn(usize,
 /// own). `None` if the threads cannot be started: the chunks then run on the caller, with
 /// the same results.
 fn pool(threads: usize) -> Option<Arc<rayon::ThreadPool>> {
-    static POOLS: OnceLock<Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>>> = OnceLock::new();
+    /// The pools built so far, by thread count.
+    type Pools = Vec<(usize, Arc<rayon::ThreadPool>)>;
+    static POOLS: OnceLock<Mutex<Pools>> = OnceLock::new();
     let mut pools = POOLS
         .get_or_init(Default::default)
         .lock()
