@@ -204,18 +204,29 @@ fn benchmarks_print_the_keys_scripts_read() {
         );
         serde_json::from_slice(&output.stdout).unwrap()
     };
-    let filter = run(&[
-        "bench",
-        "filter",
-        "--particles",
-        "1000",
-        "--births",
-        "100",
-        "--scans",
-        "60",
-        "--repeat",
-        "1",
-    ]);
+    // 3,000 particles: three chunks, which 2 threads share unevenly.
+    let filter_on = |threads: &str| {
+        run(&[
+            "bench",
+            "filter",
+            "--particles",
+            "3000",
+            "--births",
+            "100",
+            "--scans",
+            "60",
+            "--repeat",
+            "1",
+            "--threads",
+            threads,
+        ])
+    };
+    let filter = filter_on("1");
+    let threaded = filter_on("2");
+    assert_eq!(threaded["threads"], 2);
+    for key in ["pos_rmse_last50_m", "presence_mean_last50", "declared_scan"] {
+        assert_eq!(filter[key], threaded[key], "{key} with 2 threads");
+    }
     for key in [
         "particle_scans_per_s",
         "pos_rmse_last50_m",
