@@ -1,6 +1,12 @@
 //! Detection probability P_D(target, receiver, source): the interface through which the
 //! acoustic model reaches the filter and the planner, and two simple models for tests and
 //! benchmarks.
+//!
+//! **Source legs.** Of P_D's two legs, the source's (target to source) does not depend on
+//! the receiver. A caller that scores the same targets against many receivers (the planner:
+//! every arc's pose against the same predicted particles) takes each target's
+//! [`SourceLeg`] once and asks for P_D with it; a model that has nothing to keep of the leg
+//! falls back to [`DetectionModel::detection_probability`]. Both ways give the same bits.
 
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +28,68 @@ pub trait DetectionModel: Send + Sync {
     fn blanking_m(&self) -> f64 {
         0.0
     }
+
+    /// What this model keeps of the source leg of a target at `target`.
+    fn source_leg(&self, target: &State, source: Vec2) -> SourceLeg {
+        SourceLeg::new(target, source)
+    }
+
+    /// P_D from a leg of [`Self::source_leg`] for the same `source`: the same bits as
+    /// [`Self::detection_probability`] of the leg's target.
+    fn detection_probability_with_leg(
+        &self,
+        leg: &SourceLeg,
+        receiver: &Receiver,
+        source: Vec2,
+    ) -> f64 {
+        self.detection_probability(&leg.target, receiver, source)
+    }
+
+    /// P_D of every leg's target for one receiver, into `out` (cleared first), in order:
+    /// the dispatch and whatever depends on the receiver alone done once, not per target.
+    fn detection_probabilities(
+        &self,
+        legs: &[SourceLeg],
+        receiver: &Receiver,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        out.clear();
+        out.extend(
+            legs.iter()
+                .map(|leg| self.detection_probability_with_leg(leg, receiver, source)),
+        );
+    }
+}
+
+/// A target and what P_D needs of its leg to the source, whatever the receiver.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SourceLeg {
+    pub target: State,
+    /// The source the leg runs to.
+    pub source: Vec2,
+    /// source - target.
+    pub to_source: Vec2,
+    /// |source - target|, m.
+    pub range_m: f64,
+    /// The model's range functions of this leg where it tabulates them (the tabulated
+    /// sonar's r^2 I(r) and r K(r)); `None` where it has none or the leg is off its table.
+    pub terms: Option<(f64, f64)>,
+}
+
+impl SourceLeg {
+    /// The leg with no model terms.
+    #[inline]
+    pub fn new(target: &State, source: Vec2) -> Self {
+        let to_source = source - position(target);
+        Self {
+            target: *target,
+            source,
+            to_source,
+            range_m: to_source.norm(),
+            terms: None,
+        }
+    }
 }
 
 impl<D: DetectionModel + ?Sized> DetectionModel for &D {
@@ -31,6 +99,29 @@ impl<D: DetectionModel + ?Sized> DetectionModel for &D {
 
     fn blanking_m(&self) -> f64 {
         (**self).blanking_m()
+    }
+
+    fn source_leg(&self, target: &State, source: Vec2) -> SourceLeg {
+        (**self).source_leg(target, source)
+    }
+
+    fn detection_probability_with_leg(
+        &self,
+        leg: &SourceLeg,
+        receiver: &Receiver,
+        source: Vec2,
+    ) -> f64 {
+        (**self).detection_probability_with_leg(leg, receiver, source)
+    }
+
+    fn detection_probabilities(
+        &self,
+        legs: &[SourceLeg],
+        receiver: &Receiver,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        (**self).detection_probabilities(legs, receiver, source, out)
     }
 }
 

@@ -11,7 +11,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::ConfigError;
-use crate::detection::{sanitized_probability, DetectionModel};
+use crate::detection::{sanitized_probability, DetectionModel, SourceLeg};
 use crate::filter::Posterior;
 use crate::geometry::{wrap_angle, Area, Vec2};
 use crate::rng::{stream, Purpose};
@@ -405,29 +405,43 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
     /// planned before this one (coordinated planning); empty for independent planning.
     pub fn plan(&self, from: Pose, others: &[&[Pose]]) -> Plan {
         let horizon = self.density.horizon();
-        // The others' joint miss probability for each predicted particle and step does not
-        // depend on this AUV's arc: compute it once.
-        let others_miss: Vec<Vec<f64>> = (0..horizon)
+        // The source leg of P_D depends on the predicted particle and the step, not on the
+        // receiver: taken once here for every arc and every other AUV's pose.
+        let legs: Vec<Vec<SourceLeg>> = (0..horizon)
             .map(|n| {
                 self.density
                     .states(n)
                     .iter()
-                    .map(|x| {
+                    .map(|x| self.detection.source_leg(x, self.source))
+                    .collect()
+            })
+            .collect();
+        // The others' joint miss probability for each predicted particle and step does not
+        // depend on this AUV's arc: compute it once.
+        let others_miss: Vec<Vec<f64>> = legs
+            .iter()
+            .enumerate()
+            .map(|(n, legs)| {
+                legs.iter()
+                    .map(|leg| {
                         others
                             .iter()
                             .map(|poses| {
                                 let pose = poses[n.min(poses.len() - 1)];
-                                1.0 - sanitized_probability(self.detection.detection_probability(
-                                    x,
-                                    &pose.receiver(),
-                                    self.source,
-                                ))
+                                1.0 - sanitized_probability(
+                                    self.detection.detection_probability_with_leg(
+                                        leg,
+                                        &pose.receiver(),
+                                        self.source,
+                                    ),
+                                )
                             })
                             .product()
                     })
                     .collect()
             })
             .collect();
+        let mut scratch = Vec::with_capacity(self.density.drawn());
 
         // An arc counts as admissible only if it stays so over the planner's admissibility
         // window (the same for every strategy, at least the horizon): then the AUV can
@@ -446,7 +460,7 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
             let outside_m = self.terrain.distance_outside(poses[0].position);
             poses.truncate(horizon);
             // A model that gives NaN must not make its arc win every comparison.
-            let cost = Some(self.cost(&poses, &others_miss))
+            let cost = Some(self.cost(&poses, &legs, &others_miss, &mut scratch))
                 .filter(|c| !c.is_nan())
                 .unwrap_or(f64::INFINITY);
             let admissible = admissible_steps == safety;
@@ -475,23 +489,29 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
     }
 
     /// rho(tau) = sum_n q_n E[C(X_n, p_n)], C = (1 - P_D(x, p_n)) prod_others (1 - P_D).
-    fn cost(&self, poses: &[Pose], others_miss: &[Vec<f64>]) -> f64 {
+    /// `legs[n]` are the source legs of the particles n + 1 scans ahead; `scratch` holds
+    /// one step's P_D.
+    fn cost(
+        &self,
+        poses: &[Pose],
+        legs: &[Vec<SourceLeg>],
+        others_miss: &[Vec<f64>],
+        scratch: &mut Vec<f64>,
+    ) -> f64 {
         poses
             .iter()
             .enumerate()
             .map(|(n, pose)| {
-                let receiver = pose.receiver();
-                let states = self.density.states(n);
-                let miss: f64 = states
+                self.detection.detection_probabilities(
+                    &legs[n],
+                    &pose.receiver(),
+                    self.source,
+                    scratch,
+                );
+                let miss: f64 = scratch
                     .iter()
                     .zip(&others_miss[n])
-                    .map(|(x, others)| {
-                        (1.0 - sanitized_probability(self.detection.detection_probability(
-                            x,
-                            &receiver,
-                            self.source,
-                        ))) * others
-                    })
+                    .map(|(&pd, others)| (1.0 - sanitized_probability(pd)) * others)
                     .sum();
                 self.density.presence(n) * miss / self.density.drawn() as f64
             })

@@ -10,7 +10,7 @@ use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig};
 use crate::budget::LimitsConfig;
 use crate::config::{non_negative, positive, probability, ConfigError};
 use crate::declaration::DeclarationConfig;
-use crate::detection::{ConstantDetection, DetectionModel, RangeDetection};
+use crate::detection::{ConstantDetection, DetectionModel, RangeDetection, SourceLeg};
 use crate::filter::FilterConfig;
 use crate::geometry::{Area, Vec2};
 use crate::link::LinkConfig;
@@ -491,6 +491,52 @@ impl DetectionModel for ScenarioDetection {
             ScenarioDetection::Constant(m) => m.blanking_m(),
             ScenarioDetection::Range(m) => m.blanking_m(),
             ScenarioDetection::Acoustic(m) => m.blanking_m(),
+        }
+    }
+
+    #[inline]
+    fn source_leg(&self, target: &State, source: Vec2) -> SourceLeg {
+        match self {
+            ScenarioDetection::Constant(m) => m.source_leg(target, source),
+            ScenarioDetection::Range(m) => m.source_leg(target, source),
+            ScenarioDetection::Acoustic(m) => m.source_leg(target, source),
+        }
+    }
+
+    #[inline]
+    fn detection_probability_with_leg(
+        &self,
+        leg: &SourceLeg,
+        receiver: &Receiver,
+        source: Vec2,
+    ) -> f64 {
+        match self {
+            ScenarioDetection::Constant(m) => {
+                m.detection_probability_with_leg(leg, receiver, source)
+            }
+            ScenarioDetection::Range(m) => m.detection_probability_with_leg(leg, receiver, source),
+            ScenarioDetection::Acoustic(m) => {
+                m.detection_probability_with_leg(leg, receiver, source)
+            }
+        }
+    }
+
+    fn detection_probabilities(
+        &self,
+        legs: &[SourceLeg],
+        receiver: &Receiver,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        // One dispatch per receiver, not per target.
+        match self {
+            ScenarioDetection::Constant(m) => {
+                m.detection_probabilities(legs, receiver, source, out)
+            }
+            ScenarioDetection::Range(m) => m.detection_probabilities(legs, receiver, source, out),
+            ScenarioDetection::Acoustic(m) => {
+                m.detection_probabilities(legs, receiver, source, out)
+            }
         }
     }
 }

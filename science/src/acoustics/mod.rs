@@ -45,7 +45,7 @@ pub use sonar::{
 pub use table::TabulatedDetection;
 
 use crate::config::ConfigError;
-use crate::detection::DetectionModel;
+use crate::detection::{DetectionModel, SourceLeg};
 use crate::geometry::{Area, Vec2};
 use crate::sensor::Receiver;
 use crate::target::State;
@@ -112,6 +112,33 @@ impl DetectionModel for AcousticModel {
 
     fn blanking_m(&self) -> f64 {
         self.table.blanking_m()
+    }
+
+    #[inline]
+    fn source_leg(&self, target: &State, source: Vec2) -> SourceLeg {
+        self.table.source_leg(target, source)
+    }
+
+    #[inline]
+    fn detection_probability_with_leg(
+        &self,
+        leg: &SourceLeg,
+        receiver: &Receiver,
+        source: Vec2,
+    ) -> f64 {
+        self.table
+            .detection_probability_with_leg(leg, receiver, source)
+    }
+
+    fn detection_probabilities(
+        &self,
+        legs: &[SourceLeg],
+        receiver: &Receiver,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        self.table
+            .detection_probabilities(legs, receiver, source, out)
     }
 }
 

@@ -9,10 +9,10 @@
 
 use super::sonar::{in_direct_blast, inverse_snr_weight, Levels, SonarModel};
 use crate::config::{positive, ConfigError};
-use crate::detection::DetectionModel;
+use crate::detection::{DetectionModel, SourceLeg};
 use crate::geometry::Vec2;
 use crate::sensor::Receiver;
-use crate::target::State;
+use crate::target::{position, State};
 
 /// Range steps per water depth: the near-field structure of the flux integral and the
 /// kernel scales with H / pi, so a step of H / 10 resolves it whatever the depth (on the
@@ -173,18 +173,50 @@ impl TabulatedDetection {
     /// P_D of a target at `target` for a receiver at `receiver` and the source at `source`.
     #[inline]
     pub fn detection_probability_at(&self, target: Vec2, receiver: Vec2, source: Vec2) -> f64 {
-        let u = source - target;
+        let to_source = source - target;
+        let range_m = to_source.norm();
+        self.with_source_leg(
+            target,
+            to_source,
+            range_m,
+            self.source_terms(range_m),
+            receiver,
+            (receiver - source).norm_squared(),
+            source,
+        )
+    }
+
+    /// The source leg's range functions, r^2 I(r) and r K(r), None beyond both tables.
+    #[inline(always)]
+    fn source_terms(&self, range_m: f64) -> Option<(f64, f64)> {
+        self.lookup(range_m).map(|a| (a.source_intensity, a.kernel))
+    }
+
+    /// P_D given the source leg (`u` = source - target, `r1` = |u|, its `terms`) and the
+    /// squared source-receiver baseline: the one computation behind every path, so a leg
+    /// kept for many receivers gives the bits of a fresh evaluation.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn with_source_leg(
+        &self,
+        target: Vec2,
+        u: Vec2,
+        r1: f64,
+        terms: Option<(f64, f64)>,
+        receiver: Vec2,
+        baseline_sq: f64,
+        source: Vec2,
+    ) -> f64 {
         let v = receiver - target;
-        let r1 = u.norm();
         let r2 = v.norm();
-        if in_direct_blast(r1, r2, (receiver - source).norm_squared(), self.blanking_m) {
+        if in_direct_blast(r1, r2, baseline_sq, self.blanking_m) {
             return 0.0;
         }
-        match (self.lookup(r1), self.lookup(r2)) {
+        match (terms, self.lookup(r2)) {
             (Some(a), Some(b)) => {
                 let w = inverse_snr_weight(
                     &self.levels,
-                    (a.source_intensity, a.kernel),
+                    a,
                     (b.receiver_intensity, b.kernel),
                     r1,
                     r2,
@@ -194,6 +226,29 @@ impl TabulatedDetection {
             }
             _ => self.beyond_table(target, receiver, source),
         }
+    }
+
+    /// P_D of every leg's target for a receiver at `receiver`, into `out` (cleared first).
+    pub fn detection_probabilities_at(
+        &self,
+        legs: &[SourceLeg],
+        receiver: Vec2,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        let baseline_sq = (receiver - source).norm_squared();
+        out.clear();
+        out.extend(legs.iter().map(|leg| {
+            self.with_source_leg(
+                position(&leg.target),
+                leg.to_source,
+                leg.range_m,
+                leg.terms,
+                receiver,
+                baseline_sq,
+                source,
+            )
+        }));
     }
 
     #[cold]
@@ -225,6 +280,43 @@ impl DetectionModel for TabulatedDetection {
     #[inline]
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
         self.detection_probability_at(Vec2::new(target[0], target[2]), receiver.position, source)
+    }
+
+    #[inline]
+    fn source_leg(&self, target: &State, source: Vec2) -> SourceLeg {
+        let leg = SourceLeg::new(target, source);
+        SourceLeg {
+            terms: self.source_terms(leg.range_m),
+            ..leg
+        }
+    }
+
+    #[inline]
+    fn detection_probability_with_leg(
+        &self,
+        leg: &SourceLeg,
+        receiver: &Receiver,
+        source: Vec2,
+    ) -> f64 {
+        self.with_source_leg(
+            position(&leg.target),
+            leg.to_source,
+            leg.range_m,
+            leg.terms,
+            receiver.position,
+            (receiver.position - source).norm_squared(),
+            source,
+        )
+    }
+
+    fn detection_probabilities(
+        &self,
+        legs: &[SourceLeg],
+        receiver: &Receiver,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        self.detection_probabilities_at(legs, receiver.position, source, out)
     }
 
     fn blanking_m(&self) -> f64 {
