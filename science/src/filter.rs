@@ -36,7 +36,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{non_negative, positive, probability, ConfigError};
-use crate::detection::{sanitized_probability, DetectionModel};
+use crate::detection::{sanitized_probability, DetectionModel, SourceLeg};
 use crate::geometry::{Area, Vec2};
 use crate::rng::{stream, Purpose, StreamRng};
 use crate::sensor::{ArrayKind, Contact, ContactLikelihood, Receiver, SensorModel, Side};
@@ -780,8 +780,23 @@ fn likelihood_ratio<D: DetectionModel + ?Sized>(
     let p = position(x);
     let mut product = 1.0;
     let mut log_scale = 0.0;
+    // Every receiver of a scan hears the same source: the particle's source leg is taken
+    // once, not once per receiver (the same bits, see `crate::detection`).
+    let mut kept: Option<SourceLeg> = None;
     for (d, term) in data.iter().zip(terms) {
-        let pd = sanitized_probability(detection.detection_probability(x, &d.receiver, d.source));
+        let leg = match kept.filter(|leg| leg.source == d.source) {
+            Some(leg) => leg,
+            None => {
+                let leg = detection.source_leg(x, d.source);
+                kept = Some(leg);
+                leg
+            }
+        };
+        let pd = sanitized_probability(detection.detection_probability_with_leg(
+            &leg,
+            &d.receiver,
+            d.source,
+        ));
         if pd <= 0.0 {
             continue;
         }
