@@ -91,6 +91,13 @@ pub struct LaunchArgs {
     /// own certificates, the folder's access-control policy enforced by each.
     #[arg(long, value_name = "DIR")]
     pub secure: Option<PathBuf>,
+    /// Leave out DIR/run.mcap (the run as Foxglove messages).
+    #[arg(long)]
+    pub no_mcap: bool,
+    /// Serve the run live to the Foxglove app over its WebSocket protocol while the fleet
+    /// runs (the recorder serves it; with --realtime --warp X it is watchable).
+    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    pub live: Option<std::net::SocketAddr>,
 }
 
 /// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
@@ -183,6 +190,13 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     } else {
         auvnet_nodes::limits::scan_deadline(args.scan_deadline_ms).map_err(anyhow::Error::msg)?;
     }
+    if let Some(at) = args.live {
+        eprintln!(
+            "[launch] live view at ws://{at}: in the Foxglove app, Open connection, Foxglove \
+             WebSocket, ws://{at} (or https://app.foxglove.dev/?ds=foxglove-websocket&ds.url=ws://{at}); \
+             layout: launch/foxglove-layout.json"
+        );
+    }
     let bin_dir = node_bin_dir()?;
     let logs = args.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -237,6 +251,14 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         [
             connect.clone(),
             vec!["--out".into(), args.out.display().to_string()],
+            if args.no_mcap {
+                vec!["--no-mcap".into()]
+            } else {
+                Vec::new()
+            },
+            args.live
+                .map(|at| vec!["--live".into(), at.to_string()])
+                .unwrap_or_default(),
         ]
         .concat(),
         true,
@@ -1005,6 +1027,8 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 modem_fault: Vec::new(),
                 modem_at: None,
                 secure: None,
+                no_mcap: false,
+                live: None,
             },
             false,
         )?;
@@ -1022,6 +1046,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
             strategy: args.strategy,
             seed: args.seed,
             out: ran.clone(),
+            no_mcap: false,
         })?;
         let run_s = started.elapsed().as_secs_f64();
         let read = |dir: &Path| std::fs::read(dir.join("scans.csv")).ok();

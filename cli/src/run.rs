@@ -70,6 +70,9 @@ pub struct RunArgs {
     /// Folder for the records and figures (created if missing).
     #[arg(long)]
     pub out: PathBuf,
+    /// Leave out DIR/run.mcap (the run as Foxglove messages).
+    #[arg(long)]
+    pub no_mcap: bool,
 }
 
 pub fn run(args: &RunArgs) -> Result<()> {
@@ -96,6 +99,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             snapshots: &outcome.snapshots,
             summary: &outcome.summary,
             links_csv: Some(&links_csv(&scenario, &outcome)),
+            mcap: !args.no_mcap,
         },
     )?;
     let out = &args.out;

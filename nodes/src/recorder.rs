@@ -32,6 +32,10 @@ use crate::recording::Recording;
 pub struct RecorderConfig {
     pub node: NodeConfig,
     pub out: PathBuf,
+    /// Whether to write `run.mcap`.
+    pub mcap: bool,
+    /// Where to serve the run live to the Foxglove app, if anywhere.
+    pub live: Option<std::net::SocketAddr>,
 }
 
 /// What the recorder did.
@@ -110,7 +114,20 @@ pub async fn run(
     // last fates and frames come a little after the last summaries).
     let mut modem_stats: BTreeMap<u32, wire::ModemStats> = BTreeMap::new();
     let mut complete_at: Option<Instant> = None;
+    let mut live = match config.live {
+        None => None,
+        Some(at) => {
+            let live = auvnet_report::view::Live::start(at, &node.scenario).await?;
+            let url = format!("ws://{}:{}", at.ip(), live.port());
+            tracing::info!(%url, app = %live.app_url(),
+                "live view: in the Foxglove app, Open connection, Foxglove WebSocket, this url");
+            Some((live, 0usize))
+        }
+    };
     loop {
+        if let Some((live, shown)) = &mut live {
+            show_live(live, shown, &recording, node);
+        }
         if recording.is_complete() {
             let done = if node.modem {
                 let at = *complete_at.get_or_insert_with(|| Instant::now() + MODEM_STATS_GRACE);
@@ -220,7 +237,8 @@ pub async fn run(
                     Topic::Plan { auv } => {
                         if let Some(m) = intake.take::<wire::Plan>(&topic, &bytes) {
                             if m.body.auv == auv {
-                                recording.on_plan(auv, m.header.scan, m.body.expected_cost);
+                                recording.on_plan(auv, m.header.scan, m.body.expected_cost,
+                                    m.body.poses.iter().map(|&p| pose_from_wire(p)).collect());
                             } else {
                                 intake.refuse(Reason::WrongId);
                             }
@@ -251,6 +269,10 @@ pub async fn run(
                 }
             },
         }
+    }
+    if let Some((mut live, mut shown)) = live {
+        show_live(&mut live, &mut shown, &recording, node);
+        live.stop().await;
     }
     intake.rejected.absorb(recording.rejected());
     inbound.add_door_counts(&mut intake);
@@ -306,6 +328,40 @@ pub async fn run(
     Ok(report)
 }
 
+/// Serves the records released since the last call, `shown` of them being out already.
+fn show_live(
+    live: &mut auvnet_report::view::Live,
+    shown: &mut usize,
+    recording: &Recording,
+    node: &NodeConfig,
+) {
+    let records = recording.records();
+    while *shown < records.len() {
+        let record = &records[*shown];
+        *shown += 1;
+        // The declaration so far: the rule reads only the scans up to this one.
+        let so_far = summarize(
+            &node.scenario.name,
+            node.strategy,
+            node.seed,
+            &node.scenario.declaration,
+            node.scenario.auvs.len(),
+            &records[..*shown],
+        );
+        let declared = auvnet_report::view::Declared {
+            scan: so_far.declared_scan,
+            by: so_far.declared_by,
+        };
+        let mut snapshots: Vec<_> = recording
+            .snapshots()
+            .iter()
+            .filter(|s| s.scan == record.scan)
+            .collect();
+        snapshots.sort_by_key(|s| s.auv);
+        live.view().scan(record, &snapshots, declared);
+    }
+}
+
 fn write_outputs(
     config: &RecorderConfig,
     recording: &Recording,
@@ -333,6 +389,7 @@ fn write_outputs(
             snapshots: recording.snapshots(),
             summary: &summary,
             links_csv: Some(links_csv),
+            mcap: config.mcap,
         },
     )?;
     Ok(())

@@ -29,7 +29,8 @@ struct AuvPart {
     pose: Option<Pose>,
     contacts: Option<Vec<Contact>>,
     estimate: Option<ScanEstimate>,
-    plan_cost: Option<f64>,
+    /// The expected cost and the poses of the chosen arc.
+    plan: Option<(f64, Vec<Pose>)>,
     /// Presence and particle positions, at snapshot scans.
     snapshot: Option<(f64, Vec<Vec2>)>,
 }
@@ -164,8 +165,8 @@ impl Recording {
         self.fill(estimate.scan, auv, |a| &mut a.estimate, estimate);
     }
 
-    pub fn on_plan(&mut self, auv: u32, scan: u64, cost: f64) {
-        self.fill(scan, auv, |a| &mut a.plan_cost, cost);
+    pub fn on_plan(&mut self, auv: u32, scan: u64, cost: f64, poses: Vec<Pose>) {
+        self.fill(scan, auv, |a| &mut a.plan, (cost, poses));
     }
 
     /// A sample of AUV `auv`'s particles after fusing `scan`, one of the snapshot scans.
@@ -238,7 +239,7 @@ impl Recording {
     fn row(&self, scan: u64, part: &ScanPart, auv: u32) -> Option<AuvScanRecord> {
         let (_, target_contacts) = part.truth.as_ref()?;
         let a = part.auvs.get(&auv)?;
-        if self.plans && a.plan_cost.is_none() {
+        if self.plans && a.plan.is_none() {
             return None;
         }
         if self.snapshot_scans.contains(&scan) && a.snapshot.is_none() {
@@ -250,7 +251,12 @@ impl Recording {
             contacts: a.contacts.clone()?,
             target_contact: target_contacts.get(&auv).copied(),
             estimate: a.estimate.clone()?,
-            plan_cost: a.plan_cost,
+            plan_cost: a.plan.as_ref().map(|(cost, _)| *cost),
+            plan_path: a
+                .plan
+                .as_ref()
+                .map(|(_, poses)| poses.clone())
+                .unwrap_or_default(),
         })
     }
 
@@ -322,7 +328,7 @@ mod tests {
                 for a in r.auvs.iter().rev() {
                     rec.on_summary(a.auv, a.estimate.clone());
                     if let Some(cost) = a.plan_cost {
-                        rec.on_plan(a.auv, r.scan, cost);
+                        rec.on_plan(a.auv, r.scan, cost, a.plan_path.clone());
                     }
                     rec.on_contacts(a.auv, r.scan, a.contacts.clone());
                     rec.on_nav(a.auv, r.scan - 1, a.pose);
@@ -373,7 +379,7 @@ mod tests {
         rec.on_contacts(0, 1, Vec::new());
         rec.on_summary(0, estimate(1));
         assert!(rec.records().is_empty(), "the plan is still missing");
-        rec.on_plan(0, 1, 7.0);
+        rec.on_plan(0, 1, 7.0, Vec::new());
         assert_eq!(rec.records().len(), 1);
         assert_eq!(rec.records()[0].auvs[0].plan_cost, Some(7.0));
         rec.on_summary(0, estimate(1)); // already released

@@ -1,5 +1,6 @@
 //! What a run leaves in its output folder: `summary.json`, `scans.csv`, `contacts.csv`,
-//! the effective `scenario.toml` and the figures. `auvnet run` (one process) and the
+//! the effective `scenario.toml`, the figures and `run.mcap` (the run as Foxglove
+//! messages, [`view`]). `auvnet run` (one process) and the
 //! distributed recorder both write through [`write_run`], so that the two give the same
 //! files for the same records.
 
@@ -12,6 +13,7 @@ use auvnet_science::scenario::Scenario;
 use serde::Serialize;
 
 pub mod figures;
+pub mod view;
 
 /// Why a run's files could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +45,8 @@ pub struct RunFiles<'a> {
     pub summary: &'a RunSummary,
     /// `links.csv`, when the run had a link model to count.
     pub links_csv: Option<&'a str>,
+    /// Whether to write `run.mcap` (`--no-mcap` turns it off).
+    pub mcap: bool,
 }
 
 /// Writes `text` to `path`, naming the path on failure.
@@ -83,6 +87,9 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
         message: e.to_string(),
     })?;
     write_file(&out.join("scenario.toml"), &toml)?;
+    if run.mcap {
+        write_run_mcap(&out.join("run.mcap"), run)?;
+    }
     let title = |what: &str| {
         format!(
             "{what}: {} {}, seed {}",
@@ -118,4 +125,49 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
         figures::snapshot(snapshot, record, &terrain, source, &path)?;
     }
     Ok(())
+}
+
+/// The run's events for the recording's `/log`: rejoins and rows left out.
+fn run_events(run: &RunFiles, view_time: impl Fn(u64) -> u64) -> Vec<view::LogLine> {
+    let mut lines: Vec<view::LogLine> = run
+        .summary
+        .rejoins
+        .iter()
+        .map(|r| view::LogLine {
+            time_ns: view_time(r.scan),
+            level: view::LogLevel::Info,
+            name: format!("auv{}", r.auv),
+            message: format!("AUV {} rejoined at scan {} from {}", r.auv, r.scan, r.from),
+        })
+        .collect();
+    let last = run.records.last().map_or(0, |r| r.scan);
+    for (auv, rows) in &run.summary.missing_rows {
+        lines.push(view::LogLine {
+            time_ns: view_time(last),
+            level: view::LogLevel::Warning,
+            name: "recorder".into(),
+            message: format!("AUV {auv}: {rows} scans recorded without its row"),
+        });
+    }
+    lines
+}
+
+/// Writes `run.mcap` with the run's records, declaration, link counters and events.
+pub fn write_run_mcap(path: &Path, run: &RunFiles) -> Result<()> {
+    let period = run.scenario.target.scan_period_s;
+    let logs = run_events(run, |scan| (scan as f64 * period * 1e9).round() as u64);
+    view::write_mcap(
+        path,
+        run.scenario,
+        run.records,
+        run.snapshots,
+        view::Extras {
+            declared: view::Declared {
+                scan: run.summary.declared_scan,
+                by: run.summary.declared_by,
+            },
+            links_csv: run.links_csv,
+            logs: &logs,
+        },
+    )
 }

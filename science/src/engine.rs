@@ -39,6 +39,10 @@ pub struct AuvScanRecord {
     pub estimate: ScanEstimate,
     /// The expected cost-to-go of the arc it chose, for planning strategies.
     pub plan_cost: Option<f64>,
+    /// The poses at the next scans along that arc (empty without a plan): drawn in the
+    /// Foxglove recording, not in the CSVs.
+    #[serde(default)]
+    pub plan_path: Vec<Pose>,
 }
 
 /// Everything that happened at one scan.
@@ -242,7 +246,8 @@ pub fn run_observed(
                     contacts: report.contacts.clone(),
                     target_contact: d.target_index,
                     estimate: step.estimate,
-                    plan_cost: step.plan.map(|p| p.cost),
+                    plan_cost: step.plan.as_ref().map(|p| p.cost),
+                    plan_path: step.plan.map(|p| p.poses).unwrap_or_default(),
                 }
             })
             .collect();
@@ -501,6 +506,7 @@ mod tests {
                         mass_outside_area: 0.0,
                     },
                     plan_cost: None,
+                    plan_path: Vec::new(),
                 })
                 .collect(),
         }

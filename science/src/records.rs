@@ -112,6 +112,7 @@ mod tests {
                 mass_outside_area: 0.0,
             },
             plan_cost: None,
+            plan_path: Vec::new(),
         };
         let record = ScanRecord {
             scan: 3,

@@ -24,6 +24,12 @@ struct Args {
     /// Folder for the records (created if missing).
     #[arg(long)]
     out: PathBuf,
+    /// Leave out DIR/run.mcap.
+    #[arg(long)]
+    no_mcap: bool,
+    /// Serve the run to the Foxglove app over its WebSocket protocol at HOST:PORT.
+    #[arg(long, value_name = "HOST:PORT")]
+    live: Option<std::net::SocketAddr>,
 }
 
 #[tokio::main]
@@ -36,6 +42,8 @@ async fn main() -> ExitCode {
             Ok(RecorderConfig {
                 node: NodeConfig::load(&args.node)?,
                 out: args.out.clone(),
+                mcap: !args.no_mcap,
+                live: args.live,
             })
         },
         |config, session, shutdown| async move {

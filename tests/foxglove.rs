@@ -1,0 +1,276 @@
+//! The Foxglove side of a run: `DIR/run.mcap` read back by the official Python `mcap`
+//! reader (tests/read_mcap.py: channels, schemas, counts per scan, AUV positions against
+//! scans.csv), the same messages from `run` and `launch`, `--no-mcap`, and `launch --live`
+//! serving the scene to a WebSocket client that speaks Foxglove's protocol. Every launch
+//! runs on loopback with a hard timeout.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use foxglove::messages::SceneUpdate;
+use foxglove::Decode;
+use futures_util::{SinkExt, StreamExt};
+use serde_json::Value;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::Message;
+
+const HARD_TIMEOUT: Duration = Duration::from_secs(180);
+
+fn auvnet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_auvnet"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("auvnet-foxglove-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Small runs of the 3-AUV scenario, with a snapshot scan inside the run.
+fn with_sets(cmd: &mut Command, scans: u64) -> &mut Command {
+    cmd.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml"));
+    for set in [
+        "filter.particles=1000",
+        "filter.births=200",
+        "planner.planning_particles=200",
+        "report.snapshot_scans=[4]",
+    ] {
+        cmd.args(["--set", set]);
+    }
+    cmd.args(["--set", &format!("scans={scans}")])
+}
+
+fn wait_with_timeout(mut child: Child, what: &str) -> Output {
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > HARD_TIMEOUT {
+            let _ = child.kill();
+            panic!("{what}: still running after {HARD_TIMEOUT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn run(out: &Path, scans: u64, extra: &[&str]) {
+    let mut cmd = auvnet();
+    cmd.arg("run");
+    let child = with_sets(&mut cmd, scans)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let output = wait_with_timeout(child, "auvnet run");
+    assert!(
+        output.status.success(),
+        "auvnet run failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+fn spawn_launch(out: &Path, scans: u64, extra: &[&str]) -> Child {
+    let mut cmd = auvnet();
+    cmd.arg("launch");
+    with_sets(&mut cmd, scans)
+        .arg("--out")
+        .arg(out)
+        .args(["--timeout-s", "170"])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn launch(out: &Path, scans: u64, extra: &[&str]) {
+    let output = wait_with_timeout(spawn_launch(out, scans, extra), "auvnet launch");
+    assert!(
+        output.status.success(),
+        "auvnet launch failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// tests/read_mcap.py's summary of `dir`'s recording, after its checks passed.
+fn read_mcap(dir: &Path) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/read_mcap.py");
+    let output = Command::new("python3")
+        .arg(&script)
+        .arg(dir)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!("running python3 {}: {e} (python3 with the mcap package is needed; .ci/run installs it)", script.display())
+        });
+    assert!(
+        output.status.success(),
+        "{} {} failed ({}): {}",
+        script.display(),
+        dir.display(),
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    serde_json::from_slice(&output.stdout).expect("read_mcap.py prints JSON")
+}
+
+#[test]
+fn run_and_launch_record_the_same_messages_and_the_python_reader_checks_them() {
+    let dir = scratch("same");
+    let (ran, launched) = (dir.join("run"), dir.join("launch"));
+    let scans = 6;
+    run(&ran, scans, &[]);
+    launch(&launched, scans, &[]);
+    let (a, b) = (read_mcap(&ran), read_mcap(&launched));
+    assert_eq!(a["channels"], b["channels"], "channels differ");
+    assert_eq!(a["counts"], b["counts"], "message counts per scan differ");
+    // Every AUV row of scans.csv had its position checked in the scene.
+    assert_eq!(a["scene_auv_positions"], rows(&ran) as u64);
+    // The same scene, byte for byte, at every scan: the records are the same.
+    assert_eq!(
+        std::fs::read(ran.join("scans.csv")).unwrap(),
+        std::fs::read(launched.join("scans.csv")).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn no_mcap_leaves_no_recording_in_run_or_launch() {
+    let dir = scratch("none");
+    let (ran, launched) = (dir.join("run"), dir.join("launch"));
+    run(&ran, 3, &["--no-mcap"]);
+    launch(&launched, 3, &["--no-mcap"]);
+    for d in [&ran, &launched] {
+        assert!(
+            d.join("scans.csv").exists(),
+            "{} has no scans.csv",
+            d.display()
+        );
+        assert!(!d.join("run.mcap").exists(), "{} has run.mcap", d.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The rows of `dir`'s scans.csv: one per AUV and scan.
+fn rows(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("scans.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .count()
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Connects to Foxglove's WebSocket server at `url`, retrying while the fleet comes up.
+async fn connect(
+    url: &str,
+    deadline: Instant,
+) -> tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>> {
+    loop {
+        let mut request = url.into_client_request().unwrap();
+        // The server refuses a client that offers none of its subprotocols.
+        request
+            .headers_mut()
+            .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+        match tokio_tungstenite::connect_async(request).await {
+            Ok((ws, _)) => return ws,
+            Err(e) if Instant::now() < deadline => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(e) => panic!("connecting to {url}: {e}"),
+        }
+    }
+}
+
+#[test]
+fn the_live_view_serves_the_scene_with_every_auv() {
+    let dir = scratch("live");
+    let port = free_port();
+    let at = format!("127.0.0.1:{port}");
+    // 60 s scans at warp 60: a scan a second, time to subscribe before the end.
+    let child = spawn_launch(
+        &dir.join("out"),
+        12,
+        &["--realtime", "--warp", "60", "--live", &at],
+    );
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let ids = runtime.block_on(async {
+        let deadline = Instant::now() + Duration::from_secs(90);
+        let mut ws = connect(&format!("ws://{at}"), deadline).await;
+        let mut subscribed = false;
+        loop {
+            let remaining = deadline.saturating_duration_since(Instant::now());
+            let message = tokio::time::timeout(remaining, ws.next())
+                .await
+                .expect("no scene from the live view in time")
+                .expect("the live view closed before a scene")
+                .expect("reading the live view");
+            match message {
+                Message::Text(text) => {
+                    let body: Value = serde_json::from_str(&text).unwrap();
+                    if body["op"] != "advertise" || subscribed {
+                        continue;
+                    }
+                    let Some(scene) = body["channels"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .find(|c| c["topic"] == "/scene")
+                    else {
+                        continue;
+                    };
+                    assert_eq!(scene["schemaName"], "foxglove.SceneUpdate");
+                    let subscribe = serde_json::json!({
+                        "op": "subscribe",
+                        "subscriptions": [{"id": 7, "channelId": scene["id"]}],
+                    });
+                    ws.send(Message::text(subscribe.to_string())).await.unwrap();
+                    subscribed = true;
+                }
+                // Message data: opcode 1, subscription id (u32), log time (u64), payload.
+                Message::Binary(bytes) if bytes.first() == Some(&1) && bytes.len() > 13 => {
+                    assert_eq!(u32::from_le_bytes(bytes[1..5].try_into().unwrap()), 7);
+                    let update = SceneUpdate::decode(&bytes[13..]).expect("a SceneUpdate");
+                    break update
+                        .entities
+                        .iter()
+                        .map(|e| e.id.clone())
+                        .collect::<Vec<_>>();
+                }
+                _ => {}
+            }
+        }
+    });
+    let output = wait_with_timeout(child, "auvnet launch --live");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "launch --live failed: {stderr}");
+    let fleet = rows(&dir.join("out")) / 12;
+    assert!(fleet >= 2, "{fleet} AUVs");
+    for auv in 0..fleet {
+        let id = format!("auv{auv}");
+        assert!(ids.contains(&id), "{id} not in {ids:?}");
+    }
+    assert!(ids.iter().any(|id| id == "source"), "no source in {ids:?}");
+    assert!(
+        stderr.contains(&format!("ws://{at}")),
+        "launch did not say where to connect: {stderr}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

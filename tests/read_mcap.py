@@ -1,0 +1,164 @@
+#!/usr/bin/env python3
+"""Reads a run's DIR/run.mcap with the official `mcap` reader (and `mcap-protobuf-support`
+to decode the foxglove protobuf messages) and checks it against the run's own files:
+the channel list and schemas, the message counts per scan, and that every AUV's position
+in the /scene channel equals its row of scans.csv. Prints a JSON summary of the recording
+(channels with their schemas, message counts per topic and scan) for the caller to compare
+with another run's.
+
+Usage: read_mcap.py RUN_DIR   (exit 0: checks passed; 1: a check failed; 2: missing package)
+"""
+
+import csv
+import json
+import sys
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+
+try:
+    from mcap.decoder import DecoderFactory as McapDecoderFactory
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+except ImportError as e:
+    print(
+        f"read_mcap.py: the Python packages mcap and mcap-protobuf-support are needed ({e}); "
+        "install them with: pip install --user mcap mcap-protobuf-support",
+        file=sys.stderr,
+    )
+    sys.exit(2)
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """The JSON channels (/presence, /declaration, /links) decode as JSON."""
+
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def fail(message):
+    print(f"read_mcap.py: {message}", file=sys.stderr)
+    sys.exit(1)
+
+
+def main(run_dir):
+    run_dir = Path(run_dir)
+    scenario = tomllib.loads((run_dir / "scenario.toml").read_text())
+    fleet = len(scenario["auv"])
+    period_ns = scenario["target"]["scan_period_s"] * 1e9
+    snapshot_scans = set(scenario.get("report", {}).get("snapshot_scans", []))
+    rows = defaultdict(dict)
+    with open(run_dir / "scans.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            rows[int(row["scan"])][int(row["auv"])] = (float(row["auv_x"]), float(row["auv_y"]))
+    if not rows:
+        fail(f"{run_dir}/scans.csv has no rows")
+
+    protobuf = {
+        "/scene": "foxglove.SceneUpdate",
+        "/estimates": "foxglove.SceneUpdate",
+        "/contacts": "foxglove.SceneUpdate",
+        "/auv0/pd_map": "foxglove.Grid",
+        "/log": "foxglove.Log",
+    }
+    for i in range(fleet):
+        protobuf[f"/auv{i}/track"] = "foxglove.PosesInFrame"
+        protobuf[f"/auv{i}/plan"] = "foxglove.PosesInFrame"
+        protobuf[f"/auv{i}/particles"] = "foxglove.PointCloud"
+    json_channels = {
+        "/presence": "auvnet.Presence",
+        "/declaration": "auvnet.Declaration",
+        "/links": "auvnet.Links",
+    }
+
+    with open(run_dir / "run.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        summary = reader.get_summary()
+        if summary is None:
+            fail("run.mcap has no summary section (not closed?)")
+        channels = {}
+        for channel in summary.channels.values():
+            schema = summary.schemas.get(channel.schema_id)
+            if schema is None:
+                fail(f"channel {channel.topic} has no schema")
+            channels[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
+        expected = {t: (n, "protobuf", "protobuf") for t, n in protobuf.items()}
+        expected.update({t: (n, "jsonschema", "json") for t, n in json_channels.items()})
+        # Channels are written when first logged: /auv{i}/plan only for planning
+        # strategies, /links only with link counts, /log only with events.
+        optional = {t for t in expected if t.endswith("/plan")} | {"/links", "/log"}
+        for topic, want in expected.items():
+            got = channels.get(topic)
+            if got is None and topic not in optional:
+                fail(f"channel {topic} missing; channels: {sorted(channels)}")
+            if got is not None and got != want:
+                fail(f"channel {topic}: schema/encoding {got}, expected {want}")
+        extra = set(channels) - set(expected)
+        if extra:
+            fail(f"unexpected channels {sorted(extra)}")
+
+        counts = defaultdict(lambda: defaultdict(int))
+        scene_positions = {}
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            scan = round(message.log_time / period_ns)
+            if abs(message.log_time - scan * period_ns) > 1e3:
+                fail(f"{channel.topic}: log time {message.log_time} ns is not a scan time")
+            counts[channel.topic][scan] += 1
+            if channel.topic == "/scene":
+                for entity in decoded.entities:
+                    if entity.frame_id != "world":
+                        fail(f"/scene entity {entity.id} in frame {entity.frame_id!r}")
+                    if entity.id.startswith("auv"):
+                        if not entity.arrows or not entity.texts:
+                            fail(f"/scene entity {entity.id} at scan {scan} lacks arrow or label")
+                        p = entity.spheres[0].pose.position
+                        scene_positions[(scan, int(entity.id[3:]))] = (p.x, p.y)
+            if channel.topic.endswith("/particles"):
+                names = [field.name for field in decoded.fields]
+                if names != ["x", "y", "z", "weight"]:
+                    fail(f"{channel.topic}: fields {names}")
+            if channel.topic == "/presence":
+                body = decoded
+                if body["scan"] != scan:
+                    fail(f"/presence says scan {body['scan']} at the time of scan {scan}")
+
+    for scan, auvs in rows.items():
+        for topic in ["/scene", "/estimates", "/contacts", "/presence", "/declaration"]:
+            if counts[topic][scan] != 1:
+                fail(f"{topic}: {counts[topic][scan]} messages at scan {scan}, expected 1")
+        for auv, (x, y) in auvs.items():
+            if counts[f"/auv{auv}/track"][scan] != 1:
+                fail(f"/auv{auv}/track: {counts[f'/auv{auv}/track'][scan]} messages at scan {scan}")
+            got = scene_positions.get((scan, auv))
+            if got is None:
+                fail(f"/scene has no AUV {auv} at scan {scan}")
+            # scans.csv prints positions to the centimetre.
+            if abs(got[0] - x) > 0.006 or abs(got[1] - y) > 0.006:
+                fail(f"/scene AUV {auv} at scan {scan}: {got}, scans.csv ({x}, {y})")
+        want = len(auvs) if scan in snapshot_scans else 0
+        got = sum(counts[f"/auv{a}/particles"][scan] for a in range(fleet))
+        if got != want:
+            fail(f"particles: {got} clouds at scan {scan}, expected {want}")
+        want = 1 if scan in snapshot_scans and 0 in auvs else 0
+        if counts["/auv0/pd_map"][scan] != want:
+            fail(f"/auv0/pd_map: {counts['/auv0/pd_map'][scan]} at scan {scan}, expected {want}")
+    stray = {s for c in counts.values() for s in c} - set(rows)
+    if stray:
+        fail(f"messages at scans {sorted(stray)} that scans.csv lacks")
+
+    print(
+        json.dumps(
+            {
+                "channels": {t: list(v) for t, v in sorted(channels.items())},
+                "counts": {t: {str(s): n for s, n in sorted(c.items())} for t, c in sorted(counts.items())},
+                "scene_auv_positions": len(scene_positions),
+            },
+            sort_keys=True,
+        )
+    )
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        fail("usage: read_mcap.py RUN_DIR")
+    main(sys.argv[1])
