@@ -4,26 +4,13 @@
 //! network namespaces joined by a veth pair. Every launch runs on loopback (or the veth)
 //! with a hard timeout, so a wedged node fails the test instead of hanging it.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-const HARD_TIMEOUT: Duration = Duration::from_secs(180);
-
-fn auvnet() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_auvnet"))
-}
-
-fn scenario_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("auvnet-launch-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use common::{auvnet, scenario_path, scratch, wait_with_timeout};
 
 /// Small runs: 1000 particles, and a snapshot scan inside the run.
 const SETS: [&str; 4] = [
@@ -39,19 +26,6 @@ fn with_sets(cmd: &mut Command, scans: u64) -> &mut Command {
         cmd.args(["--set", set]);
     }
     cmd.args(["--set", &format!("scans={scans}")])
-}
-
-/// Waits for `child` within the hard timeout, killing it (and failing) past it.
-fn wait_with_timeout(mut child: Child, what: &str) -> Output {
-    let started = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if started.elapsed() > HARD_TIMEOUT {
-            let _ = child.kill();
-            panic!("{what}: still running after {HARD_TIMEOUT:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    child.wait_with_output().unwrap()
 }
 
 fn spawn_launch(out: &Path, scans: u64, extra: &[&str]) -> Child {

@@ -3,26 +3,13 @@
 //! against the in-process `auvnet run --set link.encoding=compact`. Every launch runs on
 //! loopback with a hard timeout, so a wedged node fails the test instead of hanging it.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-const HARD_TIMEOUT: Duration = Duration::from_secs(180);
-
-fn auvnet() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_auvnet"))
-}
-
-fn scenario_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("auvnet-modem-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use common::{auvnet, read_text as read, scenario_path, scratch, wait_with_timeout, HARD_TIMEOUT};
 
 /// Small, fast runs of three AUVs, the compact frame cut to 32 bytes (7 contacts) so that
 /// the default clutter makes frames cut contacts.
@@ -51,19 +38,10 @@ fn command(verb: &str, out: &Path, scans: u64, sets: &[&str], extra: &[&str]) ->
     cmd
 }
 
-/// Runs `cmd` within the hard timeout, killing it (and failing) past it.
+/// Runs `cmd` within the hard timeout, killing it (and failing) past it, and fails if it
+/// failed.
 fn finish(mut cmd: Command, what: &str) -> Output {
-    let mut child = cmd.spawn().unwrap();
-    let started = Instant::now();
-    // The pipes are read after the exit: keep them from filling with a log file instead.
-    while child.try_wait().unwrap().is_none() {
-        if started.elapsed() > HARD_TIMEOUT {
-            let _ = child.kill();
-            panic!("{what}: still running after {HARD_TIMEOUT:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let output = child.wait_with_output().unwrap();
+    let output = wait_with_timeout(cmd.spawn().unwrap(), what);
     assert!(
         output.status.success(),
         "{what} failed: {}",
@@ -86,11 +64,6 @@ fn launch(out: &Path, scans: u64, sets: &[&str], extra: &[&str]) -> Output {
 
 fn run(out: &Path, scans: u64, sets: &[&str]) {
     finish(command("run", out, scans, sets, &[]), "run");
-}
-
-fn read(dir: &Path, file: &str) -> String {
-    std::fs::read_to_string(dir.join(file))
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.join(file).display()))
 }
 
 /// links.csv as (from, to) -> column -> value.

@@ -1,11 +1,12 @@
 //! What the multi-process tests share: the nodes started by hand on loopback (the recorder
 //! listening on a free port, the others connecting to it, multicast scouting off), waiting
 //! for them within a hard timeout, their logs, and a Zenoh session of the test's own that
-//! joins the run to watch it or to send it messages.
+//! joins the run to watch it or to send it messages; and for the tests of the `auvnet`
+//! binary (`launch.rs`, `modem.rs`), the binary itself and a wait on it within the timeout.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use auvnet_science::planner::Strategy;
@@ -16,6 +17,31 @@ pub const SETS: [(&str, &str); 2] = [("scans", "5"), ("filter.particles", "1000"
 
 pub fn scenario_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml")
+}
+
+/// The `auvnet` binary.
+pub fn auvnet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_auvnet"))
+}
+
+/// Waits for `child` within the hard timeout, killing it (and failing) past it. Its pipes
+/// are read after the exit.
+pub fn wait_with_timeout(mut child: Child, what: &str) -> Output {
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > HARD_TIMEOUT {
+            let _ = child.kill();
+            panic!("{what}: still running after {HARD_TIMEOUT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// A file of a run's folder, as text, naming it if it cannot be read.
+pub fn read_text(dir: &Path, file: &str) -> String {
+    std::fs::read_to_string(dir.join(file))
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.join(file).display()))
 }
 
 pub fn free_port() -> u16 {
