@@ -176,6 +176,56 @@ fn an_emulated_micro_modem_runs_the_cycle() {
         .starts_with(b"$CAERR,000000,NMEA,2,bad checksum*"));
 }
 
+/// Commands the real modem refuses get its `$CAERR`, never silence nor a send: a flexible
+/// data packet at a rate it does not have, and a `$CCTXD` too long for any sentence.
+#[test]
+fn an_emulated_micro_modem_refuses_a_bad_rate_and_an_oversized_sentence() {
+    use whoi::HostSentence;
+    let mut c = core(Protocol::Whoi, Box::new(PerfectMedium::new(0.0)), 2);
+    let tdp = |rate| {
+        HostSentence::Tdp {
+            dst: 2,
+            rate,
+            ack: false,
+            data: b"hi".to_vec(),
+        }
+        .to_sentence()
+        .encode()
+    };
+    c.host_input(0, &tdp(9), 0.0);
+    let out = show(&c.take_output(0));
+    assert!(
+        out.starts_with("$CAERR,000000,TDP,13,bad rate 9, not one of 0..=6*"),
+        "{out}"
+    );
+    c.handle_timeout(0.0);
+    assert!(c.take_output(1).is_empty(), "a bad rate sends nothing");
+    c.host_input(0, &tdp(1), 0.0);
+    assert!(show(&c.take_output(0)).starts_with("$CATDP,2,1,0,"));
+    // A cycle asks for a frame; the host answers with far more than a sentence holds.
+    c.host_input(0, b"$CCCYC,0,1,2,1,0,1*5A\r\n", 0.0);
+    c.take_output(0);
+    let txd = HostSentence::Txd {
+        src: 1,
+        dst: 2,
+        ack: false,
+        data: vec![0xab; 1500],
+    }
+    .to_sentence()
+    .encode();
+    c.host_input(0, &txd, 0.0);
+    let out = show(&c.take_output(0));
+    assert!(
+        out.starts_with("$CAERR,000000,NMEA,14,sentence too long ("),
+        "{out}"
+    );
+    assert_eq!(
+        out.matches("$CAERR").count(),
+        1,
+        "one refusal per line: {out}"
+    );
+}
+
 #[test]
 fn an_emulated_micro_modem_gives_up_a_cycle_with_no_data() {
     let mut c = core(Protocol::Whoi, Box::new(PerfectMedium::new(0.0)), 2);

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use super::wire::{
     hhmmss, rate_frames, FdpFrame, HostSentence, LineReader, ModemSentence, NmeaError, Sentence,
-    BROADCAST, FDP_MAX_BYTES, MAX_ADDRESS,
+    BROADCAST, FDP_MAX_BYTES, MAX_ADDRESS, MAX_SENTENCE, RATES,
 };
 use crate::driver::{Address, Destination, RejectKind};
 use crate::emulator::{AirPacket, Arrival, ChannelQuality, ModemSide, PacketKind, SideContext};
@@ -272,6 +272,13 @@ impl EmulatedModem {
                     self.error(cx, "TDP", 10, "bad packet length");
                     return;
                 }
+                // A rate the modem does not have is refused as its bad length is, not sent
+                // (the air time of an unknown rate is no rate's).
+                if rate_frames(rate).is_none() {
+                    let why = format!("bad rate {rate}, not one of 0..={}", RATES.len() - 1);
+                    self.error(cx, "TDP", 13, &why);
+                    return;
+                }
                 self.say(
                     cx,
                     &ModemSentence::Tdp {
@@ -318,7 +325,13 @@ impl ModemSide for EmulatedModem {
         while let Some(line) = self.lines.next() {
             match line {
                 Ok(line) => self.line(&line, cx),
-                Err(n) => tracing::debug!("emulated Micro-Modem: {n}-byte line dropped"),
+                // The modem refuses a sentence it cannot hold (an oversized `$CCTXD`, ...)
+                // as it does any it cannot take, so that its host is not left waiting.
+                Err(n) => {
+                    tracing::debug!("emulated Micro-Modem: {n}-byte line dropped");
+                    let why = format!("sentence too long ({n} bytes, at most {MAX_SENTENCE})");
+                    self.error(cx, "NMEA", 14, &why);
+                }
             }
         }
     }
