@@ -97,6 +97,24 @@ pub struct LaunchArgs {
 /// before it declares itself, all of them at once on a laptop's cores.
 pub const DEFAULT_START_TIMEOUT_S: f64 = 60.0;
 
+/// The --modem flags that cannot go together, refused before anything starts: over UDP
+/// there is no emulator to take faults and no modem to reach.
+fn check_modem_flags(args: &LaunchArgs) -> Result<()> {
+    if args.modem == Some(Protocol::Udp) {
+        if args.modem_at.is_some() {
+            bail!("--modem-at: a UDP link has no modems to reach");
+        }
+        if let Some((modem, fault)) = args.modem_fault.first() {
+            bail!(
+                "--modem-fault {}: --modem udp has no emulator to inject it (faults are the \
+                 emulator's, for --modem evologics|whoi)",
+                fault_arg(*modem, *fault)
+            );
+        }
+    }
+    Ok(())
+}
+
 /// What `launch.json` says about one node.
 #[derive(Debug, Clone, Serialize)]
 pub struct NodeOutcome {
@@ -183,6 +201,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     } else {
         auvnet_nodes::limits::scan_deadline(args.scan_deadline_ms).map_err(anyhow::Error::msg)?;
     }
+    check_modem_flags(args)?;
     let bin_dir = node_bin_dir()?;
     let logs = args.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -256,9 +275,6 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     }
     let fleet = scenario.auvs.len();
     if let Some(protocol) = args.modem {
-        if protocol == Protocol::Udp && args.modem_at.is_some() {
-            bail!("--modem-at: a UDP link has no modems to reach");
-        }
         let (host, base) = match args.modem_at {
             // An IPv6 host in brackets, as the device syntax has it.
             Some(std::net::SocketAddr::V6(at)) => (format!("[{}]", at.ip()), at.port()),

@@ -517,3 +517,29 @@ fn bench_modem_reports_every_driver_and_a_sweep_takes_the_compact_frame() {
     assert!(out.join("sweep.json").is_file());
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// Flags that contradict each other are refused at start, naming the one at fault, before
+/// anything runs or is written.
+#[test]
+fn contradictory_flags_are_refused_naming_them() {
+    let out = scratch("contradictory");
+    for (args, says) in [
+        (
+            vec!["launch", "--modem", "udp", "--modem-fault", "0:error:1"],
+            "--modem-fault 0:error:1: --modem udp has no emulator",
+        ),
+    ] {
+        let output = auvnet()
+            .arg(args[0])
+            .arg(scenario())
+            .args(&args[1..])
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} was accepted");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+}

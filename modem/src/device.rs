@@ -75,6 +75,12 @@ pub enum DeviceError {
     Scheme { spec: String },
     #[error("device {spec:?}: {what} is missing")]
     Missing { spec: String, what: &'static str },
+    #[error("device {spec:?}: host {host:?}: {reason}")]
+    BadHost {
+        spec: String,
+        host: String,
+        reason: &'static str,
+    },
     #[error("port {text:?} is not a number in 1..=65535")]
     BadPort { text: String },
     #[error("baud rate {text:?} is not a positive number")]
@@ -118,9 +124,34 @@ impl FromStr for Device {
         match scheme {
             "tcp" => {
                 let (host, p) = rest.rsplit_once(':').ok_or_else(|| missing("the port"))?;
-                let host = host.trim_start_matches('[').trim_end_matches(']');
+                // An IPv6 host must be in brackets, both of them, so that its colons are
+                // not read as the port's: `tcp:[::1:80` is refused, not taken as [::1]:80.
+                let host = match host.strip_prefix('[') {
+                    Some(inner) => inner
+                        .strip_suffix(']')
+                        .ok_or_else(|| DeviceError::BadHost {
+                            spec: spec.to_string(),
+                            host: host.to_string(),
+                            reason: "an IPv6 address opened with '[' is not closed with ']'",
+                        })?,
+                    None if host.contains([':', '[', ']']) => {
+                        return Err(DeviceError::BadHost {
+                            spec: spec.to_string(),
+                            host: host.to_string(),
+                            reason: "an IPv6 address goes in brackets, tcp:[ADDRESS]:PORT",
+                        })
+                    }
+                    None => host,
+                };
                 if host.is_empty() {
                     return Err(missing("the host"));
+                }
+                if host.contains(['[', ']']) {
+                    return Err(DeviceError::BadHost {
+                        spec: spec.to_string(),
+                        host: host.to_string(),
+                        reason: "brackets inside the address",
+                    });
                 }
                 Ok(Device::Tcp {
                     host: host.to_string(),
@@ -283,6 +314,20 @@ mod tests {
             err("tcp:localhost")
         );
         assert!(err("tcp::9200").contains("host is missing"));
+        // An IPv6 host half in brackets, or not in them, is refused naming it.
+        let half = err("tcp:[::1:80");
+        assert!(
+            half.contains("host \"[::1\"") && half.contains("not closed"),
+            "{half}"
+        );
+        assert!(
+            err("tcp:::1:80").contains("in brackets"),
+            "{}",
+            err("tcp:::1:80")
+        );
+        assert!(err("tcp:::1]:80").contains("host \"::1]\""));
+        assert!(err("tcp:[[::1]]:80").contains("brackets inside"));
+        assert!(err("tcp:[]:80").contains("host is missing"));
         assert!(err("tcp:h:99999").contains("\"99999\""));
         assert!(err("tcp:h:0").contains("\"0\""));
         assert!(err("serial:").contains("path is missing"));

@@ -315,7 +315,16 @@ impl HostDriver {
                         return;
                     }
                     None => {
-                        self.start_failed(step, attempt, format!("AT?AL gave {value:?}"));
+                        let got = match &value {
+                            None => "OK, with no value".to_string(),
+                            Some(v) => format!("{v:?}"),
+                        };
+                        let reason = format!(
+                            "sent AT?AL (read the modem's address), got {got}; expected the \
+                             address it was given, {} (a number in 0..=254)",
+                            self.config.local_address
+                        );
+                        self.start_failed(step, attempt, reason);
                         return;
                     }
                 }

@@ -354,7 +354,15 @@ impl HostDriver {
                         self.set_state(ModemState::Unresponsive { reason });
                     }
                     None => {
-                        let reason = format!("$CACFG,SRC gave {answer:?}");
+                        let got = match &answer {
+                            None => "no value".to_string(),
+                            Some(v) => format!("{v:?}"),
+                        };
+                        let reason = format!(
+                            "sent $CCCFQ,SRC (read the modem's address), got $CACFG,SRC with \
+                             {got}; expected the address it was given, {} (0..={MAX_ADDRESS})",
+                            self.me()
+                        );
                         self.set_state(ModemState::Unresponsive { reason });
                     }
                 }

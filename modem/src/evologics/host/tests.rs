@@ -288,6 +288,29 @@ fn a_modem_that_refuses_the_address_is_unresponsive() {
     assert!(
         matches!(r.d.state(), ModemState::Unresponsive { reason } if reason.contains("address 9"))
     );
+    // One that answers the address read with no number: the reason says what was sent,
+    // what came back and what was expected.
+    for (answer, got) in [
+        (&b"+++AT?AL:2:OK\r\n"[..], "got OK, with no value"),
+        (b"+++AT?AL:3:abc\r\n", "got \"abc\""),
+    ] {
+        let mut r = Rig::new(HostConfig::new(1));
+        r.written();
+        r.feed(b"+++AT!AL:2:OK\r\n");
+        for _ in 0..3 {
+            r.written();
+            r.feed(answer);
+        }
+        let ModemState::Unresponsive { reason } = r.d.state() else {
+            panic!("{:?}", r.d.state());
+        };
+        assert!(reason.contains("sent AT?AL"), "{reason}");
+        assert!(reason.contains(got), "{reason}");
+        assert!(
+            reason.contains("expected the address it was given, 1"),
+            "{reason}"
+        );
+    }
     // And one that never answers.
     let mut r = Rig::new(HostConfig::new(1));
     for _ in 0..3 {

@@ -407,3 +407,24 @@ fn the_same_exchange_split_at_every_byte_gives_the_same_events() {
         assert_eq!(run(cut), whole, "cut at {cut}");
     }
 }
+
+/// An address read that is no number: the reason says what was sent, what came back and
+/// what was expected.
+#[test]
+fn an_address_read_that_is_no_number_says_what_was_sent_and_expected() {
+    let mut r = Rig::new(HostConfig::new(1));
+    r.written();
+    r.feed(b"$CACFG,SRC,1*33\r\n");
+    assert_eq!(show(&r.written()), show(b"$CCCFQ,SRC*3A\r\n"));
+    let answer = crate::whoi::Sentence::new("CA", "CFG", vec!["SRC".into(), "x".into()]);
+    r.feed(&answer.encode());
+    let ModemState::Unresponsive { reason } = r.d.state() else {
+        panic!("{:?}", r.d.state());
+    };
+    assert!(reason.contains("sent $CCCFQ,SRC"), "{reason}");
+    assert!(reason.contains("got $CACFG,SRC with \"x\""), "{reason}");
+    assert!(
+        reason.contains("expected the address it was given, 1"),
+        "{reason}"
+    );
+}
