@@ -359,7 +359,7 @@ impl Judges {
             let config = DeclarationConfig::parse(text, own.threshold)
                 .map_err(|e| anyhow::anyhow!("--rules {e}"))?;
             config
-                .validate(scenario.auvs.len())
+                .validate(scenario.auvs.len(), scenario.scans)
                 .map_err(|e| anyhow::anyhow!("--rules {text}: {e}"))?;
             rules.push((config.label_at(), index_of(config)));
         }
@@ -423,6 +423,22 @@ impl SweepPlan {
         }
         if args.strategies.is_empty() {
             bail!("--strategies needs at least one strategy");
+        }
+        // A strategy twice would run the same seeds twice and pair it with itself.
+        if let Some((i, s)) = args
+            .strategies
+            .iter()
+            .enumerate()
+            .find(|&(i, s)| args.strategies[..i].contains(s))
+        {
+            bail!(
+                "--strategies: {s} is given twice (at positions {} and {})",
+                args.strategies
+                    .iter()
+                    .position(|t| t == s)
+                    .map_or(0, |p| p + 1),
+                i + 1
+            );
         }
         if args.runs > MAX_SWEEP_RUNS {
             bail!(

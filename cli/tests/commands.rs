@@ -306,6 +306,15 @@ fn absurd_scenario_values_are_refused_naming_their_field() {
         ),
         (vec!["--set", "area.x_max_m=1e300"], "area.x_max_m"),
         (vec!["--set", "area.y_max_m=1e9"], "area.y_max_m"),
+        // Declaration rules no run can meet.
+        (
+            vec!["--set", "declaration.threshold=1.0"],
+            "declaration.threshold",
+        ),
+        (
+            vec!["--set", "scans=5", "--set", "declaration.scans=6"],
+            "declaration.scans",
+        ),
     ] {
         let output = auvnet()
             .arg("run")
@@ -524,6 +533,10 @@ fn bench_modem_reports_every_driver_and_a_sweep_takes_the_compact_frame() {
 fn contradictory_flags_are_refused_naming_them() {
     let out = scratch("contradictory");
     for (args, says) in [
+        (
+            vec!["sweep", "--runs", "1", "--strategies", "cnet,cmnet,cmnet"],
+            "--strategies: cmnet is given twice (at positions 2 and 3)",
+        ),
         (
             vec!["launch", "--modem", "udp", "--modem-fault", "0:error:1"],
             "--modem-fault 0:error:1: --modem udp has no emulator",

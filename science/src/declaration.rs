@@ -88,12 +88,33 @@ pub struct Declaration {
 }
 
 impl DeclarationConfig {
-    /// Checks the settings for a fleet of `fleet` AUVs; errors name `declaration.<field>`.
-    pub fn validate(&self, fleet: usize) -> Result<(), ConfigError> {
+    /// Checks the settings for a fleet of `fleet` AUVs in a run of `run_scans` scans; errors
+    /// name `declaration.<field>`. A rule no run could meet is refused: a presence is at
+    /// most 1 and must be above the threshold, so a threshold of 1 is never passed, and a
+    /// run of `scans` consecutive scans cannot fit in a shorter run.
+    pub fn validate(&self, fleet: usize, run_scans: u64) -> Result<(), ConfigError> {
         let within = |e: ConfigError| e.within("declaration");
         probability("threshold", self.threshold).map_err(within)?;
+        if self.threshold >= 1.0 {
+            return Err(within(ConfigError::new(
+                "threshold",
+                format!(
+                    "must be below 1 (a presence is at most 1 and must be above the threshold), got {}",
+                    self.threshold
+                ),
+            )));
+        }
         if self.scans == 0 {
             return Err(within(ConfigError::new("scans", "must be at least 1")));
+        }
+        if self.scans > run_scans {
+            return Err(within(ConfigError::new(
+                "scans",
+                format!(
+                    "{} consecutive scans cannot be met in a run of {run_scans} scans",
+                    self.scans
+                ),
+            )));
         }
         if self.replicas == 0 {
             return Err(within(ConfigError::new("replicas", "must be at least 1")));
@@ -315,8 +336,36 @@ mod tests {
 
     #[test]
     fn bad_settings_name_their_field() {
-        let bad = |config: DeclarationConfig| config.validate(2).unwrap_err().to_string();
+        let bad = |config: DeclarationConfig| config.validate(2, 10).unwrap_err().to_string();
         let base = DeclarationConfig::paper();
+        // Rules no run can meet: a threshold a presence never passes, and more consecutive
+        // scans than the run has.
+        let never = bad(DeclarationConfig {
+            threshold: 1.0,
+            ..base
+        });
+        assert!(
+            never.starts_with("declaration.threshold: must be below 1"),
+            "{never}"
+        );
+        let long = bad(DeclarationConfig {
+            rule: Rule::Sustained,
+            scans: 11,
+            ..base
+        });
+        assert!(
+            long.starts_with(
+                "declaration.scans: 11 consecutive scans cannot be met in a run of 10"
+            ),
+            "{long}"
+        );
+        let fits = DeclarationConfig {
+            rule: Rule::Sustained,
+            scans: 10,
+            threshold: 0.999,
+            ..base
+        };
+        assert_eq!(fits.validate(2, 10), Ok(()));
         assert!(bad(DeclarationConfig {
             threshold: 1.5,
             ..base

@@ -343,7 +343,7 @@ impl Scenario {
             // Its errors already name `link.<field>`.
             link.validate(self.auvs.len())?;
         }
-        self.declaration.validate(self.auvs.len())?;
+        self.declaration.validate(self.auvs.len(), self.scans)?;
         let terrain = self.terrain();
         for (i, auv) in self.auvs.iter().enumerate() {
             let within = |e: ConfigError| e.within(&format!("auv[{i}]"));
