@@ -301,7 +301,7 @@ struct PointReport {
 }
 
 /// What the paired comparison of two strategies measures, per seed.
-const PAIRED_MEASURE: &str = "the scan of a declaration on the target (within report.on_target_radius_m, while present) under the scenario's rule; a run without one counts as scans + 1";
+const PAIRED_MEASURE: &str = "the scan of a declaration on the target (within report.on_target_radius_m, while present) under the scenario's rule; a run without one is censored: it counts as censored_at_scan (scans + 1), and a_censored, b_censored and censored_pairs say how many runs and pairs were";
 
 /// The most runs per strategy a sweep takes: more than any study on one machine needs,
 /// few enough that the list of runs fits in memory.
@@ -724,19 +724,33 @@ pub(crate) fn write_sweep(
     };
     let paired_of = |index: usize, j: usize| -> Vec<PairedComparison> {
         let scenario = &scenarios[index].1;
-        let measure = |strategy: Strategy| -> Vec<f64> {
+        // A run without a declaration on the target has no scan: the comparison counts it
+        // at scans + 1 (later than any) and says how many it so counted.
+        let censored_at = scenario.scans as f64 + 1.0;
+        let measure = |strategy: Strategy| -> Vec<Option<f64>> {
             runs_of(index, strategy, j, false)
                 .iter()
                 .map(|r| {
-                    correct_declaration_scan(r, scenario.report.on_target_radius_m, scenario.scans)
+                    let k = correct_declaration_scan(
+                        r,
+                        scenario.report.on_target_radius_m,
+                        scenario.scans,
+                    );
+                    (k < censored_at).then_some(k)
                 })
                 .collect()
         };
         let mut paired = Vec::new();
         for (i, &a) in plan.strategies.iter().enumerate() {
             for &b in &plan.strategies[i + 1..] {
-                let pairs: Vec<(f64, f64)> = measure(a).into_iter().zip(measure(b)).collect();
-                paired.push(stats::compare(a.name(), b.name(), &pairs, plan.first_seed));
+                let pairs: Vec<_> = measure(a).into_iter().zip(measure(b)).collect();
+                paired.push(stats::compare(
+                    a.name(),
+                    b.name(),
+                    &pairs,
+                    censored_at,
+                    plan.first_seed,
+                ));
             }
         }
         paired
@@ -1189,7 +1203,7 @@ fn sweep_table(report: &SweepReport, timing: &Timing) -> String {
             let fmt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:+.1}"));
             let _ = writeln!(
                 text,
-                "{:>12} - {:<12} median {:>6} ci95 [{}, {}]  a wins {:>3.0}%  b wins {:>3.0}%  wilcoxon p {:.3}",
+                "{:>12} - {:<12} median {:>6} ci95 [{}, {}]  a wins {:>3.0}%  b wins {:>3.0}%  wilcoxon p {:.3}  censored pairs {}/{}",
                 p.a,
                 p.b,
                 fmt(p.median_difference_scans),
@@ -1197,7 +1211,9 @@ fn sweep_table(report: &SweepReport, timing: &Timing) -> String {
                 fmt(p.ci95.map(|c| c[1])),
                 100.0 * p.a_wins_fraction,
                 100.0 * p.b_wins_fraction,
-                p.wilcoxon_p
+                p.wilcoxon_p,
+                p.censored_pairs,
+                p.seeds
             );
         }
     }

@@ -138,14 +138,34 @@ pub struct PairedComparison {
     pub b_wins_fraction: f64,
     /// The Wilcoxon signed-rank test's two-sided p-value.
     pub wilcoxon_p: f64,
+    /// A run with no scan to compare (no declaration on the target) counts as this scan,
+    /// the run's scans + 1: later than any. Its time is right-censored, so a difference
+    /// against it is a bound (the true one is at least as large) and two of them tie at 0.
+    pub censored_at_scan: f64,
+    /// Runs of `a`, and of `b`, counted at `censored_at_scan`.
+    pub a_censored: usize,
+    pub b_censored: usize,
+    /// Seeds where either run (or both) was censored: the pairs whose difference is not
+    /// measured but bounded.
+    pub censored_pairs: usize,
 }
 
 /// Bootstrap resamples of a paired comparison.
 pub const BOOTSTRAP_RESAMPLES: usize = 10_000;
 
-/// Compares `a`'s and `b`'s scans, one pair per seed (the same seed at the same index).
-pub fn compare(a: &str, b: &str, pairs: &[(f64, f64)], seed: u64) -> PairedComparison {
-    let differences: Vec<f64> = pairs.iter().map(|(x, y)| x - y).collect();
+/// Compares `a`'s and `b`'s scans, one pair per seed (the same seed at the same index); a
+/// run with none (`None`) counts as `censored_at_scan`, and is counted as censored.
+pub fn compare(
+    a: &str,
+    b: &str,
+    pairs: &[(Option<f64>, Option<f64>)],
+    censored_at_scan: f64,
+    seed: u64,
+) -> PairedComparison {
+    let at = |x: Option<f64>| x.unwrap_or(censored_at_scan);
+    let differences: Vec<f64> = pairs.iter().map(|&(x, y)| at(x) - at(y)).collect();
+    let count =
+        |f: &dyn Fn(&(Option<f64>, Option<f64>)) -> bool| pairs.iter().filter(|&p| f(p)).count();
     let n = differences.len().max(1) as f64;
     PairedComparison {
         a: a.to_string(),
@@ -157,6 +177,10 @@ pub fn compare(a: &str, b: &str, pairs: &[(f64, f64)], seed: u64) -> PairedCompa
         a_wins_fraction: differences.iter().filter(|d| **d < 0.0).count() as f64 / n,
         b_wins_fraction: differences.iter().filter(|d| **d > 0.0).count() as f64 / n,
         wilcoxon_p: wilcoxon_signed_rank(&differences),
+        censored_at_scan,
+        a_censored: count(&|p| p.0.is_none()),
+        b_censored: count(&|p| p.1.is_none()),
+        censored_pairs: count(&|p| p.0.is_none() || p.1.is_none()),
     }
 }
 
@@ -259,18 +283,40 @@ mod tests {
     #[test]
     fn a_comparison_counts_wins_and_signs_the_difference_a_minus_b() {
         let pairs = [
-            (10.0, 12.0),
-            (11.0, 11.0),
-            (9.0, 15.0),
-            (20.0, 14.0),
-            (8.0, 10.0),
+            (Some(10.0), Some(12.0)),
+            (Some(11.0), Some(11.0)),
+            (Some(9.0), Some(15.0)),
+            (Some(20.0), Some(14.0)),
+            (Some(8.0), Some(10.0)),
         ];
-        let c = compare("cnet", "cmnet", &pairs, 1);
+        let c = compare("cnet", "cmnet", &pairs, 101.0, 1);
         assert_eq!(c.median_difference_scans, Some(-2.0));
         assert_eq!((c.a_wins_fraction, c.b_wins_fraction), (0.6, 0.2));
         let [lo, hi] = c.ci95.unwrap();
         assert!(lo <= -2.0 && -2.0 <= hi);
-        assert_eq!(compare("a", "b", &pairs, 1), c.clone().with_names("a", "b"));
+        assert_eq!((c.a_censored, c.b_censored, c.censored_pairs), (0, 0, 0));
+        assert_eq!(
+            compare("a", "b", &pairs, 101.0, 1),
+            c.clone().with_names("a", "b")
+        );
+    }
+
+    /// A run with no declaration counts at the censoring scan, and the comparison says how
+    /// many runs and pairs were so counted: their differences are bounds, not measures.
+    #[test]
+    fn a_comparison_counts_its_censored_runs_and_pairs() {
+        let pairs = [
+            (Some(10.0), None),
+            (None, None),
+            (Some(9.0), Some(15.0)),
+            (None, Some(14.0)),
+        ];
+        let c = compare("a", "b", &pairs, 21.0, 1);
+        assert_eq!(c.censored_at_scan, 21.0);
+        assert_eq!((c.a_censored, c.b_censored, c.censored_pairs), (2, 2, 3));
+        // Differences -11, 0, -6, +7: the censored ones as if at scan 21.
+        assert_eq!(c.median_difference_scans, Some(-3.0));
+        assert_eq!((c.a_wins_fraction, c.b_wins_fraction), (0.5, 0.25));
     }
 
     impl PairedComparison {
