@@ -234,11 +234,55 @@ fn undecodable_and_repeated_frames_are_counted_and_the_run_completes() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A line from the modem that its driver throws away (a `$CARXD` whose checksum does not
+/// match: the emulator garbles the next two frames AUV 1's Micro-Modem hears) is counted
+/// in the run's `modem.csv`, not only seen as a frame sent and never delivered.
+#[test]
+fn lines_the_driver_drops_reach_modem_csv() {
+    let dir = scratch("garble");
+    let scans = 6;
+    let out = dir.join("launch");
+    launch(
+        &out,
+        scans,
+        &[],
+        &[
+            "--modem",
+            "whoi",
+            "--slot-ms",
+            "100",
+            "--modem-fault",
+            "1:garble:2",
+        ],
+    );
+    let text = read(&out, "modem.csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let rows: Vec<std::collections::BTreeMap<&str, u64>> = lines
+        .map(|line| {
+            let values = line.split(',').map(|v| v.parse().unwrap());
+            header.iter().copied().zip(values).collect()
+        })
+        .collect();
+    assert_eq!(rows.len(), 3, "{text}");
+    for (auv, row) in rows.iter().enumerate() {
+        assert_eq!(row["auv"], auv as u64);
+        assert!(row["connects"] >= 1, "{text}");
+        let garbled = if auv == 1 { 2 } else { 0 };
+        assert_eq!(row["bad_checksum"], garbled, "AUV {auv}: {text}");
+    }
+    let l = links(&out);
+    let into_1 = |column: &str| l[&(0, 1)][column] + l[&(2, 1)][column];
+    assert_eq!(into_1("delivered") + into_1("late"), 2 * scans - 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Modems that refuse sends: AUV 0's answers its next two sends with an error
 /// (EvoLogics `ERROR`, WHOI `$CAERR`), AUV 1's its next one as busy (EvoLogics `BUSY`; a
 /// busy Micro-Modem says nothing, and its host writes the command again), both after
 /// taking their settings at start. The run completes; each refused frame is counted
-/// failed on every link of its sender, and nothing else is lost.
+/// failed on every link of its sender, and nothing else is lost (a frame resent too late
+/// for its receiver is dropped there, counted late).
 #[test]
 fn sends_refused_with_error_or_busy_are_counted_failed_and_the_run_completes() {
     let dir = scratch("refused");
@@ -272,7 +316,13 @@ fn sends_refused_with_error_or_busy_are_counted_failed_and_the_run_completes() {
             let failed = refused[*from as usize];
             assert_eq!(row["failed"], failed, "{protocol} {from}->{to}");
             assert_eq!(row["sent"], scans - failed, "{protocol} {from}->{to}");
-            assert_eq!(row["delivered"], row["sent"], "{protocol} {from}->{to}");
+            // A frame a resend made later than its receiver's next report is dropped at
+            // the receiving bridge as late (replay depth 0), not lost.
+            assert_eq!(
+                row["delivered"] + row["late"],
+                row["sent"],
+                "{protocol} {from}->{to}"
+            );
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -296,7 +346,9 @@ fn reported(log: &str, name: &str) -> u64 {
 /// Frames later than their scan with no replay: the scenario has no `link.acoustic`, so
 /// the AUVs' replay depth is 0, and with 1 s TDMA slots against a 600 ms update deadline
 /// (half the 1.2 s scan deadline) AUVs 1 and 2's frames come after their scan was fused.
-/// Each AUV refuses them and counts them; none is folded in; the run completes.
+/// None is folded in; the run completes. A frame of a scan before the receiving AUV's
+/// latest report is dropped at its bridge (`late` in links.csv); one of the scan the AUV
+/// has just fused reaches the AUV, which refuses it (`late_refused`).
 #[test]
 fn late_frames_with_no_replay_depth_are_refused_and_counted() {
     let dir = scratch("late");
@@ -321,6 +373,14 @@ fn late_frames_with_no_replay_depth_are_refused_and_counted() {
     );
     let l = links(&out);
     let mut refused = 0;
+    let mut dropped = 0;
+    for ((from, to), row) in &l {
+        assert!(
+            row["delivered"] + row["late"] <= row["sent"],
+            "{from}->{to}: {row:?}"
+        );
+        dropped += row["late"];
+    }
     for auv in 0..3u32 {
         let log = read(&out.join("logs"), &format!("auv-{auv}.log"));
         assert_eq!(
@@ -336,10 +396,14 @@ fn late_frames_with_no_replay_depth_are_refused_and_counted() {
         assert!(late <= delivered, "AUV {auv}: {late} late of {delivered}");
         refused += late;
     }
-    eprintln!("late frames refused: {refused}");
+    eprintln!("late frames dropped at the bridges: {dropped}, refused by the AUVs: {refused}");
     assert!(
-        refused >= scans,
+        dropped + refused >= scans,
         "AUV 2's frames, 2 s after its report, are all late"
+    );
+    assert!(
+        dropped > 0,
+        "AUV 2's frames come after the next report: dropped at the bridge"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

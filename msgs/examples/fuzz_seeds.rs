@@ -70,6 +70,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         (NodeName::auv(1), Snapshot::default().into()),
         (NodeName::source(), RunEnd::default().into()),
         (NodeName::channel(), LinkClosed::default().into()),
+        (
+            NodeName::modem(1),
+            ModemStats {
+                auv: 1,
+                peers: vec![ModemPeerCounts {
+                    peer: 0,
+                    sent: 7,
+                    received: 6,
+                    late: 1,
+                    ..Default::default()
+                }],
+                driver: ModemDriverCounts {
+                    connects: 1,
+                    bad_checksum: 2,
+                    ..Default::default()
+                },
+            }
+            .into(),
+        ),
     ];
     let wire = root.join("wire");
     std::fs::create_dir_all(&wire)?;

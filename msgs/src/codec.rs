@@ -31,7 +31,7 @@ use crate::types::{
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
-pub const SCHEMA_VERSION: u16 = 4;
+pub const SCHEMA_VERSION: u16 = 5;
 
 /// The largest message, in bytes, that is encoded or decoded: 512 KiB. The largest
 /// legitimate message is a [`LinkStats`] of [`MAX_LINKS`] links with every counter at

@@ -25,7 +25,8 @@ pub use keys::{KeyError, Pattern, Topic};
 pub use names::{NameError, NodeName, RunId};
 pub use types::{
     AuvMisses, BlockCounts, Body, Contact, ContactReport, Contacts, Envelope, FilterState,
-    FilterSummary, FusedScan, Header, LinkClosed, LinkCounts, LinkStats, Message, ModemPeerCounts,
-    ModemStats, MsgKind, Nav, NavFix, Ping, Plan, Pose, Position, ReceiverData, Rejoin, RejoinFrom,
-    Replica, ReportId, RunEnd, Snapshot, TargetContact, Truth,
+    FilterSummary, FusedScan, Header, LinkClosed, LinkCounts, LinkStats, Message,
+    ModemDriverCounts, ModemPeerCounts, ModemStats, MsgKind, Nav, NavFix, Ping, Plan, Pose,
+    Position, ReceiverData, Rejoin, RejoinFrom, Replica, ReportId, RunEnd, Snapshot, TargetContact,
+    Truth,
 };

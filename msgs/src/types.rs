@@ -222,16 +222,50 @@ pub struct ModemPeerCounts {
     pub received: u64,
     pub duplicate: u64,
     pub undecodable: u64,
+    /// The peer's frames of scans its AUV would refuse, older than its replay depth,
+    /// dropped at the bridge.
+    pub late: u64,
     /// Contacts left out of the frames sent to the peer, the frame holding no more.
     pub cut_contacts: u64,
 }
 
-/// A modem bridge's counts per peer (bridge of `auv` -> recorder).
+/// What a bridge's modem driver saw on its line, whatever the peer: the faults of the
+/// link to the modem itself (not of the acoustic links), cumulative since the start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ModemDriverCounts {
+    /// Times the bridge (re)connected to its modem, and lost it.
+    pub connects: u64,
+    pub link_lost: u64,
+    /// Sends ended with no modem connected.
+    pub not_connected: u64,
+    /// Sends the modem never answered, refused (`ERROR`, `$CAERR`) or was busy for.
+    pub timed_out: u64,
+    pub rejected_error: u64,
+    pub rejected_busy: u64,
+    /// Commands written again because the modem did not echo them (WHOI).
+    pub resends: u64,
+    /// Errors the modem reported on its own, and its reboots.
+    pub modem_errors: u64,
+    pub reboots: u64,
+    /// Frames the modem heard but could not decode, and packets that never came whole.
+    pub bad_crc: u64,
+    pub packet_timeouts: u64,
+    /// Lines from the modem with a bad checksum (WHOI), bytes that are no message, messages
+    /// that do not parse, lines longer than any message, replies to nothing.
+    pub bad_checksum: u64,
+    pub garbage: u64,
+    pub malformed: u64,
+    pub overlong: u64,
+    pub unexpected: u64,
+}
+
+/// A modem bridge's counts per peer and its driver's (bridge of `auv` -> recorder).
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct ModemStats {
     pub auv: u32,
     #[serde(with = "bounded::modem_peers")]
     pub peers: Vec<ModemPeerCounts>,
+    pub driver: ModemDriverCounts,
 }
 
 /// One AUV's missed scans.

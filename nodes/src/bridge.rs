@@ -10,9 +10,12 @@
 //! gone is reconnected by `auvnet_modem::Modem` with backoff, its sends ending
 //! `NotConnected` meanwhile, and the AUV goes on as under loss.
 //!
-//! Its window: frames of scans from `depth + SCAN_SLACK` before its AUV's latest scan to
-//! `SCAN_SLACK` after it, one per peer and scan, so it remembers at most
-//! `(depth + 2 SCAN_SLACK + 1) x peers` frames, and queues at most `SCAN_SLACK` reports.
+//! Its window: frames of scans from `depth` before its AUV's latest scan to `SCAN_SLACK`
+//! after it, one per peer and scan, so it remembers at most `(depth + SCAN_SLACK + 1) x
+//! peers` frames, and queues at most `SCAN_SLACK` reports. `depth` is the AUV's replay
+//! depth: its AUV has taken its own report of the latest scan, so it is fusing that scan or
+//! a later one, and refuses a frame more than `depth` scans older; such a frame is dropped
+//! here and counted `late`, not published for the AUV to refuse.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::{Duration, Instant};
@@ -22,21 +25,10 @@ use auvnet_science::agent::ContactReport;
 use crate::admission::{Reason, SCAN_SLACK};
 use crate::frame::CompactFrame;
 
-/// One peer's counts, as `auvnet_msgs::ModemPeerCounts` carries them.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct PeerCounts {
-    /// Frames of its AUV's reports on the water (broadcast: every peer's count).
-    pub sent: u64,
-    pub acknowledged: u64,
-    /// Frames the modem did not send or the peer did not acknowledge.
-    pub failed: u64,
-    /// The peer's frames decoded and published, once each.
-    pub received: u64,
-    pub duplicate: u64,
-    pub undecodable: u64,
-    /// Contacts left out of the frames to this peer.
-    pub cut_contacts: u64,
-}
+/// One peer's counts: the wire's, so that what the bridge counts is what the recorder gets.
+/// `sent`, `acknowledged`, `failed` and `cut_contacts` are of its AUV's frames (broadcast:
+/// every peer's count); `received`, `duplicate`, `undecodable` and `late` of the peer's.
+pub use auvnet_msgs::ModemPeerCounts as PeerCounts;
 
 /// What became of one send, as the bridge counts it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,14 +68,15 @@ pub struct Bridge {
     pub unframed: u64,
     /// Reports dropped because SCAN_SLACK were already waiting for their slots.
     pub overflowed: u64,
-    /// Frames from an address that is no peer's, or outside the window.
+    /// Frames from an address that is no peer's, or of scans too far ahead.
     pub strangers: u64,
     pub out_of_window: u64,
 }
 
 impl Bridge {
     /// The bridge of AUV `own` in `fleet`, sending `slot` after each report (its TDMA
-    /// slot after the ping), taking frames up to `depth` scans old.
+    /// slot after the ping), taking frames up to `depth` scans old (its AUV's replay
+    /// depth).
     pub fn new(
         own: u32,
         fleet: impl IntoIterator<Item = u32>,
@@ -94,7 +87,16 @@ impl Bridge {
         let peers: BTreeSet<u32> = fleet.into_iter().filter(|&a| a != own).collect();
         Self {
             own,
-            counts: peers.iter().map(|&p| (p, PeerCounts::default())).collect(),
+            counts: peers
+                .iter()
+                .map(|&peer| {
+                    let counts = PeerCounts {
+                        peer,
+                        ..Default::default()
+                    };
+                    (peer, counts)
+                })
+                .collect(),
             peers,
             frame,
             slot,
@@ -135,8 +137,7 @@ impl Bridge {
             self.overflowed += 1;
         }
         self.queued.push_back((now + self.slot, report));
-        let oldest = self.latest.saturating_sub(self.depth + SCAN_SLACK);
-        self.heard = self.heard.split_off(&(oldest, 0));
+        self.heard = self.heard.split_off(&(self.oldest(), 0));
         Ok(())
     }
 
@@ -199,6 +200,7 @@ impl Bridge {
             self.strangers += 1;
             return None;
         };
+        let (oldest, newest) = (self.oldest(), self.latest.saturating_add(SCAN_SLACK));
         let counts = self.counts.get_mut(&peer).expect("every peer has counts");
         let report = match self.frame.decode(payload, self.latest) {
             Ok(report) if report.auv == peer => report,
@@ -219,8 +221,11 @@ impl Bridge {
                 return None;
             }
         };
-        let oldest = self.latest.saturating_sub(self.depth + SCAN_SLACK);
-        if report.scan < oldest || report.scan > self.latest.saturating_add(SCAN_SLACK) {
+        if report.scan < oldest {
+            counts.late += 1;
+            return None;
+        }
+        if report.scan > newest {
             self.out_of_window += 1;
             return None;
         }
@@ -230,6 +235,11 @@ impl Bridge {
         }
         counts.received += 1;
         Some(report)
+    }
+
+    /// The oldest scan its AUV may still fold in: `depth` before the latest it reported.
+    fn oldest(&self) -> u64 {
+        self.latest.saturating_sub(self.depth)
     }
 
     pub fn counts(&self) -> &BTreeMap<u32, PeerCounts> {
@@ -243,7 +253,7 @@ impl Bridge {
 
     /// The most [`Bridge::held`] can be.
     pub fn capacity(&self) -> usize {
-        let scans = (self.depth + 2 * SCAN_SLACK + 1) as usize;
+        let scans = (self.depth + SCAN_SLACK + 1) as usize;
         scans * self.peers.len() + SCAN_SLACK as usize
     }
 }
@@ -279,7 +289,8 @@ pub fn tdma_slot(
 /// `links.csv` of a run over modems, from every bridge's latest counts: one row per
 /// directed link, `from,to,sent,delivered` as with the channel (sent by `from`'s bridge,
 /// received and published by `to`'s), then `acknowledged,failed` (of `from`'s sends) and
-/// `duplicate,undecodable` (of `to`'s receptions) and `cut_contacts` (of `from`'s frames).
+/// `duplicate,undecodable,late` (of `to`'s receptions) and `cut_contacts` (of `from`'s
+/// frames).
 pub fn modem_links_csv(fleet: u32, stats: &BTreeMap<u32, auvnet_msgs::ModemStats>) -> String {
     use std::fmt::Write as _;
     let counts = |bridge: u32, peer: u32| {
@@ -290,23 +301,61 @@ pub fn modem_links_csv(fleet: u32, stats: &BTreeMap<u32, auvnet_msgs::ModemStats
             .unwrap_or_default()
     };
     let mut csv = String::from(
-        "from,to,sent,delivered,acknowledged,failed,duplicate,undecodable,cut_contacts\n",
+        "from,to,sent,delivered,acknowledged,failed,duplicate,undecodable,late,cut_contacts\n",
     );
     for from in 0..fleet {
         for to in (0..fleet).filter(|&to| to != from) {
             let (tx, rx) = (counts(from, to), counts(to, from));
             let _ = writeln!(
                 csv,
-                "{from},{to},{},{},{},{},{},{},{}",
+                "{from},{to},{},{},{},{},{},{},{},{}",
                 tx.sent,
                 rx.received,
                 tx.acknowledged,
                 tx.failed,
                 rx.duplicate,
                 rx.undecodable,
+                rx.late,
                 tx.cut_contacts
             );
         }
+    }
+    csv
+}
+
+/// The header of `modem.csv`: one row per bridge, its modem driver's counts
+/// ([`auvnet_msgs::ModemDriverCounts`]), the faults of the line to its modem.
+pub const MODEM_CSV_HEADER: &str = "auv,connects,link_lost,not_connected,timed_out,\
+rejected_error,rejected_busy,resends,modem_errors,reboots,bad_crc,packet_timeouts,\
+bad_checksum,garbage,malformed,overlong,unexpected";
+
+/// `modem.csv` of a run over modems, from every bridge's latest counts (zeros for a bridge
+/// never heard from).
+pub fn modem_driver_csv(fleet: u32, stats: &BTreeMap<u32, auvnet_msgs::ModemStats>) -> String {
+    use std::fmt::Write as _;
+    let mut csv = format!("{MODEM_CSV_HEADER}\n");
+    for auv in 0..fleet {
+        let d = stats.get(&auv).map(|s| s.driver).unwrap_or_default();
+        let _ = writeln!(
+            csv,
+            "{auv},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            d.connects,
+            d.link_lost,
+            d.not_connected,
+            d.timed_out,
+            d.rejected_error,
+            d.rejected_busy,
+            d.resends,
+            d.modem_errors,
+            d.reboots,
+            d.bad_crc,
+            d.packet_timeouts,
+            d.bad_checksum,
+            d.garbage,
+            d.malformed,
+            d.overlong,
+            d.unexpected
+        );
     }
     csv
 }
@@ -431,6 +480,7 @@ mod tests {
             sent,
             received,
             undecodable,
+            late: undecodable * 2,
             cut_contacts: sent * 2,
             ..Default::default()
         };
@@ -440,6 +490,14 @@ mod tests {
                 auvnet_msgs::ModemStats {
                     auv: 0,
                     peers: vec![peer(1, 10, 7, 1)],
+                    driver: auvnet_msgs::ModemDriverCounts {
+                        connects: 2,
+                        bad_checksum: 5,
+                        resends: 3,
+                        overlong: 1,
+                        garbage: 4,
+                        ..Default::default()
+                    },
                 },
             ),
             (
@@ -447,6 +505,7 @@ mod tests {
                 auvnet_msgs::ModemStats {
                     auv: 1,
                     peers: vec![peer(0, 9, 6, 0)],
+                    driver: Default::default(),
                 },
             ),
         ]
@@ -454,10 +513,46 @@ mod tests {
         .collect();
         let csv = modem_links_csv(2, &stats);
         let rows: Vec<&str> = csv.lines().collect();
-        assert_eq!(rows[1], "0,1,10,6,0,0,0,0,20");
-        assert_eq!(rows[2], "1,0,9,7,0,0,0,1,18");
+        assert_eq!(rows[1], "0,1,10,6,0,0,0,0,0,20");
+        assert_eq!(rows[2], "1,0,9,7,0,0,0,1,2,18");
         // A bridge never heard from: zeros, not a missing row.
         assert_eq!(modem_links_csv(3, &stats).lines().count(), 7);
+        // The drivers' counts, one row per bridge.
+        let modem = modem_driver_csv(3, &stats);
+        let rows: Vec<&str> = modem.lines().collect();
+        assert_eq!(rows[0], MODEM_CSV_HEADER);
+        assert_eq!(rows[1], "0,2,0,0,0,0,0,3,0,0,0,0,5,4,0,1,0");
+        assert_eq!(rows[2], "1,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0");
+        assert_eq!(rows.len(), 4);
+    }
+
+    /// With replay depth 0 (a modem run with no `link.acoustic`) its AUV refuses any frame
+    /// of a scan before its latest report's: the bridge drops it and counts it `late`.
+    /// With depth 3 the same frame is published, for the AUV to fold in.
+    #[test]
+    fn frames_older_than_the_auvs_replay_depth_are_dropped_and_counted_late() {
+        let t = Instant::now();
+        let mut sender = bridge(0);
+        let mut frames = Vec::new();
+        for scan in 1..=4 {
+            sender.on_report(report(0, scan, 1), t).unwrap();
+            frames.push(sender.poll(t + SLOT).remove(0).frame);
+        }
+        for (depth, published) in [(0, vec![4]), (3, vec![1, 2, 3, 4])] {
+            let mut b = Bridge::new(2, 0..3, frame(), SLOT, depth);
+            for scan in 1..=4 {
+                b.on_report(report(2, scan, 0), t).unwrap();
+            }
+            let got: Vec<u64> = frames
+                .iter()
+                .filter_map(|f| b.on_frame(1, f))
+                .map(|r| r.scan)
+                .collect();
+            assert_eq!(got, published, "depth {depth}");
+            let c = b.counts()[&0];
+            assert_eq!(c.late, 4 - published.len() as u64, "depth {depth}");
+            assert_eq!((c.received, b.out_of_window), (published.len() as u64, 0));
+        }
     }
 
     #[test]

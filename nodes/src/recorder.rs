@@ -283,6 +283,15 @@ pub async fn run(
             }
         };
         write_outputs(&config, &recording, &csv, &report.rejoins)?;
+        if node.modem {
+            // The faults of each bridge's line to its modem (not of the acoustic links,
+            // which links.csv counts): checksums, garbage, overlong lines, resends.
+            let path = config.out.join("modem.csv");
+            auvnet_report::write_file(
+                &path,
+                &crate::bridge::modem_driver_csv(fleet, &modem_stats),
+            )?;
+        }
         report.complete = true;
         if report.missing.is_empty() {
             tracing::info!(scans = report.scans, out = %config.out.display(), "records written");

@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use auvnet_modem::{
-    Destination, Device, DriverConfig, DriverEvent, Modem, OutgoingFrame, Protocol, Reconnect,
-    SendFate,
+    Counters, Destination, Device, DriverConfig, DriverEvent, Modem, OutgoingFrame, Protocol,
+    Reconnect, SendFate,
 };
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Topic};
 use tokio::sync::watch;
@@ -99,6 +99,8 @@ impl BridgeConfig {
 #[derive(Debug, Clone, Default)]
 pub struct BridgeReport {
     pub counts: BTreeMap<u32, PeerCounts>,
+    /// Its modem driver's counts (the line to the modem: checksums, garbage, resends, ...).
+    pub driver: wire::ModemDriverCounts,
     pub unframed: u64,
     pub strangers: u64,
     pub out_of_window: u64,
@@ -107,23 +109,33 @@ pub struct BridgeReport {
     pub overflowed: u64,
 }
 
-fn stats(auv: u32, bridge: &Bridge) -> wire::ModemStats {
+/// The driver's counts the recorder gets, from the runner's status.
+fn driver_counts(c: &Counters) -> wire::ModemDriverCounts {
+    wire::ModemDriverCounts {
+        connects: c.connects,
+        link_lost: c.link_lost,
+        not_connected: c.not_connected,
+        timed_out: c.timed_out,
+        rejected_error: c.rejected_error,
+        rejected_busy: c.rejected_busy,
+        resends: c.resends,
+        modem_errors: c.modem_errors,
+        reboots: c.reboots,
+        bad_crc: c.bad_crc,
+        packet_timeouts: c.packet_timeouts,
+        bad_checksum: c.bad_checksum,
+        garbage: c.garbage,
+        malformed: c.malformed,
+        overlong: c.overlong,
+        unexpected: c.unexpected,
+    }
+}
+
+fn stats(auv: u32, bridge: &Bridge, modem: &Modem) -> wire::ModemStats {
     wire::ModemStats {
         auv,
-        peers: bridge
-            .counts()
-            .iter()
-            .map(|(&peer, c)| wire::ModemPeerCounts {
-                peer,
-                sent: c.sent,
-                acknowledged: c.acknowledged,
-                failed: c.failed,
-                received: c.received,
-                duplicate: c.duplicate,
-                undecodable: c.undecodable,
-                cut_contacts: c.cut_contacts,
-            })
-            .collect(),
+        peers: bridge.counts().values().copied().collect(),
+        driver: driver_counts(&modem.status().counters),
     }
 }
 
@@ -162,7 +174,9 @@ pub async fn run(
         offset_ms = config.offset.as_millis() as u64,
         "modem bridge"
     );
-    let depth = node.mission()?.link.out_of_sequence_depth;
+    // Its AUV's replay depth (0 without `link.acoustic`), so that the bridge drops what the
+    // AUV would refuse.
+    let depth = node.mission()?.link.replay_depth();
     let mut bridge = Bridge::new(id, node.fleet(), frame, config.offset, depth);
     let keys = [Topic::Report { auv: id }.key(&node.run)];
     let mut inbound = Inbound::declare(&session, &node.run, &keys, &me, &node.members()).await?;
@@ -170,6 +184,11 @@ pub async fn run(
     let mut members = Membership::new(node.members());
     let mut intake = Intake::new(node);
     let mut modem_open = true;
+    // The driver's counts change without an event (a garbled line, a resend): the recorder
+    // gets them when they do, not only with the next frame.
+    let mut status = modem.status_watch();
+    let mut status_open = true;
+    let mut driver_published = wire::ModemDriverCounts::default();
     loop {
         if members.complete() && !members.is_alive(&NodeName::recorder()) {
             break;
@@ -216,6 +235,13 @@ pub async fn run(
                 Some(DriverEvent::Connected) => tracing::info!("modem connected"),
                 Some(_) => {}
             },
+            seen = status.changed(), if status_open => match seen {
+                Ok(()) => {
+                    let driver = driver_counts(&status.borrow_and_update().counters);
+                    changed = driver != driver_published;
+                }
+                Err(_) => status_open = false,
+            },
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Report { auv }, bytes }) => {
@@ -244,14 +270,17 @@ pub async fn run(
         }
         if changed && members.complete() {
             // Cumulative, so the latest one the recorder has is all it needs.
-            out.put(&Topic::ModemStats { auv: id }, 0, stats(id, &bridge))
-                .await?;
+            let stats = stats(id, &bridge, &modem);
+            driver_published = stats.driver;
+            out.put(&Topic::ModemStats { auv: id }, 0, stats).await?;
         }
     }
+    let driver = driver_counts(&modem.status().counters);
     modem.shutdown().await;
     inbound.add_door_counts(&mut intake);
     Ok(BridgeReport {
         counts: bridge.counts().clone(),
+        driver,
         unframed: bridge.unframed,
         strangers: bridge.strangers,
         out_of_window: bridge.out_of_window,
