@@ -164,8 +164,6 @@ pub fn compare(
 ) -> PairedComparison {
     let at = |x: Option<f64>| x.unwrap_or(censored_at_scan);
     let differences: Vec<f64> = pairs.iter().map(|&(x, y)| at(x) - at(y)).collect();
-    let count =
-        |f: &dyn Fn(&(Option<f64>, Option<f64>)) -> bool| pairs.iter().filter(|&p| f(p)).count();
     let n = differences.len().max(1) as f64;
     PairedComparison {
         a: a.to_string(),
@@ -178,9 +176,12 @@ pub fn compare(
         b_wins_fraction: differences.iter().filter(|d| **d > 0.0).count() as f64 / n,
         wilcoxon_p: wilcoxon_signed_rank(&differences),
         censored_at_scan,
-        a_censored: count(&|p| p.0.is_none()),
-        b_censored: count(&|p| p.1.is_none()),
-        censored_pairs: count(&|p| p.0.is_none() || p.1.is_none()),
+        a_censored: pairs.iter().filter(|(x, _)| x.is_none()).count(),
+        b_censored: pairs.iter().filter(|(_, y)| y.is_none()).count(),
+        censored_pairs: pairs
+            .iter()
+            .filter(|(x, y)| x.is_none() || y.is_none())
+            .count(),
     }
 }
 
