@@ -317,6 +317,15 @@ fn absurd_scenario_values_are_refused_naming_their_field() {
         ),
         (vec!["--set", "area.x_max_m=1e300"], "area.x_max_m"),
         (vec!["--set", "area.y_max_m=1e9"], "area.y_max_m"),
+        // Declaration rules no run can meet.
+        (
+            vec!["--set", "declaration.threshold=1.0"],
+            "declaration.threshold",
+        ),
+        (
+            vec!["--set", "scans=5", "--set", "declaration.scans=6"],
+            "declaration.scans",
+        ),
     ] {
         let output = auvnet()
             .arg("run")
@@ -527,4 +536,34 @@ fn bench_modem_reports_every_driver_and_a_sweep_takes_the_compact_frame() {
     assert!(status.success());
     assert!(out.join("sweep.json").is_file());
     let _ = std::fs::remove_dir_all(&out);
+}
+
+/// Flags that contradict each other are refused at start, naming the one at fault, before
+/// anything runs or is written.
+#[test]
+fn contradictory_flags_are_refused_naming_them() {
+    let out = scratch("contradictory");
+    for (args, says) in [
+        (
+            vec!["sweep", "--runs", "1", "--strategies", "cnet,cmnet,cmnet"],
+            "--strategies: cmnet is given twice (at positions 2 and 3)",
+        ),
+        (
+            vec!["launch", "--modem", "udp", "--modem-fault", "0:error:1"],
+            "--modem-fault 0:error:1: --modem udp has no emulator",
+        ),
+    ] {
+        let output = auvnet()
+            .arg(args[0])
+            .arg(scenario())
+            .args(&args[1..])
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} was accepted");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
 }
