@@ -13,8 +13,10 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use auvnet_science::acoustics::{
     AcousticModel, AdiabaticModes, BottomConfig, DepthAlongRange, EnvironmentConfig, FluxModel,
-    PekerisModes, ProfileModes, PropagationKind, SonarConfig, SoundSpeedPoint, Waveguide,
+    LegReference, PekerisModes, ProfileModes, PropagationKind, SonarConfig, SoundSpeedPoint,
+    Waveguide, DEPTH_CLASS_STEP_M,
 };
+use auvnet_science::terrain::Bathymetry;
 use auvnet_science::{Area, ArrayKind, ConfigError, DetectionModel, Receiver, State, Vec2};
 use clap::{Args, ValueEnum};
 use plotters::prelude::*;
@@ -452,6 +454,9 @@ pub struct PdWorkload {
     pub receivers_m: Vec<[f64; 2]>,
     pub environment: EnvironmentConfig,
     pub sonar: SonarConfig,
+    /// The scenario's `[bathymetry]` grid: with `propagation = "modes"` both legs follow it.
+    #[serde(default)]
+    pub bathymetry: Option<Bathymetry>,
 }
 
 #[derive(Debug, Args)]
@@ -475,6 +480,42 @@ pub struct BenchPdArgs {
     /// Timed runs; the median is reported.
     #[arg(long, default_value_t = 5)]
     pub repeat: usize,
+    /// Spacing of the depth classes of the bathymetric tables, m (the scenarios use the
+    /// built-in default).
+    #[arg(long, value_name = "M", default_value_t = DEPTH_CLASS_STEP_M)]
+    pub depth_class_m: f64,
+    /// Random targets (uniform over the area) at which, for every receiver, the
+    /// bathymetric tables are compared with the exact per-leg evaluation (a few local-mode
+    /// solves each: slow).
+    #[arg(long, default_value_t = 40)]
+    pub reference_targets: usize,
+}
+
+/// The bathymetric tables against the exact per-leg evaluation (adiabatic modes along
+/// the grid's depth under each leg).
+#[derive(Debug, Serialize)]
+pub struct PdBathymetryReport {
+    pub depth_class_m: f64,
+    pub classes: usize,
+    /// Trapped modes in the shallowest and the deepest class.
+    pub modes_shallowest: usize,
+    pub modes_deepest: usize,
+    pub table_entries: usize,
+    pub reference_targets: usize,
+    /// Legs compared (source legs and receiver legs).
+    pub reference_legs: usize,
+    pub reference_solves: usize,
+    pub reference_ms: f64,
+    /// |P_D(tables) - P_D(exact legs)| over the targets and receivers.
+    pub max_abs_error: f64,
+    pub mean_abs_error: f64,
+    /// |TL(tables) - TL(exact leg)|, dB, over every leg compared.
+    pub max_leg_error_db: f64,
+    pub mean_leg_error_db: f64,
+    /// What ignoring the grid costs: |P_D(range-only at the source's depth) - P_D(exact
+    /// legs)| at the same points.
+    pub range_only_max_abs_error: f64,
+    pub range_only_mean_abs_error: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -506,6 +547,10 @@ pub struct PdBenchReport {
     pub table_step_m: f64,
     pub table_max_range_m: f64,
     pub table_build_ms: f64,
+    /// With a bathymetry grid and modes: the legs along it (the timed loop and the
+    /// grid above then use them; the grid's "exact" is the range-only exact path).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bathymetry: Option<PdBathymetryReport>,
 }
 
 fn load_workload(path: Option<&Path>) -> Result<PdWorkload> {
@@ -533,8 +578,19 @@ pub fn benchmark_pd(args: &BenchPdArgs) -> Result<PdBenchReport> {
     let source = Vec2::new(workload.source_m[0], workload.source_m[1]);
 
     let started = Instant::now();
-    let model = AcousticModel::for_area(&workload.environment, &workload.sonar, &area)?;
+    let model = AcousticModel::for_scenario(
+        &workload.environment,
+        &workload.sonar,
+        &area,
+        workload.bathymetry.as_ref(),
+        source,
+        args.depth_class_m,
+    )?;
     let table_build_ms = started.elapsed().as_secs_f64() * 1e3;
+    let bathymetry = match (&workload.bathymetry, model.bathymetric()) {
+        (Some(grid), Some(_)) => Some(bathymetric_accuracy(&workload, grid, &model, args, source)?),
+        _ => None,
+    };
 
     // Accuracy: the tabulated path against the exact one over a grid per receiver.
     let (mut worst, mut total, mut points, mut detectable) = (0.0f64, 0.0, 0usize, 0usize);
@@ -542,7 +598,11 @@ pub fn benchmark_pd(args: &BenchPdArgs) -> Result<PdBenchReport> {
         let receiver = receiver_at(Vec2::new(rx[0], rx[1]), 0.0);
         for (x, y) in grid_points(&area, args.grid, args.grid) {
             let target = State::new(x, 0.0, y, 0.0);
-            let fast = model.detection_probability(&target, &receiver, source);
+            // The range-only table against its exact path (the bathymetric legs are
+            // measured against theirs below).
+            let fast = model
+                .tabulated()
+                .detection_probability(&target, &receiver, source);
             let exact = model
                 .exact()
                 .detection_probability(&target, &receiver, source);
@@ -616,6 +676,92 @@ pub fn benchmark_pd(args: &BenchPdArgs) -> Result<PdBenchReport> {
         table_step_m: model.tabulated().step_m(),
         table_max_range_m: model.tabulated().max_range_m(),
         table_build_ms,
+        bathymetry,
+    })
+}
+
+/// The bathymetric tables of `model` against [`LegReference`] at random targets.
+fn bathymetric_accuracy(
+    workload: &PdWorkload,
+    grid: &Bathymetry,
+    model: &AcousticModel,
+    args: &BenchPdArgs,
+    source: Vec2,
+) -> Result<PdBathymetryReport> {
+    let legs = model
+        .bathymetric()
+        .expect("called with a bathymetric model");
+    let sonar = &workload.sonar;
+    let depth = |d: Option<f64>| d.unwrap_or_default();
+    let (zs, zr, zt) = (
+        depth(sonar.source_depth_m),
+        depth(sonar.receiver_depth_m),
+        depth(sonar.target_depth_m),
+    );
+    let exact = model.exact();
+    let mut reference = LegReference::new(
+        &workload.environment.sound_speed_profile,
+        workload.environment.bottom,
+        sonar.frequency_hz,
+        exact.waveguide().absorption_db_per_m,
+        grid,
+    );
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(args.seed.wrapping_add(0x5eed));
+    let started = Instant::now();
+    let (mut worst, mut total, mut worst_flat, mut total_flat) = (0.0f64, 0.0, 0.0f64, 0.0);
+    let (mut leg_worst, mut leg_total, mut leg_count, mut points) = (0.0f64, 0.0, 0usize, 0usize);
+    let db = |a: f64, b: f64| (10.0 * (a / b).log10()).abs();
+    for _ in 0..args.reference_targets {
+        let target = workload.area.sample_uniform(&mut rng);
+        let state = State::new(target.x, 0.0, target.y, 0.0);
+        let source_leg = reference.scaled_intensity(source, zs, target, zt)?;
+        for rx in &workload.receivers_m {
+            let receiver = Vec2::new(rx[0], rx[1]);
+            let receiver_leg = reference.scaled_intensity(receiver, zr, target, zt)?;
+            let (r1, r2) = ((target - source).norm(), (target - receiver).norm());
+            if let Some((t1, t2)) = legs.scaled_intensities(target, receiver, r1, r2) {
+                for (t, e) in [(t1, source_leg), (t2, receiver_leg)] {
+                    let error = db(t, e);
+                    leg_worst = leg_worst.max(error);
+                    leg_total += error;
+                    leg_count += 1;
+                }
+            }
+            let truth = exact.detection_probability_with(
+                target,
+                receiver,
+                source,
+                source_leg,
+                receiver_leg,
+            );
+            let at = receiver_at(receiver, 0.0);
+            let fast = model.detection_probability(&state, &at, source);
+            let flat = model.tabulated().detection_probability(&state, &at, source);
+            worst = worst.max((fast - truth).abs());
+            total += (fast - truth).abs();
+            worst_flat = worst_flat.max((flat - truth).abs());
+            total_flat += (flat - truth).abs();
+            points += 1;
+        }
+    }
+    let counts = legs.mode_counts();
+    let n = points.max(1) as f64;
+    Ok(PdBathymetryReport {
+        depth_class_m: args.depth_class_m,
+        classes: legs.classes(),
+        modes_shallowest: counts[0],
+        modes_deepest: counts[counts.len() - 1],
+        table_entries: legs.entries(),
+        reference_targets: args.reference_targets,
+        reference_legs: leg_count,
+        reference_solves: reference.solves,
+        reference_ms: started.elapsed().as_secs_f64() * 1e3,
+        max_abs_error: worst,
+        mean_abs_error: total / n,
+        max_leg_error_db: leg_worst,
+        mean_leg_error_db: leg_total / leg_count.max(1) as f64,
+        range_only_max_abs_error: worst_flat,
+        range_only_mean_abs_error: total_flat / n,
     })
 }
 
@@ -1035,6 +1181,8 @@ mod tests {
             seed: 3,
             grid: 21,
             repeat: 1,
+            depth_class_m: DEPTH_CLASS_STEP_M,
+            reference_targets: 0,
         };
         let report = benchmark_pd(&args).unwrap();
         assert!(report.ns_per_eval > 0.0);

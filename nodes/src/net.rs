@@ -232,8 +232,16 @@ impl NodeConfig {
         (0..self.scenario.auvs.len() as u32).collect()
     }
 
+    /// The mission, with its P_D tables: the expensive part of a node's start (logged, so
+    /// that a start-up can be timed).
     pub fn mission(&self) -> Result<Arc<Mission>, NodeError> {
-        Ok(Arc::new(crate::frame::mission(&self.scenario)?))
+        let started = std::time::Instant::now();
+        let mission = crate::frame::mission(&self.scenario)?;
+        tracing::info!(
+            ms = started.elapsed().as_millis() as u64,
+            "mission and P_D tables built"
+        );
+        Ok(Arc::new(mission))
     }
 
     /// Every node of the run.

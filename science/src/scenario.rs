@@ -6,7 +6,7 @@
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig};
+use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig, DEPTH_CLASS_STEP_M};
 use crate::budget::LimitsConfig;
 use crate::config::{non_negative, positive, probability, ConfigError};
 use crate::declaration::DeclarationConfig;
@@ -416,10 +416,13 @@ impl Scenario {
                     .sonar
                     .as_ref()
                     .ok_or_else(|| ConfigError::new("sonar", "missing"))?;
-                ScenarioDetection::Acoustic(Box::new(AcousticModel::for_area(
+                ScenarioDetection::Acoustic(Box::new(AcousticModel::for_scenario(
                     environment,
                     sonar,
                     &self.area,
+                    self.bathymetry.as_ref(),
+                    self.source_position(),
+                    DEPTH_CLASS_STEP_M,
                 )?))
             }
         })

@@ -272,3 +272,47 @@ fn the_summer_scenario_builds_profile_modes_and_pd_depends_on_depth() {
     let differs = deep.iter().zip(&shallow).any(|(a, b)| (a - b).abs() > 0.05);
     assert!(differs, "P_D does not depend on the target's depth");
 }
+
+#[test]
+fn the_summer_scenario_hears_along_its_shelf() {
+    use auvnet_science::scenario::{Scenario, ScenarioDetection};
+    use auvnet_science::{ArrayKind, DetectionModel, Receiver, State, Vec2};
+    let text = include_str!("../../launch/scenarios/collab13_summer.toml");
+    let scenario = Scenario::from_toml(text, &[]).unwrap();
+    let ScenarioDetection::Acoustic(model) = scenario.detection_model().unwrap() else {
+        panic!("the summer scenario's detection is acoustic");
+    };
+    let legs = model
+        .bathymetric()
+        .expect("modes over a grid follow the grid");
+    assert!((legs.source_depth_m() - 101.1).abs() < 1e-9);
+    let source = Vec2::new(7000.0, 6000.0);
+    let receiver = Receiver {
+        position: source,
+        heading_rad: 0.0,
+        kind: ArrayKind::TowedLine,
+    };
+    // Targets the same distance west (upslope, shallower) and east (downslope) of a
+    // monostatic sonar: the range-only tables cannot tell them apart; the shelf can (which
+    // way depends on the range: shallower water concentrates a mode's energy over fewer
+    // metres and loses more of it into the bottom per kilometre).
+    for d in [2500.0, 3500.0, 5000.0, 6500.0] {
+        let west = State::new(source.x - d, 0.0, source.y, 0.0);
+        let east = State::new(source.x + d, 0.0, source.y, 0.0);
+        let flat = model.tabulated();
+        let (fw, fe) = (
+            flat.detection_probability(&west, &receiver, source),
+            flat.detection_probability(&east, &receiver, source),
+        );
+        assert!((fw - fe).abs() < 1e-9, "range-only: {fw} vs {fe}");
+        let (pw, pe) = (
+            model.detection_probability(&west, &receiver, source),
+            model.detection_probability(&east, &receiver, source),
+        );
+        println!("{d} m: west {pw:.3}, east {pe:.3}, range-only {fw:.3}");
+        assert!(
+            (pw - pe).abs() > 0.005,
+            "{d} m: west {pw} and east {pe} alike"
+        );
+    }
+}

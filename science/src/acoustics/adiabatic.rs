@@ -158,10 +158,7 @@ impl AdiabaticModes {
         source_depth_m: f64,
         receiver_depth_m: f64,
     ) -> Result<Self, ConfigError> {
-        crate::config::positive("max_range_m", max_range_m)?;
-        crate::config::positive("source_depth_m", source_depth_m)?;
-        crate::config::positive("receiver_depth_m", receiver_depth_m)?;
-        let solve = |depth: f64| {
+        let mut solve = |depth: f64, _: bool| {
             ProfileModes::new(
                 &WaterColumn::new(profile, depth),
                 bottom,
@@ -169,7 +166,31 @@ impl AdiabaticModes {
                 absorption_db_per_m,
             )
         };
-        let source = solve(path.depth_at(0.0))?;
+        Self::with_solver(
+            &mut solve,
+            absorption_db_per_m,
+            path,
+            max_range_m,
+            source_depth_m,
+            receiver_depth_m,
+        )
+    }
+
+    /// As [`Self::new`], with the local modes at each range node from `solve(depth, end)`
+    /// (`end` true at the first and last node): a caller that evaluates many paths over
+    /// one profile can reuse the solutions of the nodes between the ends.
+    pub fn with_solver(
+        solve: &mut dyn FnMut(f64, bool) -> Result<ProfileModes, ConfigError>,
+        absorption_db_per_m: f64,
+        path: &DepthAlongRange,
+        max_range_m: f64,
+        source_depth_m: f64,
+        receiver_depth_m: f64,
+    ) -> Result<Self, ConfigError> {
+        crate::config::positive("max_range_m", max_range_m)?;
+        crate::config::positive("source_depth_m", source_depth_m)?;
+        crate::config::positive("receiver_depth_m", receiver_depth_m)?;
+        let source = solve(path.depth_at(0.0), true)?;
         if source_depth_m > source.depth_m() {
             return Err(ConfigError::new(
                 "source_depth_m",
@@ -183,12 +204,14 @@ impl AdiabaticModes {
             .map(|m| source.mode_function(m, source_depth_m))
             .collect();
         let mut nodes = Vec::new();
-        for range_m in path.nodes(max_range_m) {
+        let ranges = path.nodes(max_range_m);
+        let last = ranges.len() - 1;
+        for (j, &range_m) in ranges.iter().enumerate() {
             let depth = path.depth_at(range_m);
             let local = if range_m == 0.0 {
                 Ok(source.clone())
             } else {
-                solve(depth)
+                solve(depth, j == last)
             };
             // A depth that traps nothing has lost every mode: an empty node.
             let node = match local {

@@ -7,6 +7,8 @@
 //!   at the mean sound speed or through the profile by Weston's ray invariants;
 //! - [`modes`]: Pekeris normal modes, validated against KRAKEN;
 //! - [`adiabatic`]: range dependence by adiabatic modes along a bathymetry;
+//! - [`bathymetric`]: both legs of P_D along the scenario's bathymetry grid by adiabatic
+//!   modes, tabulated by depth class;
 //! - [`column`] and [`profile_modes`]: the water column of a sound-speed profile and its
 //!   normal modes (finite differences with Richardson extrapolation, as KRAKEN);
 //! - [`propagation`]: the one interface over both;
@@ -14,9 +16,11 @@
 //! - [`table`]: the same P_D tabulated for the hot loops.
 //!
 //! [`AcousticModel`] is what a scenario builds: the exact model and its table, used as a
-//! [`DetectionModel`] through the table.
+//! [`DetectionModel`] through the table, and with `propagation = "modes"` over a
+//! bathymetry grid the legs' intensities along that grid.
 
 pub mod adiabatic;
+pub mod bathymetric;
 pub mod column;
 pub mod environment;
 pub mod flux;
@@ -29,6 +33,7 @@ pub mod sonar;
 pub mod table;
 
 pub use adiabatic::{AdiabaticModes, DepthAlongRange};
+pub use bathymetric::{BathymetricLegs, LegDepths, LegReference, DEPTH_CLASS_STEP_M};
 pub use column::WaterColumn;
 pub use environment::{
     thorp_absorption_db_per_km, BottomConfig, EnvironmentConfig, SoundSpeedPoint, Waveguide,
@@ -49,6 +54,7 @@ use crate::detection::DetectionModel;
 use crate::geometry::{Area, Vec2};
 use crate::sensor::Receiver;
 use crate::target::State;
+use crate::terrain::Bathymetry;
 
 /// How far beyond the area's diagonal [`AcousticModel::for_area`] tabulates.
 const AREA_RANGE_MARGIN: f64 = 1.25;
@@ -57,11 +63,13 @@ const AREA_RANGE_MARGIN: f64 = 1.25;
 #[derive(Debug, Clone, PartialEq)]
 pub struct AcousticModel {
     table: TabulatedDetection,
+    /// The legs along the bathymetry (modes over a grid), None for a range-only model.
+    legs: Option<BathymetricLegs>,
 }
 
 impl AcousticModel {
-    /// Builds the model for legs up to `max_range_m`. Errors name `environment.<field>`,
-    /// `sonar.<field>` or `max_range_m`.
+    /// Builds the range-only model for legs up to `max_range_m`. Errors name
+    /// `environment.<field>`, `sonar.<field>` or `max_range_m`.
     pub fn new(
         environment: &EnvironmentConfig,
         sonar: &SonarConfig,
@@ -70,6 +78,7 @@ impl AcousticModel {
         let exact = SonarModel::new(environment, sonar)?;
         Ok(Self {
             table: TabulatedDetection::new(exact, max_range_m)?,
+            legs: None,
         })
     }
 
@@ -82,32 +91,81 @@ impl AcousticModel {
         sonar: &SonarConfig,
         area: &Area,
     ) -> Result<Self, ConfigError> {
-        Self::new(
-            environment,
-            sonar,
-            AREA_RANGE_MARGIN * area.width_m().hypot(area.height_m()),
-        )
+        Self::new(environment, sonar, area_reach(area))
     }
 
-    /// The exact path: integrals evaluated at every call.
+    /// As [`Self::for_area`], and with `propagation = "modes"` over a `bathymetry` grid
+    /// both legs follow the grid by adiabatic modes ([`bathymetric`]), depth classes every
+    /// `class_step_m`; the flux models stay range-only (errors name `bathymetry.<field>`).
+    pub fn for_scenario(
+        environment: &EnvironmentConfig,
+        sonar: &SonarConfig,
+        area: &Area,
+        bathymetry: Option<&Bathymetry>,
+        source: Vec2,
+        class_step_m: f64,
+    ) -> Result<Self, ConfigError> {
+        let mut model = Self::for_area(environment, sonar, area)?;
+        if let (Some(grid), PropagationKind::Modes) = (bathymetry, sonar.propagation) {
+            let guide = model.exact().waveguide();
+            // validate() made the depths present for modes.
+            let depths = LegDepths {
+                source_m: sonar.source_depth_m.unwrap_or_default(),
+                receiver_m: sonar.receiver_depth_m.unwrap_or_default(),
+                target_m: sonar.target_depth_m.unwrap_or_default(),
+            };
+            let legs = BathymetricLegs::new(
+                &environment.sound_speed_profile,
+                &environment.bottom,
+                sonar.frequency_hz,
+                guide.absorption_db_per_m,
+                depths,
+                grid,
+                source,
+                model.table.max_range_m(),
+                class_step_m,
+            )
+            .map_err(|e| e.within("bathymetry"))?;
+            model.legs = Some(legs);
+        }
+        Ok(model)
+    }
+
+    /// The exact path: integrals evaluated at every call (range-only: the exact per-leg
+    /// evaluation along a bathymetry is [`LegReference`]).
     pub fn exact(&self) -> &SonarModel {
         self.table.exact()
     }
 
-    /// The tabulated path (what [`DetectionModel`] uses).
+    /// The tabulated path (what [`DetectionModel`] uses without a bathymetry).
     pub fn tabulated(&self) -> &TabulatedDetection {
         &self.table
     }
+
+    /// The legs along the bathymetry, when the model has them.
+    pub fn bathymetric(&self) -> Option<&BathymetricLegs> {
+        self.legs.as_ref()
+    }
+}
+
+/// How far the tables reach for an area: a quarter beyond its diagonal.
+fn area_reach(area: &Area) -> f64 {
+    AREA_RANGE_MARGIN * area.width_m().hypot(area.height_m())
 }
 
 impl DetectionModel for AcousticModel {
     #[inline]
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
-        self.table.detection_probability_at(
-            Vec2::new(target[0], target[2]),
-            receiver.position,
-            source,
-        )
+        let target = Vec2::new(target[0], target[2]);
+        match &self.legs {
+            None => self
+                .table
+                .detection_probability_at(target, receiver.position, source),
+            Some(legs) => {
+                self.table
+                    .detection_probability_along(target, receiver.position, source, legs)
+            }
+        }
     }
 
     fn blanking_m(&self) -> f64 {

@@ -420,6 +420,36 @@ impl SonarModel {
             .probability_from_weight(self.config.false_alarm_probability, w)
     }
 
+    /// P_D with the legs' r^2 I given (`source_intensity` at |x - s|, `receiver_intensity`
+    /// at |x - p|), the reverberation kernel this model's: how an exact per-leg evaluation
+    /// along a bathymetry becomes a P_D.
+    pub fn detection_probability_with(
+        &self,
+        target: Vec2,
+        receiver: Vec2,
+        source: Vec2,
+        source_intensity: f64,
+        receiver_intensity: f64,
+    ) -> f64 {
+        let u = source - target;
+        let v = receiver - target;
+        let (r1, r2) = (u.norm(), v.norm());
+        if in_direct_blast(r1, r2, (receiver - source).norm_squared(), self.blanking_m) {
+            return 0.0;
+        }
+        let w = inverse_snr_weight(
+            &self.levels,
+            (source_intensity, self.flux.scaled_kernel(r1)),
+            (receiver_intensity, self.flux.scaled_kernel(r2)),
+            r1,
+            r2,
+            u.dot(&v),
+        );
+        self.config
+            .detector
+            .probability_from_weight(self.config.false_alarm_probability, w)
+    }
+
     /// The bistatic reverberation level, dB re 1 uPa^2, for a cell at `source_range_m` from
     /// the source and `receiver_range_m` from the receiver, seen under bistatic angle
     /// `bistatic_angle_rad`; the cell's cross-range extent is the receiver's beam at the

@@ -7,6 +7,7 @@
 //! outside the area (where P_D is nearly zero, so nothing stops them) stay on the fast path.
 //! Legs beyond both fall back to the exact path, so a too-short table is slow, never wrong.
 
+use super::bathymetric::BathymetricLegs;
 use super::sonar::{in_direct_blast, inverse_snr_weight, Levels, SonarModel};
 use crate::config::{positive, ConfigError};
 use crate::detection::DetectionModel;
@@ -186,6 +187,43 @@ impl TabulatedDetection {
                     &self.levels,
                     (a.source_intensity, a.kernel),
                     (b.receiver_intensity, b.kernel),
+                    r1,
+                    r2,
+                    u.dot(&v),
+                );
+                self.probability_from_weight(w)
+            }
+            _ => self.beyond_table(target, receiver, source),
+        }
+    }
+
+    /// P_D with the legs' intensities from `legs` (the bathymetry along each leg) and the
+    /// reverberation kernel from this table; legs beyond `legs`' reach keep this table's
+    /// range-only intensities.
+    #[inline]
+    pub(crate) fn detection_probability_along(
+        &self,
+        target: Vec2,
+        receiver: Vec2,
+        source: Vec2,
+        legs: &BathymetricLegs,
+    ) -> f64 {
+        let u = source - target;
+        let v = receiver - target;
+        let r1 = u.norm();
+        let r2 = v.norm();
+        if in_direct_blast(r1, r2, (receiver - source).norm_squared(), self.blanking_m) {
+            return 0.0;
+        }
+        match (self.lookup(r1), self.lookup(r2)) {
+            (Some(a), Some(b)) => {
+                let (t1, t2) = legs
+                    .scaled_intensities(target, receiver, r1, r2)
+                    .unwrap_or((a.source_intensity, b.receiver_intensity));
+                let w = inverse_snr_weight(
+                    &self.levels,
+                    (t1, a.kernel),
+                    (t2, b.kernel),
                     r1,
                     r2,
                     u.dot(&v),
