@@ -14,6 +14,16 @@
 //! whole fleet, so without this the others would wait forever).
 //! Signals go to the nodes with `kill(2)`, and every node gets SIGTERM from the kernel if
 //! the launcher dies (Linux's parent-death signal), so none outlives it.
+//!
+//! With `--restart` every AUV writes a checkpoint after each scan (`--checkpoint`, by
+//! default `OUT/checkpoints`) and one that dies once the run has started (a crash, a
+//! SIGKILL) is started again at once with `--rejoin`, its log appended to; the launcher
+//! says so on stderr and lists the restart in `launch.json`, and the recorder lists the
+//! rejoin in `summary.json` (its rows of the scans it was down are missing there). The
+//! source, world, channel and recorder are not restarted: each holds state of the run
+//! that no other node has (the schedule and its misses; the truth's draws; the link
+//! model's draws and the delivery counts; the records so far), so one gone still ends the
+//! launch.
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -91,6 +101,13 @@ pub struct LaunchArgs {
     /// own certificates, the folder's access-control policy enforced by each.
     #[arg(long, value_name = "DIR")]
     pub secure: Option<PathBuf>,
+    /// An AUV that dies mid-run is started again with `--rejoin`: it takes a peer's
+    /// replica, or its own checkpoint, or the prior, and goes on from the fleet's scan.
+    #[arg(long)]
+    pub restart: bool,
+    /// With --restart: where the AUVs write their checkpoints (default: OUT/checkpoints).
+    #[arg(long, value_name = "DIR", requires = "restart")]
+    pub checkpoint: Option<PathBuf>,
 }
 
 /// How long a fleet may take to come up: each node builds its mission (the acoustic tables)
@@ -115,7 +132,34 @@ pub struct LaunchOutcome {
     pub interrupted: bool,
     /// Why the fleet never started, if it did not.
     pub failed_start: Option<String>,
+    /// The last incarnation of each node.
     pub nodes: Vec<NodeOutcome>,
+    /// The AUVs started again with --restart, in order.
+    pub restarts: Vec<Restart>,
+}
+
+/// One restart of a node that died mid-run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Restart {
+    pub name: String,
+    /// The last scan pinged when it was started again.
+    pub scan: u64,
+    /// Seconds since the launch began.
+    pub at_s: f64,
+    /// How the incarnation before ended: an exit code, or the signal that killed it.
+    pub exit_code: Option<i32>,
+    pub signal: Option<i32>,
+}
+
+/// What a launch's observer sees, every turn of the launcher's loop (about every 20 ms):
+/// the run, the endpoint every node connects to, the last scan pinged, and each running
+/// node's name and process id. `auvnet soak` samples memory and kills AUVs with it.
+pub struct Observation<'a> {
+    pub run: &'a auvnet_msgs::RunId,
+    pub endpoint: &'a str,
+    pub scan: Option<u64>,
+    pub elapsed: Duration,
+    pub running: Vec<(&'a str, u32)>,
 }
 
 impl LaunchOutcome {
@@ -163,6 +207,15 @@ pub fn launch(args: &LaunchArgs) -> Result<()> {
 /// Runs the fleet; `echo` forwards the nodes' logs to stderr (they always go to
 /// `DIR/logs/<node>.log`).
 pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
+    launch_fleet_observed(args, echo, &mut |_| {})
+}
+
+/// [`launch_fleet`], calling `observe` on every turn of the watch loop.
+pub fn launch_fleet_observed(
+    args: &LaunchArgs,
+    echo: bool,
+    observe: &mut dyn FnMut(&Observation<'_>),
+) -> Result<LaunchOutcome> {
     // Fails here, with the file and field, rather than in every node.
     let scenario = args.scenario.load()?;
     let seconds = |flag: &str, t: f64| match Duration::try_from_secs_f64(t) {
@@ -331,13 +384,24 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
             specs.push((format!("modem-{auv}"), "auvnet-modem".into(), bridge, true));
         }
     }
+    let checkpoints = args
+        .restart
+        .then(|| {
+            args.checkpoint
+                .clone()
+                .unwrap_or_else(|| args.out.join("checkpoints"))
+        })
+        .map(|dir| {
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            std::fs::canonicalize(&dir).with_context(|| format!("--checkpoint {}", dir.display()))
+        })
+        .transpose()?;
     for auv in 0..fleet {
-        specs.push((
-            format!("auv-{auv}"),
-            "auvnet-auv".into(),
-            [connect.clone(), vec!["--auv".into(), auv.to_string()]].concat(),
-            true,
-        ));
+        let mut own = [connect.clone(), vec!["--auv".into(), auv.to_string()]].concat();
+        if let Some(dir) = &checkpoints {
+            own.extend(["--checkpoint".into(), dir.display().to_string()]);
+        }
+        specs.push((format!("auv-{auv}"), "auvnet-auv".into(), own, true));
     }
 
     let stop = stop_on_signal();
@@ -362,38 +426,12 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let start = watch_start(&run_id, &seed_endpoint, &expected, args.secure.as_deref())?;
     let mut fleet = Fleet::default();
     for (name, bin, extra, takes_common) in specs {
-        let log = logs.join(format!("{name}.log"));
-        let file =
-            std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
-        let file = Arc::new(std::sync::Mutex::new(file));
-        let mut command = Command::new(bin_dir.join(&bin));
-        if takes_common {
-            command.args(&common);
-        }
-        command
-            .args(&extra)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        stop_with_parent(&mut command);
-        let mut child = command
-            .spawn()
-            .with_context(|| format!("starting {}", bin_dir.join(&bin).display()))?;
-        let mut pumps = Vec::new();
-        if let Some(out) = child.stdout.take() {
-            pumps.push(pump(name.clone(), out, file.clone(), echo));
-        }
-        if let Some(err) = child.stderr.take() {
-            pumps.push(pump(name.clone(), err, file, echo));
-        }
-        fleet.nodes.push(Node {
-            name,
-            child,
-            status: None,
-            pumps,
-            killed: false,
-        });
+        let mut argv = if takes_common { common.clone() } else { Vec::new() };
+        argv.extend(extra);
+        let node = Node::spawn(name, bin_dir.join(&bin), argv, &logs, echo, false)?;
+        fleet.nodes.push(node);
     }
+    let mut restarts: Vec<Restart> = Vec::new();
 
     let mut interrupted = false;
     let mut stopping = false;
@@ -402,6 +440,43 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
     let mut failed_start: Option<String> = None;
     loop {
         fleet.reap()?;
+        let pinged_scan = start.lock().unwrap_or_else(|e| e.into_inner()).last_ping;
+        if args.restart && started_run && leaving_since.is_none() && !fleet.exited("recorder") {
+            for node in fleet.nodes.iter_mut() {
+                let Some(status) = node.status.filter(|s| !s.success()) else {
+                    continue;
+                };
+                if !node.name.starts_with("auv-") {
+                    continue;
+                }
+                use std::os::unix::process::ExitStatusExt;
+                let scan = pinged_scan.unwrap_or(0);
+                eprintln!(
+                    "[launch] {} exited with {status} at scan {scan}: restarting it with --rejoin",
+                    node.name
+                );
+                restarts.push(Restart {
+                    name: node.name.clone(),
+                    scan,
+                    at_s: started.elapsed().as_secs_f64(),
+                    exit_code: status.code(),
+                    signal: status.signal(),
+                });
+                node.restart(&logs, echo)?;
+            }
+        }
+        observe(&Observation {
+            run: &run_id,
+            endpoint: &seed_endpoint,
+            scan: pinged_scan,
+            elapsed: started.elapsed(),
+            running: fleet
+                .nodes
+                .iter()
+                .filter(|n| n.status.is_none())
+                .map(|n| (n.name.as_str(), n.child.id()))
+                .collect(),
+        });
         if fleet.all_exited() {
             break;
         }
@@ -507,6 +582,7 @@ pub fn launch_fleet(args: &LaunchArgs, echo: bool) -> Result<LaunchOutcome> {
         interrupted,
         failed_start,
         nodes,
+        restarts,
     };
     auvnet_report::write_json(&args.out.join("launch.json"), &outcome)?;
     Ok(outcome)
@@ -521,6 +597,9 @@ fn recorder_succeeded(fleet: &Fleet) -> bool {
 
 struct Node {
     name: String,
+    /// The program and its arguments, to start it again.
+    program: PathBuf,
+    argv: Vec<String>,
     child: Child,
     status: Option<ExitStatus>,
     pumps: Vec<std::thread::JoinHandle<()>>,
@@ -528,6 +607,75 @@ struct Node {
 }
 
 impl Node {
+    /// Starts node `name`, its output to `logs/<name>.log` (appended to with `append`,
+    /// as for a restart) and, with `echo`, to stderr.
+    fn spawn(
+        name: String,
+        program: PathBuf,
+        argv: Vec<String>,
+        logs: &Path,
+        echo: bool,
+        append: bool,
+    ) -> Result<Node> {
+        let log = logs.join(format!("{name}.log"));
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .write(true)
+            .append(append)
+            .truncate(!append)
+            .open(&log)
+            .with_context(|| format!("creating {}", log.display()))?;
+        let file = Arc::new(std::sync::Mutex::new(file));
+        let mut command = Command::new(&program);
+        command
+            .args(&argv)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        stop_with_parent(&mut command);
+        let mut child = command
+            .spawn()
+            .with_context(|| format!("starting {}", program.display()))?;
+        let mut pumps = Vec::new();
+        if let Some(out) = child.stdout.take() {
+            pumps.push(pump(name.clone(), out, file.clone(), echo));
+        }
+        if let Some(err) = child.stderr.take() {
+            pumps.push(pump(name.clone(), err, file, echo));
+        }
+        Ok(Node {
+            name,
+            program,
+            argv,
+            child,
+            status: None,
+            pumps,
+            killed: false,
+        })
+    }
+
+    /// Starts an AUV that died again, with `--rejoin` (once on its command line).
+    fn restart(&mut self, logs: &Path, echo: bool) -> Result<()> {
+        let mut argv = self.argv.clone();
+        if !argv.iter().any(|a| a == "--rejoin") {
+            argv.push("--rejoin".into());
+        }
+        let mut again = Node::spawn(
+            self.name.clone(),
+            self.program.clone(),
+            argv,
+            logs,
+            echo,
+            true,
+        )?;
+        // The old incarnation's output is read to its end before its pumps are dropped.
+        for pump in self.pumps.drain(..) {
+            let _ = pump.join();
+        }
+        std::mem::swap(self, &mut again);
+        Ok(())
+    }
+
     fn failed(&self) -> bool {
         self.status.is_some_and(|s| !s.success())
     }
@@ -671,6 +819,8 @@ struct StartState {
     up: std::collections::BTreeSet<String>,
     ready: std::collections::BTreeSet<String>,
     pinged: bool,
+    /// The last scan the source pinged (from the source's own, decodable pings).
+    last_ping: Option<u64>,
 }
 
 impl StartState {
@@ -804,15 +954,26 @@ fn watch_start(
                     })
                     .await
                     .map_err(zerr)?;
-                let pinged = update.clone();
+                let (pinged, ping_run) = (update.clone(), run.clone());
                 let pings = session
                     .declare_subscriber(Topic::Ping.key(&run))
-                    .callback(move |_| {
+                    .callback(move |sample| {
+                        let bytes = sample.payload().to_bytes();
+                        let scan = auvnet_msgs::decode::<auvnet_msgs::Ping>(&bytes)
+                            .ok()
+                            .filter(|m| {
+                                m.header.sender == auvnet_msgs::NodeName::source()
+                                    && m.header.run == ping_run
+                            })
+                            .map(|m| m.header.scan);
                         pinged(&|s: &mut StartState| {
                             if !s.pinged {
                                 tracing::debug!("the launcher saw the first ping");
                             }
-                            s.pinged = true
+                            s.pinged = true;
+                            if let Some(scan) = scan {
+                                s.last_ping = s.last_ping.max(Some(scan));
+                            }
                         })
                     })
                     .await
@@ -1005,6 +1166,8 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 modem_fault: Vec::new(),
                 modem_at: None,
                 secure: None,
+                restart: false,
+                checkpoint: None,
             },
             false,
         )?;
