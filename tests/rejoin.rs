@@ -28,13 +28,8 @@ async fn kill_and_rejoin(name: &str, peer_args: &[String]) -> (Summaries, serde_
     let mut sets = vec!["--set".to_owned(), format!("scans={SCANS}")];
     sets.extend(["--scan-deadline-ms".to_owned(), "8000".to_owned()]);
     let (mut fleet, out, connect) = start(strategy, &dir, &[], &sets);
-    let mut auv0 = sets.clone();
-    auv0.extend_from_slice(peer_args);
-    spawn_auv_with(&mut fleet, 0, &connect, strategy, &dir, &auv0);
-    let mut auv1 = sets.clone();
-    auv1.extend(["--checkpoint".to_owned(), checkpoints.display().to_string()]);
-    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &auv1);
-
+    // The test's subscriber is in the mesh before any AUV starts, so that it hears every
+    // summary from the first scan on (the run does not wait for it).
     let session = test_session(&connect).await;
     let heard: Summaries = Arc::default();
     let sink = heard.clone();
@@ -48,6 +43,19 @@ async fn kill_and_rejoin(name: &str, peer_args: &[String]) -> (Summaries, serde_
         })
         .await
         .unwrap();
+    wait_for_members(
+        &session,
+        &format!("test-{strategy}"),
+        &["source", "world", "channel", "recorder"],
+    )
+    .await;
+    let mut auv0 = sets.clone();
+    auv0.extend_from_slice(peer_args);
+    spawn_auv_with(&mut fleet, 0, &connect, strategy, &dir, &auv0);
+    let mut auv1 = sets.clone();
+    auv1.extend(["--checkpoint".to_owned(), checkpoints.display().to_string()]);
+    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &auv1);
+
     let started = Instant::now();
     while !heard.lock().unwrap().contains_key(&(1, KILL_AT)) {
         assert!(
@@ -78,12 +86,7 @@ fn rejoin_scan(summary: &serde_json::Value, from: &str) -> u64 {
     rejoins[0]["scan"].as_u64().unwrap()
 }
 
-// Flaky (8 of 15 tries passed here): the test's subscriber can come up after AUV 1 has
-// fused scan KILL_AT ("never fused scan 6"), `missing_rows` was once one more than the
-// gap, and once a scan after the rejoin differed from the peer's. Not yet found which
-// are the test's races and which the rejoin's. Run it with `-- --ignored`; issue 11.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "flaky: one scan after a peer rejoin once differed from the peer (issue 11)"]
 async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
     let (heard, summary) = kill_and_rejoin("rejoin-peer", &[]).await;
     let first = rejoin_scan(&summary, "peer");
@@ -99,9 +102,18 @@ async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
         b.auv = 1;
         assert_eq!(a, b, "scan {scan}");
     }
-    // The gap: no rows for the scans it was down, and only those.
+    // The gap: no rows for the scans it was down, and only those. The kill comes when the
+    // test has heard its summary of KILL_AT, by when it may have fused a scan or two more:
+    // the last it fused is the last summary heard before the rejoin. That summary reached
+    // the test, but SIGKILL may have come before it left for the recorder (a put returns
+    // once queued): that row may be missing too.
+    let last = (KILL_AT..first)
+        .rev()
+        .find(|&s| heard.contains_key(&(1, s)))
+        .unwrap();
     let missing = summary["missing_rows"]["1"].as_u64().unwrap_or(0);
-    assert_eq!(missing, first - KILL_AT - 1, "{summary}");
+    let gap = first - last - 1;
+    assert!(missing == gap || missing == gap + 1, "gap {gap}: {summary}");
     assert_eq!(summary["scans"], SCANS, "{summary}");
 }
 

@@ -545,6 +545,8 @@ async fn rejoin(
         .checkpoint
         .as_ref()
         .and_then(|dir| read_checkpoint(&checkpoint_path(dir, id), node, id));
+    let fleet_at = fleet_pinged(session, node, id, intake).await?;
+    tracing::debug!(?fleet_at, "the source's last ping");
     let selector = format!("{}?for={id}", Pattern::AllReplicas.key_expr(run));
     let mut tries = 0;
     let choice = loop {
@@ -583,7 +585,7 @@ async fn rejoin(
                 replica: m.body,
             });
         }
-        match choose(&offers, checkpoint.clone(), tries >= REPLICA_TRIES) {
+        match choose(&offers, checkpoint.clone(), fleet_at, tries >= REPLICA_TRIES) {
             Choice::AskAgain => {
                 tracing::debug!(offers = offers.len(), "peers mid-scan: asking again");
                 tokio::time::sleep(Duration::from_millis(50)).await;
@@ -626,8 +628,12 @@ async fn rejoin(
     let mut agent = agent;
     let mut scan = replica_scan;
     if from != wire::RejoinFrom::Peer {
-        // The fleet went on meanwhile: its scan is the last its peers' navigation names.
-        let fleet = fleet_scan(node, id, inbound, intake, navs, deferred).await;
+        // The fleet went on meanwhile: its scan is the source's last ping, or else the last
+        // its peers' navigation names.
+        let fleet = match fleet_at {
+            Some(at) => Some(at),
+            None => fleet_scan(node, id, inbound, intake, navs, deferred).await,
+        };
         if let Some(fleet) = fleet.filter(|&f| f > scan) {
             for gap in scan + 1..=fleet {
                 agent.coast(gap);
@@ -647,6 +653,38 @@ async fn rejoin(
         from,
         peer,
     })
+}
+
+/// The last scan the source pinged, from its answer to a query on the ping's key (which
+/// also makes it wait for this AUV again); None if no source answers.
+async fn fleet_pinged(
+    session: &Session,
+    node: &NodeConfig,
+    id: u32,
+    intake: &mut Intake,
+) -> Result<Option<u64>, NodeError> {
+    let selector = format!("{}?for={id}", Topic::Ping.key(&node.run));
+    for _ in 0..3 {
+        let replies = session
+            .get(selector.as_str())
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(REPLICA_WAIT)
+            .await
+            .map_err(crate::net::zerr)?;
+        while let Ok(reply) = replies.recv_async().await {
+            let Ok(sample) = reply.result() else { continue };
+            let bytes = sample.payload().to_bytes();
+            let Some(m) = intake.take::<wire::Ping>(&Topic::Ping, &bytes) else {
+                continue;
+            };
+            if m.header.sender == NodeName::source() {
+                return Ok(Some(m.header.scan));
+            }
+            intake.refuse(Reason::WrongSender);
+        }
+    }
+    Ok(None)
 }
 
 /// The last scan a peer's navigation says it is done with, heard within

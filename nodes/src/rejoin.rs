@@ -1,8 +1,10 @@
 //! Where a restarted AUV's replica comes from, decided without I/O: the replicas its
 //! peers served in answer to its query, its own last checkpoint, or the prior.
 //!
-//! A peer's replica is taken when the peer was between scans (`busy` false): one caught in
-//! the middle of a scan is asked again, because the fleet is about to move past it. Of the
+//! A peer's replica is taken when the peer was between scans (`busy` false) and at the
+//! fleet's scan (the last the source pinged, when known): one caught in the middle of a
+//! scan, or idle at an earlier scan because the next ping had not reached it yet, is asked
+//! again, because the fleet is about to move past it. Of the
 //! peers between scans the one furthest on wins (lowest id on a tie: every replica of a
 //! perfect network is the same). Replies that could not come from this run (another seed,
 //! a replica of the asker itself, a state the science refuses) are the shell's to drop
@@ -35,12 +37,18 @@ pub enum Choice {
 }
 
 /// The choice from the peers' `offers` and the AUV's own `checkpoint` (scan, replica).
-/// `last_try`: no more asking, so a mid-scan peer's replica is better than none.
-pub fn choose(offers: &[Offer], checkpoint: Option<(u64, Replica)>, last_try: bool) -> Choice {
+/// `fleet_at`: the last scan pinged, if the source said. `last_try`: no more asking, so a
+/// mid-scan or stale peer's replica is better than none.
+pub fn choose(
+    offers: &[Offer],
+    checkpoint: Option<(u64, Replica)>,
+    fleet_at: Option<u64>,
+    last_try: bool,
+) -> Choice {
     let best = |idle_only: bool| {
         offers
             .iter()
-            .filter(|o| !idle_only || !o.replica.busy)
+            .filter(|o| !idle_only || (!o.replica.busy && fleet_at.is_none_or(|f| o.scan >= f)))
             .max_by(|a, b| a.scan.cmp(&b.scan).then(b.peer.cmp(&a.peer)))
     };
     let offer = match best(true) {
@@ -96,13 +104,13 @@ mod tests {
     fn the_peer_furthest_on_between_scans_wins() {
         let offers = [offer(3, 7, false), offer(1, 8, false), offer(2, 8, false)];
         assert_eq!(
-            taken(&choose(&offers, None, false)),
+            taken(&choose(&offers, None, None, false)),
             (RejoinFrom::Peer, Some(1), 8)
         );
         // A peer further on but mid-scan is passed over for one between scans.
         let offers = [offer(1, 9, true), offer(2, 8, false)];
         assert_eq!(
-            taken(&choose(&offers, None, false)),
+            taken(&choose(&offers, None, None, false)),
             (RejoinFrom::Peer, Some(2), 8)
         );
     }
@@ -111,10 +119,26 @@ mod tests {
     fn peers_all_mid_scan_are_asked_again_until_the_last_try() {
         let offers = [offer(1, 4, true)];
         let checkpoint = Some((3, Replica::default()));
-        assert_eq!(choose(&offers, checkpoint.clone(), false), Choice::AskAgain);
+        assert_eq!(choose(&offers, checkpoint.clone(), None, false), Choice::AskAgain);
         assert_eq!(
-            taken(&choose(&offers, checkpoint, true)),
+            taken(&choose(&offers, checkpoint, None, true)),
             (RejoinFrom::Peer, Some(1), 4)
+        );
+    }
+
+    #[test]
+    fn a_peer_idle_behind_the_fleets_scan_is_asked_again() {
+        // Scan 8 is pinged, but the peer has not heard it yet: its replica of 7 is stale.
+        let offers = [offer(1, 7, false)];
+        assert_eq!(choose(&offers, None, Some(8), false), Choice::AskAgain);
+        assert_eq!(
+            taken(&choose(&offers, None, Some(8), true)),
+            (RejoinFrom::Peer, Some(1), 7)
+        );
+        let offers = [offer(1, 7, false), offer(2, 8, false)];
+        assert_eq!(
+            taken(&choose(&offers, None, Some(8), false)),
+            (RejoinFrom::Peer, Some(2), 8)
         );
     }
 
@@ -122,10 +146,10 @@ mod tests {
     fn without_peers_the_checkpoint_then_the_prior() {
         let checkpoint = Some((5, Replica::default()));
         assert_eq!(
-            taken(&choose(&[], checkpoint, false)),
+            taken(&choose(&[], checkpoint, None, false)),
             (RejoinFrom::Checkpoint, None, 5)
         );
-        assert_eq!(choose(&[], None, true), Choice::Prior);
+        assert_eq!(choose(&[], None, None, true), Choice::Prior);
         assert_eq!(RejoinFrom::Checkpoint.name(), "checkpoint");
     }
 }

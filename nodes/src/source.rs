@@ -1,6 +1,12 @@
 //! The source node: owns the scan schedule and simulated time, and pings. When the
 //! schedule is over it says so ([`RunEnd`], repeated until the recorder is gone, so that a
 //! recorder that missed one still hears it).
+//!
+//! It also answers queries on the ping's key with its last ping (the header's scan is the
+//! last scan pinged). A rejoining AUV asks with `?for=<id>` before it takes a replica: the
+//! query counts as its token being back ([`Schedule::on_back`]), so that from the answer
+//! on no scan past the one answered is pinged without it (up to the deadline), and a
+//! peer's replica of an earlier scan is known to be stale.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -57,6 +63,11 @@ pub async fn run(
     };
     let mut report = SourceReport::default();
     let mut due = None;
+    let queryable = session
+        .declare_queryable(Topic::Ping.key(&config.run))
+        .await
+        .map_err(crate::net::zerr)?;
+    let mut answered = 0u64;
     loop {
         if members.complete() && !report.finished {
             loop {
@@ -95,6 +106,28 @@ pub async fn run(
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(due) => {}
+            query = queryable.recv_async() => {
+                let Ok(query) = query else { continue };
+                let asker = query.parameters().get("for").and_then(|a| a.parse::<u32>().ok());
+                if let Some(auv) = asker.filter(|_| members.complete() && !report.finished) {
+                    if !schedule.live().contains(&auv) {
+                        tracing::info!(auv, pinged = report.pinged, "asked by a rejoining AUV: waiting for it again");
+                    }
+                    schedule.on_back(auv);
+                }
+                let header = auvnet_msgs::Header {
+                    run: config.run.clone(),
+                    sender: NodeName::source(),
+                    seq: answered,
+                    scan: report.pinged,
+                    sim_time_s: config.sim_time_s(report.pinged),
+                };
+                let bytes = auvnet_msgs::encode(&auvnet_msgs::Envelope::new(header, ping))?;
+                if let Err(e) = query.reply(Topic::Ping.key(&config.run), bytes).await {
+                    tracing::warn!(error = %e, "could not answer a query for the last ping");
+                }
+                answered += 1;
+            }
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
