@@ -215,22 +215,16 @@ async fn forged_messages_neither_end_nor_move_nor_shadow_the_run() {
         }
     }
     let done = Arc::new(AtomicBool::new(false));
-    let sender = {
-        let done = done.clone();
-        let session = session.clone();
-        let run = run.clone();
-        tokio::spawn(async move {
-            let mut rounds = 0u64;
-            while !done.load(Ordering::Relaxed) {
-                for (topic, bytes) in &forged {
-                    let _ = session.put(topic.key(&run), bytes.clone()).await;
-                }
-                rounds += 1;
-                tokio::time::sleep(Duration::from_millis(5)).await;
-            }
-            rounds
-        })
-    };
+    let pieces = forged
+        .iter()
+        .map(|(t, b)| (t.key(&run), b.clone()))
+        .collect();
+    let sender = auvnet_nodes::garbage::spawn_publisher(
+        session.clone(),
+        pieces,
+        Duration::from_millis(5),
+        done.clone(),
+    );
     tokio::time::sleep(Duration::from_millis(200)).await;
     spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
     let wait_dir = dir.clone();

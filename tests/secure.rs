@@ -100,7 +100,6 @@ fn envelope(run: &RunId, sender: NodeName, scan: u64, body: ContactReport) -> Ve
 /// node of the run subscribes to (any one that got through is counted at its door), and
 /// well-formed reports under AUV 1's name and key.
 fn forgeries(run: &RunId) -> Vec<(String, Vec<u8>)> {
-    let garbage = vec![0xA5; 64];
     let mut topics = vec![Topic::Ping, Topic::End, Topic::Truth, Topic::LinkStats];
     for auv in 0..AUVS {
         topics.extend([
@@ -116,10 +115,7 @@ fn forgeries(run: &RunId) -> Vec<(String, Vec<u8>)> {
         Topic::Plan { auv: 1 },
         Topic::Snapshot { auv: 1 },
     ]);
-    let mut forged: Vec<(String, Vec<u8>)> = topics
-        .iter()
-        .map(|t| (t.key(run), garbage.clone()))
-        .collect();
+    let mut forged = auvnet_nodes::garbage::on_keys(run, &topics, &[0xA5; 64]);
     for scan in 1..=5 {
         let report = ContactReport {
             scan,
@@ -169,22 +165,21 @@ async fn intruder(
         })
         .await
         .unwrap();
-    let publisher = session.clone();
     let peers = Arc::new(AtomicU64::new(0));
-    let most = peers.clone();
-    let sender = tokio::spawn(async move {
-        let mut rounds = 0u64;
-        while !done.load(Ordering::Relaxed) {
-            let now = publisher.info().peers_zid().await.count() as u64;
+    let (most, watcher, watching) = (peers.clone(), session.clone(), done.clone());
+    tokio::spawn(async move {
+        while !watching.load(Ordering::Relaxed) {
+            let now = watcher.info().peers_zid().await.count() as u64;
             most.fetch_max(now, Ordering::Relaxed);
-            for (key, bytes) in &forged {
-                let _ = publisher.put(key.clone(), bytes.clone()).await;
-            }
-            rounds += 1;
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
-        rounds
     });
+    let sender = auvnet_nodes::garbage::spawn_publisher(
+        session.clone(),
+        forged,
+        Duration::from_millis(5),
+        done,
+    );
     Intruder {
         name,
         session,

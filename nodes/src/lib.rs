@@ -45,6 +45,8 @@ pub mod bridge;
 pub mod channel;
 pub mod convert;
 pub mod frame;
+#[cfg(feature = "runtime")]
+pub mod garbage;
 pub mod inbox;
 pub mod limits;
 #[cfg(feature = "runtime")]
