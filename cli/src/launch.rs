@@ -426,7 +426,11 @@ pub fn launch_fleet_observed(
     let start = watch_start(&run_id, &seed_endpoint, &expected, args.secure.as_deref())?;
     let mut fleet = Fleet::default();
     for (name, bin, extra, takes_common) in specs {
-        let mut argv = if takes_common { common.clone() } else { Vec::new() };
+        let mut argv = if takes_common {
+            common.clone()
+        } else {
+            Vec::new()
+        };
         argv.extend(extra);
         let node = Node::spawn(name, bin_dir.join(&bin), argv, &logs, echo, false)?;
         fleet.nodes.push(node);

@@ -13,6 +13,7 @@ mod modem;
 mod pdmap;
 mod run;
 mod shard;
+mod soak;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -52,6 +53,9 @@ enum Command {
     /// certificate per node, and the access-control policy.
     #[command(subcommand)]
     Keys(keys::KeysCommand),
+    /// A fleet run under faults (lossy links, AUVs SIGKILLed and restarted, garbage on
+    /// every key), checked: it completes, the records are whole, memory stays flat. JSON.
+    Soak(soak::SoakArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -103,6 +107,7 @@ fn main() -> ExitCode {
         Command::Pdmap(args) => pdmap::pdmap(&args),
         Command::ModemSim(args) => modem::modem_sim(&args),
         Command::Keys(command) => keys::keys(&command),
+        Command::Soak(args) => soak::soak(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -585,7 +585,12 @@ async fn rejoin(
                 replica: m.body,
             });
         }
-        match choose(&offers, checkpoint.clone(), fleet_at, tries >= REPLICA_TRIES) {
+        match choose(
+            &offers,
+            checkpoint.clone(),
+            fleet_at,
+            tries >= REPLICA_TRIES,
+        ) {
             Choice::AskAgain => {
                 tracing::debug!(offers = offers.len(), "peers mid-scan: asking again");
                 tokio::time::sleep(Duration::from_millis(50)).await;

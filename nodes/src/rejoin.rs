@@ -119,7 +119,10 @@ mod tests {
     fn peers_all_mid_scan_are_asked_again_until_the_last_try() {
         let offers = [offer(1, 4, true)];
         let checkpoint = Some((3, Replica::default()));
-        assert_eq!(choose(&offers, checkpoint.clone(), None, false), Choice::AskAgain);
+        assert_eq!(
+            choose(&offers, checkpoint.clone(), None, false),
+            Choice::AskAgain
+        );
         assert_eq!(
             taken(&choose(&offers, checkpoint, None, true)),
             (RejoinFrom::Peer, Some(1), 4)

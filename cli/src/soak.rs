@@ -1,0 +1,682 @@
+//! `auvnet soak`: a fleet run under faults, checked. It launches the fleet with `--restart`
+//! over lossy links, SIGKILLs an AUV every few scans (which one and when drawn from the
+//! seed; one down at a time; none in the last scans, so that each has time to rejoin),
+//! feeds every node's keys seeded garbage for the whole run (`auvnet_nodes::garbage`) and
+//! samples every node's resident memory from `/proc`. It then checks, and prints as JSON:
+//!
+//! - the run completed: the recorder wrote it, every node's last incarnation exited
+//!   cleanly, each kill was restarted and is listed once among the rejoins;
+//! - the records are whole: each AUV has a row in `scans.csv` at every scan it was alive,
+//!   that is every scan but those from the one pinged when it was killed to the one before
+//!   it fused again (its rejoin's scan, from `summary.json`);
+//! - memory stayed flat: for every process sampled at least [`MIN_SAMPLES`] times, the
+//!   peak of the last third of its samples is at most the peak of its first third plus
+//!   [`GROWTH_FRACTION`] of it, or plus [`GROWTH_FLOOR_KB`] if that is more (allocator
+//!   slack on a small process); the recorder, which holds every record until it writes
+//!   the run, [`RECORDER_KB_PER_ROW`] more per row.
+//!
+//! It exits non-zero if any check fails. `--short` is the form `.ci/run` runs.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use auvnet_science::planner::Strategy;
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+
+use crate::launch::{LaunchArgs, Observation};
+use crate::run::ScenarioArgs;
+
+/// A process with fewer memory samples than this is not judged (it lived too briefly).
+pub const MIN_SAMPLES: usize = 9;
+/// How much the last third's peak may exceed the first third's, as a fraction of it.
+pub const GROWTH_FRACTION: f64 = 0.10;
+/// The least growth allowed, kB.
+pub const GROWTH_FLOOR_KB: u64 = 8 * 1024;
+/// The recorder holds every record until it writes the run, so its memory grows with the
+/// rows by design (about 2.2 kB per row of `scans.csv` measured, 6 AUVs x 400 scans): it is
+/// allowed this much more per row recorded, which a leak per message would still exceed.
+pub const RECORDER_KB_PER_ROW: u64 = 4;
+
+#[derive(Debug, Args)]
+pub struct SoakArgs {
+    /// The scenario.
+    #[arg(long, default_value = "launch/scenarios/collab13.toml")]
+    pub scenario: PathBuf,
+    /// The fleet size (default 16; 6 with --short).
+    #[arg(long)]
+    pub auvs: Option<usize>,
+    /// Scans of the run (default 1000; 400 with --short).
+    #[arg(long)]
+    pub scans: Option<u64>,
+    /// Particles per replica (default 2000).
+    #[arg(long)]
+    pub particles: Option<usize>,
+    /// Percent of reports lost on every link.
+    #[arg(long, default_value_t = 50.0)]
+    pub drop_percentage: f64,
+    /// An AUV is killed every MIN to MAX scans (default 3-8; 2-4 with --short).
+    #[arg(long, value_name = "MIN-MAX", value_parser = parse_range)]
+    pub kill_every: Option<(u64, u64)>,
+    /// Seed of the run and of the kills and the garbage.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value = "ncnet")]
+    pub strategy: Strategy,
+    /// Garbage pieces per key per round (each of 0 to 512 bytes).
+    #[arg(long, default_value_t = 4)]
+    pub garbage_per_key: usize,
+    /// Milliseconds between rounds of garbage.
+    #[arg(long, default_value_t = 20)]
+    pub garbage_period_ms: u64,
+    /// Milliseconds between memory samples.
+    #[arg(long, default_value_t = 100)]
+    pub rss_period_ms: u64,
+    /// Wall-clock deadline per scan, milliseconds (as `auvnet launch`).
+    #[arg(long, default_value_t = 10_000)]
+    pub scan_deadline_ms: u64,
+    /// Gives up after this many seconds.
+    #[arg(long, default_value_t = 7200.0)]
+    pub timeout_s: f64,
+    /// The short form for CI: 6 AUVs, 400 scans, a kill every 2-4 scans.
+    #[arg(long)]
+    pub short: bool,
+    /// Where the run is written (default: a folder under the system's temp dir, removed
+    /// when every check passed).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// More scenario overrides, as for `auvnet run` (after the soak's own).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+fn parse_range(text: &str) -> Result<(u64, u64), String> {
+    let (a, b) = text
+        .split_once('-')
+        .ok_or_else(|| format!("{text:?}: expected MIN-MAX, e.g. 3-8"))?;
+    let parse = |s: &str| {
+        s.trim()
+            .parse::<u64>()
+            .map_err(|e| format!("{s:?} in {text:?}: {e}"))
+    };
+    let (a, b) = (parse(a)?, parse(b)?);
+    if a == 0 || a > b {
+        return Err(format!("{text:?}: need 1 <= MIN <= MAX"));
+    }
+    Ok((a, b))
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Kill {
+    pub auv: u32,
+    /// The last scan pinged when it was killed.
+    pub scan: u64,
+    pub at_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ProcessMemory {
+    pub node: String,
+    pub pid: u32,
+    pub samples: usize,
+    pub first_third_peak_kb: u64,
+    pub last_third_peak_kb: u64,
+    pub growth_kb: i64,
+    pub allowed_kb: u64,
+    pub flat: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Memory {
+    pub criterion: String,
+    /// Processes judged (sampled at least MIN_SAMPLES times).
+    pub judged: usize,
+    /// Processes that lived too briefly to judge.
+    pub unjudged: usize,
+    pub flat: bool,
+    /// The largest growth of any judged process, kB.
+    pub worst_growth_kb: i64,
+    pub processes: Vec<ProcessMemory>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Records {
+    /// Rows of scans.csv.
+    pub rows: usize,
+    /// Rows allowed to be missing (the scans an AUV was down).
+    pub allowed_gaps: u64,
+    /// (AUV, scan) rows missing at a scan the AUV was alive.
+    pub missing_while_alive: Vec<(u32, u64)>,
+    pub whole: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SoakReport {
+    pub auvs: usize,
+    pub scans: u64,
+    pub particles: usize,
+    pub drop_percentage: f64,
+    pub strategy: Strategy,
+    pub seed: u64,
+    pub wall_s: f64,
+    pub completed: bool,
+    /// Why the run did not complete, if it did not.
+    pub problems: Vec<String>,
+    pub kills: Vec<Kill>,
+    pub restarts: usize,
+    pub rejoins: Vec<auvnet_science::engine::RejoinRecord>,
+    pub garbage_rounds: u64,
+    pub garbage_pieces_per_round: usize,
+    pub records: Records,
+    pub memory: Memory,
+    pub passed: bool,
+    pub out: PathBuf,
+}
+
+/// What the observer gathers while the fleet runs.
+#[derive(Default)]
+struct Watch {
+    rss: BTreeMap<(String, u32), Vec<u64>>,
+    last_sample: Option<Instant>,
+    kills: Vec<Kill>,
+    next_kill: Option<u64>,
+    /// Rejoins heard per AUV (from their own `auv/<id>/rejoin`).
+    rejoined: Arc<Mutex<BTreeMap<u32, usize>>>,
+}
+
+pub fn soak(args: &SoakArgs) -> Result<()> {
+    let report = run_soak(args)?;
+    crate::print_json(&report)?;
+    if !report.passed {
+        bail!(
+            "the soak failed its checks ({}); the run is in {}",
+            failing(&report).join(", "),
+            report.out.display()
+        );
+    }
+    if args.out.is_none() {
+        let _ = std::fs::remove_dir_all(&report.out);
+    }
+    Ok(())
+}
+
+fn failing(report: &SoakReport) -> Vec<&'static str> {
+    let mut failed = Vec::new();
+    if !report.completed {
+        failed.push("the run did not complete");
+    }
+    if !report.records.whole {
+        failed.push("rows missing at scans an AUV was alive");
+    }
+    if !report.memory.flat {
+        failed.push("memory grew");
+    }
+    failed
+}
+
+pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
+    let short = args.short;
+    let auvs = args.auvs.unwrap_or(if short { 6 } else { 16 });
+    let scans = args.scans.unwrap_or(if short { 400 } else { 1000 });
+    let particles = args.particles.unwrap_or(2000);
+    let (kill_min, kill_max) = args
+        .kill_every
+        .unwrap_or(if short { (2, 4) } else { (3, 8) });
+    if auvs < 2 {
+        bail!("--auvs {auvs}: a soak needs two AUVs at least (a peer to rejoin from)");
+    }
+    if scans < kill_max + 4 {
+        bail!("--scans {scans}: too few for a kill every {kill_min}-{kill_max} scans");
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("auvnet-soak-{}", std::process::id()))
+    });
+    let mut sets = vec![
+        format!("scans={scans}"),
+        format!("filter.particles={particles}"),
+        format!("link.drop_percentage={}", args.drop_percentage),
+    ];
+    sets.extend(args.sets.iter().cloned());
+    let launch = LaunchArgs {
+        scenario: ScenarioArgs {
+            scenario: args.scenario.clone(),
+            sets,
+            auvs: Some(auvs),
+        },
+        strategy: args.strategy,
+        seed: args.seed,
+        out: out.clone(),
+        run: Some(format!("soak-{}", std::process::id())),
+        scan_deadline_ms: args.scan_deadline_ms,
+        realtime: false,
+        warp: 1.0,
+        timeout_s: Some(args.timeout_s),
+        start_timeout_s: crate::launch::DEFAULT_START_TIMEOUT_S,
+        modem: None,
+        slot_ms: None,
+        modem_fault: Vec::new(),
+        modem_at: None,
+        secure: None,
+        restart: true,
+        checkpoint: None,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    let done = Arc::new(AtomicBool::new(false));
+    let mut garbage: Option<(zenoh::Session, tokio::task::JoinHandle<u64>, usize)> = None;
+    let mut rejoin_sub: Option<zenoh::pubsub::Subscriber<()>> = None;
+    let mut watch = Watch::default();
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0x50a6);
+    let rss_period = Duration::from_millis(args.rss_period_ms.max(1));
+    let mut setup_error: Option<anyhow::Error> = None;
+    let started = Instant::now();
+    let outcome = crate::launch::launch_fleet_observed(&launch, false, &mut |seen| {
+        if garbage.is_none() && setup_error.is_none() {
+            let opened = runtime.block_on(feed(seen, args, auvs, &done, &watch.rejoined));
+            match opened {
+                Ok((session, task, pieces, sub)) => {
+                    garbage = Some((session, task, pieces));
+                    rejoin_sub = Some(sub);
+                }
+                Err(e) => setup_error = Some(e),
+            }
+        }
+        observe(
+            seen,
+            &mut watch,
+            &mut rng,
+            (kill_min, kill_max),
+            scans,
+            rss_period,
+        );
+    })?;
+    done.store(true, Ordering::Relaxed);
+    if let Some(e) = setup_error {
+        return Err(e.context("starting the garbage publisher"));
+    }
+    let (garbage_rounds, pieces) = match garbage {
+        Some((session, task, pieces)) => {
+            let rounds = runtime.block_on(task).unwrap_or(0);
+            drop(rejoin_sub);
+            let _ = runtime.block_on(async { session.close().await });
+            (rounds, pieces)
+        }
+        None => (0, 0),
+    };
+    let wall_s = started.elapsed().as_secs_f64();
+
+    let mut problems = Vec::new();
+    if outcome.interrupted {
+        problems.push("interrupted".to_owned());
+    }
+    if let Some(p) = &outcome.failed_start {
+        problems.push(p.clone());
+    }
+    for node in outcome.failed() {
+        problems.push(format!("{} exited with {:?}", node.name, node.exit_code));
+    }
+    let summary: Option<auvnet_science::engine::RunSummary> =
+        std::fs::read(out.join("summary.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+    let rejoins = summary
+        .as_ref()
+        .map(|s| s.rejoins.clone())
+        .unwrap_or_default();
+    match &summary {
+        None => problems.push("no summary.json".to_owned()),
+        Some(s) if s.scans != scans => problems.push(format!("{} scans of {scans}", s.scans)),
+        Some(_) => {}
+    }
+    if outcome.restarts.len() != watch.kills.len() {
+        problems.push(format!(
+            "{} kills but {} restarts",
+            watch.kills.len(),
+            outcome.restarts.len()
+        ));
+    }
+    if rejoins.len() != watch.kills.len() {
+        problems.push(format!(
+            "{} kills but {} rejoins in summary.json",
+            watch.kills.len(),
+            rejoins.len()
+        ));
+    }
+    if garbage_rounds == 0 {
+        problems.push("no garbage was sent".to_owned());
+    }
+    for (name, log) in logs(&out.join("logs"))? {
+        if log.contains("panicked") {
+            problems.push(format!("{name} panicked"));
+        }
+    }
+    let records = check_records(&out, auvs as u32, scans, &watch.kills, &rejoins)?;
+    let memory = judge_memory(&watch.rss, records.rows as u64);
+    let completed = problems.is_empty();
+    let passed = completed && records.whole && memory.flat;
+    Ok(SoakReport {
+        auvs,
+        scans,
+        particles,
+        drop_percentage: args.drop_percentage,
+        strategy: args.strategy,
+        seed: args.seed,
+        wall_s,
+        completed,
+        problems,
+        kills: watch.kills,
+        restarts: outcome.restarts.len(),
+        rejoins,
+        garbage_rounds,
+        garbage_pieces_per_round: pieces,
+        records,
+        memory,
+        passed,
+        out,
+    })
+}
+
+/// Joins the run with a Zenoh session of the soak's own, starts the garbage publisher on
+/// every key of the fleet and listens for rejoins.
+async fn feed(
+    seen: &Observation<'_>,
+    args: &SoakArgs,
+    auvs: usize,
+    done: &Arc<AtomicBool>,
+    rejoined: &Arc<Mutex<BTreeMap<u32, usize>>>,
+) -> Result<(
+    zenoh::Session,
+    tokio::task::JoinHandle<u64>,
+    usize,
+    zenoh::pubsub::Subscriber<()>,
+)> {
+    let zenoh = auvnet_nodes::ZenohArgs {
+        mode: Some("peer".into()),
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        connect: vec![seen.endpoint.to_owned()],
+        no_multicast_scouting: true,
+        ..Default::default()
+    };
+    let config = zenoh.to_config("soak-garbage")?;
+    let session = zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let topics = auvnet_nodes::garbage::every_key(auvs as u32);
+    let pieces =
+        auvnet_nodes::garbage::seeded(seen.run, &topics, args.seed, args.garbage_per_key, 512);
+    let count = pieces.len();
+    let task = auvnet_nodes::garbage::spawn_publisher(
+        session.clone(),
+        pieces,
+        Duration::from_millis(args.garbage_period_ms),
+        done.clone(),
+    );
+    let (run, sink) = (seen.run.clone(), rejoined.clone());
+    let sub = session
+        .declare_subscriber(auvnet_msgs::Pattern::AllRejoins.key_expr(seen.run))
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes();
+            let Ok(m) = auvnet_msgs::decode::<auvnet_msgs::Rejoin>(&bytes) else {
+                return;
+            };
+            let rightful =
+                m.header.run == run && m.header.sender == auvnet_msgs::NodeName::auv(m.body.auv);
+            if rightful {
+                *sink
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .entry(m.body.auv)
+                    .or_default() += 1;
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok((session, task, count, sub))
+}
+
+/// One turn of the launcher's loop: memory samples when due, and a kill when due.
+fn observe(
+    seen: &Observation<'_>,
+    watch: &mut Watch,
+    rng: &mut impl Rng,
+    (kill_min, kill_max): (u64, u64),
+    scans: u64,
+    rss_period: Duration,
+) {
+    if watch.last_sample.is_none_or(|t| t.elapsed() >= rss_period) {
+        watch.last_sample = Some(Instant::now());
+        for &(name, pid) in &seen.running {
+            if let Some(kb) = rss_kb(pid) {
+                watch
+                    .rss
+                    .entry((name.to_owned(), pid))
+                    .or_default()
+                    .push(kb);
+            }
+        }
+    }
+    let Some(scan) = seen.scan else { return };
+    let next = *watch
+        .next_kill
+        .get_or_insert_with(|| scan.max(2) + rng.random_range(kill_min..=kill_max));
+    // None in the last scans: a killed AUV needs time to rejoin before the run ends.
+    if scan < next || scan + kill_max + 2 > scans {
+        return;
+    }
+    // One down at a time: every AUV killed so far has rejoined.
+    let rejoined = watch
+        .rejoined
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .clone();
+    let pending = watch
+        .kills
+        .iter()
+        .fold(BTreeMap::<u32, usize>::new(), |mut m, k| {
+            *m.entry(k.auv).or_default() += 1;
+            m
+        })
+        .into_iter()
+        .any(|(auv, n)| rejoined.get(&auv).copied().unwrap_or(0) < n);
+    if pending {
+        return;
+    }
+    let alive: Vec<(u32, u32)> = seen
+        .running
+        .iter()
+        .filter_map(|&(name, pid)| Some((name.strip_prefix("auv-")?.parse().ok()?, pid)))
+        .collect();
+    if alive.is_empty() {
+        return;
+    }
+    let (auv, pid) = alive[rng.random_range(0..alive.len())];
+    let Ok(raw) = i32::try_from(pid) else { return };
+    if nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(raw),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .is_ok()
+    {
+        watch.kills.push(Kill {
+            auv,
+            scan,
+            at_s: seen.elapsed.as_secs_f64(),
+        });
+    }
+    watch.next_kill = Some(scan + rng.random_range(kill_min..=kill_max));
+}
+
+fn rss_kb(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|kb| kb.parse().ok())
+}
+
+fn logs(dir: &Path) -> Result<Vec<(String, String)>> {
+    let mut all = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        let text = String::from_utf8_lossy(&std::fs::read(&path)?).into_owned();
+        all.push((path.display().to_string(), text));
+    }
+    Ok(all)
+}
+
+/// The scans each AUV may lack a row at: from the scan pinged when it was killed to the
+/// one before its rejoin's (to the end of the run if it never rejoined).
+pub fn allowed_gaps(
+    kills: &[Kill],
+    rejoins: &[auvnet_science::engine::RejoinRecord],
+    scans: u64,
+) -> BTreeSet<(u32, u64)> {
+    let mut gaps = BTreeSet::new();
+    let mut used: BTreeMap<u32, usize> = BTreeMap::new();
+    for kill in kills {
+        let n = used.entry(kill.auv).or_default();
+        let back = rejoins
+            .iter()
+            .filter(|r| r.auv == kill.auv)
+            .nth(*n)
+            .map_or(scans + 1, |r| r.scan);
+        *n += 1;
+        for scan in kill.scan.max(1)..back {
+            gaps.insert((kill.auv, scan));
+        }
+    }
+    gaps
+}
+
+fn check_records(
+    out: &Path,
+    auvs: u32,
+    scans: u64,
+    kills: &[Kill],
+    rejoins: &[auvnet_science::engine::RejoinRecord],
+) -> Result<Records> {
+    let path = out.join("scans.csv");
+    let text = std::fs::read_to_string(&path).unwrap_or_default();
+    let mut rows = BTreeSet::new();
+    for line in text.lines().skip(1) {
+        let mut fields = line.split(',');
+        let scan = fields.next().and_then(|s| s.parse::<u64>().ok());
+        let auv = fields.next().and_then(|s| s.parse::<u32>().ok());
+        if let (Some(scan), Some(auv)) = (scan, auv) {
+            rows.insert((auv, scan));
+        }
+    }
+    let gaps = allowed_gaps(kills, rejoins, scans);
+    let missing_while_alive: Vec<(u32, u64)> = (0..auvs)
+        .flat_map(|auv| (1..=scans).map(move |scan| (auv, scan)))
+        .filter(|key| !rows.contains(key) && !gaps.contains(key))
+        .collect();
+    Ok(Records {
+        rows: rows.len(),
+        allowed_gaps: gaps.len() as u64,
+        whole: missing_while_alive.is_empty() && !rows.is_empty(),
+        missing_while_alive,
+    })
+}
+
+/// The flatness of each process's memory ([`MIN_SAMPLES`], [`GROWTH_FRACTION`],
+/// [`GROWTH_FLOOR_KB`]).
+pub fn judge_memory(rss: &BTreeMap<(String, u32), Vec<u64>>, rows: u64) -> Memory {
+    let mut processes = Vec::new();
+    let mut unjudged = 0;
+    for ((node, pid), samples) in rss {
+        if samples.len() < MIN_SAMPLES {
+            unjudged += 1;
+            continue;
+        }
+        let third = samples.len() / 3;
+        let first = samples[..third].iter().copied().max().unwrap_or(0);
+        let last = samples[samples.len() - third..]
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(0);
+        let mut allowed = ((first as f64 * GROWTH_FRACTION) as u64).max(GROWTH_FLOOR_KB);
+        if node == "recorder" {
+            allowed += RECORDER_KB_PER_ROW * rows;
+        }
+        processes.push(ProcessMemory {
+            node: node.clone(),
+            pid: *pid,
+            samples: samples.len(),
+            first_third_peak_kb: first,
+            last_third_peak_kb: last,
+            growth_kb: last as i64 - first as i64,
+            allowed_kb: allowed,
+            flat: last <= first + allowed,
+        });
+    }
+    Memory {
+        criterion: format!(
+            "per process sampled >= {MIN_SAMPLES} times: peak RSS of the last third of its \
+             samples <= peak of the first third + max({:.0}% of it, {} MiB) (the recorder: \
+             + {} kB per row it holds)",
+            GROWTH_FRACTION * 100.0,
+            GROWTH_FLOOR_KB / 1024,
+            RECORDER_KB_PER_ROW
+        ),
+        judged: processes.len(),
+        unjudged,
+        flat: !processes.is_empty() && processes.iter().all(|p| p.flat),
+        worst_growth_kb: processes.iter().map(|p| p.growth_kb).max().unwrap_or(0),
+        processes,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_gap_runs_from_the_kill_to_the_scan_before_the_rejoin() {
+        let kill = |auv, scan| Kill {
+            auv,
+            scan,
+            at_s: 0.0,
+        };
+        let rejoin = |auv, scan| auvnet_science::engine::RejoinRecord {
+            auv,
+            scan,
+            from: "peer".into(),
+        };
+        let gaps = allowed_gaps(
+            &[kill(1, 5), kill(2, 9), kill(1, 12)],
+            &[rejoin(1, 7), rejoin(2, 10)],
+            15,
+        );
+        let expect: BTreeSet<(u32, u64)> =
+            [(1, 5), (1, 6), (2, 9), (1, 12), (1, 13), (1, 14), (1, 15)]
+                .into_iter()
+                .collect();
+        assert_eq!(gaps, expect);
+    }
+
+    #[test]
+    fn memory_that_grows_in_the_last_third_is_not_flat() {
+        let mut rss = BTreeMap::new();
+        rss.insert(("a".to_owned(), 1), vec![100_000; 12]);
+        let mut growing = vec![100_000; 8];
+        growing.extend([100_000, 112_000, 130_000, 150_000]);
+        rss.insert(("b".to_owned(), 2), growing);
+        rss.insert(("c".to_owned(), 3), vec![1; 3]);
+        let m = judge_memory(&rss, 0);
+        assert_eq!((m.judged, m.unjudged), (2, 1));
+        assert!(m.processes[0].flat);
+        assert!(!m.processes[1].flat, "{:?}", m.processes[1]);
+        assert!(!m.flat);
+        assert_eq!(m.worst_growth_kb, 50_000);
+    }
+}
