@@ -247,6 +247,7 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
             scenario: args.scenario.clone(),
             sets,
             auvs: Some(auvs),
+            threads: None,
         },
         strategy: args.strategy,
         seed: args.seed,
@@ -264,6 +265,9 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
         secure: None,
         restart: true,
         checkpoint: None,
+        // The soak judges records and memory; a recording of a long run only costs disk.
+        no_mcap: true,
+        live: None,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

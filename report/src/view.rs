@@ -11,7 +11,7 @@
 //! depend on which AUVs were alive):
 //! - `/scene` (`SceneUpdate`): the area, the source, the true target when known, each AUV
 //!   with a heading arrow and a label;
-//! - `/auv{i}/track`, `/auv{i}/plan` (`PosesInFrame`): the poses so far; the planned arc
+//! - `/auv{i}/track`, `/auv{i}/plan` (`PosesInFrame`): the last [`TRACK_TAIL_POSES`] poses; the planned arc
 //!   (planning strategies only);
 //! - `/auv{i}/particles` (`PointCloud`, fields x, y, z, weight): the particle sample of the
 //!   replica, at the snapshot scans (the records carry particles only there);
@@ -123,6 +123,12 @@ pub struct View {
     track_so_far: Vec<Vec<Pose>>,
     announced: Option<u64>,
 }
+
+/// Poses of a track message: the trail of the last so many scans. The whole track in every
+/// message would make a recording grow as the square of the run's length (a 1000-scan run
+/// of 16 AUVs: about half a gigabyte of tracks alone); a trail keeps it linear, and
+/// scrubbing in time still shows where each AUV went.
+pub const TRACK_TAIL_POSES: usize = 200;
 
 fn json_schema(name: &str, schema: Value) -> Schema {
     Schema::new(name, "jsonschema", schema.to_string().into_bytes())
@@ -257,7 +263,7 @@ impl View {
                 &PosesInFrame {
                     timestamp: Some(stamp),
                     frame_id: FRAME.into(),
-                    poses: track.clone(),
+                    poses: track[track.len().saturating_sub(TRACK_TAIL_POSES)..].to_vec(),
                 },
                 t,
             );

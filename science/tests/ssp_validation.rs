@@ -314,5 +314,24 @@ fn the_summer_scenario_hears_along_its_shelf() {
             (pw - pe).abs() > 0.005,
             "{d} m: west {pw} and east {pe} alike"
         );
+        // The planner and the filter reach P_D through source legs: along the shelf they
+        // must see the same bits as the world's direct evaluation, not the range-only table.
+        let bistatic = Receiver {
+            position: Vec2::new(source.x + 1500.0, source.y - 2000.0),
+            ..receiver
+        };
+        let targets = [west, east];
+        let legs: Vec<_> = targets
+            .iter()
+            .map(|t| model.source_leg(t, source))
+            .collect();
+        let mut batch = Vec::new();
+        model.detection_probabilities(&legs, &bistatic, source, &mut batch);
+        for ((target, leg), batched) in targets.iter().zip(&legs).zip(&batch) {
+            let direct = model.detection_probability(target, &bistatic, source);
+            let with_leg = model.detection_probability_with_leg(leg, &bistatic, source);
+            assert_eq!(direct.to_bits(), with_leg.to_bits(), "{d} m: with_leg");
+            assert_eq!(direct.to_bits(), batched.to_bits(), "{d} m: batched");
+        }
     }
 }
