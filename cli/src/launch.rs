@@ -163,6 +163,11 @@ pub struct LaunchOutcome {
     pub restarts: Vec<Restart>,
 }
 
+/// `--restart` gives up on an AUV that fails by itself (not SIGKILLed) this many times within
+/// [`RESTART_WINDOW_S`].
+pub const MAX_RESTARTS_IN_WINDOW: usize = 5;
+pub const RESTART_WINDOW_S: f64 = 30.0;
+
 /// One restart of a node that died mid-run.
 #[derive(Debug, Clone, Serialize)]
 pub struct Restart {
@@ -474,6 +479,7 @@ pub fn launch_fleet_observed(
         fleet.nodes.push(node);
     }
     let mut restarts: Vec<Restart> = Vec::new();
+    let mut given_up: Vec<String> = Vec::new();
 
     let mut interrupted = false;
     let mut stopping = false;
@@ -483,16 +489,44 @@ pub fn launch_fleet_observed(
     loop {
         fleet.reap()?;
         let pinged_scan = start.lock().unwrap_or_else(|e| e.into_inner()).last_ping;
-        if args.restart && started_run && leaving_since.is_none() && !fleet.exited("recorder") {
+        if args.restart
+            && started_run
+            && leaving_since.is_none()
+            && !stopping
+            && !stop.load(Ordering::SeqCst)
+            && !fleet.exited("recorder")
+        {
             for node in fleet.nodes.iter_mut() {
                 let Some(status) = node.status.filter(|s| !s.success()) else {
                     continue;
                 };
-                if !node.name.starts_with("auv-") {
+                if !node.name.starts_with("auv-") || given_up.contains(&node.name) {
                     continue;
                 }
                 use std::os::unix::process::ExitStatusExt;
                 let scan = pinged_scan.unwrap_or(0);
+                // An AUV that fails by itself as soon as it starts (a bad setting, a
+                // panic) would otherwise be started again every turn of this loop, for the
+                // rest of the run. A SIGKILL comes from outside (an operator, the soak) and
+                // says nothing of the next start, so it is not counted.
+                let now = started.elapsed().as_secs_f64();
+                let killed = |signal: Option<i32>| signal == Some(nix::libc::SIGKILL);
+                let recent = restarts
+                    .iter()
+                    .filter(|r| {
+                        r.name == node.name && now - r.at_s < RESTART_WINDOW_S && !killed(r.signal)
+                    })
+                    .count();
+                if !killed(status.signal()) && recent >= MAX_RESTARTS_IN_WINDOW {
+                    eprintln!(
+                        "[launch] {} exited with {status} at scan {scan}, its {}th failure in \
+                         {RESTART_WINDOW_S} s: leaving it down (see its log)",
+                        node.name,
+                        recent + 1
+                    );
+                    given_up.push(node.name.clone());
+                    continue;
+                }
                 eprintln!(
                     "[launch] {} exited with {status} at scan {scan}: restarting it with --rejoin",
                     node.name

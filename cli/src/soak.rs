@@ -34,6 +34,8 @@ use crate::run::ScenarioArgs;
 
 /// A process with fewer memory samples than this is not judged (it lived too briefly).
 pub const MIN_SAMPLES: usize = 9;
+/// The AUV the soak never kills (the memory check's witness of a whole run).
+pub const WITNESS_AUV: u32 = 0;
 /// How much the last third's peak may exceed the first third's, as a fraction of it.
 pub const GROWTH_FRACTION: f64 = 0.10;
 /// The least growth allowed, kB.
@@ -339,6 +341,24 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
         Some(s) if s.scans != scans => problems.push(format!("{} scans of {scans}", s.scans)),
         Some(_) => {}
     }
+    // Kills stop while a rejoin is pending (one down at a time), so fewer than one per
+    // kill_max scans is normal; far fewer means the killing stopped (pings not read, a
+    // rejoin never heard), and equal counts of nothing would prove nothing.
+    let kills_floor = scans / (8 * kill_max);
+    if (watch.kills.len() as u64) < kills_floor.max(1) {
+        problems.push(format!(
+            "{} kills in {scans} scans, fewer than the {} expected at least",
+            watch.kills.len(),
+            kills_floor.max(1)
+        ));
+    }
+    if !watch
+        .rss
+        .keys()
+        .any(|(name, _)| name == &format!("auv-{WITNESS_AUV}"))
+    {
+        problems.push(format!("auv-{WITNESS_AUV}'s memory was never sampled"));
+    }
     if outcome.restarts.len() != watch.kills.len() {
         problems.push(format!(
             "{} kills but {} restarts",
@@ -492,10 +512,13 @@ fn observe(
     if pending {
         return;
     }
+    // AUV 0 is never killed: its one process lives the whole run, so the memory check
+    // sees an AUV's growth over all of it, not over one incarnation's few scans.
     let alive: Vec<(u32, u32)> = seen
         .running
         .iter()
         .filter_map(|&(name, pid)| Some((name.strip_prefix("auv-")?.parse().ok()?, pid)))
+        .filter(|&(auv, _)| auv != WITNESS_AUV)
         .collect();
     if alive.is_empty() {
         return;

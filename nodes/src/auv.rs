@@ -639,7 +639,10 @@ async fn rejoin(
             Some(at) => Some(at),
             None => fleet_scan(node, id, inbound, intake, navs, deferred).await,
         };
-        if let Some(fleet) = fleet.filter(|&f| f > scan) {
+        if let Some(fleet) = fleet
+            .map(|f| f.min(node.scenario.scans))
+            .filter(|&f| f > scan)
+        {
             for gap in scan + 1..=fleet {
                 agent.coast(gap);
             }
@@ -683,10 +686,17 @@ async fn fleet_pinged(
             let Some(m) = intake.take::<wire::Ping>(&Topic::Ping, &bytes) else {
                 continue;
             };
-            if m.header.sender == NodeName::source() {
-                return Ok(Some(m.header.scan));
+            if m.header.sender != NodeName::source() {
+                intake.refuse(Reason::WrongSender);
+                continue;
             }
-            intake.refuse(Reason::WrongSender);
+            // A scan past the run's end would have the rejoin coast through scans that never
+            // come (u64::MAX: for ever); the sender field is only the answerer's word.
+            if m.header.scan > node.scenario.scans {
+                intake.refuse(Reason::OutOfWindow);
+                continue;
+            }
+            return Ok(Some(m.header.scan));
         }
     }
     Ok(None)

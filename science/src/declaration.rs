@@ -107,7 +107,8 @@ impl DeclarationConfig {
         if self.scans == 0 {
             return Err(within(ConfigError::new("scans", "must be at least 1")));
         }
-        if self.scans > run_scans {
+        // "first" reads no run of scans (the match below says what it takes instead).
+        if self.rule != Rule::First && self.scans > run_scans {
             return Err(within(ConfigError::new(
                 "scans",
                 format!(
@@ -358,6 +359,16 @@ mod tests {
                 "declaration.scans: 11 consecutive scans cannot be met in a run of 10"
             ),
             "{long}"
+        );
+        // "first" reads no run of scans: its own rule is what it is told, whatever the run.
+        let first = bad(DeclarationConfig {
+            rule: Rule::First,
+            scans: 11,
+            ..base
+        });
+        assert!(
+            first.starts_with("declaration.rule: \"first\" takes scans = 1"),
+            "{first}"
         );
         let fits = DeclarationConfig {
             rule: Rule::Sustained,
