@@ -190,7 +190,8 @@ fuzz_target!(|data: &[u8]| {
             14 => match input.u8() % 3 {
                 0 => {
                     let (auv, scan, cost) = (input.id(), input.u64(), input.f64());
-                    recording.on_plan(auv, scan, cost);
+                    let poses = (0..input.u8() % 4).map(|_| input.pose()).collect();
+                    recording.on_plan(auv, scan, cost, poses);
                 }
                 1 => {
                     let scan = input.u64();
