@@ -21,7 +21,8 @@
 //! - `/presence`, `/declaration` (JSON): per scan, each replica's q_k, and whether and by
 //!   whom the target is declared; `/links` (JSON): the link counters at the end of the run;
 //! - `/auv0/pd_map` (`Grid`, field pd): AUV 0's P_D map at the snapshot scans;
-//! - `/log` (`Log`): the run's events, and in `launch` the nodes' log lines.
+//! - `/log` (`Log`): the run's events (the declaration, rejoins, rows left out); the nodes' own
+//!   log lines stay in `DIR/logs/` (they carry wall-clock times).
 
 use std::path::Path;
 use std::sync::Arc;
