@@ -363,6 +363,7 @@ impl AdiabaticModes {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::acoustics::fixtures::silt as bottom;
 
     fn summer() -> Vec<SoundSpeedPoint> {
         [
@@ -374,14 +375,6 @@ mod tests {
         .into_iter()
         .map(|(depth_m, speed_m_s)| SoundSpeedPoint { depth_m, speed_m_s })
         .collect()
-    }
-
-    fn bottom() -> BottomConfig {
-        BottomConfig {
-            sound_speed_m_s: 1600.0,
-            density_g_cm3: 1.8,
-            attenuation_db_per_wavelength: 0.5,
-        }
     }
 
     #[test]

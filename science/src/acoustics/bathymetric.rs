@@ -467,28 +467,7 @@ impl<'a> LegReference<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn summer() -> Vec<SoundSpeedPoint> {
-        [
-            (0.0, 1536.0),
-            (12.0, 1535.5),
-            (20.0, 1528.0),
-            (30.0, 1515.0),
-            (45.0, 1508.5),
-            (120.0, 1507.0),
-        ]
-        .into_iter()
-        .map(|(depth_m, speed_m_s)| SoundSpeedPoint { depth_m, speed_m_s })
-        .collect()
-    }
-
-    fn bottom() -> BottomConfig {
-        BottomConfig {
-            sound_speed_m_s: 1600.0,
-            density_g_cm3: 1.8,
-            attenuation_db_per_wavelength: 0.5,
-        }
-    }
+    use crate::acoustics::fixtures::{silt as bottom, summer};
 
     /// A shelf shoaling westwards, 60 m at x = 0 to 100 m at x = 8 km, at 1 kHz (fewer
     /// modes than the scenario's 3 kHz, so that the test is quick).

@@ -111,20 +111,7 @@ fn interpolate(points: impl Iterator<Item = (f64, f64)> + Clone, x: f64) -> f64 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn summer() -> Vec<SoundSpeedPoint> {
-        [
-            (0.0, 1536.0),
-            (12.0, 1535.5),
-            (20.0, 1528.0),
-            (30.0, 1515.0),
-            (45.0, 1508.5),
-            (120.0, 1507.0),
-        ]
-        .into_iter()
-        .map(|(depth_m, speed_m_s)| SoundSpeedPoint { depth_m, speed_m_s })
-        .collect()
-    }
+    use crate::acoustics::fixtures::summer;
 
     #[test]
     fn columns_are_cut_and_extended_at_the_local_depth() {

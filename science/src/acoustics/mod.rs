@@ -227,6 +227,31 @@ impl DetectionModel for AcousticModel {
 pub(crate) mod fixtures {
     use super::*;
 
+    /// The summer profile of `shared/reference/ssp/README.md`: a warm mixed layer over a
+    /// thermocline.
+    pub fn summer() -> Vec<SoundSpeedPoint> {
+        [
+            (0.0, 1536.0),
+            (12.0, 1535.5),
+            (20.0, 1528.0),
+            (30.0, 1515.0),
+            (45.0, 1508.5),
+            (120.0, 1507.0),
+        ]
+        .into_iter()
+        .map(|(depth_m, speed_m_s)| SoundSpeedPoint { depth_m, speed_m_s })
+        .collect()
+    }
+
+    /// The summer case's silty bottom.
+    pub fn silt() -> BottomConfig {
+        BottomConfig {
+            sound_speed_m_s: 1600.0,
+            density_g_cm3: 1.8,
+            attenuation_db_per_wavelength: 0.5,
+        }
+    }
+
     pub fn sand(attenuation_db_per_wavelength: f64) -> BottomConfig {
         BottomConfig {
             sound_speed_m_s: 1650.0,
