@@ -3,6 +3,7 @@
 //
 //   node shot.mjs SITE RECORDING OUT.png [--layout FILE] [--at FRACTION] [--wait-ms N]
 //
+// RECORDING is a run.mcap, or the ws:// address of a live view (`auvnet launch --live`).
 // SITE is a built Lichtblick web app (`web/.webpack` of a Lichtblick checkout, see
 // build-lichtblick.sh). The recording and the layout are served beside it; the layout is
 // set as the app's default layout the way Lichtblick's own container does (its index.html
@@ -68,7 +69,11 @@ const server = http.createServer((req, res) => {
 });
 await new Promise((resolve) => server.listen(0, "127.0.0.1", resolve));
 const base = `http://127.0.0.1:${server.address().port}`;
-const url = `${base}/?ds=remote-file&ds.url=${encodeURIComponent(`${base}/recording.mcap`)}`;
+// A ws:// address is a live view (`auvnet launch --live`), anything else a recording file.
+const live = /^wss?:\/\//.test(args.recording);
+const url = live
+  ? `${base}/?ds=foxglove-websocket&ds.url=${encodeURIComponent(args.recording)}`
+  : `${base}/?ds=remote-file&ds.url=${encodeURIComponent(`${base}/recording.mcap`)}`;
 
 const browser = await puppeteer.launch({
   executablePath: await chromium.executablePath(),
@@ -81,7 +86,8 @@ try {
   page.on("console", (m) => {
     if (m.type() === "error") console.error("app:", m.text().slice(0, 300));
   });
-  await page.goto(url, { waitUntil: "networkidle2", timeout: 120000 });
+  // A live connection never goes idle: wait for the page only.
+  await page.goto(url, { waitUntil: live ? "load" : "networkidle2", timeout: 120000 });
   await new Promise((resolve) => setTimeout(resolve, args.waitMs));
   if (args.at !== null) {
     const x = SLIDER_MARGIN + args.at * (WIDTH - 2 * SLIDER_MARGIN);
