@@ -5,12 +5,16 @@
 //! Every random draw comes from a stream keyed by (seed, scan, purpose), so a replica fed
 //! the same data produces the same bits, wherever it runs.
 //!
-//! **Threads.** With `filter.threads` above 1 the prediction's motion draws and the
-//! likelihood are computed over chunks of [`CHUNK`] particles on that many threads. The
-//! chunks, not the threads, are the unit: each chunk's motion draws come from its own
-//! stream, seeded from the scan's prediction stream, and every sum over particles is taken
-//! in particle order on the calling thread, so the posterior is the same bits for any
-//! number of threads (threads = 1 runs the same chunks one after the other).
+//! **Threads.** With `filter.threads` above 1 every pass over the particles (the motion
+//! draws and the area test, the likelihood, the normalisation with the moments, the
+//! resampler) runs over chunks of [`CHUNK`] particles on that many threads. The chunks,
+//! not the threads, are the unit: each chunk's motion draws come from its own stream,
+//! seeded from the scan's prediction stream; each sum over particles is a sum per chunk,
+//! and the chunks' sums are added in chunk order on the calling thread; the resampler
+//! gives each chunk the systematic draws that fall within its weight and its own range of
+//! the output. So the posterior is the same bits for any number of threads (threads = 1
+//! runs the same chunks one after the other). Only the births, the chunks' sums, the closing
+//! up of the kept particles and the rare weighting in log space stay on the calling thread.
 //!
 //! **The surveillance area is the target's support.** SPEC section 1's Bernoulli model is
 //! read with a state-dependent survival: p_s(x) = p_s inside the area and 0 outside, so a
@@ -405,14 +409,44 @@ impl BernoulliFilter {
         let keys: Vec<u64> = (0..self.particles.len().div_ceil(CHUNK))
             .map(|_| rng.next_u64())
             .collect();
-        for_each_chunk(self.config.threads, &mut self.particles, |c, chunk| {
+        // Each chunk moves its particles and keeps, packed at its front, those still
+        // inside; the chunks' kept runs are then closed up in order.
+        let area = self.area;
+        let jobs = self
+            .particles
+            .chunks_mut(CHUNK)
+            .zip(self.weights.chunks_mut(CHUNK))
+            .collect();
+        let moved = map_chunks(self.config.threads, jobs, |c, (xs, ws)| {
             let mut rng = StreamRng::seed_from_u64(keys[c]);
-            for x in chunk {
-                *x = motion.sample(x, &mut rng);
+            motion.sample_all(xs, &mut rng);
+            let mut kept = ChunkKept::default();
+            for i in 0..xs.len() {
+                let x = xs[i];
+                let w = ws[i];
+                kept.before += w;
+                if area.contains(position(&x)) {
+                    xs[kept.count] = x;
+                    ws[kept.count] = w;
+                    kept.inside += w;
+                    kept.count += 1;
+                }
             }
+            kept
         });
-        let total_before: f64 = self.weights.iter().sum();
-        let inside = retain_inside(&self.area, &mut self.particles, &mut self.weights);
+        let (mut total_before, mut inside, mut packed) = (0.0, 0.0, 0);
+        for (c, kept) in moved.iter().enumerate() {
+            total_before += kept.before;
+            inside += kept.inside;
+            let from = c * CHUNK;
+            if from != packed {
+                self.particles.copy_within(from..from + kept.count, packed);
+                self.weights.copy_within(from..from + kept.count, packed);
+            }
+            packed += kept.count;
+        }
+        self.particles.truncate(packed);
+        self.weights.truncate(packed);
         let staying = if total_before > 0.0 {
             inside / total_before
         } else {
@@ -571,20 +605,32 @@ impl BernoulliFilter {
                 log_scale: 0.0,
             },
         );
-        let particles = &self.particles;
-        for_each_chunk(self.config.threads, &mut self.ratio, |c, ratios| {
-            for (r, x) in ratios.iter_mut().zip(&particles[c * CHUNK..]) {
+        let threads = self.config.threads;
+        let jobs = self
+            .ratio
+            .chunks_mut(CHUNK)
+            .zip(self.particles.chunks(CHUNK).zip(self.weights.chunks(CHUNK)))
+            .collect();
+        let likelihoods = map_chunks(threads, jobs, |_, (ratios, (xs, ws))| {
+            let mut sums = ChunkLikelihood::default();
+            for ((r, x), &w) in ratios.iter_mut().zip(xs).zip(ws) {
                 *r = likelihood_ratio(x, data, &terms, detection);
+                sums.prior += w;
+                sums.posterior += w * r.product;
+                sums.needs_logs |= r.log_scale != 0.0;
             }
+            sums
         });
-        let needs_logs = self.ratio.iter().any(|r| r.log_scale != 0.0);
+        // Sums over particles are taken per chunk and added in chunk order: the same bits
+        // for any number of threads.
+        let prior_total: f64 = likelihoods.iter().map(|l| l.prior).sum();
+        let needs_logs = likelihoods.iter().any(|l| l.needs_logs);
 
         // I is taken relative to the predicted weights' own total, so that data carrying no
         // information (l = 1 everywhere) give I = 1 exactly, not 1 plus rounding.
-        let prior_total: f64 = self.weights.iter().sum();
-        let log_integral = if needs_logs {
+        let (log_integral, total, scaling) = if needs_logs {
             // Some l(x) left the range where plain products are safe: weigh in log space,
-            // relative to the largest.
+            // relative to the largest (rare, so on the calling thread).
             let max_log = self
                 .ratio
                 .iter()
@@ -597,75 +643,123 @@ impl BernoulliFilter {
                     scaled += *w;
                 }
             }
-            if scaled > 0.0 {
+            let log_integral = if scaled > 0.0 {
                 (scaled / prior_total).ln() + max_log
             } else {
                 f64::NEG_INFINITY
-            }
+            };
+            (log_integral, scaled, Scaling::Plain)
         } else {
             // Every l(x) is within [1e-200, 1e200] and the heaviest weights are at least
             // 1 / (N + B), so the plain products can neither overflow nor lose the total to
-            // underflow, and no logarithm is needed.
-            let mut total = 0.0;
-            for (w, r) in self.weights.iter_mut().zip(&self.ratio) {
-                *w *= r.product;
-                total += *w;
-            }
-            if total > 0.0 {
+            // underflow, and no logarithm is needed. The weights take their product in the
+            // normalising pass below.
+            let total: f64 = likelihoods.iter().map(|l| l.posterior).sum();
+            let log_integral = if total > 0.0 {
                 (total / prior_total).ln()
             } else {
                 f64::NEG_INFINITY
-            }
+            };
+            (log_integral, total, Scaling::Product)
         };
-        let total: f64 = self.weights.iter().sum();
-        if log_integral > f64::NEG_INFINITY && total > 0.0 {
-            let inv = 1.0 / total;
-            for w in &mut self.weights {
-                *w *= inv;
-            }
+        let (scaling, factor) = if log_integral > f64::NEG_INFINITY && total > 0.0 {
+            (scaling, 1.0 / total)
         } else {
             // The data rule out every particle: presence goes to 0, and the spatial density
             // (which then carries no weight into the next prediction) is reset to uniform.
-            let n = self.weights.len() as f64;
-            self.weights.iter_mut().for_each(|w| *w = 1.0 / n);
-        }
+            (Scaling::Uniform, 1.0 / self.weights.len() as f64)
+        };
         self.presence = posterior_presence(predicted_presence, log_integral);
 
-        let (mean, covariance) = weighted_moments(&self.particles, &self.weights);
-        let effective_sample_size = 1.0 / self.weights.iter().map(|w| w * w).sum::<f64>();
+        let jobs = self
+            .weights
+            .chunks_mut(CHUNK)
+            .zip(self.particles.chunks(CHUNK).zip(self.ratio.chunks(CHUNK)))
+            .collect();
+        let area = self.area;
+        let firsts = map_chunks(threads, jobs, |_, (ws, (xs, ratios))| {
+            let mut sums = ChunkFirstMoments::default();
+            for ((w, x), r) in ws.iter_mut().zip(xs).zip(ratios) {
+                *w = match scaling {
+                    Scaling::Product => *w * r.product * factor,
+                    Scaling::Plain => *w * factor,
+                    Scaling::Uniform => factor,
+                };
+                sums.add(x, *w);
+                if !area.contains(position(x)) {
+                    sums.outside += *w;
+                }
+            }
+            sums
+        });
+        let (mean, covariance, first) =
+            moments_from_chunks(threads, &self.particles, &self.weights, &firsts);
         ScanEstimate {
             scan,
             presence: self.presence,
             predicted_presence,
             mean,
             covariance,
-            effective_sample_size,
+            effective_sample_size: 1.0 / first.squares,
             log_likelihood_ratio: log_integral,
-            mass_outside_area: mass_outside(&self.area, &self.particles, &self.weights),
+            mass_outside_area: first.outside,
         }
     }
 
     /// Step 3: systematic resampling back to N equally weighted particles. The regularising
     /// jitter is drawn with the next prediction.
+    ///
+    /// Draw k sits at u_k = (k + u) / N on the weights' cumulative sum. The chunks' weight
+    /// sums, added in chunk order, say which draws fall in which chunk, and each chunk then
+    /// places its own draws into its own range of the output: the same bits for any number
+    /// of threads, with no pass over all the particles on one thread.
     pub fn resample(&mut self, scan: u64) {
         let n = self.config.particles;
+        let threads = self.config.threads;
         let mut rng = stream(self.seed, scan, Purpose::FilterResample);
         let step = 1.0 / n as f64;
-        let mut threshold = step * rng.random::<f64>();
-        let mut cumulative = 0.0;
-        let mut source = 0usize;
-        let last = self.particles.len() - 1;
-        let mut chosen = std::mem::take(&mut self.resampled_buffer);
-        chosen.clear();
-        chosen.reserve(n);
-        for _ in 0..n {
-            while source < last && cumulative + self.weights[source] < threshold {
-                cumulative += self.weights[source];
-                source += 1;
-            }
-            chosen.push(self.particles[source]);
-            threshold += step;
+        let offset = rng.random::<f64>();
+        let sums = map_chunks(threads, self.weights.chunks(CHUNK).collect(), |_, ws| {
+            ws.iter().sum::<f64>()
+        });
+        // Chunk c takes the draws from the first at or past the weight before it, up to
+        // the next chunk's first (the last chunk takes every draw left).
+        let mut prefixes = Vec::with_capacity(sums.len());
+        let mut starts = Vec::with_capacity(sums.len() + 1);
+        let mut prefix = 0.0;
+        for s in &sums {
+            prefixes.push(prefix);
+            starts.push((prefix * n as f64 - offset).ceil().clamp(0.0, n as f64) as usize);
+            prefix += s;
         }
+        starts.push(n);
+        let mut chosen = std::mem::take(&mut self.resampled_buffer);
+        // Usually a truncation: the buffer holds the previous scan's N + B particles.
+        chosen.resize(n, State::zeros());
+        let mut outputs = Vec::with_capacity(sums.len());
+        let mut rest = chosen.as_mut_slice();
+        for c in 0..sums.len() {
+            let (head, tail) = rest.split_at_mut(starts[c + 1] - starts[c]);
+            outputs.push(head);
+            rest = tail;
+        }
+        let jobs = outputs
+            .into_iter()
+            .zip(self.particles.chunks(CHUNK).zip(self.weights.chunks(CHUNK)))
+            .collect();
+        map_chunks(threads, jobs, |c, (out, (xs, ws))| {
+            let mut cumulative = prefixes[c];
+            let mut source = 0usize;
+            let last = xs.len() - 1;
+            for (k, slot) in (starts[c]..).zip(out.iter_mut()) {
+                let threshold = (k as f64 + offset) * step;
+                while source < last && cumulative + ws[source] < threshold {
+                    cumulative += ws[source];
+                    source += 1;
+                }
+                *slot = xs[source];
+            }
+        });
         self.resampled_buffer = std::mem::replace(&mut self.particles, chosen);
         self.weights.clear();
         self.weights.resize(n, step);
@@ -673,26 +767,148 @@ impl BernoulliFilter {
     }
 }
 
-/// Runs `work(c, chunk)` on every chunk `c` of [`CHUNK`] items of `items`, on `threads`
-/// threads (the caller's alone for 1). Each chunk is worked on by one thread, which must
-/// not depend on which; so the results are the same for any `threads`.
-fn for_each_chunk<T: Send>(threads: usize, items: &mut [T], work: impl Fn(usize, &mut [T]) + Sync) {
-    let pool = if threads > 1 && items.len() > CHUNK {
+/// What one chunk of the prediction kept inside the area.
+#[derive(Debug, Default)]
+struct ChunkKept {
+    /// The chunk's weight before the move.
+    before: f64,
+    /// The weight of the particles still inside.
+    inside: f64,
+    /// How many are still inside (now packed at the chunk's front).
+    count: usize,
+}
+
+/// One chunk's sums of the update's likelihood pass.
+#[derive(Debug, Default)]
+struct ChunkLikelihood {
+    /// sum w, the predicted weights.
+    prior: f64,
+    /// sum w l, with l's plain product.
+    posterior: f64,
+    /// Some l left the range of plain products.
+    needs_logs: bool,
+}
+
+/// How the normalising pass sets each weight w (the factor being 1 / total or 1 / n).
+#[derive(Debug, Clone, Copy)]
+enum Scaling {
+    /// w l factor, with l's plain product.
+    Product,
+    /// w factor.
+    Plain,
+    /// factor.
+    Uniform,
+}
+
+/// One chunk's sums over its normalised weights.
+#[derive(Debug, Clone, Copy, Default)]
+struct ChunkFirstMoments {
+    /// sum w.
+    weight: f64,
+    /// sum w^2.
+    squares: f64,
+    /// sum w x.
+    weighted: [f64; 4],
+    /// sum w outside the area.
+    outside: f64,
+}
+
+impl ChunkFirstMoments {
+    #[inline]
+    fn add(&mut self, x: &State, w: f64) {
+        self.weight += w;
+        self.squares += w * w;
+        for (m, v) in self.weighted.iter_mut().zip(x.iter()) {
+            *m += w * v;
+        }
+    }
+
+    fn combine(&mut self, other: &Self) {
+        self.weight += other.weight;
+        self.squares += other.squares;
+        for (m, v) in self.weighted.iter_mut().zip(&other.weighted) {
+            *m += v;
+        }
+        self.outside += other.outside;
+    }
+}
+
+/// The weighted mean and covariance of normalised particles from their chunks' first
+/// moments (in chunk order), with the covariance's own pass over the chunks; and the
+/// chunks' first moments combined.
+fn moments_from_chunks(
+    threads: usize,
+    particles: &[State],
+    weights: &[f64],
+    firsts: &[ChunkFirstMoments],
+) -> (State, Matrix4<f64>, ChunkFirstMoments) {
+    let mut first = ChunkFirstMoments::default();
+    for f in firsts {
+        first.combine(f);
+    }
+    let mean = State::from(first.weighted);
+    // Two passes, for accuracy when the spread is small against the coordinates; the
+    // covariance's ten distinct entries only.
+    let jobs = particles.chunks(CHUNK).zip(weights.chunks(CHUNK)).collect();
+    let uppers = map_chunks(threads, jobs, |_, (xs, ws)| {
+        let mut upper = [0.0; 10];
+        for (x, &w) in xs.iter().zip(ws) {
+            let d = x - mean;
+            let mut k = 0;
+            for i in 0..4 {
+                let wd = w * d[i];
+                for j in i..4 {
+                    upper[k] += wd * d[j];
+                    k += 1;
+                }
+            }
+        }
+        upper
+    });
+    let mut upper = [0.0; 10];
+    for u in &uppers {
+        for (a, b) in upper.iter_mut().zip(u) {
+            *a += b;
+        }
+    }
+    let mut covariance = Matrix4::zeros();
+    let mut k = 0;
+    for i in 0..4 {
+        for j in i..4 {
+            covariance[(i, j)] = upper[k];
+            covariance[(j, i)] = upper[k];
+            k += 1;
+        }
+    }
+    (mean, covariance, first)
+}
+
+/// Runs `work(c, job)` on every job (the c-th chunk's slices) on `threads` threads (the
+/// caller's alone for 1) and returns the results in chunk order. Each job is worked on by
+/// one thread, which must not depend on which; so the results are the same for any
+/// `threads`.
+fn map_chunks<J: Send, R: Send>(
+    threads: usize,
+    jobs: Vec<J>,
+    work: impl Fn(usize, J) -> R + Sync,
+) -> Vec<R> {
+    let pool = if threads > 1 && jobs.len() > 1 {
         pool(threads)
     } else {
         None
     };
     match pool {
         Some(pool) => pool.install(|| {
-            items
-                .par_chunks_mut(CHUNK)
+            jobs.into_par_iter()
                 .enumerate()
-                .for_each(|(c, chunk)| work(c, chunk))
+                .map(|(c, job)| work(c, job))
+                .collect()
         }),
-        None => items
-            .chunks_mut(CHUNK)
+        None => jobs
+            .into_iter()
             .enumerate()
-            .for_each(|(c, chunk)| work(c, chunk)),
+            .map(|(c, job)| work(c, job))
+            .collect(),
     }
 }
 
@@ -719,23 +935,6 @@ fn pool(threads: usize) -> Option<Arc<rayon::ThreadPool>> {
         .map(Arc::new)?;
     pools.push((threads, pool.clone()));
     Some(pool)
-}
-
-/// Keeps the particles inside `area` (and their weights), in order; returns the weight kept.
-fn retain_inside(area: &Area, particles: &mut Vec<State>, weights: &mut Vec<f64>) -> f64 {
-    let mut kept = 0;
-    let mut weight = 0.0;
-    for i in 0..particles.len() {
-        if area.contains(position(&particles[i])) {
-            particles[kept] = particles[i];
-            weights[kept] = weights[i];
-            weight += weights[i];
-            kept += 1;
-        }
-    }
-    particles.truncate(kept);
-    weights.truncate(kept);
-    weight
 }
 
 /// The weight of the particles outside `area`.
@@ -826,34 +1025,18 @@ fn posterior_presence(predicted: f64, log_integral: f64) -> f64 {
     1.0 / (1.0 + (-log_odds).exp())
 }
 
-/// Weighted mean and covariance of normalised particles (two passes, for accuracy when the
-/// spread is small against the coordinates; the covariance's ten distinct entries only).
+/// Weighted mean and covariance of normalised particles, as the filter takes them (two
+/// passes, by chunks).
 pub fn weighted_moments(particles: &[State], weights: &[f64]) -> (State, Matrix4<f64>) {
-    let mut mean = State::zeros();
-    for (x, &w) in particles.iter().zip(weights) {
-        mean += w * x;
-    }
-    let mut upper = [0.0; 10];
-    for (x, &w) in particles.iter().zip(weights) {
-        let d = x - mean;
-        let mut k = 0;
-        for i in 0..4 {
-            let wd = w * d[i];
-            for j in i..4 {
-                upper[k] += wd * d[j];
-                k += 1;
-            }
+    let jobs = particles.chunks(CHUNK).zip(weights.chunks(CHUNK)).collect();
+    let firsts = map_chunks(1, jobs, |_, (xs, ws)| {
+        let mut sums = ChunkFirstMoments::default();
+        for (x, &w) in xs.iter().zip(ws) {
+            sums.add(x, w);
         }
-    }
-    let mut covariance = Matrix4::zeros();
-    let mut k = 0;
-    for i in 0..4 {
-        for j in i..4 {
-            covariance[(i, j)] = upper[k];
-            covariance[(j, i)] = upper[k];
-            k += 1;
-        }
-    }
+        sums
+    });
+    let (mean, covariance, _) = moments_from_chunks(1, particles, weights, &firsts);
     (mean, covariance)
 }
 

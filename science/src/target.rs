@@ -143,10 +143,32 @@ pub struct MotionSampler {
     noise: ProcessNoise,
 }
 
+/// States moved per batch of [`MotionSampler::sample_all`]: its draws (4 per state) fit in
+/// 8 KiB on the stack.
+const BATCH: usize = 256;
+
 impl MotionSampler {
     #[inline]
     pub fn sample<R: Rng + ?Sized>(&self, x: &State, rng: &mut R) -> State {
         self.model.propagate(x) + self.noise.draw(rng)
+    }
+
+    /// Moves every state of `states` one scan: the same draws, in the same order, and the
+    /// same bits as [`Self::sample`] on each state in turn. The draws are taken first, a
+    /// batch at a time, from one call site in a loop of its own, where the compiler inlines
+    /// the normal sampler (the four call sites of `sample` each paid a call), then applied
+    /// in a loop of their own.
+    pub fn sample_all<R: Rng + ?Sized>(&self, states: &mut [State], rng: &mut R) {
+        let mut draws = [[0.0; 4]; BATCH];
+        for batch in states.chunks_mut(BATCH) {
+            let draws = &mut draws[..batch.len()];
+            for n in draws.iter_mut().flatten() {
+                *n = rng.sample(StandardNormal);
+            }
+            for (x, n) in batch.iter_mut().zip(draws.iter()) {
+                *x = self.model.propagate(x) + self.noise.apply(n);
+            }
+        }
     }
 }
 
@@ -167,6 +189,12 @@ impl ProcessNoise {
             rng.sample(StandardNormal),
             rng.sample(StandardNormal),
         ];
+        self.apply(&n)
+    }
+
+    /// The noise for four standard normal draws.
+    #[inline]
+    pub fn apply(&self, n: &[f64; 4]) -> State {
         State::new(
             self.l11 * n[0],
             self.l21 * n[0] + self.l22 * n[1],
@@ -242,6 +270,21 @@ mod tests {
         let (f, q) = (m.transition(), m.process_covariance());
         let expected = q + jitter * jitter * f * q * f.transpose();
         assert_sampled_covariance(&m, &m.jittered_sampler(jitter), 2, expected);
+    }
+
+    #[test]
+    fn sample_all_gives_the_bits_of_sample_in_turn() {
+        let sampler = model().jittered_sampler(0.3);
+        // More than one batch, the last one partial.
+        let states: Vec<State> = (0..600)
+            .map(|i| State::new(i as f64, 0.5, -(i as f64), -0.25))
+            .collect();
+        let mut rng = stream(3, 1, Purpose::FilterPredict);
+        let one_by_one: Vec<State> = states.iter().map(|x| sampler.sample(x, &mut rng)).collect();
+        let mut all = states.clone();
+        sampler.sample_all(&mut all, &mut stream(3, 1, Purpose::FilterPredict));
+        assert_eq!(all, one_by_one);
+        assert_ne!(all, states);
     }
 
     #[test]

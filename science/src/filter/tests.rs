@@ -637,6 +637,68 @@ fn resampling_keeps_n_particles_and_the_weighted_mean() {
 }
 
 #[test]
+fn the_chunked_systematic_resampler_copies_each_particle_floor_or_ceil_of_n_w_times() {
+    // 5,000 particles over five chunks (the last one partial), with uneven weights: runs of
+    // zeros (one covering a whole chunk), one particle of a fifth of the mass, and the rest
+    // from a stream. Systematic resampling copies particle i floor(N w_i) or ceil(N w_i)
+    // times; splitting its draws by chunk must not change that, for any thread count.
+    let n_in = 5_000;
+    let mut rng = stream(4, 0, Purpose::Statistics);
+    let mut weights: Vec<f64> = (0..n_in)
+        .map(|i| match i {
+            1_024..=2_047 | 3_000..=3_010 => 0.0,
+            2_500 => 0.0,
+            _ => rng.random::<f64>(),
+        })
+        .collect();
+    let rest: f64 = weights.iter().sum();
+    for w in &mut weights {
+        *w *= 0.8 / rest;
+    }
+    weights[2_500] = 0.2;
+    let particles: Vec<State> = (0..n_in)
+        .map(|i| state(Vec2::new(1.0 + i as f64, 1.0), Vec2::zeros()))
+        .collect();
+    for threads in [1, 2, 3] {
+        let n = 3_000;
+        let cfg = FilterConfig {
+            particles: n,
+            threads,
+            ..config()
+        };
+        let filter = BernoulliFilter::from_particles(
+            target_model(),
+            sensor(10.0),
+            cfg,
+            area(),
+            1,
+            particles.clone(),
+        )
+        .unwrap();
+        let mut filter = filter
+            .restored(FilterState {
+                weights: weights.clone(),
+                ..filter.state()
+            })
+            .unwrap();
+        filter.resample(7);
+        assert_eq!(filter.particles().len(), n);
+        let mut copies = vec![0usize; n_in];
+        for x in filter.particles() {
+            copies[x[0] as usize - 1] += 1;
+        }
+        for (i, (&count, &w)) in copies.iter().zip(&weights).enumerate() {
+            let expected = n as f64 * w;
+            assert!(
+                (count as f64 - expected).abs() < 1.0 + 1e-9,
+                "{threads} threads: particle {i} copied {count} times for N w = {expected}"
+            );
+        }
+        assert!(copies[1_024..2_048].iter().all(|&c| c == 0));
+    }
+}
+
+#[test]
 fn a_bad_config_names_its_field() {
     let mut cfg = config();
     cfg.uniform_birth_fraction = 2.0;
