@@ -25,6 +25,7 @@
 //! model's draws and the delivery counts; the records so far), so one gone still ends the
 //! launch.
 
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -146,6 +147,11 @@ pub struct NodeOutcome {
     /// The exit code; None if killed by a signal.
     pub exit_code: Option<i32>,
     pub success: bool,
+    /// Its peak resident memory, MB (`ru_maxrss` of wait4(2) when it was reaped); None if
+    /// the launcher did not reap it itself.
+    pub peak_rss_mb: Option<f64>,
+    /// The CPU time it used, user and system, seconds (the same wait4(2)).
+    pub cpu_s: Option<f64>,
 }
 
 /// What a launch did, written to `DIR/launch.json`.
@@ -648,6 +654,8 @@ pub fn launch_fleet_observed(
                 name: n.name.clone(),
                 exit_code: status.code(),
                 success: status.success(),
+                peak_rss_mb: n.usage.map(|u| u.peak_rss_mb),
+                cpu_s: n.usage.map(|u| u.cpu_s),
             }
         })
         .collect();
@@ -678,6 +686,8 @@ struct Node {
     argv: Vec<String>,
     child: Child,
     status: Option<ExitStatus>,
+    /// What the exited process used, from its reaping.
+    usage: Option<Usage>,
     pumps: Vec<std::thread::JoinHandle<()>>,
     killed: bool,
 }
@@ -725,6 +735,7 @@ impl Node {
             argv,
             child,
             status: None,
+            usage: None,
             pumps,
             killed: false,
         })
@@ -757,6 +768,45 @@ impl Node {
     }
 }
 
+/// What a node's process used over its life.
+#[derive(Debug, Clone, Copy)]
+struct Usage {
+    peak_rss_mb: f64,
+    cpu_s: f64,
+}
+
+/// Reaps `child` if it has exited, with its status and what it used (wait4(2) with
+/// WNOHANG). std's `try_wait` gives the status only, and a reaped process's peak memory
+/// and CPU time are gone with it; `/proc/<pid>/status` has no `VmHWM` left by the time
+/// the process can be seen to have exited.
+fn try_wait_with_usage(child: &Child) -> std::io::Result<Option<(ExitStatus, Usage)>> {
+    use nix::libc;
+    use std::os::unix::process::ExitStatusExt;
+    let pid = libc::pid_t::try_from(child.id()).map_err(std::io::Error::other)?;
+    let mut status: libc::c_int = 0;
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: `status` and `usage` are valid for writes for the call's duration; the pid
+    // is our own child's, which std has not reaped (only this function reaps it).
+    let reaped = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, usage.as_mut_ptr()) };
+    match reaped {
+        -1 => Err(std::io::Error::last_os_error()),
+        0 => Ok(None),
+        _ => {
+            // SAFETY: zeroed is a valid rusage, and wait4 filled it in for the reaped child.
+            let usage = unsafe { usage.assume_init() };
+            let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+            Ok(Some((
+                ExitStatus::from_raw(status),
+                Usage {
+                    // Linux gives ru_maxrss in KiB.
+                    peak_rss_mb: usage.ru_maxrss as f64 / 1024.0,
+                    cpu_s: seconds(usage.ru_utime) + seconds(usage.ru_stime),
+                },
+            )))
+        }
+    }
+}
+
 /// The running nodes; whatever is still running when this is dropped (an error of the
 /// launcher's own) is killed, so that no node outlives it.
 #[derive(Default)]
@@ -767,11 +817,12 @@ struct Fleet {
 impl Fleet {
     fn reap(&mut self) -> Result<()> {
         for node in self.nodes.iter_mut().filter(|n| n.status.is_none()) {
-            if let Some(status) = node.child.try_wait()? {
+            if let Some((status, usage)) = try_wait_with_usage(&node.child)? {
                 if !status.success() {
                     eprintln!("[launch] {} exited with {status}", node.name);
                 }
                 node.status = Some(status);
+                node.usage = Some(usage);
             }
         }
         Ok(())
@@ -1166,7 +1217,7 @@ pub struct FleetBenchArgs {
     #[arg(long, default_value = "launch/scenarios/collab13.toml")]
     pub scenario: PathBuf,
     /// Fleet sizes to time, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "2,4,8,16")]
+    #[arg(long, value_delimiter = ',', default_value = "2,4,8,16,32")]
     pub auvs: Vec<usize>,
     #[arg(long, default_value = "cnet")]
     pub strategy: Strategy,
@@ -1196,6 +1247,19 @@ struct FleetTiming {
     run_per_scan_ms: f64,
     /// Whether the two wrote the same scans.csv.
     identical: bool,
+    /// Each node kind's peak resident memory in the launch, MiB: the largest over the
+    /// nodes of that kind (`auv` over every AUV), from `ru_maxrss` when each was reaped.
+    peak_rss_mb: BTreeMap<String, f64>,
+    /// Each node kind's CPU time (user and system) per scan, ms, the mean over the nodes
+    /// of that kind: `auv` is one AUV process's cost of a scan, whoever else shares the
+    /// cores.
+    cpu_ms_per_scan: BTreeMap<String, f64>,
+    /// Every node's CPU time per scan, summed, ms: the fleet's cost of a scan over the
+    /// cores it has.
+    fleet_cpu_ms_per_scan: f64,
+    /// The machine's 1-minute load average after the launch (`/proc/loadavg`): the
+    /// launch's own processes plus whatever else runs.
+    loadavg_1m: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -1269,6 +1333,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
         let run_s = started.elapsed().as_secs_f64();
         let read = |dir: &Path| std::fs::read(dir.join("scans.csv")).ok();
         let identical = read(&launched).is_some() && read(&launched) == read(&ran);
+        let (peak_rss_mb, cpu_ms_per_scan) = usage_by_kind(&outcome.nodes, scans);
         fleets.push(FleetTiming {
             auvs,
             scans,
@@ -1278,6 +1343,11 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
             launch_per_scan_ms: 1e3 * outcome.wall_s / scans as f64,
             run_per_scan_ms: 1e3 * run_s / scans as f64,
             identical,
+            peak_rss_mb,
+            cpu_ms_per_scan,
+            fleet_cpu_ms_per_scan: 1e3 * outcome.nodes.iter().filter_map(|n| n.cpu_s).sum::<f64>()
+                / scans.max(1) as f64,
+            loadavg_1m: loadavg_1m(),
         });
     }
     if temporary {
@@ -1291,9 +1361,84 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
     })
 }
 
+/// A node's kind: its name without the index (`auv-3` and `modem-3` are `auv` and
+/// `modem`; `world` is `world`).
+fn node_kind(name: &str) -> &str {
+    match name.rsplit_once('-') {
+        Some((kind, index)) if !index.is_empty() && index.bytes().all(|b| b.is_ascii_digit()) => {
+            kind
+        }
+        _ => name,
+    }
+}
+
+/// Per node kind: the largest peak memory (MiB) and the mean CPU time per scan (ms) of the
+/// nodes of that kind that the launcher reaped.
+fn usage_by_kind(
+    nodes: &[NodeOutcome],
+    scans: u64,
+) -> (BTreeMap<String, f64>, BTreeMap<String, f64>) {
+    let mut peak: BTreeMap<String, f64> = BTreeMap::new();
+    let mut cpu: BTreeMap<String, (f64, usize)> = BTreeMap::new();
+    for node in nodes {
+        let kind = node_kind(&node.name).to_owned();
+        if let Some(mb) = node.peak_rss_mb {
+            let max = peak.entry(kind.clone()).or_insert(0.0);
+            *max = max.max(mb);
+        }
+        if let Some(s) = node.cpu_s {
+            let (sum, n) = cpu.entry(kind).or_insert((0.0, 0));
+            *sum += s;
+            *n += 1;
+        }
+    }
+    let per_scan = cpu
+        .into_iter()
+        .map(|(kind, (sum, n))| (kind, 1e3 * sum / n as f64 / scans.max(1) as f64))
+        .collect();
+    (peak, per_scan)
+}
+
+/// The 1-minute load average, if `/proc/loadavg` says.
+fn loadavg_1m() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn node_kinds_and_their_usage() {
+        assert_eq!(node_kind("auv-12"), "auv");
+        assert_eq!(node_kind("modem-0"), "modem");
+        assert_eq!(node_kind("world"), "world");
+        assert_eq!(node_kind("modem-sim"), "modem-sim");
+        let node = |name: &str, mb: Option<f64>, cpu: Option<f64>| NodeOutcome {
+            name: name.into(),
+            exit_code: Some(0),
+            success: true,
+            peak_rss_mb: mb,
+            cpu_s: cpu,
+        };
+        let nodes = [
+            node("auv-0", Some(40.0), Some(1.0)),
+            node("auv-1", Some(60.0), Some(3.0)),
+            node("world", Some(20.0), Some(0.5)),
+            node("channel", None, None),
+        ];
+        let (peak, cpu) = usage_by_kind(&nodes, 100);
+        assert_eq!(peak["auv"], 60.0);
+        assert_eq!(peak["world"], 20.0);
+        assert!(!peak.contains_key("channel"));
+        assert_eq!(cpu["auv"], 20.0);
+        assert_eq!(cpu["world"], 5.0);
+    }
 
     /// A node whose output is not UTF-8 keeps being read to its end: every line reaches
     /// the log, the bad bytes shown as replacement characters.

@@ -66,7 +66,8 @@ enum BenchCommand {
     Planner(bench::PlannerBenchArgs),
     /// Tabulated detection probability: nanoseconds per evaluation and error against the exact path.
     Pd(acoustic::BenchPdArgs),
-    /// `auvnet launch` against `auvnet run` for fleets of 2, 4, 8 and 16 AUVs.
+    /// `auvnet launch` against `auvnet run` for fleets of 2, 4, 8, 16 and 32 AUVs (`--auvs`),
+    /// with each node kind's peak memory and CPU time per scan.
     Fleet(launch::FleetBenchArgs),
     /// Frames per second and added latency through each modem driver and the emulator on
     /// loopback, and the bridge core's cost per frame.
