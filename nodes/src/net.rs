@@ -265,11 +265,20 @@ impl NodeConfig {
 }
 
 /// Publishes envelopes from one node, numbering them per key.
+///
+/// Each key is declared to Zenoh once, on its first put (`declare_keyexpr`), and later puts
+/// go out on the declared expression, whose route Zenoh caches. A put on an undeclared key
+/// has its route computed afresh against the session's resource tree, which holds every
+/// AUV's keys: O(N) a put in a fleet of N, so O(N³) a scan for the channel's N(N - 1)
+/// deliveries (its CPU time per scan at 16 AUVs halved with the declarations; README,
+/// Benchmarks). A node puts on a fixed set of keys (an AUV on a handful, the channel on one
+/// per link, N(N - 1)), so the declarations are bounded by the fleet.
 pub struct Outbox {
     session: Session,
     run: RunId,
     sender: NodeName,
-    seq: HashMap<String, u64>,
+    /// Per key: its declared expression and the next sequence number.
+    keys: HashMap<String, (zenoh::key_expr::KeyExpr<'static>, u64)>,
     sim_period_s: f64,
 }
 
@@ -279,7 +288,7 @@ impl Outbox {
             session,
             run: config.run.clone(),
             sender,
-            seq: HashMap::new(),
+            keys: HashMap::new(),
             sim_period_s: config.scenario.target.scan_period_s,
         }
     }
@@ -291,7 +300,17 @@ impl Outbox {
         body: T,
     ) -> Result<(), NodeError> {
         let key = topic.key(&self.run);
-        let seq = self.seq.entry(key.clone()).or_insert(0);
+        let (expr, seq) = match self.keys.entry(key) {
+            std::collections::hash_map::Entry::Occupied(known) => known.into_mut(),
+            std::collections::hash_map::Entry::Vacant(new) => {
+                let expr = self
+                    .session
+                    .declare_keyexpr(new.key().clone())
+                    .await
+                    .map_err(zerr)?;
+                new.insert((expr, 0))
+            }
+        };
         let header = Header {
             run: self.run.clone(),
             sender: self.sender.clone(),
@@ -301,7 +320,7 @@ impl Outbox {
         };
         *seq += 1;
         let bytes = encode(&Envelope::new(header, body))?;
-        self.session.put(key, bytes).await.map_err(zerr)
+        self.session.put(&*expr, bytes).await.map_err(zerr)
     }
 }
 
@@ -386,8 +405,11 @@ struct FairQueue {
 #[derive(Default)]
 struct FairState {
     senders: std::collections::BTreeMap<NodeName, SenderQueue>,
-    /// The sender served last.
-    last: Option<NodeName>,
+    /// The senders with samples waiting, in the order they are served: the front one gives
+    /// one sample and goes to the back if it has more. A pop is then a lookup, not a pass
+    /// over every sender heard (in a fleet of N an AUV hears N + 2 senders and pops O(N)
+    /// samples a scan: a pass each would be O(N²) a scan).
+    turn: std::collections::VecDeque<NodeName>,
 }
 
 #[derive(Default)]
@@ -400,12 +422,16 @@ impl FairQueue {
     /// Queues a sample of `sender`'s; false if its queue is full.
     fn push(&self, sender: &NodeName, topic: Topic, bytes: Vec<u8>) -> bool {
         {
-            let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+            let mut guard = self.state.lock().unwrap_or_else(|e| e.into_inner());
+            let state = &mut *guard;
             let queue = state.senders.entry(sender.clone()).or_default();
             if queue.items.len() >= SENDER_QUEUE
                 || queue.bytes.saturating_add(bytes.len()) > SENDER_QUEUE_BYTES
             {
                 return false;
+            }
+            if queue.items.is_empty() {
+                state.turn.push_back(sender.clone());
             }
             queue.bytes += bytes.len();
             queue.items.push_back((topic, bytes));
@@ -416,21 +442,22 @@ impl FairQueue {
 
     /// The next sample, the senders taking turns.
     fn pop(&self) -> Option<(Topic, Vec<u8>)> {
-        let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        let names: Vec<NodeName> = state.senders.keys().cloned().collect();
-        let start = state
-            .last
-            .as_ref()
-            .and_then(|last| names.iter().position(|n| n == last))
-            .map_or(0, |i| i + 1);
-        for k in 0..names.len() {
-            let name = &names[(start + k) % names.len()];
-            let queue = state.senders.get_mut(name).expect("listed above");
-            if let Some((topic, bytes)) = queue.items.pop_front() {
-                queue.bytes -= bytes.len();
-                state.last = Some(name.clone());
-                return Some((topic, bytes));
+        let mut guard = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let state = &mut *guard;
+        // A sender is in `turn` exactly while its queue has samples; the checks only keep
+        // a broken invariant from panicking the node.
+        while let Some(name) = state.turn.pop_front() {
+            let Some(queue) = state.senders.get_mut(&name) else {
+                continue;
+            };
+            let Some((topic, bytes)) = queue.items.pop_front() else {
+                continue;
+            };
+            queue.bytes -= bytes.len();
+            if !queue.items.is_empty() {
+                state.turn.push_back(name);
             }
+            return Some((topic, bytes));
         }
         None
     }
@@ -888,6 +915,24 @@ mod tests {
         assert!(first_two.contains(&Topic::LinkStats), "{first_two:?}");
         let rest = std::iter::from_fn(|| queue.pop()).count();
         assert_eq!(rest, SENDER_QUEUE - 1);
+        // Senders with samples waiting take turns, one sample each, whoever queued more.
+        let (a, b, c) = (NodeName::auv(0), NodeName::auv(2), NodeName::world());
+        for _ in 0..3 {
+            assert!(queue.push(&a, Topic::Nav { auv: 0 }, vec![0]));
+        }
+        assert!(queue.push(&b, Topic::Nav { auv: 2 }, vec![0]));
+        assert!(queue.push(&c, Topic::Truth, vec![0]));
+        let order: Vec<Topic> = std::iter::from_fn(|| queue.pop().map(|(t, _)| t)).collect();
+        assert_eq!(
+            order,
+            [
+                Topic::Nav { auv: 0 },
+                Topic::Nav { auv: 2 },
+                Topic::Truth,
+                Topic::Nav { auv: 0 },
+                Topic::Nav { auv: 0 },
+            ]
+        );
         // Bounded in bytes too: four of the largest messages, then no more.
         let big = vec![0; auvnet_msgs::MAX_MESSAGE_BYTES];
         let taken = (0..8)
