@@ -50,6 +50,24 @@ pub struct Inbox {
     unclosed: u64,
     /// Whether a channel closes the scans.
     channel: bool,
+    /// How far the next scan's completeness check got: the listed reports (with a
+    /// channel) or the peers (without) before this one are known to be in. A report is
+    /// only removed when its scan is released, so what was in stays in, and the check,
+    /// run after every message, resumes here: O(N) a scan in all, not O(N) a message.
+    checked: Checked,
+}
+
+/// Where the next scan's completeness check resumes (see [`Inbox::poll`]).
+#[derive(Debug, Clone, Copy, Default)]
+enum Checked {
+    #[default]
+    Nothing,
+    /// With a channel: the first this many of the scan's listed reports are in.
+    Listed(usize),
+    /// Without: every peer's report before this peer's is in.
+    PeersBefore(u32),
+    /// Every one is in.
+    All,
 }
 
 impl Inbox {
@@ -74,6 +92,7 @@ impl Inbox {
             next: 1,
             unclosed: 0,
             channel: true,
+            checked: Checked::Nothing,
         }
     }
 
@@ -95,6 +114,7 @@ impl Inbox {
     /// replica fused up to `next - 1`.
     pub fn resuming_at(mut self, next: u64) -> Self {
         self.next = next.max(1);
+        self.checked = Checked::Nothing;
         self
     }
 
@@ -208,17 +228,7 @@ impl Inbox {
     pub fn poll(&mut self, now: Instant) -> Option<Ready> {
         let due = self.due()?;
         let scan = self.next;
-        let complete = if self.channel {
-            self.closed.get(&scan).is_some_and(|listed| {
-                listed
-                    .iter()
-                    .all(|&(auv, of)| self.delivered.contains_key(&(scan, auv, of)))
-            })
-        } else {
-            self.peers
-                .iter()
-                .all(|&peer| self.delivered.contains_key(&(scan, peer, scan)))
-        };
+        let complete = self.complete(scan);
         if !complete && now < due {
             return None;
         }
@@ -236,14 +246,62 @@ impl Inbox {
         for key in keys {
             reports.extend(self.delivered.remove(&key));
         }
-        for peer in &self.peers {
-            if !reports.iter().any(|r| r.auv == *peer && r.scan == scan) {
-                *self.misses.entry(*peer).or_insert(0) += 1;
-            }
+        let heard: BTreeSet<u32> = reports
+            .iter()
+            .filter(|r| r.scan == scan)
+            .map(|r| r.auv)
+            .collect();
+        for peer in self.peers.difference(&heard) {
+            *self.misses.entry(*peer).or_insert(0) += 1;
         }
         reports.sort_by_key(|r| (r.auv, r.scan));
         self.next += 1;
+        self.checked = Checked::Nothing;
         Some(Ready { scan, reports })
+    }
+
+    /// Whether every report `scan` waits for is in: the channel's list with a channel,
+    /// every peer's report of the scan without. Resumes where the last check stopped.
+    fn complete(&mut self, scan: u64) -> bool {
+        let delivered = &self.delivered;
+        self.checked = match self.checked {
+            Checked::All => Checked::All,
+            _ if self.channel => match self.closed.get(&scan) {
+                None => Checked::Nothing,
+                Some(listed) => {
+                    let mut i = match self.checked {
+                        Checked::Listed(i) => i,
+                        _ => 0,
+                    };
+                    while listed
+                        .get(i)
+                        .is_some_and(|&(auv, of)| delivered.contains_key(&(scan, auv, of)))
+                    {
+                        i += 1;
+                    }
+                    if i == listed.len() {
+                        Checked::All
+                    } else {
+                        Checked::Listed(i)
+                    }
+                }
+            },
+            checked => {
+                let from = match checked {
+                    Checked::PeersBefore(peer) => peer,
+                    _ => 0,
+                };
+                match self
+                    .peers
+                    .range(from..)
+                    .find(|&&peer| !delivered.contains_key(&(scan, peer, scan)))
+                {
+                    Some(&missing) => Checked::PeersBefore(missing),
+                    None => Checked::All,
+                }
+            }
+        };
+        matches!(self.checked, Checked::All)
     }
 
     /// Per peer, scans fused without its report of that scan (lost, late or absent).
@@ -460,5 +518,42 @@ mod tests {
         assert_eq!(inbox.on_arrival(report(1, 5)), Err(Reason::Duplicate));
         assert_eq!(inbox.on_arrival(report(2, 1)), Err(Reason::OutOfWindow));
         assert!(inbox.held() <= inbox.capacity());
+    }
+
+    /// The completeness check resumes where it stopped (a report in stays in): polled
+    /// after every arrival, in any order, a scan is released exactly when the last of
+    /// its reports is in, and the next scan's check starts afresh.
+    #[test]
+    fn a_scan_polled_after_every_arrival_is_released_with_the_last_one() {
+        let t = Instant::now();
+        for channel in [true, false] {
+            let fleet = 0..6u32;
+            let mut inbox = if channel {
+                Inbox::new(0, fleet.clone(), DEADLINE, 0)
+            } else {
+                Inbox::without_channel(0, fleet.clone(), DEADLINE, 0)
+            };
+            for scan in 1..=3u64 {
+                inbox.on_own(report(0, scan), t).unwrap();
+                if channel {
+                    let listed = (1..6).map(|a| (a, scan)).collect();
+                    inbox.on_closed(scan, listed).unwrap();
+                }
+                // A different order each scan, the first-listed peer among the last.
+                let order: Vec<u32> = match scan {
+                    1 => vec![3, 4, 1, 5, 2],
+                    2 => vec![5, 4, 3, 2, 1],
+                    _ => vec![1, 2, 3, 4, 5],
+                };
+                for (k, &peer) in order.iter().enumerate() {
+                    assert!(inbox.poll(t).is_none(), "scan {scan}, {k} of 5 in");
+                    inbox.on_peer(scan, report(peer, scan)).unwrap();
+                }
+                let ready = inbox.poll(t).expect("all five in");
+                assert_eq!((ready.scan, ready.reports.len()), (scan, 6));
+                assert!(inbox.poll(t).is_none());
+            }
+            assert_eq!(inbox.misses().values().sum::<u64>(), 0);
+        }
     }
 }
