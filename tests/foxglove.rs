@@ -4,100 +4,19 @@
 //! serving the scene to a WebSocket client that speaks Foxglove's protocol. Every launch
 //! runs on loopback with a hard timeout.
 
-use std::net::TcpListener;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+mod common;
+
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
+use common::{free_port, launch, run_in_process as run, scratch, spawn_launch, wait_with_timeout};
 use foxglove::messages::SceneUpdate;
 use foxglove::Decode;
 use futures_util::{SinkExt, StreamExt};
 use serde_json::Value;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::Message;
-
-const HARD_TIMEOUT: Duration = Duration::from_secs(180);
-
-fn auvnet() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_auvnet"))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("auvnet-foxglove-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// Small runs of the 3-AUV scenario, with a snapshot scan inside the run.
-fn with_sets(cmd: &mut Command, scans: u64) -> &mut Command {
-    cmd.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/scenarios/collab13.toml"));
-    for set in [
-        "filter.particles=1000",
-        "filter.births=200",
-        "planner.planning_particles=200",
-        "report.snapshot_scans=[4]",
-    ] {
-        cmd.args(["--set", set]);
-    }
-    cmd.args(["--set", &format!("scans={scans}")])
-}
-
-fn wait_with_timeout(mut child: Child, what: &str) -> Output {
-    let started = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if started.elapsed() > HARD_TIMEOUT {
-            let _ = child.kill();
-            panic!("{what}: still running after {HARD_TIMEOUT:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    child.wait_with_output().unwrap()
-}
-
-fn run(out: &Path, scans: u64, extra: &[&str]) {
-    let mut cmd = auvnet();
-    cmd.arg("run");
-    let child = with_sets(&mut cmd, scans)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let output = wait_with_timeout(child, "auvnet run");
-    assert!(
-        output.status.success(),
-        "auvnet run failed: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
-
-fn spawn_launch(out: &Path, scans: u64, extra: &[&str]) -> Child {
-    let mut cmd = auvnet();
-    cmd.arg("launch");
-    with_sets(&mut cmd, scans)
-        .arg("--out")
-        .arg(out)
-        .args(["--timeout-s", "170"])
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
-}
-
-fn launch(out: &Path, scans: u64, extra: &[&str]) {
-    let output = wait_with_timeout(spawn_launch(out, scans, extra), "auvnet launch");
-    assert!(
-        output.status.success(),
-        "auvnet launch failed: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
 
 /// tests/read_mcap.py's summary of `dir`'s recording, after its checks passed.
 fn read_mcap(dir: &Path) -> Value {
@@ -122,7 +41,7 @@ fn read_mcap(dir: &Path) -> Value {
 
 #[test]
 fn run_and_launch_record_the_same_messages_and_the_python_reader_checks_them() {
-    let dir = scratch("same");
+    let dir = scratch("foxglove-same");
     let (ran, launched) = (dir.join("run"), dir.join("launch"));
     let scans = 6;
     run(&ran, scans, &[]);
@@ -130,6 +49,12 @@ fn run_and_launch_record_the_same_messages_and_the_python_reader_checks_them() {
     let (a, b) = (read_mcap(&ran), read_mcap(&launched));
     assert_eq!(a["channels"], b["channels"], "channels differ");
     assert_eq!(a["counts"], b["counts"], "message counts per scan differ");
+    // Every replica's particles at every scan, the same bytes from both.
+    assert_eq!(a["clouds"], rows(&ran) as u64);
+    assert_eq!(
+        a["particle_digests"], b["particle_digests"],
+        "the particle clouds differ"
+    );
     // Every AUV row of scans.csv had its position checked in the scene.
     assert_eq!(a["scene_auv_positions"], rows(&ran) as u64);
     // The same scene, byte for byte, at every scan: the records are the same.
@@ -142,7 +67,7 @@ fn run_and_launch_record_the_same_messages_and_the_python_reader_checks_them() {
 
 #[test]
 fn no_mcap_leaves_no_recording_in_run_or_launch() {
-    let dir = scratch("none");
+    let dir = scratch("foxglove-none");
     let (ran, launched) = (dir.join("run"), dir.join("launch"));
     run(&ran, 3, &["--no-mcap"]);
     launch(&launched, 3, &["--no-mcap"]);
@@ -164,14 +89,6 @@ fn rows(dir: &Path) -> usize {
         .lines()
         .skip(1)
         .count()
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// Connects to Foxglove's WebSocket server at `url`, retrying while the fleet comes up.
@@ -198,7 +115,7 @@ async fn connect(
 
 #[test]
 fn the_live_view_serves_the_scene_with_every_auv() {
-    let dir = scratch("live");
+    let dir = scratch("foxglove-live");
     let port = free_port();
     let at = format!("127.0.0.1:{port}");
     // 60 s scans at warp 60: a scan a second, time to subscribe before the end.

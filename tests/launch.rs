@@ -7,54 +7,12 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{auvnet, scenario_path, scratch, wait_with_timeout};
-
-/// Small runs: 1000 particles, and a snapshot scan inside the run.
-const SETS: [&str; 4] = [
-    "filter.particles=1000",
-    "filter.births=200",
-    "planner.planning_particles=200",
-    "report.snapshot_scans=[4]",
-];
-
-fn with_sets(cmd: &mut Command, scans: u64) -> &mut Command {
-    cmd.arg(scenario_path());
-    for set in SETS {
-        cmd.args(["--set", set]);
-    }
-    cmd.args(["--set", &format!("scans={scans}")])
-}
-
-fn spawn_launch(out: &Path, scans: u64, extra: &[&str]) -> Child {
-    let mut cmd = auvnet();
-    cmd.arg("launch");
-    with_sets(&mut cmd, scans)
-        .arg("--out")
-        .arg(out)
-        .args(["--timeout-s", "170"])
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
-}
-
-fn run_in_process(out: &Path, scans: u64, extra: &[&str]) {
-    let mut cmd = auvnet();
-    cmd.arg("run");
-    let status = with_sets(&mut cmd, scans)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success(), "auvnet run {extra:?}");
-}
+use common::{
+    auvnet, run_in_process, scenario_path, scratch, spawn_launch, wait_with_timeout, with_sets,
+};
 
 fn read(dir: &Path, file: &str) -> Vec<u8> {
     std::fs::read(dir.join(file)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(file).display()))
@@ -529,7 +487,7 @@ fn a_fleet_split_over_two_network_namespaces_completes_the_run() {
     let out = dir.join("out");
     let mut cmd = Command::new("bash");
     cmd.arg(&script).arg(bin_dir).arg(&out).arg(scenario_path());
-    for set in SETS {
+    for set in common::SMALL_SETS {
         cmd.args(["--set", set]);
     }
     let child = cmd

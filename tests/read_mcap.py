@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Reads a run's DIR/run.mcap with the official `mcap` reader (and `mcap-protobuf-support`
 to decode the foxglove protobuf messages) and checks it against the run's own files:
-the channel list and schemas, the message counts per scan, and that every AUV's position
-in the /scene channel equals its row of scans.csv. Prints a JSON summary of the recording
+the channel list and schemas, the message counts per scan (each replica's particles at
+every scan, their weights summing to 1), and that every AUV's position in the /scene
+channel equals its row of scans.csv. Prints a JSON summary of the recording
 (channels with their schemas, message counts per topic and scan) for the caller to compare
 with another run's.
 
@@ -10,7 +11,9 @@ Usage: read_mcap.py RUN_DIR   (exit 0: checks passed; 1: a check failed; 2: miss
 """
 
 import csv
+import hashlib
 import json
+import struct
 import sys
 import tomllib
 from collections import defaultdict
@@ -47,6 +50,7 @@ def main(run_dir):
     fleet = len(scenario["auv"])
     period_ns = scenario["target"]["scan_period_s"] * 1e9
     snapshot_scans = set(scenario.get("report", {}).get("snapshot_scans", []))
+    per_scan = scenario.get("recording", {}).get("particles_per_scan", 0)
     rows = defaultdict(dict)
     with open(run_dir / "scans.csv", newline="") as f:
         for row in csv.DictReader(f):
@@ -99,11 +103,17 @@ def main(run_dir):
 
         counts = defaultdict(lambda: defaultdict(int))
         scene_positions = {}
+        # (scan, auv) -> points of the particle cloud and their total weight.
+        clouds = {}
+        bytes_per_scan = defaultdict(int)
+        # The particle messages' bytes per replica, for comparing two runs' clouds.
+        particle_digests = defaultdict(hashlib.sha256)
         for schema, channel, message, decoded in reader.iter_decoded_messages():
             scan = round(message.log_time / period_ns)
             if abs(message.log_time - scan * period_ns) > 1e3:
                 fail(f"{channel.topic}: log time {message.log_time} ns is not a scan time")
             counts[channel.topic][scan] += 1
+            bytes_per_scan[scan] += len(message.data)
             if channel.topic == "/scene":
                 for entity in decoded.entities:
                     if entity.frame_id != "world":
@@ -117,6 +127,15 @@ def main(run_dir):
                 names = [field.name for field in decoded.fields]
                 if names != ["x", "y", "z", "weight"]:
                     fail(f"{channel.topic}: fields {names}")
+                if decoded.point_stride != 16 or len(decoded.data) % 16:
+                    fail(f"{channel.topic}: stride {decoded.point_stride}, {len(decoded.data)} bytes")
+                weights = [
+                    struct.unpack_from("<f", decoded.data, offset + 12)[0]
+                    for offset in range(0, len(decoded.data), 16)
+                ]
+                auv = int(channel.topic.split("/")[1][3:])
+                clouds[(scan, auv)] = (len(weights), sum(weights))
+                particle_digests[channel.topic].update(message.data)
             if channel.topic == "/presence":
                 body = decoded
                 if body["scan"] != scan:
@@ -135,10 +154,21 @@ def main(run_dir):
             # scans.csv prints positions to the centimetre.
             if abs(got[0] - x) > 0.006 or abs(got[1] - y) > 0.006:
                 fail(f"/scene AUV {auv} at scan {scan}: {got}, scans.csv ({x}, {y})")
-        want = len(auvs) if scan in snapshot_scans else 0
+        # Every replica's particles at every scan: the snapshot's sample at the snapshot
+        # scans, a cloud of at most particles_per_scan points by weight at the others.
+        want = len(auvs) if scan in snapshot_scans or per_scan > 0 else 0
         got = sum(counts[f"/auv{a}/particles"][scan] for a in range(fleet))
         if got != want:
             fail(f"particles: {got} clouds at scan {scan}, expected {want}")
+        for auv in auvs:
+            cloud = clouds.get((scan, auv))
+            if cloud is None:
+                continue
+            points, total = cloud
+            if points == 0 or abs(total - 1.0) > 1e-3:
+                fail(f"/auv{auv}/particles at scan {scan}: {points} points of total weight {total}")
+            if scan not in snapshot_scans and points > per_scan:
+                fail(f"/auv{auv}/particles at scan {scan}: {points} points, more than {per_scan}")
         want = 1 if scan in snapshot_scans and 0 in auvs else 0
         if counts["/auv0/pd_map"][scan] != want:
             fail(f"/auv0/pd_map: {counts['/auv0/pd_map'][scan]} at scan {scan}, expected {want}")
@@ -152,6 +182,9 @@ def main(run_dir):
                 "channels": {t: list(v) for t, v in sorted(channels.items())},
                 "counts": {t: {str(s): n for s, n in sorted(c.items())} for t, c in sorted(counts.items())},
                 "scene_auv_positions": len(scene_positions),
+                "clouds": len(clouds),
+                "particle_digests": {t: d.hexdigest() for t, d in sorted(particle_digests.items())},
+                "mean_bytes_per_scan": sum(bytes_per_scan.values()) / max(1, len(bytes_per_scan)),
             },
             sort_keys=True,
         )

@@ -108,6 +108,10 @@ pub struct LaunchArgs {
     /// runs (the recorder serves it; with --realtime --warp X it is watchable).
     #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     pub live: Option<std::net::SocketAddr>,
+    /// With --secure: serve --live anyway. The live view is plain WebSocket, neither
+    /// encrypted nor access-controlled, so a secure launch refuses it without this flag.
+    #[arg(long, requires = "live")]
+    pub live_plaintext: bool,
     /// An AUV that dies mid-run is started again with `--rejoin`: it takes a peer's
     /// replica, or its own checkpoint, or the prior, and goes on from the fleet's scan.
     #[arg(long)]
@@ -266,7 +270,8 @@ pub fn launch_fleet_observed(
     } else {
         auvnet_nodes::limits::scan_deadline(args.scan_deadline_ms).map_err(anyhow::Error::msg)?;
     }
-    if let Some(at) = args.live {
+    let live = live_address(args)?;
+    if let Some(at) = live {
         eprintln!(
             "[launch] live view at ws://{at}: in the Foxglove app, Open connection, Foxglove \
              WebSocket, ws://{at} (or https://app.foxglove.dev/?ds=foxglove-websocket&ds.url=ws://{at}); \
@@ -333,8 +338,7 @@ pub fn launch_fleet_observed(
             } else {
                 Vec::new()
             },
-            args.live
-                .map(|at| vec!["--live".into(), at.to_string()])
+            live.map(|at| vec!["--live".into(), at.to_string()])
                 .unwrap_or_default(),
         ]
         .concat(),
@@ -1136,6 +1140,37 @@ fn free_ports(n: usize) -> Result<u16> {
     bail!("no {n} consecutive free ports on 127.0.0.1")
 }
 
+/// The address `--live` serves at, checked before any node starts: refused under
+/// `--secure` without `--live-plaintext` (and loudly flagged with it), an address in use
+/// named, port 0 resolved to the free port the recorder then binds (so that the address
+/// printed is the one to connect to).
+fn live_address(args: &LaunchArgs) -> Result<Option<std::net::SocketAddr>> {
+    let Some(at) = args.live else {
+        return Ok(None);
+    };
+    if args.secure.is_some() {
+        ensure!(
+            args.live_plaintext,
+            "--live with --secure: the live view is plain WebSocket (no TLS, no access control: \
+             anyone who reaches {at} sees the run); add --live-plaintext to serve it anyway"
+        );
+        eprintln!(
+            "[launch] WARNING: --live-plaintext: the live view at {at} is neither encrypted nor \
+             access-controlled, unlike the fleet's --secure links"
+        );
+    }
+    let listener = std::net::TcpListener::bind(at).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::AddrInUse {
+            anyhow::anyhow!("--live {at}: the address is already in use (give another HOST:PORT, or port 0 for any free one)")
+        } else {
+            anyhow::anyhow!("--live {at}: {e}")
+        }
+    })?;
+    // Released for the recorder to bind; another process taking it in between makes the
+    // recorder fail naming the address.
+    Ok(Some(listener.local_addr()?))
+}
+
 fn free_port() -> Result<u16> {
     // Bound and released: the launcher's peer binds it again at once. Another process
     // taking it in between makes that fail, which the launch reports.
@@ -1245,6 +1280,7 @@ pub fn bench_fleet(args: &FleetBenchArgs) -> Result<()> {
                 secure: None,
                 no_mcap: false,
                 live: None,
+                live_plaintext: false,
                 restart: false,
                 checkpoint: None,
             },

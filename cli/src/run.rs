@@ -91,9 +91,30 @@ pub fn run(args: &RunArgs) -> Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
 
     let progress = progress_bar(scenario.scans, "scans");
-    let outcome = engine::run(&scenario, mission.clone(), args.strategy, args.seed, |_| {
-        progress.inc(1)
-    })?;
+    // The recording's per-scan clouds, taken from the replicas as the engine goes (the
+    // outcome keeps only the snapshots).
+    let per_scan = if args.no_mcap {
+        0
+    } else {
+        scenario.recording.particles_per_scan
+    };
+    let mut clouds = Vec::new();
+    let outcome = engine::run_observed(
+        &scenario,
+        mission.clone(),
+        args.strategy,
+        args.seed,
+        |record, agents| {
+            progress.inc(1);
+            if per_scan > 0 && !scenario.report.snapshot_scans.contains(&record.scan) {
+                clouds.extend(
+                    agents
+                        .iter()
+                        .map(|a| engine::cloud(record.scan, a, per_scan)),
+                );
+            }
+        },
+    )?;
     progress.finish_and_clear();
 
     auvnet_report::write_run(
@@ -104,6 +125,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
             seed: args.seed,
             records: &outcome.records,
             snapshots: &outcome.snapshots,
+            clouds: &clouds,
+            mission: Some(&mission),
             summary: &outcome.summary,
             links_csv: Some(&links_csv(&scenario, &outcome)),
             mcap: !args.no_mcap,

@@ -270,6 +270,7 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
         // The soak judges records and memory; a recording of a long run only costs disk.
         no_mcap: true,
         live: None,
+        live_plaintext: false,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

@@ -27,11 +27,11 @@ use thiserror::Error;
 
 use crate::types::{
     Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkClosed, LinkStats, Message,
-    ModemStats, MsgKind, Nav, Ping, Plan, Rejoin, Replica, RunEnd, Snapshot, Truth,
+    ModemStats, MsgKind, Nav, Particles, Ping, Plan, Rejoin, Replica, RunEnd, Snapshot, Truth,
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
-pub const SCHEMA_VERSION: u16 = 5;
+pub const SCHEMA_VERSION: u16 = 6;
 
 /// The largest message, in bytes, that is encoded or decoded: 512 KiB. The largest
 /// legitimate message is a [`LinkStats`] of [`MAX_LINKS`] links with every counter at
@@ -52,6 +52,10 @@ pub const MAX_PLAN_POSES: usize = 256;
 
 /// Particle positions in one [`Snapshot`]: enough to show the shape of a posterior (64 KiB).
 pub const MAX_SNAPSHOT_POSITIONS: usize = 4096;
+
+/// Points in one [`Particles`] cloud: the most `recording.particles_per_scan` may ask for
+/// (24 bytes each: about 96 KiB at the bound).
+pub const MAX_CLOUD_POINTS: usize = 4096;
 
 /// The largest [`Replica`], in bytes: 32 MiB. A replica of the default scenario (10,000
 /// particles, 1,000 births, 3 stored scans) is about 2 MB; only this kind may exceed
@@ -286,6 +290,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
         MsgKind::ModemStats => wrap::<ModemStats>(bytes),
         MsgKind::Replica => wrap::<Replica>(bytes),
         MsgKind::Rejoin => wrap::<Rejoin>(bytes),
+        MsgKind::Particles => wrap::<Particles>(bytes),
     }
 }
 
@@ -307,6 +312,7 @@ pub fn encode_any(envelope: &Envelope<Body>) -> Result<Vec<u8>, EncodeError> {
         Body::ModemStats(body) => encode_parts(header, body),
         Body::Replica(body) => encode_parts(header, body),
         Body::Rejoin(body) => encode_parts(header, body),
+        Body::Particles(body) => encode_parts(header, body),
     }
 }
 

@@ -12,6 +12,7 @@
 //! auvnet/<run>/link/<to>/closed          channel -> AUV <to>     LinkClosed
 //! auvnet/<run>/link/stats                channel -> recorder     LinkStats
 //! auvnet/<run>/auv/<id>/snapshot         AUV -> recorder         Snapshot
+//! auvnet/<run>/auv/<id>/particles        AUV -> recorder         Particles
 //! auvnet/<run>/end                       source -> all           RunEnd
 //! auvnet/<run>/modem/<to>/<from>/report  bridge of <to> -> <to>  ContactReport
 //! auvnet/<run>/modem/<id>/stats          bridge of <id> -> rec.  ModemStats
@@ -66,6 +67,10 @@ pub enum Topic {
     Snapshot {
         auv: u32,
     },
+    /// AUV `auv`'s per-scan particle cloud, for the recording.
+    Particles {
+        auv: u32,
+    },
     End,
     Alive {
         node: NodeName,
@@ -118,6 +123,7 @@ impl Topic {
             Topic::Plan { auv } => format!("auv/{auv}/plan"),
             Topic::LinkStats => "link/stats".to_owned(),
             Topic::Snapshot { auv } => format!("auv/{auv}/snapshot"),
+            Topic::Particles { auv } => format!("auv/{auv}/particles"),
             Topic::End => "end".to_owned(),
             Topic::Alive { node } => format!("alive/{node}"),
             Topic::ModemReport { to, from } => format!("modem/{to}/{from}/report"),
@@ -164,6 +170,7 @@ impl Topic {
                     "summary" => Topic::Summary { auv },
                     "plan" => Topic::Plan { auv },
                     "snapshot" => Topic::Snapshot { auv },
+                    "particles" => Topic::Particles { auv },
                     "replica" => Topic::Replica { auv },
                     "rejoin" => Topic::Rejoin { auv },
                     _ => return Err(KeyError::UnknownTopic { key: err_key() }),
@@ -205,6 +212,7 @@ impl Topic {
             Topic::Plan { .. } => Some(MsgKind::Plan),
             Topic::LinkStats => Some(MsgKind::LinkStats),
             Topic::Snapshot { .. } => Some(MsgKind::Snapshot),
+            Topic::Particles { .. } => Some(MsgKind::Particles),
             Topic::LinkClosed { .. } => Some(MsgKind::LinkClosed),
             Topic::End => Some(MsgKind::RunEnd),
             Topic::Replica { .. } => Some(MsgKind::Replica),
@@ -235,6 +243,8 @@ pub enum Pattern {
     AllPlans,
     /// `auv/*/snapshot`.
     AllSnapshots,
+    /// `auv/*/particles`.
+    AllParticles,
     /// `alive/*`: every node's liveliness token (launcher, membership).
     AllAlive,
     /// `**`: everything of the run.
@@ -261,6 +271,7 @@ impl Pattern {
             Pattern::AllSummaries => "auv/*/summary".to_owned(),
             Pattern::AllPlans => "auv/*/plan".to_owned(),
             Pattern::AllSnapshots => "auv/*/snapshot".to_owned(),
+            Pattern::AllParticles => "auv/*/particles".to_owned(),
             Pattern::AllAlive => "alive/*".to_owned(),
             Pattern::Everything => "**".to_owned(),
             Pattern::ModemReportsTo { to } => format!("modem/{to}/*/report"),
@@ -281,6 +292,7 @@ impl Pattern {
             | (Pattern::AllSummaries, Topic::Summary { .. })
             | (Pattern::AllPlans, Topic::Plan { .. })
             | (Pattern::AllSnapshots, Topic::Snapshot { .. })
+            | (Pattern::AllParticles, Topic::Particles { .. })
             | (Pattern::AllAlive, Topic::Alive { .. })
             | (Pattern::AllModemStats, Topic::ModemStats { .. })
             | (Pattern::AllReplicas, Topic::Replica { .. })
@@ -353,6 +365,10 @@ mod tests {
             (
                 Topic::Snapshot { auv: 3 },
                 "auvnet/collab13-cnet-s1/auv/3/snapshot",
+            ),
+            (
+                Topic::Particles { auv: 3 },
+                "auvnet/collab13-cnet-s1/auv/3/particles",
             ),
             (
                 Topic::Alive {
@@ -453,6 +469,7 @@ mod tests {
             Just(Topic::End),
             id.prop_map(|to| Topic::LinkClosed { to }),
             id.prop_map(|auv| Topic::Snapshot { auv }),
+            id.prop_map(|auv| Topic::Particles { auv }),
             id.prop_map(|auv| Topic::Nav { auv }),
             id.prop_map(|auv| Topic::Contacts { auv }),
             id.prop_map(|auv| Topic::Report { auv }),

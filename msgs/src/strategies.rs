@@ -172,6 +172,12 @@ pub fn snapshot() -> impl Strategy<Value = Snapshot> {
     })
 }
 
+pub fn particles() -> impl Strategy<Value = Particles> {
+    let point =
+        (position(), float()).prop_map(|(position, weight)| WeightedPosition { position, weight });
+    (any::<u32>(), vec(point, 0..40)).prop_map(|(auv, points)| Particles { auv, points })
+}
+
 pub fn run_end() -> impl Strategy<Value = RunEnd> {
     let miss = (any::<u32>(), any::<u64>()).prop_map(|(auv, misses)| AuvMisses { auv, misses });
     vec(miss, 0..20).prop_map(|misses| RunEnd { misses })
@@ -267,6 +273,7 @@ pub fn body() -> impl Strategy<Value = Body> {
         plan().prop_map(Body::from),
         link_stats().prop_map(Body::from),
         snapshot().prop_map(Body::from),
+        particles().prop_map(Body::from),
         run_end().prop_map(Body::from),
         link_closed().prop_map(Body::from),
         replica().prop_map(Body::from),

@@ -193,6 +193,23 @@ pub struct Snapshot {
     pub positions: Vec<Position>,
 }
 
+/// One particle of a [`Particles`] cloud: where it is and its share of the posterior.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct WeightedPosition {
+    pub position: Position,
+    pub weight: f64,
+}
+
+/// A bounded subsample of one replica's particles at the header's scan, drawn
+/// systematically by weight, for the recording (AUV -> recorder, every scan but the
+/// snapshot scans, which carry the [`Snapshot`] instead).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Particles {
+    pub auv: u32,
+    #[serde(with = "bounded::cloud_points")]
+    pub points: Vec<WeightedPosition>,
+}
+
 /// One report a receiver is to fuse: its sender and the scan its contacts belong to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct ReportId {
@@ -399,10 +416,11 @@ pub enum MsgKind {
     ModemStats = 12,
     Replica = 13,
     Rejoin = 14,
+    Particles = 15,
 }
 
 impl MsgKind {
-    pub const ALL: [MsgKind; 14] = [
+    pub const ALL: [MsgKind; 15] = [
         MsgKind::Ping,
         MsgKind::Nav,
         MsgKind::Contacts,
@@ -417,6 +435,7 @@ impl MsgKind {
         MsgKind::ModemStats,
         MsgKind::Replica,
         MsgKind::Rejoin,
+        MsgKind::Particles,
     ];
 
     /// The kind of wire tag `tag`, if it is one.
@@ -477,7 +496,8 @@ messages!(
     LinkClosed,
     ModemStats,
     Replica,
-    Rejoin
+    Rejoin,
+    Particles
 );
 
 /// What every message carries besides its body.

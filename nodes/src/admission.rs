@@ -157,6 +157,7 @@ pub fn rightful_sender(topic: &Topic) -> Option<NodeName> {
         | Topic::Summary { auv }
         | Topic::Plan { auv }
         | Topic::Snapshot { auv }
+        | Topic::Particles { auv }
         | Topic::Replica { auv }
         | Topic::Rejoin { auv } => NodeName::auv(*auv),
         // What a modem heard for AUV `to` comes from the bridge on its hull, nobody else.
@@ -174,6 +175,7 @@ fn key_ids(topic: &Topic) -> impl Iterator<Item = u32> {
         | Topic::Summary { auv }
         | Topic::Plan { auv }
         | Topic::Snapshot { auv }
+        | Topic::Particles { auv }
         | Topic::Replica { auv }
         | Topic::Rejoin { auv } => (Some(*auv), None),
         Topic::LinkReport { from, to } | Topic::ModemReport { to, from } => {
@@ -318,6 +320,7 @@ mod tests {
             (Topic::Summary { auv: 1 }, NodeName::auv(1)),
             (Topic::Plan { auv: 1 }, NodeName::auv(1)),
             (Topic::Snapshot { auv: 1 }, NodeName::auv(1)),
+            (Topic::Particles { auv: 1 }, NodeName::auv(1)),
         ];
         let everybody = [
             NodeName::source(),

@@ -35,8 +35,9 @@ use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, estimate_to_wire, plan_to_wire, pose_from_wire, pose_to_wire,
-    position_to_wire, replica_from_wire, replica_to_wire, report_from_wire, report_to_wire,
+    cloud_to_wire, contacts_from_wire, estimate_to_wire, plan_to_wire, pose_from_wire,
+    pose_to_wire, position_to_wire, replica_from_wire, replica_to_wire, report_from_wire,
+    report_to_wire,
 };
 use crate::inbox::Inbox;
 use crate::net::{
@@ -221,6 +222,17 @@ pub async fn run(
                 pose: pose_to_wire(step.next_pose),
                 speed_mps: next_speed,
             };
+            let per_scan = node.scenario.recording.particles_per_scan;
+            if per_scan > 0 && !node.scenario.report.snapshot_scans.contains(&ready.scan) {
+                // The recording's cloud, drawn as the engine draws it (see `engine::cloud`).
+                let cloud = engine::cloud(ready.scan, &agent, per_scan);
+                out.put(
+                    &Topic::Particles { auv: id },
+                    ready.scan,
+                    cloud_to_wire(id, &cloud.points),
+                )
+                .await?;
+            }
             if node.scenario.report.snapshot_scans.contains(&ready.scan) {
                 // Taken after the move: the particles are those of the fused scan, which
                 // planning and moving do not touch.

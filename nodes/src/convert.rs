@@ -22,6 +22,28 @@ pub fn position_from_wire(p: wire::Position) -> Vec2 {
     Vec2::new(p.x_m, p.y_m)
 }
 
+/// A replica's per-scan cloud on the wire.
+pub fn cloud_to_wire(auv: u32, points: &[(Vec2, f64)]) -> wire::Particles {
+    wire::Particles {
+        auv,
+        points: points
+            .iter()
+            .map(|&(p, weight)| wire::WeightedPosition {
+                position: position_to_wire(p),
+                weight,
+            })
+            .collect(),
+    }
+}
+
+pub fn cloud_from_wire(particles: &wire::Particles) -> Vec<(Vec2, f64)> {
+    particles
+        .points
+        .iter()
+        .map(|p| (position_from_wire(p.position), p.weight))
+        .collect()
+}
+
 pub fn pose_to_wire(pose: Pose) -> wire::Pose {
     wire::Pose {
         position: position_to_wire(pose.position),

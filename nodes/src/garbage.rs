@@ -24,6 +24,7 @@ pub fn every_key(auvs: u32) -> Vec<Topic> {
             Topic::Summary { auv },
             Topic::Plan { auv },
             Topic::Snapshot { auv },
+            Topic::Particles { auv },
             Topic::Rejoin { auv },
             Topic::LinkClosed { to: auv },
             Topic::LinkReport {

@@ -50,6 +50,8 @@ pub mod garbage;
 pub mod inbox;
 pub mod limits;
 #[cfg(feature = "runtime")]
+pub mod live;
+#[cfg(feature = "runtime")]
 pub mod net;
 #[cfg(feature = "runtime")]
 pub mod recorder;

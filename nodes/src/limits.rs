@@ -1,7 +1,8 @@
 //! What the distributed runtime can carry of a scenario, checked when the scenario is
 //! loaded, by `auvnet run`, `sweep` and `launch` alike and by every node, so that a scenario
 //! is accepted everywhere or refused everywhere before any node starts: the wire's bounds
-//! (the largest fleet, contact list, plan, closing list and snapshot a message may hold),
+//! (the largest fleet, contact list, plan, closing list, snapshot and particle cloud a
+//! message may hold),
 //! and the clock arithmetic of the schedule (a ping period and a scan deadline that the
 //! clock can add).
 //!
@@ -11,7 +12,9 @@
 use std::path::Path;
 use std::time::Duration;
 
-use auvnet_msgs::{MAX_CONTACTS, MAX_FLEET, MAX_PLAN_POSES, MAX_SNAPSHOT_POSITIONS};
+use auvnet_msgs::{
+    MAX_CLOUD_POINTS, MAX_CONTACTS, MAX_FLEET, MAX_PLAN_POSES, MAX_SNAPSHOT_POSITIONS,
+};
 use auvnet_science::engine::SNAPSHOT_PARTICLES;
 use auvnet_science::scenario::{Scenario, ScenarioError};
 use auvnet_science::ConfigError;
@@ -87,6 +90,15 @@ pub fn check_wire_limits(scenario: &Scenario) -> Result<(), ConfigError> {
                 format!("a plan message carries at most {MAX_PLAN_POSES} poses, got {horizon}"),
             ));
         }
+    }
+    let cloud = scenario.recording.particles_per_scan;
+    if cloud > MAX_CLOUD_POINTS {
+        return Err(ConfigError::new(
+            "recording.particles_per_scan",
+            format!(
+                "a particle cloud message carries at most {MAX_CLOUD_POINTS} points, got {cloud}"
+            ),
+        ));
     }
     let lambda = scenario.sensor.clutter.mean_count;
     let worst = lambda + CLUTTER_SIGMAS * lambda.sqrt() + 1.0;
@@ -212,6 +224,14 @@ mod tests {
         assert!(
             horizon.starts_with("planner.cnet_horizon_scans: a plan message"),
             "{horizon}"
+        );
+        assert_eq!(with(&[("recording.particles_per_scan", "4096")]), Ok(()));
+        let cloud = with(&[("recording.particles_per_scan", "4097")]).unwrap_err();
+        assert!(
+            cloud.starts_with(
+                "recording.particles_per_scan: a particle cloud message carries at most 4096"
+            ),
+            "{cloud}"
         );
         let depth = with(&[
             ("fleet.size", "64"),

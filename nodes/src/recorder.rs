@@ -19,8 +19,8 @@ use zenoh::Session;
 
 use crate::admission::{Reason, Rejections};
 use crate::convert::{
-    contacts_from_wire, cut_contacts_from_wire, estimate_from_wire, link_stats_from_wire,
-    pose_from_wire, position_from_wire, state_from_wire,
+    cloud_from_wire, contacts_from_wire, cut_contacts_from_wire, estimate_from_wire,
+    link_stats_from_wire, pose_from_wire, position_from_wire, state_from_wire,
 };
 use crate::net::{
     shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
@@ -83,6 +83,7 @@ pub async fn run(
         Pattern::AllSummaries.key_expr(run),
         Pattern::AllPlans.key_expr(run),
         Pattern::AllSnapshots.key_expr(run),
+        Pattern::AllParticles.key_expr(run),
         Pattern::AllRejoins.key_expr(run),
         if node.modem {
             Pattern::AllModemStats.key_expr(run)
@@ -98,7 +99,8 @@ pub async fn run(
         node.fleet(),
         plans,
         &node.scenario.report.snapshot_scans,
-    );
+    )
+    .with_clouds(config.records_clouds());
     let mut report = RecorderReport::default();
     let mut intake = Intake::new(node);
     let mut end_due: Option<Instant> = None;
@@ -114,19 +116,18 @@ pub async fn run(
     // last fates and frames come a little after the last summaries).
     let mut modem_stats: BTreeMap<u32, wire::ModemStats> = BTreeMap::new();
     let mut complete_at: Option<Instant> = None;
+    // The mission (its P_D tables) for the recording's P_D map, built once for the live
+    // view and the file.
+    let mut mission = None;
     let mut live = match config.live {
         None => None,
         Some(at) => {
-            let live = auvnet_report::view::Live::start(at, &node.scenario).await?;
-            let url = format!("ws://{}:{}", at.ip(), live.port());
-            tracing::info!(%url, app = %live.app_url(),
-                "live view: in the Foxglove app, Open connection, Foxglove WebSocket, this url");
-            Some((live, 0usize))
+            Some(crate::live::LiveView::start(at, node, view_mission(&mut mission, &config)).await?)
         }
     };
     loop {
-        if let Some((live, shown)) = &mut live {
-            show_live(live, shown, &recording, node);
+        if let Some(live) = &mut live {
+            live.show(&recording);
         }
         if recording.is_complete() {
             let done = if node.modem {
@@ -160,6 +161,9 @@ pub async fn run(
                             } else {
                                 tracing::info!(auv, scan = m.header.scan, from = m.body.from.name(),
                                     peer = ?m.body.peer, "an AUV rejoined");
+                                if let Some(live) = &mut live {
+                                    live.rejoined(auv, m.header.scan, m.body.from.name());
+                                }
                                 report.rejoins.push(auvnet_science::engine::RejoinRecord {
                                     auv,
                                     scan: m.header.scan,
@@ -244,6 +248,15 @@ pub async fn run(
                             }
                         }
                     }
+                    Topic::Particles { auv } => {
+                        if let Some(m) = intake.take::<wire::Particles>(&topic, &bytes) {
+                            if m.body.auv == auv {
+                                recording.on_cloud(auv, m.header.scan, cloud_from_wire(&m.body));
+                            } else {
+                                intake.refuse(Reason::WrongId);
+                            }
+                        }
+                    }
                     Topic::Snapshot { auv } => {
                         if let Some(m) = intake.take::<wire::Snapshot>(&topic, &bytes) {
                             if m.body.auv == auv {
@@ -269,10 +282,6 @@ pub async fn run(
                 }
             },
         }
-    }
-    if let Some((mut live, mut shown)) = live {
-        show_live(&mut live, &mut shown, &recording, node);
-        live.stop().await;
     }
     intake.rejected.absorb(recording.rejected());
     inbound.add_door_counts(&mut intake);
@@ -304,7 +313,15 @@ pub async fn run(
                 None => links_csv(&Default::default()),
             }
         };
-        write_outputs(&config, &recording, &csv, &report.rejoins)?;
+        let mission = if config.mcap {
+            view_mission(&mut mission, &config)
+        } else {
+            None
+        };
+        if let Some(live) = &mut live {
+            live.finish(&recording, Some(&csv));
+        }
+        write_outputs(&config, &recording, &csv, &report.rejoins, mission.as_ref())?;
         if node.modem {
             // The faults of each bridge's line to its modem (not of the acoustic links,
             // which links.csv counts): checksums, garbage, overlong lines, resends.
@@ -332,43 +349,42 @@ pub async fn run(
             "stopped before the run was complete: nothing written"
         );
     }
+    if let Some(mut live) = live {
+        // Whatever was released, also when the run did not complete.
+        live.finish(&recording, None);
+        live.stop().await;
+    }
     inbound.withdraw();
     report.overflowed = inbound.overflowed();
     Ok(report)
 }
 
-/// Serves the records released since the last call, `shown` of them being out already.
-fn show_live(
-    live: &mut auvnet_report::view::Live,
-    shown: &mut usize,
-    recording: &Recording,
-    node: &NodeConfig,
-) {
-    let records = recording.records();
-    while *shown < records.len() {
-        let record = &records[*shown];
-        *shown += 1;
-        // The declaration so far: the rule reads only the scans up to this one.
-        let so_far = summarize(
-            &node.scenario.name,
-            node.strategy,
-            node.seed,
-            &node.scenario.declaration,
-            node.scenario.auvs.len(),
-            &records[..*shown],
-        );
-        let declared = auvnet_report::view::Declared {
-            scan: so_far.declared_scan,
-            by: so_far.declared_by,
-        };
-        let mut snapshots: Vec<_> = recording
-            .snapshots()
-            .iter()
-            .filter(|s| s.scan == record.scan)
-            .collect();
-        snapshots.sort_by_key(|s| s.auv);
-        live.view().scan(record, &snapshots, declared);
+impl RecorderConfig {
+    /// Whether the recording awaits each AUV's per-scan cloud: whenever the AUVs publish
+    /// one (`recording.particles_per_scan` > 0), so that what they send is never refused
+    /// as unexpected, with or without a file to put it in.
+    fn records_clouds(&self) -> bool {
+        self.node.scenario.recording.particles_per_scan > 0
     }
+}
+
+/// The run's mission for the recording's P_D map, built at the first call; a scenario
+/// whose model does not build leaves the map out (logged), not the recording.
+fn view_mission(
+    built: &mut Option<Option<std::sync::Arc<auvnet_science::agent::Mission>>>,
+    config: &RecorderConfig,
+) -> Option<std::sync::Arc<auvnet_science::agent::Mission>> {
+    if built.is_none() {
+        let mission = match config.node.mission() {
+            Ok(m) => Some(m),
+            Err(e) => {
+                tracing::warn!(error = %e, "no P_D map in the recording: the mission did not build");
+                None
+            }
+        };
+        *built = Some(mission);
+    }
+    built.clone().flatten()
 }
 
 fn write_outputs(
@@ -376,6 +392,7 @@ fn write_outputs(
     recording: &Recording,
     links_csv: &str,
     rejoins: &[auvnet_science::engine::RejoinRecord],
+    mission: Option<&std::sync::Arc<auvnet_science::agent::Mission>>,
 ) -> Result<(), NodeError> {
     let node = &config.node;
     let records = recording.records();
@@ -396,6 +413,8 @@ fn write_outputs(
             seed: node.seed,
             records,
             snapshots: recording.snapshots(),
+            clouds: recording.clouds(),
+            mission,
             summary: &summary,
             links_csv: Some(links_csv),
             mcap: config.mcap,

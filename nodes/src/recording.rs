@@ -4,7 +4,9 @@
 //!
 //! A scan's record is complete when it has the truth and, for every AUV of the fleet, the
 //! pose it pinged from (its navigation "done with scan k - 1"), its contacts, its replica's
-//! summary, for planning strategies its plan, and at snapshot scans its particles.
+//! summary, for planning strategies its plan, at snapshot scans its particles, and at the
+//! other scans its particle cloud when the recording asks for clouds
+//! ([`Recording::with_clouds`]).
 //! Complete records are released in scan order; messages for released scans, scans beyond
 //! the run, or unknown AUVs are counted and dropped.
 //!
@@ -15,7 +17,7 @@
 
 use std::collections::BTreeMap;
 
-use auvnet_science::engine::{AuvScanRecord, ScanRecord, Snapshot};
+use auvnet_science::engine::{AuvScanRecord, Cloud, ScanRecord, Snapshot};
 use auvnet_science::filter::ScanEstimate;
 use auvnet_science::geometry::Vec2;
 use auvnet_science::planner::Pose;
@@ -33,6 +35,8 @@ struct AuvPart {
     plan: Option<(f64, Vec<Pose>)>,
     /// Presence and particle positions, at snapshot scans.
     snapshot: Option<(f64, Vec<Vec2>)>,
+    /// The particle cloud (positions and weights), at the other scans.
+    cloud: Option<Vec<(Vec2, f64)>>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -54,6 +58,9 @@ pub struct Recording {
     next: u64,
     records: Vec<ScanRecord>,
     snapshots: Vec<Snapshot>,
+    /// Whether a cloud per AUV is awaited at every scan but the snapshot scans.
+    clouds_awaited: bool,
+    clouds: Vec<Cloud>,
     /// Messages refused: for released scans, scans beyond the run, unknown AUVs, repeats.
     rejected: Rejections,
     /// AUV rows left out of released scans because they were incomplete at the finish.
@@ -81,9 +88,18 @@ impl Recording {
             next: 1,
             records: Vec::new(),
             snapshots: Vec::new(),
+            clouds_awaited: false,
+            clouds: Vec::new(),
             rejected: Rejections::default(),
             missing: BTreeMap::new(),
         }
+    }
+
+    /// Awaits each AUV's particle cloud at every scan but the snapshot scans, as the
+    /// recording's `/auv{i}/particles` (`recording.particles_per_scan` > 0).
+    pub fn with_clouds(mut self, awaited: bool) -> Self {
+        self.clouds_awaited = awaited;
+        self
     }
 
     fn part(&mut self, scan: u64, auv: Option<u32>) -> Option<&mut ScanPart> {
@@ -178,6 +194,16 @@ impl Recording {
         self.fill(scan, auv, |a| &mut a.snapshot, (presence, positions));
     }
 
+    /// AUV `auv`'s particle cloud after fusing `scan`, one of the scans that are not
+    /// snapshot scans; refused (and counted) when no cloud is awaited there.
+    pub fn on_cloud(&mut self, auv: u32, scan: u64, points: Vec<(Vec2, f64)>) {
+        if !self.clouds_awaited || self.snapshot_scans.contains(&scan) {
+            self.rejected.count(Reason::OutOfWindow);
+            return;
+        }
+        self.fill(scan, auv, |a| &mut a.cloud, points);
+    }
+
     fn release(&mut self) {
         while let Some(part) = self.pending.get(&self.next) {
             let Some(auvs) = self
@@ -230,6 +256,13 @@ impl Recording {
                     truth: truth.as_ref().map(position),
                 });
             }
+            if let Some(points) = part.auvs.get_mut(&row.auv).and_then(|a| a.cloud.take()) {
+                self.clouds.push(Cloud {
+                    scan,
+                    auv: row.auv,
+                    points,
+                });
+            }
         }
         self.records.push(ScanRecord { scan, truth, auvs });
         self.next = scan + 1;
@@ -242,8 +275,10 @@ impl Recording {
         if self.plans && a.plan.is_none() {
             return None;
         }
-        if self.snapshot_scans.contains(&scan) && a.snapshot.is_none() {
-            return None;
+        if self.snapshot_scans.contains(&scan) {
+            a.snapshot.as_ref()?;
+        } else if self.clouds_awaited {
+            a.cloud.as_ref()?;
         }
         Some(AuvScanRecord {
             auv,
@@ -263,6 +298,11 @@ impl Recording {
     /// The particle snapshots of the released scans.
     pub fn snapshots(&self) -> &[Snapshot] {
         &self.snapshots
+    }
+
+    /// The particle clouds of the released scans, in scan order.
+    pub fn clouds(&self) -> &[Cloud] {
+        &self.clouds
     }
 
     /// Per AUV, the released scans that lack its row.
@@ -391,6 +431,53 @@ mod tests {
         assert_eq!(rec.incomplete_scans(), vec![2]);
         rec.on_nav(0, 2, pose); // after the last scan: ignored, not counted
         assert_eq!(rec.rejected().total(), 3);
+    }
+
+    /// With clouds awaited, a scan off the snapshot scans waits for each AUV's cloud; a
+    /// cloud at a snapshot scan, or when none is awaited, is refused.
+    #[test]
+    fn clouds_are_awaited_off_the_snapshot_scans_and_refused_elsewhere() {
+        let pose = Pose {
+            position: auvnet_science::Vec2::new(1.0, 2.0),
+            heading_rad: 0.5,
+        };
+        let estimate = |scan| ScanEstimate {
+            scan,
+            presence: 0.5,
+            predicted_presence: 0.5,
+            mean: State::zeros(),
+            covariance: nalgebra::Matrix4::zeros(),
+            effective_sample_size: 1.0,
+            log_likelihood_ratio: 0.0,
+            mass_outside_area: 0.0,
+        };
+        let points = vec![(auvnet_science::Vec2::new(3.0, 4.0), 1.0)];
+        let mut rec = Recording::new(2, [0], false, &[2]).with_clouds(true);
+        for scan in 1..=2 {
+            rec.on_truth(scan, None, []);
+            rec.on_nav(0, scan - 1, pose);
+            rec.on_contacts(0, scan, Vec::new());
+            rec.on_summary(0, estimate(scan));
+        }
+        assert!(rec.records().is_empty(), "scan 1 waits for its cloud");
+        rec.on_cloud(0, 2, points.clone()); // a snapshot scan
+        assert_eq!(rec.rejected().total(), 1);
+        rec.on_cloud(0, 1, points.clone());
+        assert_eq!(rec.records().len(), 1);
+        assert_eq!(
+            rec.clouds(),
+            &[Cloud {
+                scan: 1,
+                auv: 0,
+                points: points.clone()
+            }]
+        );
+        rec.on_snapshot(0, 2, 0.5, vec![auvnet_science::Vec2::new(5.0, 6.0)]);
+        assert!(rec.is_complete());
+        assert_eq!(rec.clouds().len(), 1);
+        let mut without = Recording::new(2, [0], false, &[]);
+        without.on_cloud(0, 1, points);
+        assert_eq!(without.rejected().total(), 1);
     }
 
     /// AUV 1 dies after its summary of scan 2: at the finish, scans 1 and 2 are whole, scan 3

@@ -275,6 +275,7 @@ mod tests {
                 Topic::Summary { auv: a },
                 Topic::Plan { auv: a },
                 Topic::Snapshot { auv: a },
+                Topic::Particles { auv: a },
                 Topic::LinkClosed { to: a },
                 Topic::ModemStats { auv: a },
             ]);

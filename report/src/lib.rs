@@ -6,7 +6,10 @@
 
 use std::path::{Path, PathBuf};
 
-use auvnet_science::engine::{RunSummary, ScanRecord, Snapshot};
+use std::sync::Arc;
+
+use auvnet_science::agent::Mission;
+use auvnet_science::engine::{Cloud, RunSummary, ScanRecord, Snapshot};
 use auvnet_science::planner::Strategy;
 use auvnet_science::records;
 use auvnet_science::scenario::Scenario;
@@ -42,6 +45,10 @@ pub struct RunFiles<'a> {
     pub seed: u64,
     pub records: &'a [ScanRecord],
     pub snapshots: &'a [Snapshot],
+    /// Each replica's per-scan particle cloud (the recording's, off the snapshot scans).
+    pub clouds: &'a [Cloud],
+    /// The run's mission, already built, for the recording's P_D map (none: no map).
+    pub mission: Option<&'a Arc<Mission>>,
     pub summary: &'a RunSummary,
     /// `links.csv`, when the run had a link model to count.
     pub links_csv: Option<&'a str>,
@@ -158,9 +165,13 @@ pub fn write_run_mcap(path: &Path, run: &RunFiles) -> Result<()> {
     let logs = run_events(run, |scan| (scan as f64 * period * 1e9).round() as u64);
     view::write_mcap(
         path,
-        run.scenario,
-        run.records,
-        run.snapshots,
+        view::Run {
+            scenario: run.scenario,
+            mission: run.mission,
+            records: run.records,
+            snapshots: run.snapshots,
+            clouds: run.clouds,
+        },
         view::Extras {
             declared: view::Declared {
                 scan: run.summary.declared_scan,

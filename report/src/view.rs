@@ -13,8 +13,10 @@
 //!   with a heading arrow and a label;
 //! - `/auv{i}/track`, `/auv{i}/plan` (`PosesInFrame`): the last [`TRACK_TAIL_POSES`] poses; the planned arc
 //!   (planning strategies only);
-//! - `/auv{i}/particles` (`PointCloud`, fields x, y, z, weight): the particle sample of the
-//!   replica, at the snapshot scans (the records carry particles only there);
+//! - `/auv{i}/particles` (`PointCloud`, fields x, y, z, weight): the replica's particles
+//!   at every scan: its cloud of `recording.particles_per_scan` points drawn by weight
+//!   ([`auvnet_science::engine::cloud`]), and at the snapshot scans the snapshot's larger
+//!   sample instead;
 //! - `/estimates` (`SceneUpdate`): each replica's posterior mean and 2-sigma ellipse;
 //! - `/contacts` (`SceneUpdate`): each AUV's contacts as arcs of their bistatic ellipses,
 //!   port and starboard, red from the target and grey for clutter;
@@ -27,8 +29,9 @@
 use std::path::Path;
 use std::sync::Arc;
 
+use auvnet_science::agent::Mission;
 use auvnet_science::detection::DetectionModel;
-use auvnet_science::engine::{ScanRecord, Snapshot};
+use auvnet_science::engine::{Cloud, ScanRecord, Snapshot};
 use auvnet_science::planner::Pose as AuvPose;
 use auvnet_science::scenario::Scenario;
 use auvnet_science::sensor::{Contact, Side};
@@ -109,7 +112,8 @@ pub struct Declared {
 /// earlier ones (the tracks so far).
 pub struct View {
     scenario: Scenario,
-    detection: Option<Box<dyn DetectionModel>>,
+    /// The run's mission, for its detection model (AUV 0's P_D map); none: no map.
+    mission: Option<Arc<Mission>>,
     scene: Channel<SceneUpdate>,
     estimates: Channel<SceneUpdate>,
     contacts: Channel<SceneUpdate>,
@@ -155,8 +159,13 @@ fn number_properties(names: impl Iterator<Item = String>) -> Value {
 }
 
 impl View {
-    /// The channels of a run of `scenario` on `ctx`.
-    pub fn new(ctx: &Arc<Context>, scenario: &Scenario) -> Result<Self> {
+    /// The channels of a run of `scenario` on `ctx`; `mission` (the run's, already built:
+    /// its P_D tables are the costly part) gives the P_D map, which is left out without it.
+    pub fn new(
+        ctx: &Arc<Context>,
+        scenario: &Scenario,
+        mission: Option<Arc<Mission>>,
+    ) -> Result<Self> {
         let fleet = scenario.auvs.len();
         let per_auv =
             |what: &str| -> Vec<String> { (0..fleet).map(|i| format!("/auv{i}/{what}")).collect() };
@@ -206,12 +215,7 @@ impl View {
         )?;
         Ok(Self {
             scenario: scenario.clone(),
-            // A scenario whose detection model does not build has no P_D map; the rest of
-            // the recording stands.
-            detection: scenario
-                .detection_model()
-                .ok()
-                .map(|d| Box::new(d) as Box<dyn DetectionModel>),
+            mission,
             scene: ctx.channel_builder("/scene").build(),
             estimates: ctx.channel_builder("/estimates").build(),
             contacts: ctx.channel_builder("/contacts").build(),
@@ -243,8 +247,15 @@ impl View {
     }
 
     /// Logs the messages of one scan: `snapshots` are the replicas' particle samples of
-    /// this scan (empty off the snapshot scans), `declared` the declaration so far.
-    pub fn scan(&mut self, record: &ScanRecord, snapshots: &[&Snapshot], declared: Declared) {
+    /// this scan (empty off the snapshot scans), `clouds` their per-scan clouds (a replica
+    /// with a snapshot shows that instead), `declared` the declaration so far.
+    pub fn scan(
+        &mut self,
+        record: &ScanRecord,
+        snapshots: &[&Snapshot],
+        clouds: &[&Cloud],
+        declared: Declared,
+    ) {
         let t = self.scan_time_ns(record.scan);
         let stamp = timestamp(t);
         self.scene
@@ -282,6 +293,14 @@ impl View {
         for s in snapshots {
             if let Some(channel) = self.particles.get(s.auv as usize) {
                 channel.log_with_time(&point_cloud(s, stamp), t);
+            }
+        }
+        for c in clouds {
+            if snapshots.iter().any(|s| s.auv == c.auv) {
+                continue;
+            }
+            if let Some(channel) = self.particles.get(c.auv as usize) {
+                channel.log_with_time(&weighted_cloud(&c.points, stamp), t);
             }
         }
         let replicas: serde_json::Map<String, Value> = record
@@ -533,7 +552,7 @@ impl View {
     }
 
     fn pd_grid(&self, auv: &AuvPose, stamp: Timestamp) -> Option<Grid> {
-        let detection = self.detection.as_ref()?;
+        let detection = &self.mission.as_ref()?.detection;
         let area = self.scenario.area;
         let longer = area.width_m().max(area.height_m());
         let cell = longer / PD_MAP_CELLS as f64;
@@ -549,6 +568,13 @@ impl View {
                 let y = area.y_min_m + (j as f64 + 0.5) * dy;
                 let pd =
                     detection.detection_probability(&State::new(x, 0.0, y, 0.0), &receiver, source);
+                // A model that gives NaN somewhere (a table edge, a degenerate geometry)
+                // would leave a hole in the colour map: it counts as no detection.
+                let pd = if pd.is_finite() {
+                    pd.clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 data.extend_from_slice(&(pd as f32).to_le_bytes());
             }
         }
@@ -595,7 +621,17 @@ pub struct Extras<'a> {
 }
 
 /// Logs a whole run's records on `view`, in scan order, with its logs at their times.
-pub fn replay(view: &mut View, records: &[ScanRecord], snapshots: &[Snapshot], extras: Extras) {
+pub fn replay(
+    view: &mut View,
+    records: &[ScanRecord],
+    snapshots: &[Snapshot],
+    clouds: &[Cloud],
+    extras: Extras,
+) {
+    let mut clouds_of: std::collections::BTreeMap<u64, Vec<&Cloud>> = Default::default();
+    for c in clouds {
+        clouds_of.entry(c.scan).or_default().push(c);
+    }
     let mut logs: Vec<&LogLine> = extras.logs.iter().collect();
     logs.sort_by_key(|l| l.time_ns);
     let mut logs = logs.into_iter().peekable();
@@ -607,7 +643,9 @@ pub fn replay(view: &mut View, records: &[ScanRecord], snapshots: &[Snapshot], e
         let mut of_scan: Vec<&Snapshot> =
             snapshots.iter().filter(|s| s.scan == record.scan).collect();
         of_scan.sort_by_key(|s| s.auv);
-        view.scan(record, &of_scan, extras.declared);
+        let mut of_clouds = clouds_of.remove(&record.scan).unwrap_or_default();
+        of_clouds.sort_by_key(|c| c.auv);
+        view.scan(record, &of_scan, &of_clouds, extras.declared);
     }
     for line in logs {
         view.log_line(line);
@@ -617,14 +655,19 @@ pub fn replay(view: &mut View, records: &[ScanRecord], snapshots: &[Snapshot], e
     }
 }
 
+/// A run's records and what goes with them, for [`write_mcap`].
+#[derive(Debug, Clone, Copy)]
+pub struct Run<'a> {
+    pub scenario: &'a Scenario,
+    /// The run's mission (for the P_D map), if built.
+    pub mission: Option<&'a Arc<Mission>>,
+    pub records: &'a [ScanRecord],
+    pub snapshots: &'a [Snapshot],
+    pub clouds: &'a [Cloud],
+}
+
 /// Writes `path` (an MCAP file) with the messages of a run's records.
-pub fn write_mcap(
-    path: &Path,
-    scenario: &Scenario,
-    records: &[ScanRecord],
-    snapshots: &[Snapshot],
-    extras: Extras,
-) -> Result<()> {
+pub fn write_mcap(path: &Path, run: Run, extras: Extras) -> Result<()> {
     let failed = |e: foxglove::FoxgloveError| ReportError::Serialise {
         what: "the MCAP recording",
         message: format!("{}: {e}", path.display()),
@@ -641,8 +684,8 @@ pub fn write_mcap(
         .mcap_writer()
         .create_new_buffered_file(path)
         .map_err(failed)?;
-    let mut view = View::new(&ctx, scenario)?;
-    replay(&mut view, records, snapshots, extras);
+    let mut view = View::new(&ctx, run.scenario, run.mission.cloned())?;
+    replay(&mut view, run.records, run.snapshots, run.clouds, extras);
     mcap.close().map_err(failed)?;
     Ok(())
 }
@@ -653,40 +696,67 @@ pub fn write_mcap(
 pub struct Live {
     view: View,
     server: foxglove::WebSocketServerHandle,
+    bound: std::net::SocketAddr,
     // The channels belong to the context; it lives as long as the server.
     _ctx: Arc<Context>,
 }
 
 impl Live {
-    /// Starts serving at `at` (port 0: any free one) on the current tokio runtime.
-    pub async fn start(at: std::net::SocketAddr, scenario: &Scenario) -> Result<Self> {
+    /// Starts serving at `at` (port 0: any free one) on the current tokio runtime; a port
+    /// already taken is an error naming the address.
+    pub async fn start(
+        at: std::net::SocketAddr,
+        scenario: &Scenario,
+        mission: Option<Arc<Mission>>,
+    ) -> Result<Self> {
         let ctx = Context::new();
-        let view = View::new(&ctx, scenario)?;
+        let view = View::new(&ctx, scenario, mission)?;
+        // The server binds "{host}:{port}": an IPv6 host needs its brackets.
+        let host = match at.ip() {
+            std::net::IpAddr::V4(ip) => ip.to_string(),
+            std::net::IpAddr::V6(ip) => format!("[{ip}]"),
+        };
         let server = ctx
             .websocket_server()
             .name(format!("auvnet {}", scenario.name))
-            .bind(at.ip().to_string(), at.port())
+            .bind(host, at.port())
             .start()
             .await
             .map_err(|e| ReportError::Serialise {
                 what: "the live view",
-                message: format!("serving at {at}: {e}"),
+                message: match e {
+                    foxglove::FoxgloveError::Bind(io)
+                        if io.kind() == std::io::ErrorKind::AddrInUse =>
+                    {
+                        format!("{at} is already in use (give --live another HOST:PORT, or port 0 for any free one)")
+                    }
+                    e => format!("serving at {at}: {e}"),
+                },
             })?;
+        let bound = std::net::SocketAddr::new(at.ip(), server.port());
         Ok(Self {
             view,
             server,
+            bound,
             _ctx: ctx,
         })
     }
 
-    /// The port it listens on.
-    pub fn port(&self) -> u16 {
-        self.server.port()
+    /// The address it listens on (the port chosen if it was asked for port 0).
+    pub fn bound(&self) -> std::net::SocketAddr {
+        self.bound
+    }
+
+    /// The WebSocket url to give the Foxglove app (an IPv6 address in brackets).
+    pub fn url(&self) -> String {
+        format!("ws://{}", self.bound)
     }
 
     /// The Foxglove app's address that opens this connection.
     pub fn app_url(&self) -> String {
-        self.server.app_url().to_string()
+        foxglove::AppUrl::new()
+            .with_websocket(self.url())
+            .to_string()
     }
 
     pub fn view(&mut self) -> &mut View {
@@ -811,6 +881,17 @@ fn ellipse_points(centre: Vec2, [xx, xy, yy]: [f64; 3], k: f64) -> Vec<Vec2> {
         .collect()
 }
 
+/// A replica's cloud: x, y, z and weight (its share of the posterior) as little-endian f32.
+fn weighted_cloud(points: &[(Vec2, f64)], stamp: Timestamp) -> PointCloud {
+    let mut data = Vec::with_capacity(points.len() * 16);
+    for (p, w) in points {
+        for v in [p.x as f32, p.y as f32, 0.0, *w as f32] {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    cloud_message(data, stamp)
+}
+
 /// A replica's particle sample: x, y, z and weight as little-endian f32 (the sample is
 /// of the resampled particles, so every weight is 1 / the sample's size).
 fn point_cloud(s: &Snapshot, stamp: Timestamp) -> PointCloud {
@@ -821,6 +902,11 @@ fn point_cloud(s: &Snapshot, stamp: Timestamp) -> PointCloud {
             data.extend_from_slice(&v.to_le_bytes());
         }
     }
+    cloud_message(data, stamp)
+}
+
+/// A point cloud of x, y, z, weight (f32 each) in the world frame.
+fn cloud_message(data: Vec<u8>, stamp: Timestamp) -> PointCloud {
     let field = |name: &str, offset| PackedElementField {
         name: name.into(),
         offset,

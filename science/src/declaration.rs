@@ -212,36 +212,70 @@ impl DeclarationConfig {
     where
         I: IntoIterator<Item = (u64, &'a [(u32, f64)])>,
     {
-        // Per replica: how many consecutive scans, up to the current one, it has been above.
-        let mut runs: std::collections::BTreeMap<u32, (u64, u64)> = Default::default();
-        for (scan, replicas) in scans {
-            for &(auv, q) in replicas {
-                let entry = runs.entry(auv).or_insert((0, 0));
-                let consecutive = if entry.0 + 1 == scan { entry.1 } else { 0 };
-                *entry = (
-                    scan,
-                    if q > self.threshold {
-                        consecutive + 1
-                    } else {
-                        0
-                    },
-                );
-            }
-            let mut holding = replicas
-                .iter()
-                .filter(|(auv, _)| {
-                    runs.get(auv)
-                        .is_some_and(|&(at, n)| at == scan && n >= self.scans)
-                })
-                .map(|&(auv, _)| auv);
-            let first = holding.next();
-            if let Some(by) = first {
-                if 1 + holding.count() >= self.replicas {
-                    return Some(Declaration { scan, by });
-                }
-            }
+        let mut declarer = Declarer::new(*self);
+        scans
+            .into_iter()
+            .find_map(|(scan, replicas)| declarer.push(scan, replicas))
+    }
+}
+
+/// [`DeclarationConfig::declare`] one scan at a time, for a run watched while it runs: the
+/// rule is causal, so the declaration so far is the first [`Declarer::push`] that returns
+/// one.
+#[derive(Debug, Clone)]
+pub struct Declarer {
+    config: DeclarationConfig,
+    /// Per replica: the last scan it reported and how many consecutive scans up to it it
+    /// has been above the threshold.
+    runs: std::collections::BTreeMap<u32, (u64, u64)>,
+    declared: Option<Declaration>,
+}
+
+impl Declarer {
+    pub fn new(config: DeclarationConfig) -> Self {
+        Self {
+            config,
+            runs: Default::default(),
+            declared: None,
         }
-        None
+    }
+
+    /// The next scan, after the earlier ones in scan order: the declaration if the rule is
+    /// met at this scan for the first time.
+    pub fn push(&mut self, scan: u64, replicas: &[(u32, f64)]) -> Option<Declaration> {
+        if self.declared.is_some() {
+            return None;
+        }
+        for &(auv, q) in replicas {
+            let entry = self.runs.entry(auv).or_insert((0, 0));
+            let consecutive = if entry.0 + 1 == scan { entry.1 } else { 0 };
+            *entry = (
+                scan,
+                if q > self.config.threshold {
+                    consecutive + 1
+                } else {
+                    0
+                },
+            );
+        }
+        let mut holding = replicas
+            .iter()
+            .filter(|(auv, _)| {
+                self.runs
+                    .get(auv)
+                    .is_some_and(|&(at, n)| at == scan && n >= self.config.scans)
+            })
+            .map(|&(auv, _)| auv);
+        let by = holding.next()?;
+        if 1 + holding.count() >= self.config.replicas {
+            self.declared = Some(Declaration { scan, by });
+        }
+        self.declared
+    }
+
+    /// The declaration so far.
+    pub fn declared(&self) -> Option<Declaration> {
+        self.declared
     }
 }
 

@@ -63,6 +63,15 @@ pub struct Snapshot {
     pub truth: Option<Vec2>,
 }
 
+/// A bounded subsample of a replica's particles at one scan, for the recording: each
+/// point's weight is its share of the posterior (the weights sum to 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cloud {
+    pub scan: u64,
+    pub auv: u32,
+    pub points: Vec<(Vec2, f64)>,
+}
+
 /// One AUV's rejoin: from `scan` on it fused again, its replica taken `from` a `peer`, its
 /// `checkpoint`, or the `prior` (a fresh filter).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -291,6 +300,69 @@ pub fn snapshot(scan: u64, agent: &AuvAgent, truth: Option<State>) -> Snapshot {
     }
 }
 
+/// Agent `agent`'s particles at `scan`, at most `count` of them: a systematic subsample by
+/// weight with the offset fixed at half a step (no random draw, so that the engine and an
+/// AUV node holding the same replica take the same points). A particle drawn k times is
+/// one point of weight k / `count`; so are equal particles next to each other, which the
+/// resampler leaves as copies.
+pub fn cloud(scan: u64, agent: &AuvAgent, count: usize) -> Cloud {
+    let filter = agent.filter();
+    Cloud {
+        scan,
+        auv: agent.id(),
+        points: systematic_subsample(filter.particles(), filter.weights(), count),
+    }
+}
+
+/// The systematic subsample of [`cloud`]: positions and weights summing to 1 (empty for
+/// no particles or `count` 0). Weights not finite or negative count as 0; if none is
+/// positive the particles count as equally weighted.
+pub fn systematic_subsample(
+    particles: &[State],
+    weights: &[f64],
+    count: usize,
+) -> Vec<(Vec2, f64)> {
+    let n = particles.len().min(weights.len());
+    if n == 0 || count == 0 {
+        return Vec::new();
+    }
+    let weight = |i: usize| {
+        let w = weights[i];
+        if w.is_finite() && w > 0.0 {
+            w
+        } else {
+            0.0
+        }
+    };
+    let total: f64 = (0..n).map(weight).sum();
+    let uniform = !(total > 0.0 && total.is_finite());
+    let weight = |i: usize| {
+        if uniform {
+            1.0 / n as f64
+        } else {
+            weight(i) / total
+        }
+    };
+    let step = 1.0 / count as f64;
+    let mut threshold = step / 2.0;
+    let mut cumulative = weight(0);
+    let mut source = 0usize;
+    let mut points: Vec<(Vec2, f64)> = Vec::with_capacity(count.min(n));
+    for _ in 0..count {
+        while source + 1 < n && cumulative < threshold {
+            source += 1;
+            cumulative += weight(source);
+        }
+        let p = position(&particles[source]);
+        match points.last_mut() {
+            Some((last, w)) if *last == p => *w += step,
+            _ => points.push((p, step)),
+        }
+        threshold += step;
+    }
+    points
+}
+
 /// The summary of a run's records; the distributed recorder computes it the same way.
 pub fn summarize(
     scenario: &str,
@@ -427,6 +499,36 @@ mod tests {
         ];
         all.extend_from_slice(overrides);
         Scenario::default_collab13(&all).unwrap()
+    }
+
+    #[test]
+    fn a_cloud_is_bounded_sums_to_one_and_follows_the_weights() {
+        let state = |x: f64| State::new(x, 0.0, 0.0, 0.0);
+        // Particle 1 has half the weight: half the picks, merged into one point.
+        let particles: Vec<State> = (0..10).map(|i| state(i as f64)).collect();
+        let mut weights = vec![0.5 / 9.0; 10];
+        weights[1] = 0.5;
+        let points = systematic_subsample(&particles, &weights, 4);
+        assert!(points.len() <= 4, "{points:?}");
+        let total: f64 = points.iter().map(|(_, w)| w).sum();
+        assert!((total - 1.0).abs() < 1e-12, "{total}");
+        let heavy = points
+            .iter()
+            .find(|(p, _)| p.x == 1.0)
+            .expect("the heavy particle");
+        assert!((heavy.1 - 0.5).abs() < 1e-12, "{points:?}");
+        // Adjacent copies (what the resampler leaves) are one point; the same input gives
+        // the same points; a bound above the particles takes each at most once per pick.
+        let copies = vec![state(3.0); 6];
+        assert_eq!(
+            systematic_subsample(&copies, &[1.0 / 6.0; 6], 3),
+            vec![(Vec2::new(3.0, 0.0), 1.0)]
+        );
+        assert_eq!(points, systematic_subsample(&particles, &weights, 4));
+        assert!(systematic_subsample(&particles, &weights, 0).is_empty());
+        // Weights that are all unusable count as equal.
+        let nan = systematic_subsample(&particles, &[f64::NAN; 10], 10);
+        assert_eq!(nan.len(), 10);
     }
 
     fn run_once(scenario: &Scenario, strategy: Strategy, seed: u64) -> RunOutcome {

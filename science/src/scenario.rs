@@ -55,6 +55,9 @@ pub struct Scenario {
     pub navigation: NavigationConfig,
     #[serde(default)]
     pub report: ReportConfig,
+    /// What the Foxglove recording (`run.mcap`) carries.
+    #[serde(default)]
+    pub recording: RecordingConfig,
     /// When the fleet declares the target ([`crate::declaration`]); absent: the paper's
     /// rule, the first scan with q > 0.5.
     #[serde(default)]
@@ -154,6 +157,30 @@ pub struct ReportConfig {
     /// within this distance of it; without it, sweeps do not count on-target declarations.
     #[serde(default)]
     pub on_target_radius_m: Option<f64>,
+}
+
+/// Settings of the Foxglove recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingConfig {
+    /// Particles of each replica's cloud at every scan but the snapshot scans (which carry
+    /// the snapshot's sample), drawn systematically by weight ([`crate::engine::cloud`]); 0
+    /// records no per-scan clouds. The default, 256, is a proposal: enough to see where a
+    /// posterior's mass is, and 3 AUVs' clouds add about 12 KB a scan to the recording.
+    #[serde(default = "default_particles_per_scan")]
+    pub particles_per_scan: usize,
+}
+
+fn default_particles_per_scan() -> usize {
+    256
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        Self {
+            particles_per_scan: default_particles_per_scan(),
+        }
+    }
 }
 
 /// One AUV of the fleet.

@@ -2,7 +2,8 @@
 //! listening on a free port, the others connecting to it, multicast scouting off), waiting
 //! for them within a hard timeout, their logs, and a Zenoh session of the test's own that
 //! joins the run to watch it or to send it messages; and for the tests of the `auvnet`
-//! binary (`launch.rs`, `modem.rs`), the binary itself and a wait on it within the timeout.
+//! binary (`launch.rs`, `modem.rs`, `foxglove.rs`), the binary itself, small runs of it
+//! (`run` and `launch` with the same settings) and a wait on it within the timeout.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -36,6 +37,73 @@ pub fn wait_with_timeout(mut child: Child, what: &str) -> Output {
         std::thread::sleep(Duration::from_millis(50));
     }
     child.wait_with_output().unwrap()
+}
+
+/// Settings of the small runs of `auvnet run` and `launch`: 1000 particles, and a snapshot
+/// scan inside the run.
+pub const SMALL_SETS: [&str; 4] = [
+    "filter.particles=1000",
+    "filter.births=200",
+    "planner.planning_particles=200",
+    "report.snapshot_scans=[4]",
+];
+
+/// `cmd` on the 3-AUV scenario with [`SMALL_SETS`] and `scans` scans.
+pub fn with_sets(cmd: &mut Command, scans: u64) -> &mut Command {
+    cmd.arg(scenario_path());
+    for set in SMALL_SETS {
+        cmd.args(["--set", set]);
+    }
+    cmd.args(["--set", &format!("scans={scans}")])
+}
+
+/// `auvnet launch` of a small run into `out` (its own timeout inside the hard one), its
+/// pipes captured.
+pub fn spawn_launch(out: &Path, scans: u64, extra: &[&str]) -> Child {
+    let mut cmd = auvnet();
+    cmd.arg("launch");
+    with_sets(&mut cmd, scans)
+        .arg("--out")
+        .arg(out)
+        .args(["--timeout-s", "170"])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// [`spawn_launch`], waited for; fails the test naming its stderr unless it succeeded.
+pub fn launch(out: &Path, scans: u64, extra: &[&str]) {
+    let output = wait_with_timeout(spawn_launch(out, scans, extra), "auvnet launch");
+    assert!(
+        output.status.success(),
+        "auvnet launch failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// `auvnet run` of the same small run into `out`; fails the test naming its stderr unless
+/// it succeeded.
+pub fn run_in_process(out: &Path, scans: u64, extra: &[&str]) {
+    let mut cmd = auvnet();
+    cmd.arg("run");
+    let child = with_sets(&mut cmd, scans)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let output = wait_with_timeout(child, "auvnet run");
+    assert!(
+        output.status.success(),
+        "auvnet run {extra:?} failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 /// A file of a run's folder, as text, naming it if it cannot be read.

@@ -17,12 +17,12 @@ use serde::ser::{Error as _, Serializer};
 use serde::{Deserialize, Serialize};
 
 use super::{
-    MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PARTICLES, MAX_PLAN_POSES, MAX_REPLAY_SCANS,
-    MAX_SNAPSHOT_POSITIONS,
+    MAX_CLOUD_POINTS, MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PARTICLES, MAX_PLAN_POSES,
+    MAX_REPLAY_SCANS, MAX_SNAPSHOT_POSITIONS,
 };
 use crate::types::{
     AuvMisses, Contact, ContactReport, FusedScan, LinkCounts, ModemPeerCounts, Pose, Position,
-    ReceiverData, ReportId, TargetContact,
+    ReceiverData, ReportId, TargetContact, WeightedPosition,
 };
 
 /// Elements reserved ahead of a sequence at most; it grows with what is really there.
@@ -121,6 +121,7 @@ bound!(target_contacts, TargetContact, MAX_FLEET);
 bound!(plan_poses, Pose, MAX_PLAN_POSES);
 bound!(links, LinkCounts, MAX_LINKS);
 bound!(snapshot_positions, Position, MAX_SNAPSHOT_POSITIONS);
+bound!(cloud_points, WeightedPosition, MAX_CLOUD_POINTS);
 bound!(auv_misses, AuvMisses, MAX_FLEET);
 // A receiver fuses at most one report per peer and scan, over a few scans of lateness.
 bound!(report_ids, ReportId, MAX_FLEET * 16);

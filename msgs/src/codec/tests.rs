@@ -83,6 +83,7 @@ fn decode_everything(bytes: &[u8], stats: &mut DecodeStats) {
     stats.record(&decode::<Plan>(bytes));
     stats.record(&decode::<LinkStats>(bytes));
     stats.record(&decode::<Snapshot>(bytes));
+    stats.record(&decode::<Particles>(bytes));
     stats.record(&decode::<RunEnd>(bytes));
     stats.record(&decode::<LinkClosed>(bytes));
     stats.record(&decode::<Replica>(bytes));
@@ -119,6 +120,7 @@ round_trips!(
     plan_round_trips: Plan from plan,
     link_stats_round_trip: LinkStats from link_stats,
     snapshot_round_trips: Snapshot from snapshot,
+    particles_round_trip: Particles from particles,
     run_end_round_trips: RunEnd from run_end,
     link_closed_round_trips: LinkClosed from link_closed,
     replica_round_trips: Replica from replica,
@@ -137,7 +139,7 @@ proptest! {
     fn random_bytes_never_panic_nor_allocate_much(bytes in vec(any::<u8>(), 0..4096)) {
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 14);
+        prop_assert_eq!(stats.decoded + stats.failures(), 15);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
@@ -149,7 +151,7 @@ proptest! {
         bytes.extend(rest);
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 14);
+        prop_assert_eq!(stats.decoded + stats.failures(), 15);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
@@ -416,6 +418,17 @@ fn worst_cases() -> Vec<Envelope<Body>> {
         .into(),
         LinkStats {
             links: vec![counts; MAX_LINKS],
+        }
+        .into(),
+        Particles {
+            auv: u32::MAX,
+            points: vec![
+                WeightedPosition {
+                    position: Position { x_m: 1.0, y_m: 1.0 },
+                    weight: 1.0
+                };
+                MAX_CLOUD_POINTS
+            ],
         }
         .into(),
         FilterSummary::default().into(),
