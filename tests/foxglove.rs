@@ -191,3 +191,38 @@ fn the_live_view_serves_the_scene_with_every_auv() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--live` at an address in use fails before any node starts, naming the address; under
+/// `--secure` it is refused without `--live-plaintext` (the view is plain WebSocket).
+#[test]
+fn live_refuses_an_address_in_use_and_a_secure_launch_without_the_plaintext_flag() {
+    let dir = scratch("foxglove-live-errors");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let at = taken.local_addr().unwrap().to_string();
+    let output = wait_with_timeout(
+        spawn_launch(&dir.join("taken"), 3, &["--live", &at]),
+        "auvnet launch --live (in use)",
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success(),
+        "launch at a taken address succeeded"
+    );
+    assert!(
+        stderr.contains(&format!("--live {at}: the address is already in use")),
+        "{stderr}"
+    );
+    let output = wait_with_timeout(
+        spawn_launch(
+            &dir.join("secure"),
+            3,
+            &["--live", "127.0.0.1:0", "--secure", dir.to_str().unwrap()],
+        ),
+        "auvnet launch --live --secure",
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "--live --secure succeeded");
+    assert!(stderr.contains("add --live-plaintext"), "{stderr}");
+    drop(taken);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -102,7 +102,7 @@ mod tests {
     fn seeded_garbage_is_the_seeds_and_never_a_message() {
         let run = RunId::new("t".to_owned()).unwrap();
         let topics = every_key(3);
-        assert_eq!(topics.len(), 4 + 3 * 9);
+        assert_eq!(topics.len(), 4 + 3 * 10);
         let a = seeded(&run, &topics, 7, 4, 200);
         assert_eq!(a, seeded(&run, &topics, 7, 4, 200));
         assert_ne!(a, seeded(&run, &topics, 8, 4, 200));

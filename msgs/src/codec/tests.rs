@@ -230,7 +230,7 @@ fn wrong_and_unknown_kinds() {
             expected: MsgKind::Nav
         })
     );
-    for tag in [0u8, 15, 200, 255] {
+    for tag in [0u8, 16, 200, 255] {
         let bytes = raw((SCHEMA_VERSION, tag, header(), Ping::default()));
         assert_eq!(decode_any(&bytes), Err(DecodeError::UnknownKind(tag)));
         assert_eq!(
