@@ -7,6 +7,9 @@
 //! every arc's pose against the same predicted particles) takes each target's
 //! [`SourceLeg`] once and asks for P_D with it; a model that has nothing to keep of the leg
 //! falls back to [`DetectionModel::detection_probability`]. Both ways give the same bits.
+//! For many targets at once the legs are kept column by column ([`SourceLegs`]), so that a
+//! model's batched P_D ([`DetectionModel::detection_probabilities`]) runs down contiguous
+//! columns in loops the compiler vectorises.
 
 use serde::{Deserialize, Serialize};
 
@@ -45,19 +48,29 @@ pub trait DetectionModel: Send + Sync {
         self.detection_probability(&leg.target, receiver, source)
     }
 
+    /// The source legs of many targets, in order, as columns.
+    fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
+        let mut legs = SourceLegs::with_capacity(targets.len());
+        for target in targets {
+            legs.push(self.source_leg(target, source));
+        }
+        legs
+    }
+
     /// P_D of every leg's target for one receiver, into `out` (cleared first), in order:
     /// the dispatch and whatever depends on the receiver alone done once, not per target.
+    /// The same bits as [`Self::detection_probability_with_leg`] of each leg.
     fn detection_probabilities(
         &self,
-        legs: &[SourceLeg],
+        legs: &SourceLegs,
         receiver: &Receiver,
         source: Vec2,
         out: &mut Vec<f64>,
     ) {
         out.clear();
         out.extend(
-            legs.iter()
-                .map(|leg| self.detection_probability_with_leg(leg, receiver, source)),
+            (0..legs.len())
+                .map(|j| self.detection_probability_with_leg(&legs.get(j), receiver, source)),
         );
     }
 }
@@ -92,6 +105,83 @@ impl SourceLeg {
     }
 }
 
+/// The source legs of many targets, column by column (structure of arrays): a batched P_D
+/// reads each column contiguously, and the compiler can vectorise over the targets.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SourceLegs {
+    pub(crate) targets: Vec<State>,
+    /// The targets' positions.
+    pub(crate) x: Vec<f64>,
+    pub(crate) y: Vec<f64>,
+    /// source - target.
+    pub(crate) to_source_x: Vec<f64>,
+    pub(crate) to_source_y: Vec<f64>,
+    /// |source - target|, m.
+    pub(crate) range_m: Vec<f64>,
+    /// The model's range functions ([`SourceLeg::terms`]), 0 where a leg has none.
+    pub(crate) intensity: Vec<f64>,
+    pub(crate) kernel: Vec<f64>,
+    /// Whether the leg has the model's terms.
+    pub(crate) tabulated: Vec<bool>,
+    /// The source of the last leg pushed (every leg of a batch runs to the same source).
+    pub(crate) source: Vec2,
+}
+
+impl SourceLegs {
+    pub fn with_capacity(capacity: usize) -> Self {
+        Self {
+            targets: Vec::with_capacity(capacity),
+            x: Vec::with_capacity(capacity),
+            y: Vec::with_capacity(capacity),
+            to_source_x: Vec::with_capacity(capacity),
+            to_source_y: Vec::with_capacity(capacity),
+            range_m: Vec::with_capacity(capacity),
+            intensity: Vec::with_capacity(capacity),
+            kernel: Vec::with_capacity(capacity),
+            tabulated: Vec::with_capacity(capacity),
+            source: Vec2::zeros(),
+        }
+    }
+
+    pub fn push(&mut self, leg: SourceLeg) {
+        let p = position(&leg.target);
+        self.targets.push(leg.target);
+        self.x.push(p.x);
+        self.y.push(p.y);
+        self.to_source_x.push(leg.to_source.x);
+        self.to_source_y.push(leg.to_source.y);
+        self.range_m.push(leg.range_m);
+        let (intensity, kernel) = leg.terms.unwrap_or((0.0, 0.0));
+        self.intensity.push(intensity);
+        self.kernel.push(kernel);
+        self.tabulated.push(leg.terms.is_some());
+        self.source = leg.source;
+    }
+
+    pub fn len(&self) -> usize {
+        self.targets.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.targets.is_empty()
+    }
+
+    /// The `j`-th leg as pushed.
+    pub fn get(&self, j: usize) -> SourceLeg {
+        SourceLeg {
+            target: self.targets[j],
+            source: self.source,
+            to_source: Vec2::new(self.to_source_x[j], self.to_source_y[j]),
+            range_m: self.range_m[j],
+            terms: self.tabulated[j].then(|| (self.intensity[j], self.kernel[j])),
+        }
+    }
+
+    pub fn targets(&self) -> &[State] {
+        &self.targets
+    }
+}
+
 impl<D: DetectionModel + ?Sized> DetectionModel for &D {
     fn detection_probability(&self, target: &State, receiver: &Receiver, source: Vec2) -> f64 {
         (**self).detection_probability(target, receiver, source)
@@ -114,9 +204,13 @@ impl<D: DetectionModel + ?Sized> DetectionModel for &D {
         (**self).detection_probability_with_leg(leg, receiver, source)
     }
 
+    fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
+        (**self).source_legs(targets, source)
+    }
+
     fn detection_probabilities(
         &self,
-        legs: &[SourceLeg],
+        legs: &SourceLegs,
         receiver: &Receiver,
         source: Vec2,
         out: &mut Vec<f64>,

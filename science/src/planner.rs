@@ -7,11 +7,13 @@
 //! then go straight, so that a long horizon can score "round the headland, then down the
 //! channel", which no arc of one constant turn is.
 
+use std::collections::HashMap;
+
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::ConfigError;
-use crate::detection::{sanitized_probability, DetectionModel, SourceLeg};
+use crate::detection::{sanitized_probability, DetectionModel, SourceLegs};
 use crate::filter::Posterior;
 use crate::geometry::{wrap_angle, Area, Vec2};
 use crate::rng::{stream, Purpose};
@@ -406,42 +408,41 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
     pub fn plan(&self, from: Pose, others: &[&[Pose]]) -> Plan {
         let horizon = self.density.horizon();
         // The source leg of P_D depends on the predicted particle and the step, not on the
-        // receiver: taken once here for every arc and every other AUV's pose.
-        let legs: Vec<Vec<SourceLeg>> = (0..horizon)
+        // receiver: taken once here for every arc and every other AUV's pose, as columns
+        // over the particles so that each pose's P_D is one batched call.
+        let legs: Vec<SourceLegs> = (0..horizon)
             .map(|n| {
-                self.density
-                    .states(n)
-                    .iter()
-                    .map(|x| self.detection.source_leg(x, self.source))
-                    .collect()
+                self.detection
+                    .source_legs(self.density.states(n), self.source)
             })
             .collect();
+        let mut scratch = Vec::with_capacity(self.density.drawn());
         // The others' joint miss probability for each predicted particle and step does not
-        // depend on this AUV's arc: compute it once.
+        // depend on this AUV's arc: compute it once (the product over the others in their
+        // order, from 1, as `Iterator::product`).
         let others_miss: Vec<Vec<f64>> = legs
             .iter()
             .enumerate()
             .map(|(n, legs)| {
-                legs.iter()
-                    .map(|leg| {
-                        others
-                            .iter()
-                            .map(|poses| {
-                                let pose = poses[n.min(poses.len() - 1)];
-                                1.0 - sanitized_probability(
-                                    self.detection.detection_probability_with_leg(
-                                        leg,
-                                        &pose.receiver(),
-                                        self.source,
-                                    ),
-                                )
-                            })
-                            .product()
-                    })
-                    .collect()
+                let mut miss = vec![1.0; legs.len()];
+                for poses in others {
+                    let pose = poses[n.min(poses.len() - 1)];
+                    self.detection.detection_probabilities(
+                        legs,
+                        &pose.receiver(),
+                        self.source,
+                        &mut scratch,
+                    );
+                    for (miss, &pd) in miss.iter_mut().zip(&scratch) {
+                        *miss *= 1.0 - sanitized_probability(pd);
+                    }
+                }
+                miss
             })
             .collect();
-        let mut scratch = Vec::with_capacity(self.density.drawn());
+        // Arcs share poses (a turn-then-straight arc turns as its plain twin for its first
+        // scans): each step's expected miss is scored once per distinct pose.
+        let mut scored = HashMap::new();
 
         // An arc counts as admissible only if it stays so over the planner's admissibility
         // window (the same for every strategy, at least the horizon): then the AUV can
@@ -460,7 +461,7 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
             let outside_m = self.terrain.distance_outside(poses[0].position);
             poses.truncate(horizon);
             // A model that gives NaN must not make its arc win every comparison.
-            let cost = Some(self.cost(&poses, &legs, &others_miss, &mut scratch))
+            let cost = Some(self.cost(&poses, &legs, &others_miss, &mut scored, &mut scratch))
                 .filter(|c| !c.is_nan())
                 .unwrap_or(f64::INFINITY);
             let admissible = admissible_steps == safety;
@@ -489,30 +490,42 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
     }
 
     /// rho(tau) = sum_n q_n E[C(X_n, p_n)], C = (1 - P_D(x, p_n)) prod_others (1 - P_D).
-    /// `legs[n]` are the source legs of the particles n + 1 scans ahead; `scratch` holds
-    /// one step's P_D.
+    /// `legs[n]` are the source legs of the particles n + 1 scans ahead; `scored` holds
+    /// the expected miss of every (step, pose) scored so far; `scratch` one step's P_D.
     fn cost(
         &self,
         poses: &[Pose],
-        legs: &[Vec<SourceLeg>],
+        legs: &[SourceLegs],
         others_miss: &[Vec<f64>],
+        scored: &mut HashMap<(usize, [u64; 3]), f64>,
         scratch: &mut Vec<f64>,
     ) -> f64 {
         poses
             .iter()
             .enumerate()
             .map(|(n, pose)| {
-                self.detection.detection_probabilities(
-                    &legs[n],
-                    &pose.receiver(),
-                    self.source,
-                    scratch,
+                let key = (
+                    n,
+                    [
+                        pose.position.x.to_bits(),
+                        pose.position.y.to_bits(),
+                        pose.heading_rad.to_bits(),
+                    ],
                 );
-                let miss: f64 = scratch
-                    .iter()
-                    .zip(&others_miss[n])
-                    .map(|(&pd, others)| (1.0 - sanitized_probability(pd)) * others)
-                    .sum();
+                let miss = *scored.entry(key).or_insert_with(|| {
+                    self.detection.detection_probabilities(
+                        &legs[n],
+                        &pose.receiver(),
+                        self.source,
+                        scratch,
+                    );
+                    // In particle order: the sum is the same bits however P_D was batched.
+                    scratch
+                        .iter()
+                        .zip(&others_miss[n])
+                        .map(|(&pd, others)| (1.0 - sanitized_probability(pd)) * others)
+                        .sum::<f64>()
+                });
                 self.density.presence(n) * miss / self.density.drawn() as f64
             })
             .sum()

@@ -10,7 +10,7 @@ use crate::acoustics::{AcousticModel, EnvironmentConfig, SonarConfig, DEPTH_CLAS
 use crate::budget::LimitsConfig;
 use crate::config::{non_negative, positive, probability, ConfigError};
 use crate::declaration::DeclarationConfig;
-use crate::detection::{ConstantDetection, DetectionModel, RangeDetection, SourceLeg};
+use crate::detection::{ConstantDetection, DetectionModel, RangeDetection, SourceLeg, SourceLegs};
 use crate::filter::FilterConfig;
 use crate::geometry::{Area, Vec2};
 use crate::link::LinkConfig;
@@ -524,9 +524,17 @@ impl DetectionModel for ScenarioDetection {
         }
     }
 
+    fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
+        match self {
+            ScenarioDetection::Constant(m) => m.source_legs(targets, source),
+            ScenarioDetection::Range(m) => m.source_legs(targets, source),
+            ScenarioDetection::Acoustic(m) => m.source_legs(targets, source),
+        }
+    }
+
     fn detection_probabilities(
         &self,
-        legs: &[SourceLeg],
+        legs: &SourceLegs,
         receiver: &Receiver,
         source: Vec2,
         out: &mut Vec<f64>,

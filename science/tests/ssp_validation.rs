@@ -321,15 +321,12 @@ fn the_summer_scenario_hears_along_its_shelf() {
             ..receiver
         };
         let targets = [west, east];
-        let legs: Vec<_> = targets
-            .iter()
-            .map(|t| model.source_leg(t, source))
-            .collect();
+        let legs = model.source_legs(&targets, source);
         let mut batch = Vec::new();
         model.detection_probabilities(&legs, &bistatic, source, &mut batch);
-        for ((target, leg), batched) in targets.iter().zip(&legs).zip(&batch) {
+        for (j, (target, batched)) in targets.iter().zip(&batch).enumerate() {
             let direct = model.detection_probability(target, &bistatic, source);
-            let with_leg = model.detection_probability_with_leg(leg, &bistatic, source);
+            let with_leg = model.detection_probability_with_leg(&legs.get(j), &bistatic, source);
             assert_eq!(direct.to_bits(), with_leg.to_bits(), "{d} m: with_leg");
             assert_eq!(direct.to_bits(), batched.to_bits(), "{d} m: batched");
         }

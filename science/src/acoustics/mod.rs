@@ -50,7 +50,7 @@ pub use sonar::{
 pub use table::TabulatedDetection;
 
 use crate::config::ConfigError;
-use crate::detection::{DetectionModel, SourceLeg};
+use crate::detection::{DetectionModel, SourceLeg, SourceLegs};
 use crate::geometry::{Area, Vec2};
 use crate::sensor::Receiver;
 use crate::target::State;
@@ -201,7 +201,7 @@ impl DetectionModel for AcousticModel {
 
     fn detection_probabilities(
         &self,
-        legs: &[SourceLeg],
+        legs: &SourceLegs,
         receiver: &Receiver,
         source: Vec2,
         out: &mut Vec<f64>,
@@ -213,8 +213,9 @@ impl DetectionModel for AcousticModel {
             Some(_) => {
                 out.clear();
                 out.extend(
-                    legs.iter()
-                        .map(|leg| self.detection_probability(&leg.target, receiver, source)),
+                    legs.targets()
+                        .iter()
+                        .map(|target| self.detection_probability(target, receiver, source)),
                 );
             }
         }

@@ -10,7 +10,7 @@
 use super::bathymetric::BathymetricLegs;
 use super::sonar::{in_direct_blast, inverse_snr_weight, Levels, SonarModel};
 use crate::config::{positive, ConfigError};
-use crate::detection::{DetectionModel, SourceLeg};
+use crate::detection::{DetectionModel, SourceLeg, SourceLegs};
 use crate::geometry::Vec2;
 use crate::sensor::Receiver;
 use crate::target::{position, State};
@@ -32,6 +32,9 @@ const PD_INTERVALS: usize = 1024;
 /// steps (200 m on the shelf) interpolates them to well below the P_D table's error.
 const FAR_STEP_FACTOR: f64 = 20.0;
 const FAR_REACH_FACTOR: f64 = 10.0;
+/// Legs per batch of [`TabulatedDetection::detection_probabilities_at`]: its passes keep
+/// their columns on the stack (a few kilobytes, in L1) and are long enough to vectorise.
+const BATCH: usize = 64;
 
 /// The range functions at one range, in single precision: their relative rounding (6e-8)
 /// is far below the interpolation error, and 16-byte entries keep the table of a 10 km
@@ -229,27 +232,174 @@ impl TabulatedDetection {
         }
     }
 
-    /// P_D of every leg's target for a receiver at `receiver`, into `out` (cleared first).
+    /// P_D of every leg's target for a receiver at `receiver`, into `out` (cleared first):
+    /// the same bits as [`Self::detection_probability_at`] of each target.
+    ///
+    /// Batched over [`BATCH`] legs at a time in passes that each do one kind of work: the
+    /// arithmetic passes (the receiver leg's square root, the weight's division) run down
+    /// the columns in loops the compiler vectorises, the table reads are gathers of their
+    /// own, and the legs off the fine table (or without the source leg's terms) are redone
+    /// one by one through [`Self::with_source_leg`], which is what every other path runs.
     pub fn detection_probabilities_at(
         &self,
-        legs: &[SourceLeg],
+        legs: &SourceLegs,
         receiver: Vec2,
         source: Vec2,
         out: &mut Vec<f64>,
     ) {
-        let baseline_sq = (receiver - source).norm_squared();
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { self.detection_probabilities_avx2(legs, receiver, source, out) };
+            return;
+        }
+        self.detection_probabilities_batched(legs, receiver, source, out);
+    }
+
+    /// The batched passes compiled for AVX2: four lanes where the baseline build has two.
+    /// The same bits: AVX2 without FMA rounds every operation as the scalar path does (no
+    /// multiply-add is fused, as Rust never contracts floating-point operations).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn detection_probabilities_avx2(
+        &self,
+        legs: &SourceLegs,
+        receiver: Vec2,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        self.detection_probabilities_batched(legs, receiver, source, out);
+    }
+
+    #[inline(always)]
+    fn detection_probabilities_batched(
+        &self,
+        legs: &SourceLegs,
+        receiver: Vec2,
+        source: Vec2,
+        out: &mut Vec<f64>,
+    ) {
+        let n = legs.len();
         out.clear();
-        out.extend(legs.iter().map(|leg| {
-            self.with_source_leg(
-                position(&leg.target),
-                leg.to_source,
-                leg.range_m,
-                leg.terms,
-                receiver,
-                baseline_sq,
-                source,
-            )
-        }));
+        out.resize(n, 0.0);
+        let baseline_sq = (receiver - source).norm_squared();
+        // x < reach <=> the interval [floor(x), floor(x) + 1] is in the table, as in
+        // `interpolate`; `last` is where lanes off the table read (their P_D is redone).
+        let reach = (self.entries.len() - 1) as f64;
+        let last = (self.entries.len() - 2) as f64;
+        let pd_last = (PD_INTERVALS - 1) as i32;
+        let levels = self.levels;
+        // The batch's columns, on the stack; each pass takes them cut to the batch's length
+        // so that the compiler sees every index in bounds and vectorises.
+        let mut r2 = [0.0f64; BATCH];
+        let mut dot = [0.0f64; BATCH];
+        let mut frac = [0.0f64; BATCH];
+        let mut index = [0i32; BATCH];
+        let mut blanked = [false; BATCH];
+        let mut off_table = [false; BATCH];
+        let mut lo = [(0.0f64, 0.0f64); BATCH];
+        let mut hi = [(0.0f64, 0.0f64); BATCH];
+        let mut pd_index = [0i32; BATCH];
+        let mut pd_frac = [0.0f64; BATCH];
+        let mut start = 0;
+        while start < n {
+            let end = (start + BATCH).min(n);
+            let m = end - start;
+            let x = &legs.x[start..end];
+            let y = &legs.y[start..end];
+            let ux = &legs.to_source_x[start..end];
+            let uy = &legs.to_source_y[start..end];
+            let r1 = &legs.range_m[start..end];
+            let t1 = &legs.intensity[start..end];
+            let k1 = &legs.kernel[start..end];
+            let tabulated = &legs.tabulated[start..end];
+            let out = &mut out[start..end];
+            let r2 = &mut r2[..m];
+            let dot = &mut dot[..m];
+            let frac = &mut frac[..m];
+            let index = &mut index[..m];
+            let blanked = &mut blanked[..m];
+            let off_table = &mut off_table[..m];
+            let lo = &mut lo[..m];
+            let hi = &mut hi[..m];
+            let pd_index = &mut pd_index[..m];
+            let pd_frac = &mut pd_frac[..m];
+
+            // Pass 1: the receiver leg, the blast, the fine table's index (vectorised; `|`,
+            // not `||`, so that no lane branches).
+            for j in 0..m {
+                // As nalgebra's norm and dot of v = receiver - target.
+                let vx = receiver.x - x[j];
+                let vy = receiver.y - y[j];
+                let r = (vx * vx + vy * vy).sqrt();
+                r2[j] = r;
+                dot[j] = ux[j] * vx + uy[j] * vy;
+                let excess = r1[j] + r - self.blanking_m;
+                blanked[j] = (excess <= 0.0) | (excess * excess < baseline_sq);
+                let at = r * self.inv_step;
+                // NaN fails the comparison, so it is off the table too.
+                let on_table = at < reach;
+                off_table[j] = !on_table | !tabulated[j];
+                let i = at.max(0.0).min(last) as i32;
+                index[j] = i;
+                frac[j] = at - f64::from(i);
+            }
+            // Pass 2: the receiver leg's range functions (a gather).
+            for j in 0..m {
+                let i = index[j] as usize;
+                let (a, b) = (self.entries[i], self.entries[i + 1]);
+                lo[j] = (f64::from(a.receiver_intensity), f64::from(a.kernel));
+                hi[j] = (f64::from(b.receiver_intensity), f64::from(b.kernel));
+            }
+            // Pass 3: the weight w = 1 / (1 + SRNR) and its place in the P_D table
+            // (vectorised; the arithmetic of `interpolate` and `inverse_snr_weight`).
+            for j in 0..m {
+                let f = frac[j];
+                let t2 = lo[j].0 + f * (hi[j].0 - lo[j].0);
+                let k2 = lo[j].1 + f * (hi[j].1 - lo[j].1);
+                let w = inverse_snr_weight(&levels, (t1[j], k1[j]), (t2, k2), r1[j], r2[j], dot[j]);
+                let at = w * PD_INTERVALS as f64;
+                // `as` saturates and takes NaN to 0, as `probability_from_weight`'s.
+                let k = (at as i32).clamp(0, pd_last);
+                pd_index[j] = k;
+                pd_frac[j] = at - f64::from(k);
+            }
+            // Pass 4: P_D from its table (a gather), and the legs that need the full path.
+            for j in 0..m {
+                out[j] = if blanked[j] {
+                    0.0
+                } else if off_table[j] {
+                    self.with_source_leg_of(legs, start + j, receiver, baseline_sq, source)
+                } else {
+                    let k = pd_index[j] as usize;
+                    self.pd[k] + pd_frac[j] * (self.pd[k + 1] - self.pd[k])
+                };
+            }
+            start = end;
+        }
+    }
+
+    /// [`Self::with_source_leg`] of the `j`-th of `legs`, off the batched path.
+    #[cold]
+    #[inline(never)]
+    fn with_source_leg_of(
+        &self,
+        legs: &SourceLegs,
+        j: usize,
+        receiver: Vec2,
+        baseline_sq: f64,
+        source: Vec2,
+    ) -> f64 {
+        let leg = legs.get(j);
+        self.with_source_leg(
+            position(&leg.target),
+            leg.to_source,
+            leg.range_m,
+            leg.terms,
+            receiver,
+            baseline_sq,
+            source,
+        )
     }
 
     /// P_D with the legs' intensities from `legs` (the bathymetry along each leg) and the
@@ -349,7 +499,7 @@ impl DetectionModel for TabulatedDetection {
 
     fn detection_probabilities(
         &self,
-        legs: &[SourceLeg],
+        legs: &SourceLegs,
         receiver: &Receiver,
         source: Vec2,
         out: &mut Vec<f64>,
@@ -402,6 +552,57 @@ mod tests {
             assert!(worst < 1e-3, "{propagation:?}: worst |dP_D| = {worst}");
             assert!(positive > 100, "a grid with little to compare: {positive}");
         }
+    }
+
+    #[test]
+    fn batched_probabilities_are_the_bits_of_one_at_a_time() {
+        let table =
+            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 3000.0)
+                .unwrap();
+        let source = Vec2::new(0.0, 0.0);
+        // Targets on the fine table, in the direct blast, on the coarse table (past 3 km)
+        // and beyond both (past 30 km), in a count that is not a whole number of batches.
+        let targets: Vec<State> = (0..203)
+            .map(|i| {
+                let r = match i % 4 {
+                    0 => 37.0 * i as f64,
+                    1 => 1.0 + 0.5 * i as f64,
+                    2 => 3000.0 + 90.0 * i as f64,
+                    _ => 31_000.0 + i as f64,
+                };
+                let a = 0.7 * i as f64;
+                State::new(r * a.cos(), 0.0, r * a.sin(), 0.0)
+            })
+            .collect();
+        let legs = table.source_legs(&targets, source);
+        let mut batch = Vec::new();
+        let mut blanked = 0;
+        for receiver in [Vec2::new(300.0, -40.0), Vec2::new(-2500.0, 1800.0)] {
+            let receiver = Receiver {
+                position: receiver,
+                heading_rad: 0.0,
+                kind: crate::sensor::ArrayKind::TowedLine,
+            };
+            table.detection_probabilities(&legs, &receiver, source, &mut batch);
+            assert_eq!(batch.len(), targets.len());
+            for (j, (target, batched)) in targets.iter().zip(&batch).enumerate() {
+                let one = table.detection_probability(target, &receiver, source);
+                assert_eq!(
+                    one.to_bits(),
+                    batched.to_bits(),
+                    "target {j}: {one} vs {batched}"
+                );
+                let with_leg =
+                    table.detection_probability_with_leg(&legs.get(j), &receiver, source);
+                assert_eq!(
+                    one.to_bits(),
+                    with_leg.to_bits(),
+                    "target {j}: with its leg"
+                );
+                blanked += usize::from(one == 0.0);
+            }
+        }
+        assert!(blanked > 0 && blanked < targets.len(), "{blanked} blanked");
     }
 
     #[test]
