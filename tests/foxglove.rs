@@ -128,10 +128,11 @@ fn the_live_view_serves_the_scene_with_every_auv() {
         .enable_all()
         .build()
         .unwrap();
-    let ids = runtime.block_on(async {
+    let (ids, clock_ns) = runtime.block_on(async {
         let deadline = Instant::now() + Duration::from_secs(90);
         let mut ws = connect(&format!("ws://{at}"), deadline).await;
         let mut subscribed = false;
+        let mut scene: Option<(Vec<String>, u64)> = None;
         loop {
             let remaining = deadline.saturating_duration_since(Instant::now());
             let message = tokio::time::timeout(remaining, ws.next())
@@ -142,6 +143,13 @@ fn the_live_view_serves_the_scene_with_every_auv() {
             match message {
                 Message::Text(text) => {
                     let body: Value = serde_json::from_str(&text).unwrap();
+                    if body["op"] == "serverInfo" {
+                        let capabilities = body["capabilities"].as_array().unwrap();
+                        assert!(
+                            capabilities.iter().any(|c| c == "time"),
+                            "the live view does not serve its clock: {body}"
+                        );
+                    }
                     if body["op"] != "advertise" || subscribed {
                         continue;
                     }
@@ -162,14 +170,22 @@ fn the_live_view_serves_the_scene_with_every_auv() {
                     subscribed = true;
                 }
                 // Message data: opcode 1, subscription id (u32), log time (u64), payload.
-                Message::Binary(bytes) if bytes.first() == Some(&1) && bytes.len() > 13 => {
+                Message::Binary(bytes)
+                    if bytes.first() == Some(&1) && bytes.len() > 13 && scene.is_none() =>
+                {
                     assert_eq!(u32::from_le_bytes(bytes[1..5].try_into().unwrap()), 7);
+                    let log_time = u64::from_le_bytes(bytes[5..13].try_into().unwrap());
                     let update = SceneUpdate::decode(&bytes[13..]).expect("a SceneUpdate");
-                    break update
-                        .entities
-                        .iter()
-                        .map(|e| e.id.clone())
-                        .collect::<Vec<_>>();
+                    let ids = update.entities.iter().map(|e| e.id.clone()).collect();
+                    scene = Some((ids, log_time));
+                }
+                // Time: opcode 2, the server's clock (u64 ns), sent after each scan's
+                // messages: the simulated time the scene was stamped with.
+                Message::Binary(bytes) if bytes.first() == Some(&2) && bytes.len() == 9 => {
+                    let clock = u64::from_le_bytes(bytes[1..9].try_into().unwrap());
+                    if let Some((ids, log_time)) = scene.take_if(|(_, t)| *t == clock) {
+                        break (ids, log_time);
+                    }
                 }
                 _ => {}
             }
@@ -185,6 +201,8 @@ fn the_live_view_serves_the_scene_with_every_auv() {
         assert!(ids.contains(&id), "{id} not in {ids:?}");
     }
     assert!(ids.iter().any(|id| id == "source"), "no source in {ids:?}");
+    // Simulated time: a whole number of the scenario's 60 s scans, not the wall clock.
+    assert_eq!(clock_ns % 60_000_000_000, 0, "clock at {clock_ns} ns");
     assert!(
         stderr.contains(&format!("ws://{at}")),
         "launch did not say where to connect: {stderr}"

@@ -88,6 +88,7 @@ impl LiveView {
             self.live
                 .view()
                 .scan(record, &of_scan, &of_clouds, declared);
+            self.live.clock(record.scan);
         }
     }
 

@@ -719,6 +719,9 @@ impl Live {
         let server = ctx
             .websocket_server()
             .name(format!("auvnet {}", scenario.name))
+            // The clients' clock follows the run's simulated time (see `clock`), as the
+            // recording's timestamps do, not the wall clock at which messages arrive.
+            .capabilities([foxglove::websocket::Capability::Time])
             .bind(host, at.port())
             .start()
             .await
@@ -761,6 +764,12 @@ impl Live {
 
     pub fn view(&mut self) -> &mut View {
         &mut self.view
+    }
+
+    /// Tells the clients the run's simulated time has reached `scan`'s (the time its
+    /// messages are stamped with).
+    pub fn clock(&self, scan: u64) {
+        self.server.broadcast_time(self.view.scan_time_ns(scan));
     }
 
     /// Stops serving, waiting for the clients to be told.
