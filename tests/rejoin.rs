@@ -21,7 +21,10 @@ type Summaries = Arc<Mutex<BTreeMap<(u32, u64), FilterSummary>>>;
 /// Runs a 2-AUV fleet, kills AUV 1 after it fused scan `KILL_AT` and restarts it with
 /// `--rejoin`; `peer_args` go to AUV 0. Returns every summary heard (AUV, scan) and
 /// `summary.json`.
-async fn kill_and_rejoin(name: &str, peer_args: &[String]) -> (Summaries, serde_json::Value) {
+async fn kill_and_rejoin(
+    name: &str,
+    peer_args: &[String],
+) -> (Summaries, serde_json::Value, std::path::PathBuf) {
     let strategy = Strategy::Ncnet;
     let dir = scratch(name);
     let checkpoints = dir.join("checkpoints");
@@ -75,7 +78,7 @@ async fn kill_and_rejoin(name: &str, peer_args: &[String]) -> (Summaries, serde_
     wait(fleet, strategy, &dir);
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
-    (heard, summary)
+    (heard, summary, dir)
 }
 
 fn rejoin_scan(summary: &serde_json::Value, from: &str) -> u64 {
@@ -88,7 +91,7 @@ fn rejoin_scan(summary: &serde_json::Value, from: &str) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
-    let (heard, summary) = kill_and_rejoin("rejoin-peer", &[]).await;
+    let (heard, summary, dir) = kill_and_rejoin("rejoin-peer", &[]).await;
     let first = rejoin_scan(&summary, "peer");
     assert!(first > KILL_AT && first <= SCANS, "{summary}");
     let heard = heard.lock().unwrap();
@@ -115,11 +118,13 @@ async fn an_auv_killed_mid_run_rejoins_from_a_peer_bit_identical() {
     let gap = first - last - 1;
     assert!(missing == gap || missing == gap + 1, "gap {gap}: {summary}");
     assert_eq!(summary["scans"], SCANS, "{summary}");
+    // Kept for a look when an assert above fails; gone when the test passes.
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn with_no_peer_answering_it_resumes_from_its_checkpoint() {
-    let (heard, summary) =
+    let (heard, summary, dir) =
         kill_and_rejoin("rejoin-checkpoint", &["--no-serve-replica".to_owned()]).await;
     let first = rejoin_scan(&summary, "checkpoint");
     assert!(first > KILL_AT && first <= SCANS, "{summary}");
@@ -138,4 +143,5 @@ async fn with_no_peer_answering_it_resumes_from_its_checkpoint() {
         "the checkpointed replica equals the peer's: the test would not tell"
     );
     assert_eq!(summary["scans"], SCANS, "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -15,15 +15,15 @@
 //! Signals go to the nodes with `kill(2)`, and every node gets SIGTERM from the kernel if
 //! the launcher dies (Linux's parent-death signal), so none outlives it.
 //!
-//! With `--restart` every AUV writes a checkpoint after each scan (`--checkpoint`, by
-//! default `OUT/checkpoints`) and one that dies once the run has started (a crash, a
-//! SIGKILL) is started again at once with `--rejoin`, its log appended to; the launcher
-//! says so on stderr and lists the restart in `launch.json`, and the recorder lists the
-//! rejoin in `summary.json` (its rows of the scans it was down are missing there). The
-//! source, world, channel and recorder are not restarted: each holds state of the run
-//! that no other node has (the schedule and its misses; the truth's draws; the link
-//! model's draws and the delivery counts; the records so far), so one gone still ends the
-//! launch.
+//! With `--restart` every AUV, the source, the world and the channel write a checkpoint
+//! (`--checkpoint`, by default `OUT/checkpoints`; an AUV after each scan, the others before
+//! each publication) and one that dies once the run has started (a crash, a SIGKILL) is
+//! started again at once with `--rejoin`, its log appended to; the launcher says so on
+//! stderr and lists the restart in `launch.json`, and the recorder lists an AUV's rejoin in
+//! `summary.json` (its rows of the scans it was down are missing there). One that fails by
+//! itself [`MAX_RESTARTS_IN_WINDOW`] times within [`RESTART_WINDOW_S`] is left down (a
+//! core node left down then ends the launch). The recorder and the modem bridges are not
+//! restarted: one of them gone still ends the launch.
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
@@ -108,11 +108,12 @@ pub struct LaunchArgs {
     /// runs (the recorder serves it; with --realtime --warp X it is watchable).
     #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     pub live: Option<std::net::SocketAddr>,
-    /// An AUV that dies mid-run is started again with `--rejoin`: it takes a peer's
-    /// replica, or its own checkpoint, or the prior, and goes on from the fleet's scan.
+    /// An AUV, source, world or channel that dies mid-run is started again with
+    /// `--rejoin`: an AUV takes a peer's replica, or its own checkpoint, or the prior, and
+    /// goes on from the fleet's scan; the others take up their checkpoints.
     #[arg(long)]
     pub restart: bool,
-    /// With --restart: where the AUVs write their checkpoints (default: OUT/checkpoints).
+    /// With --restart: where the nodes write their checkpoints (default: OUT/checkpoints).
     #[arg(long, value_name = "DIR", requires = "restart")]
     pub checkpoint: Option<PathBuf>,
 }
@@ -159,11 +160,11 @@ pub struct LaunchOutcome {
     pub failed_start: Option<String>,
     /// The last incarnation of each node.
     pub nodes: Vec<NodeOutcome>,
-    /// The AUVs started again with --restart, in order.
+    /// The nodes started again with --restart, in order.
     pub restarts: Vec<Restart>,
 }
 
-/// `--restart` gives up on an AUV that fails by itself (not SIGKILLed) this many times within
+/// `--restart` gives up on a node that fails by itself (not SIGKILLed) this many times within
 /// [`RESTART_WINDOW_S`].
 pub const MAX_RESTARTS_IN_WINDOW: usize = 5;
 pub const RESTART_WINDOW_S: f64 = 30.0;
@@ -439,6 +440,15 @@ pub fn launch_fleet_observed(
             std::fs::canonicalize(&dir).with_context(|| format!("--checkpoint {}", dir.display()))
         })
         .transpose()?;
+    // The source, world and channel checkpoint too, to be restarted with --rejoin (the
+    // recorder's journal is always in OUT).
+    if let Some(dir) = &checkpoints {
+        for (name, _, own, _) in specs.iter_mut() {
+            if matches!(name.as_str(), "source" | "world" | "channel") {
+                own.extend(["--checkpoint".into(), dir.display().to_string()]);
+            }
+        }
+    }
     for auv in 0..fleet {
         let mut own = [connect.clone(), vec!["--auv".into(), auv.to_string()]].concat();
         if let Some(dir) = &checkpoints {
@@ -494,13 +504,13 @@ pub fn launch_fleet_observed(
             && leaving_since.is_none()
             && !stopping
             && !stop.load(Ordering::SeqCst)
-            && !fleet.exited("recorder")
+            && !recorder_succeeded(&fleet)
         {
             for node in fleet.nodes.iter_mut() {
                 let Some(status) = node.status.filter(|s| !s.success()) else {
                     continue;
                 };
-                if !node.name.starts_with("auv-") || given_up.contains(&node.name) {
+                if !restartable(&node.name) || given_up.contains(&node.name) {
                     continue;
                 }
                 use std::os::unix::process::ExitStatusExt;
@@ -592,9 +602,12 @@ pub fn launch_fleet_observed(
             }
         }
         let recorder_done = fleet.exited("recorder");
+        // A core node that failed (and, with --restart, was not started again): the run
+        // cannot complete. One that left cleanly did so because the recorder is done (its
+        // process may still be exiting), or on a stop.
         let core_failed = fleet.nodes.iter().any(|n| {
             let core = matches!(n.name.as_str(), "source" | "world" | "channel" | "recorder");
-            core && (n.failed() || (n.status.is_some() && !recorder_done))
+            core && n.failed()
         });
         if stop.load(Ordering::SeqCst) && !stopping {
             stopping = true;
@@ -664,6 +677,13 @@ pub fn launch_fleet_observed(
     Ok(outcome)
 }
 
+/// Whether `--restart` starts node `name` again when it dies mid-run: the AUVs, the
+/// source, world and channel (from their checkpoints) and the recorder (from its journal);
+/// not a modem bridge.
+fn restartable(name: &str) -> bool {
+    name.starts_with("auv-") || matches!(name, "source" | "world" | "channel" | "recorder")
+}
+
 fn recorder_succeeded(fleet: &Fleet) -> bool {
     fleet
         .nodes
@@ -730,7 +750,7 @@ impl Node {
         })
     }
 
-    /// Starts an AUV that died again, with `--rejoin` (once on its command line).
+    /// Starts a node that died again, with `--rejoin` (once on its command line).
     fn restart(&mut self, logs: &Path, echo: bool) -> Result<()> {
         let mut argv = self.argv.clone();
         if !argv.iter().any(|a| a == "--rejoin") {

@@ -13,6 +13,7 @@
 //! auvnet/<run>/link/stats                channel -> recorder     LinkStats
 //! auvnet/<run>/auv/<id>/snapshot         AUV -> recorder         Snapshot
 //! auvnet/<run>/end                       source -> all           RunEnd
+//! auvnet/<run>/written                   recorder -> all         RunEnd (rows missing)
 //! auvnet/<run>/modem/<to>/<from>/report  bridge of <to> -> <to>  ContactReport
 //! auvnet/<run>/modem/<id>/stats          bridge of <id> -> rec.  ModemStats
 //! auvnet/<run>/auv/<id>/replica          AUV <id>'s queryable    Replica (reply)
@@ -67,6 +68,9 @@ pub enum Topic {
         auv: u32,
     },
     End,
+    /// The recorder has written the run: the others may leave (its token going away alone
+    /// may be a crash it is restarted from).
+    Written,
     Alive {
         node: NodeName,
     },
@@ -119,6 +123,7 @@ impl Topic {
             Topic::LinkStats => "link/stats".to_owned(),
             Topic::Snapshot { auv } => format!("auv/{auv}/snapshot"),
             Topic::End => "end".to_owned(),
+            Topic::Written => "written".to_owned(),
             Topic::Alive { node } => format!("alive/{node}"),
             Topic::ModemReport { to, from } => format!("modem/{to}/{from}/report"),
             Topic::ModemStats { auv } => format!("modem/{auv}/stats"),
@@ -155,6 +160,7 @@ impl Topic {
             ["truth"] => Topic::Truth,
             ["link", "stats"] => Topic::LinkStats,
             ["end"] => Topic::End,
+            ["written"] => Topic::Written,
             ["auv", auv, what] => {
                 let auv = id(auv)?;
                 match *what {
@@ -206,7 +212,7 @@ impl Topic {
             Topic::LinkStats => Some(MsgKind::LinkStats),
             Topic::Snapshot { .. } => Some(MsgKind::Snapshot),
             Topic::LinkClosed { .. } => Some(MsgKind::LinkClosed),
-            Topic::End => Some(MsgKind::RunEnd),
+            Topic::End | Topic::Written => Some(MsgKind::RunEnd),
             Topic::Replica { .. } => Some(MsgKind::Replica),
             Topic::Rejoin { .. } => Some(MsgKind::Rejoin),
             Topic::Alive { .. } => None,
@@ -451,6 +457,7 @@ mod tests {
             Just(Topic::Truth),
             Just(Topic::LinkStats),
             Just(Topic::End),
+            Just(Topic::Written),
             id.prop_map(|to| Topic::LinkClosed { to }),
             id.prop_map(|auv| Topic::Snapshot { auv }),
             id.prop_map(|auv| Topic::Nav { auv }),

@@ -148,6 +148,7 @@ impl fmt::Display for Rejections {
 pub fn rightful_sender(topic: &Topic) -> Option<NodeName> {
     Some(match topic {
         Topic::Ping | Topic::End => NodeName::source(),
+        Topic::Written => NodeName::recorder(),
         Topic::Contacts { .. } | Topic::Truth => NodeName::world(),
         Topic::LinkReport { .. } | Topic::LinkClosed { .. } | Topic::LinkStats => {
             NodeName::channel()
@@ -181,9 +182,12 @@ fn key_ids(topic: &Topic) -> impl Iterator<Item = u32> {
         }
         Topic::ModemStats { auv } => (Some(*auv), None),
         Topic::LinkClosed { to } => (Some(*to), None),
-        Topic::Ping | Topic::End | Topic::Truth | Topic::LinkStats | Topic::Alive { .. } => {
-            (None, None)
-        }
+        Topic::Ping
+        | Topic::End
+        | Topic::Written
+        | Topic::Truth
+        | Topic::LinkStats
+        | Topic::Alive { .. } => (None, None),
     };
     a.into_iter().chain(b)
 }
@@ -308,6 +312,7 @@ mod tests {
         let cases = [
             (Topic::Ping, NodeName::source()),
             (Topic::End, NodeName::source()),
+            (Topic::Written, NodeName::recorder()),
             (Topic::Truth, NodeName::world()),
             (Topic::Contacts { auv: 1 }, NodeName::world()),
             (Topic::LinkClosed { to: 1 }, NodeName::channel()),

@@ -40,8 +40,8 @@ use crate::convert::{
 };
 use crate::inbox::Inbox;
 use crate::net::{
-    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
-    Outbox,
+    shutdown_requested, sleep_until, Departure, Event, Inbound, Intake, Membership, NodeConfig,
+    NodeError, Outbox,
 };
 use crate::rejoin::{choose, Choice, Offer};
 
@@ -133,6 +133,7 @@ pub async fn run(
     };
     let mut keys = keys;
     keys.push(Pattern::AllNav.key_expr(run));
+    keys.push(Topic::Written.key(run));
     let mut inbound = Inbound::declare(&session, run, &keys, &me, &node.members()).await?;
     let mut out = Outbox::new(session.clone(), node, me);
     let mut members = Membership::new(node.members());
@@ -154,8 +155,13 @@ pub async fn run(
         Inbox::new(id, node.fleet(), half, depth)
     };
     let mut report = AuvReport::default();
+    let mut departure = Departure::default();
     let scans = node.scenario.scans;
     let mut deferred: VecDeque<Event> = VecDeque::new();
+    // The last navigation and own report this AUV published: again when a source, world,
+    // channel or recorder comes back (restarted), which missed them.
+    let mut last_nav: Option<(u64, wire::Nav)> = None;
+    let mut last_report: Option<wire::ContactReport> = None;
     if config.rejoin {
         let rejoined = rejoin(
             &config,
@@ -186,6 +192,7 @@ pub async fn run(
             speed_mps: speed,
         };
         out.put(&Topic::Nav { auv: id }, rejoined.scan, nav).await?;
+        last_nav = Some((rejoined.scan, nav));
         tracing::info!(from = rejoined.from.name(), peer = ?rejoined.peer, scan = rejoined.scan,
             replica_scan = rejoined.replica_scan, "rejoined");
     }
@@ -238,6 +245,7 @@ pub async fn run(
                     .await?;
             }
             out.put(&Topic::Nav { auv: id }, ready.scan, nav).await?;
+            last_nav = Some((ready.scan, nav));
             report.scans = ready.scan;
             if let Some(dir) = &config.checkpoint {
                 let fix = wire::NavFix {
@@ -255,7 +263,7 @@ pub async fn run(
             );
         }
         // Done with the last scan, or behind when the recorder has written the run.
-        if members.complete() && !members.is_alive(&NodeName::recorder()) {
+        if departure.should_leave(Instant::now()) {
             if report.scans < scans {
                 tracing::warn!(
                     scans = report.scans,
@@ -267,6 +275,7 @@ pub async fn run(
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(inbox.due()) => {}
+            _ = sleep_until(departure.due()) => {}
             query = next_query(queryable.as_ref()) => {
                 let Some(query) = query else { continue };
                 let asker = query
@@ -321,7 +330,9 @@ pub async fn run(
                         contacts: contacts_from_wire(&finite),
                     };
                     if intake.admit(inbox.on_own(own.clone(), Instant::now())).is_some() {
-                        out.put(&Topic::Report { auv: id }, scan, report_to_wire(&own)).await?;
+                        let body = report_to_wire(&own);
+                        out.put(&Topic::Report { auv: id }, scan, body.clone()).await?;
+                        last_report = Some(body);
                     }
                 }
                 Some(Event::Sample { topic: topic @ Topic::LinkReport { from, to }, bytes }) => {
@@ -358,6 +369,11 @@ pub async fn run(
                 Some(Event::Sample { topic: topic @ Topic::Nav { auv }, bytes }) => {
                     take_nav(&mut intake, &mut navs, &topic, auv, &bytes);
                 }
+                Some(Event::Sample { topic: Topic::Written, bytes }) => {
+                    if intake.take::<wire::RunEnd>(&Topic::Written, &bytes).is_some() {
+                        departure.on_written();
+                    }
+                }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
                     intake.refuse(Reason::UnexpectedKey);
                 }
@@ -366,10 +382,28 @@ pub async fn run(
                         tracing::info!(node = %who, "gone");
 
                     }
-                    if members.on_member(who, alive) && !config.rejoin {
+                    let back = alive
+                        && members.complete()
+                        && [NodeName::source(), NodeName::world(), NodeName::channel(), NodeName::recorder()]
+                            .contains(&who);
+                    let channel = who == NodeName::channel();
+                    if members.on_member(who.clone(), alive) && !config.rejoin {
                         let nav = wire::Nav { auv: id, pose: pose_to_wire(agent.pose()), speed_mps: speed };
                         out.put(&Topic::Nav { auv: id }, 0, nav).await?;
+                        last_nav = Some((0, nav));
                         tracing::info!("every node is up: ready");
+                    }
+                    if who == NodeName::recorder() && members.complete() {
+                        departure.on_recorder(alive, Instant::now());
+                    }
+                    if back {
+                        tracing::info!(node = %who, "back: publishing the last navigation and report again");
+                        if let Some((scan, nav)) = last_nav {
+                            out.put(&Topic::Nav { auv: id }, scan, nav).await?;
+                        }
+                        if let Some(body) = last_report.as_ref().filter(|_| channel) {
+                            out.put(&Topic::Report { auv: id }, body.scan, body.clone()).await?;
+                        }
                     }
                 }
             },

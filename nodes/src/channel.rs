@@ -2,6 +2,13 @@
 //! model ([`crate::routing::Router`]): each delivered report on its directed link's key,
 //! then each receiver's list of what to fuse at the scan, and the links' cumulative counts
 //! for the recorder.
+//!
+//! Its link model's draws are keyed by (seed, scan, link), so a restarted channel
+//! (`--rejoin --checkpoint DIR`, [`crate::resume`]) decides the next scans as the first
+//! would have from its router's state, which it writes to `DIR/channel.json` with each
+//! scan's routes before it publishes them. Back, it publishes the last routes again (a
+//! receiver refuses what it has as a duplicate) and collects the reports of the next scan,
+//! which every AUV publishes again on seeing it back.
 
 use std::time::Instant;
 
@@ -13,10 +20,19 @@ use zenoh::Session;
 use crate::admission::{Reason, Rejections};
 use crate::convert::{link_stats_to_wire, report_from_wire, report_to_wire};
 use crate::net::{
-    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
-    Outbox,
+    shutdown_requested, sleep_until, Departure, Event, Inbound, Intake, Membership, NodeConfig,
+    NodeError, Outbox,
 };
-use crate::routing::{Route, Router};
+use crate::resume::Resume;
+use crate::routing::{Route, Router, RouterState};
+
+/// A channel's checkpoint: the router's state after its last decision, and that decision's
+/// routes (which may not all be out).
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct ChannelState {
+    router: RouterState,
+    pending: Vec<Route>,
+}
 
 /// What the channel did.
 #[derive(Debug, Clone, Default)]
@@ -33,11 +49,15 @@ pub struct ChannelReport {
 /// Runs the channel until the recorder is gone (after the run started), or shutdown.
 pub async fn run(
     config: NodeConfig,
+    resume: Resume,
     session: Session,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<ChannelReport, NodeError> {
     let me = NodeName::channel();
-    let keys = [Pattern::AllReports.key_expr(&config.run)];
+    let keys = [
+        Pattern::AllReports.key_expr(&config.run),
+        Topic::Written.key(&config.run),
+    ];
     let mut inbound =
         Inbound::declare(&session, &config.run, &keys, &me, &config.members()).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
@@ -53,13 +73,31 @@ pub async fn run(
     let mut router =
         Router::new(link, start, config.scan_deadline * 2 / 5).carrying(mission.carrier.clone());
     let mut report = ChannelReport::default();
+    let mut resumed: Vec<Route> = Vec::new();
+    if let Some(state) = resume.load::<ChannelState>(&config, "channel") {
+        router = router
+            .resumed(state.router)
+            .map_err(|e| NodeError::Output(format!("channel checkpoint: {e}")))?;
+        members = members.resumed();
+        resumed = state.pending;
+        tracing::info!(
+            decided = router.decided(),
+            pending = resumed.len(),
+            "resumed from the checkpoint"
+        );
+    }
+    let mut departure = Departure::default();
     loop {
-        if members.complete() && !members.is_alive(&NodeName::recorder()) {
+        if departure.should_leave(Instant::now()) {
             break;
         }
-        let routes = tokio::select! {
+        let routes = if !resumed.is_empty() {
+            std::mem::take(&mut resumed)
+        } else {
+            let routes = tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(router.due()) => router.poll(Instant::now()),
+            _ = sleep_until(departure.due()) => continue,
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic: topic @ Topic::Report { auv }, bytes }) => {
@@ -78,6 +116,12 @@ pub async fn run(
                         None => continue,
                     }
                 }
+                Some(Event::Sample { topic: Topic::Written, bytes }) => {
+                    if intake.take::<wire::RunEnd>(&Topic::Written, &bytes).is_some() {
+                        departure.on_written();
+                    }
+                    continue;
+                }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
                     intake.refuse(Reason::UnexpectedKey);
                     continue;
@@ -89,13 +133,33 @@ pub async fn run(
                     if let Some(auv) = node.auv_id().filter(|_| alive && members.complete()) {
                         router.on_back(auv);
                     }
+                    let recorder = node == NodeName::recorder();
                     members.on_member(node, alive);
+                    if recorder && members.complete() {
+                        departure.on_recorder(alive, Instant::now());
+                        if alive && router.decided() > 0 {
+                            // A recorder back (restarted) gets the latest counts at once.
+                            let stats = link_stats_to_wire(router.counts(), router.cut_contacts());
+                            out.put(&Topic::LinkStats, router.decided(), stats).await?;
+                        }
+                    }
                     match gone {
                         Some(auv) => router.on_gone(auv, Instant::now()),
                         None => continue,
                     }
                 }
             },
+            };
+            if routes.is_empty() {
+                continue;
+            }
+            // Written first: killed while publishing, it publishes these again.
+            let state = ChannelState {
+                router: router.state(),
+                pending: routes,
+            };
+            resume.save(&config, "channel", &state)?;
+            state.pending
         };
         let mut decided = false;
         for route in routes {

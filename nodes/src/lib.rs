@@ -19,7 +19,9 @@
 //! shells share (Zenoh configuration from the command line, the scenario arguments,
 //! publishing with sequence numbers, decoding with counters, membership by liveliness);
 //! [`admission`] is what every message is checked against before a core sees it, and
-//! [`limits`] what a scenario is checked against before any node starts; `secure` the
+//! [`limits`] what a scenario is checked against before any node starts; `resume` the
+//! checkpoints with which a source, world or channel is restarted mid-run, `journal` the
+//! recorder's; `secure` the
 //! credentials, access-control policy and mutual TLS of `--secure` runs. The shells are
 //! behind the default `runtime` feature: without it the crate is the cores alone.
 //!
@@ -48,6 +50,8 @@ pub mod frame;
 #[cfg(feature = "runtime")]
 pub mod garbage;
 pub mod inbox;
+#[cfg(feature = "runtime")]
+pub mod journal;
 pub mod limits;
 #[cfg(feature = "runtime")]
 pub mod net;
@@ -55,6 +59,8 @@ pub mod net;
 pub mod recorder;
 pub mod recording;
 pub mod rejoin;
+#[cfg(feature = "runtime")]
+pub mod resume;
 pub mod routing;
 pub mod schedule;
 #[cfg(feature = "runtime")]

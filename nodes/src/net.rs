@@ -686,6 +686,7 @@ pub struct Membership {
     expected: BTreeSet<NodeName>,
     alive: BTreeSet<NodeName>,
     complete: bool,
+    resumed: bool,
 }
 
 impl Membership {
@@ -694,6 +695,7 @@ impl Membership {
             expected,
             alive: BTreeSet::new(),
             complete: false,
+            resumed: false,
         }
     }
 
@@ -704,7 +706,8 @@ impl Membership {
         } else {
             self.alive.remove(&node);
         }
-        if !self.complete && self.expected.is_subset(&self.alive) {
+        let resumed = self.resumed && self.alive.contains(&NodeName::recorder());
+        if !self.complete && (resumed || self.expected.is_subset(&self.alive)) {
             self.complete = true;
             return true;
         }
@@ -715,8 +718,58 @@ impl Membership {
         self.complete
     }
 
+    /// The membership of a node restarted mid-run: the run has started, whoever is up, so
+    /// it is complete as soon as the recorder's token is seen (the tokens up come as the
+    /// liveliness history, just after the start: until then the recorder would look gone).
+    pub fn resumed(mut self) -> Self {
+        self.resumed = true;
+        self
+    }
+
     pub fn is_alive(&self, node: &NodeName) -> bool {
         self.alive.contains(node)
+    }
+}
+
+/// How long the nodes wait for a recorder whose token went away without its word that the
+/// run is written (killed, to be restarted) before they leave all the same.
+pub const RECORDER_RETURN: Duration = Duration::from_secs(30);
+
+/// When a node leaves: once the recorder says the run is written ([`Topic::Written`]), or
+/// once its token has been gone for [`RECORDER_RETURN`] without that word (a recorder that
+/// is not coming back). A recorder restarted meanwhile finds every node still there.
+#[derive(Debug, Clone, Default)]
+pub struct Departure {
+    written: bool,
+    recorder_gone_since: Option<std::time::Instant>,
+}
+
+impl Departure {
+    /// The recorder said the run is written.
+    pub fn on_written(&mut self) {
+        self.written = true;
+    }
+
+    /// The recorder's token came (`alive`) or went, at `now`; only once the run started.
+    pub fn on_recorder(&mut self, alive: bool, now: std::time::Instant) {
+        if alive {
+            self.recorder_gone_since = None;
+        } else {
+            self.recorder_gone_since.get_or_insert(now);
+        }
+    }
+
+    /// When the node leaves unless the recorder comes back.
+    pub fn due(&self) -> Option<std::time::Instant> {
+        self.recorder_gone_since.map(|t| t + RECORDER_RETURN)
+    }
+
+    pub fn should_leave(&self, now: std::time::Instant) -> bool {
+        self.written || self.due().is_some_and(|due| now >= due)
+    }
+
+    pub fn written(&self) -> bool {
+        self.written
     }
 }
 

@@ -5,6 +5,10 @@
 //! It writes when every scan is whole, or when the source says the schedule is over
 //! ([`wire::RunEnd`]): then, after a short grace for messages still in flight, with the rows
 //! the live AUVs sent (a dead AUV's rows are missing from its last scans, and counted).
+//! Then it says so on [`Topic::Written`], on which the other nodes leave.
+//!
+//! It journals what it releases ([`crate::journal`]), so that one killed mid-run and
+//! started again with `--rejoin` goes on from its journal.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -36,6 +40,8 @@ pub struct RecorderConfig {
     pub mcap: bool,
     /// Where to serve the run live to the Foxglove app, if anywhere.
     pub live: Option<std::net::SocketAddr>,
+    /// It was restarted mid-run: it goes on from its journal in `out`.
+    pub rejoin: bool,
 }
 
 /// What the recorder did.
@@ -102,6 +108,19 @@ pub async fn run(
     let mut report = RecorderReport::default();
     let mut intake = Intake::new(node);
     let mut end_due: Option<Instant> = None;
+    let (mut journal, mut journaled) = crate::journal::take_up(
+        &config.out,
+        node,
+        config.rejoin,
+        &session,
+        &mut recording,
+        &mut report.rejoins,
+        &mut intake,
+    )
+    .await?;
+    if journaled.ended {
+        end_due = Some(Instant::now() + END_GRACE);
+    }
     // The channel's latest cumulative link counts, with the last scan they include.
     let mut links: Option<(u64, wire::LinkStats)> = None;
     let mut ended = false;
@@ -125,6 +144,7 @@ pub async fn run(
         }
     };
     loop {
+        crate::journal::sync(&mut journal, &recording, &mut journaled.written)?;
         if let Some((live, shown)) = &mut live {
             show_live(live, shown, &recording, node);
         }
@@ -140,6 +160,14 @@ pub async fn run(
             }
         }
         if end_due.is_some_and(|due| Instant::now() >= due) {
+            crate::journal::fetch_truths(
+                &mut journaled,
+                &session,
+                node,
+                &mut recording,
+                &mut intake,
+            )
+            .await?;
             recording.finish();
             ended = true;
             break;
@@ -160,11 +188,13 @@ pub async fn run(
                             } else {
                                 tracing::info!(auv, scan = m.header.scan, from = m.body.from.name(),
                                     peer = ?m.body.peer, "an AUV rejoined");
-                                report.rejoins.push(auvnet_science::engine::RejoinRecord {
+                                let rejoin = auvnet_science::engine::RejoinRecord {
                                     auv,
                                     scan: m.header.scan,
                                     from: m.body.from.name().to_owned(),
-                                });
+                                };
+                                journal.append(&[crate::journal::Entry::Rejoin(rejoin.clone())])?;
+                                report.rejoins.push(rejoin);
                             }
                         }
                     }
@@ -202,6 +232,7 @@ pub async fn run(
                             if m.header.scan != scans {
                                 intake.refuse(Reason::OutOfWindow);
                             } else if end_due.is_none() {
+                                journal.append(&[crate::journal::Entry::End])?;
                                 end_due = Some(Instant::now() + END_GRACE);
                             }
                         }
@@ -261,11 +292,15 @@ pub async fn run(
                 Some(Event::BadKey(_)) => {
                     intake.refuse(Reason::UnexpectedKey);
                 }
-                Some(Event::Member { node, alive }) => {
+                Some(Event::Member { node: who, alive }) => {
                     if !alive {
-                        tracing::info!(%node, "gone");
+                        tracing::info!(node = %who, "gone");
                     }
-                    members.on_member(node, alive);
+                    if alive && who == NodeName::world() {
+                        crate::journal::fetch_truths(&mut journaled, &session, node, &mut recording, &mut intake)
+                            .await?;
+                    }
+                    members.on_member(who, alive);
                 }
             },
         }
@@ -315,6 +350,16 @@ pub async fn run(
             )?;
         }
         report.complete = true;
+        journal.remove();
+        // The others leave on this (the token going alone may be a crash).
+        let misses = report
+            .missing
+            .iter()
+            .map(|(&auv, &misses)| wire::AuvMisses { auv, misses })
+            .collect();
+        let mut out = crate::net::Outbox::new(session.clone(), node, me.clone());
+        out.put(&Topic::Written, scans, wire::RunEnd { misses })
+            .await?;
         if report.missing.is_empty() {
             tracing::info!(scans = report.scans, out = %config.out.display(), "records written");
         } else {

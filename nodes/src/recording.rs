@@ -260,6 +260,21 @@ impl Recording {
         })
     }
 
+    /// Takes up the records and snapshots a restarted recorder's journal holds (released in
+    /// scan order from scan 1): the next scan to release is the one after the last.
+    pub fn resume(&mut self, records: Vec<ScanRecord>, snapshots: Vec<Snapshot>) {
+        self.next = records.last().map_or(1, |r| r.scan + 1);
+        self.records = records;
+        self.snapshots = snapshots;
+        let next = self.next;
+        self.pending.retain(|&scan, _| scan >= next);
+    }
+
+    /// The next scan to release.
+    pub fn next_scan(&self) -> u64 {
+        self.next
+    }
+
     /// The particle snapshots of the released scans.
     pub fn snapshots(&self) -> &[Snapshot] {
         &self.snapshots

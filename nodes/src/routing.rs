@@ -23,13 +23,14 @@ use std::time::{Duration, Instant};
 
 use auvnet_science::agent::ContactReport;
 use auvnet_science::carrier::ReportCarrier;
-use auvnet_science::link::{BlockReason, Fate, LinkCounts, LinkModel, Transmission};
+use auvnet_science::link::{BlockReason, Fate, LinkCounts, LinkModel, LinkState, Transmission};
 use auvnet_science::Vec2;
+use serde::{Deserialize, Serialize};
 
 use crate::admission::{Reason, Window, SCAN_SLACK};
 
 /// What the channel must publish.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Route {
     /// `report` (from AUV `report.auv`) to AUV `to`, to be fused at scan `fuse_at`.
     Deliver {
@@ -43,6 +44,20 @@ pub enum Route {
         scan: u64,
         reports: Vec<(u32, u64)>,
     },
+}
+
+/// What a restarted channel takes up ([`Router::state`], [`Router::resumed`]): everything
+/// decided so far. The reports being collected for the next scan are not in it: each AUV
+/// sends its last report again when it sees the channel back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RouterState {
+    pub link: LinkState,
+    pub live: Vec<u32>,
+    pub positions: Vec<Vec2>,
+    pub next: u64,
+    pub due: Vec<((u32, u64), Vec<(u32, u64)>)>,
+    pub heard: Vec<(u64, Vec<u32>)>,
+    pub cut_contacts: Vec<u64>,
 }
 
 #[derive(Debug, Clone)]
@@ -98,6 +113,58 @@ impl Router {
     pub fn carrying(mut self, carrier: Option<Arc<dyn ReportCarrier>>) -> Self {
         self.carrier = carrier;
         self
+    }
+
+    /// What a restarted channel needs of this router.
+    pub fn state(&self) -> RouterState {
+        RouterState {
+            link: self.link.state(),
+            live: self.live.iter().copied().collect(),
+            positions: self.positions.clone(),
+            next: self.next,
+            due: self.due.iter().map(|(&k, v)| (k, v.clone())).collect(),
+            heard: self
+                .heard
+                .iter()
+                .map(|(&s, h)| (s, h.iter().copied().collect()))
+                .collect(),
+            cut_contacts: self.cut_contacts.clone(),
+        }
+    }
+
+    /// This (fresh) router taken up at `state`; refused, naming the field, if `state` is of
+    /// another fleet.
+    pub fn resumed(mut self, state: RouterState) -> Result<Self, String> {
+        let fleet = self.fleet as usize;
+        if state.positions.len() != fleet || state.cut_contacts.len() != fleet {
+            return Err(format!("positions: not one per AUV of a fleet of {fleet}"));
+        }
+        let ids =
+            state
+                .live
+                .iter()
+                .chain(state.due.iter().flat_map(|((to, _), r)| {
+                    std::iter::once(to).chain(r.iter().map(|(from, _)| from))
+                }))
+                .chain(state.heard.iter().flat_map(|(_, h)| h));
+        if let Some(stranger) = ids.into_iter().find(|&&a| a >= self.fleet) {
+            return Err(format!("AUV {stranger} is not of this fleet"));
+        }
+        if state.next == 0 {
+            return Err("next: scan 0 is never decided".to_owned());
+        }
+        self.link.restore(state.link)?;
+        self.live = state.live.into_iter().collect();
+        self.positions = state.positions;
+        self.next = state.next;
+        self.due = state.due.into_iter().collect();
+        self.heard = state
+            .heard
+            .into_iter()
+            .map(|(s, h)| (s, h.into_iter().collect()))
+            .collect();
+        self.cut_contacts = state.cut_contacts;
+        Ok(self)
     }
 
     /// AUV `report.auv`'s report of `report.scan`; returns what can be published now.

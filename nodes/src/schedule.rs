@@ -18,6 +18,8 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
+use serde::{Deserialize, Serialize};
+
 use crate::admission::Reason;
 
 /// What the source should do now.
@@ -38,6 +40,18 @@ enum Pacing {
     Lockstep { deadline: Duration },
     /// A fixed wall-clock period from the first ping.
     Realtime { period: Duration },
+}
+
+/// What a restarted source takes up ([`Schedule::state`], [`Schedule::resumed`]): the last
+/// scan pinged, who is done with what and live, the misses so far, and whether the run is
+/// over. The clock is not in it: a resumed schedule counts its deadline from its restart.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScheduleState {
+    pub pinged: u64,
+    pub done: Vec<(u32, u64)>,
+    pub live: Vec<u32>,
+    pub misses: Vec<(u32, u64)>,
+    pub finished: bool,
 }
 
 /// The scan schedule of a run of `scans` scans.
@@ -82,6 +96,64 @@ impl Schedule {
             pinged_at: None,
             finished: false,
         }
+    }
+
+    /// What a restarted source needs of this schedule.
+    pub fn state(&self) -> ScheduleState {
+        ScheduleState {
+            pinged: self.pinged,
+            done: self.done.iter().map(|(&a, &d)| (a, d)).collect(),
+            live: self.live.iter().copied().collect(),
+            misses: self.misses.iter().map(|(&a, &m)| (a, m)).collect(),
+            finished: self.finished,
+        }
+    }
+
+    /// This (fresh) schedule taken up at `state`, at `now`: the next ping waits for the
+    /// live AUVs to be done with the last one, up to a whole deadline from `now` (in real
+    /// time, the next slot is a period from `now`). Refused, naming the field, if `state`
+    /// is not of this run (a scan past its end, an AUV outside its fleet).
+    pub fn resumed(mut self, state: ScheduleState, now: Instant) -> Result<Self, String> {
+        if state.pinged > self.scans {
+            return Err(format!(
+                "pinged: scan {} of a run of {}",
+                state.pinged, self.scans
+            ));
+        }
+        let ids = state
+            .done
+            .iter()
+            .map(|(a, _)| a)
+            .chain(&state.live)
+            .chain(state.misses.iter().map(|(a, _)| a));
+        if let Some(stranger) = ids.into_iter().find(|a| !self.fleet.contains(a)) {
+            return Err(format!("AUV {stranger} is not of this fleet"));
+        }
+        if let Some((auv, d)) = state.done.iter().find(|(_, d)| *d > state.pinged) {
+            return Err(format!(
+                "done: AUV {auv} done with scan {d}, past the last ping"
+            ));
+        }
+        self.pinged = state.pinged;
+        self.done = state.done.into_iter().collect();
+        self.live = state.live.into_iter().collect();
+        for (auv, misses) in state.misses {
+            self.misses.insert(auv, misses);
+        }
+        self.finished = state.finished;
+        if self.pinged > 0 {
+            self.pinged_at = Some(now);
+            self.first_ping_at = Some(match self.pacing {
+                // The slot of ping k + 1 is a period from now.
+                Pacing::Realtime { period } => u32::try_from(self.pinged - 1)
+                    .ok()
+                    .and_then(|k| period.checked_mul(k))
+                    .and_then(|back| now.checked_sub(back))
+                    .unwrap_or(now),
+                Pacing::Lockstep { .. } => now,
+            });
+        }
+        Ok(self)
     }
 
     /// AUV `auv` has finished scan `scan` (0: ready for the first ping); a report of an AUV

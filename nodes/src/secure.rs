@@ -79,6 +79,7 @@ pub fn publishes(node: &str) -> (Vec<String>, Vec<String>) {
         NodeName::SOURCE => vec![key("ping"), key("end")],
         NodeName::WORLD => vec![key("truth"), key("auv/*/contacts")],
         NodeName::CHANNEL => vec![key("link/**")],
+        NodeName::RECORDER => vec![key("written")],
         _ => match (node.strip_prefix("auv-"), node.strip_prefix("modem-")) {
             (Some(id), _) if id.parse::<u32>().is_ok() => {
                 // Everything under its own name but the contacts the world draws for it.
@@ -86,7 +87,7 @@ pub fn publishes(node: &str) -> (Vec<String>, Vec<String>) {
                 vec![key(&format!("auv/{id}/**"))]
             }
             (_, Some(id)) if id.parse::<u32>().is_ok() => vec![key(&format!("modem/{id}/**"))],
-            // The recorder, the launcher and the emulator only listen.
+            // The launcher and the emulator only listen.
             _ => Vec::new(),
         },
     };
@@ -266,7 +267,13 @@ mod tests {
     fn each_key_is_put_by_its_rightful_sender_alone() {
         let run = RunId::new("r1").unwrap();
         let names = fleet_names(3);
-        let mut topics = vec![Topic::Ping, Topic::End, Topic::Truth, Topic::LinkStats];
+        let mut topics = vec![
+            Topic::Ping,
+            Topic::End,
+            Topic::Written,
+            Topic::Truth,
+            Topic::LinkStats,
+        ];
         for a in 0..3 {
             topics.extend([
                 Topic::Nav { auv: a },

@@ -14,16 +14,32 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use auvnet_science::planner::Pose;
+use serde::{Deserialize, Serialize};
 
 use crate::admission::Reason;
 
 /// What the world must do next.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum WorldTask {
     /// Draw and publish AUV `auv`'s contacts at `scan`, heard from `pose`.
     Contacts { auv: u32, scan: u64, pose: Pose },
     /// Publish the truth of `scan`, with the target contacts drawn for it.
     Truth { scan: u64 },
+}
+
+/// What a restarted world takes up ([`Sensing::state`], [`Sensing::resumed`]), kept small:
+/// pings come in order, so the scans pinged are `1..=last_ping`; only the scans whose truth
+/// is not out yet, and those not drawn for the whole fleet, are listed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SensingState {
+    pub last_ping: u64,
+    pub ended: bool,
+    pub live: Vec<u32>,
+    pub poses: Vec<(u32, u64, Pose)>,
+    /// Scans pinged whose truth is not out yet.
+    pub truth_pending: Vec<u64>,
+    /// Scans pinged not drawn for every AUV of the fleet, with the AUVs drawn.
+    pub partly_drawn: Vec<(u64, Vec<u32>)>,
 }
 
 /// The pairing state of a run of `scans` scans.
@@ -56,6 +72,102 @@ impl Sensing {
             drawn: BTreeMap::new(),
             truth_sent: BTreeSet::new(),
         }
+    }
+
+    /// What a restarted world needs of this pairing.
+    pub fn state(&self) -> SensingState {
+        SensingState {
+            last_ping: self.last_ping,
+            ended: self.ended,
+            live: self.live.iter().copied().collect(),
+            poses: self.poses.iter().map(|(&(a, s), &p)| (a, s, p)).collect(),
+            truth_pending: self
+                .pinged
+                .iter()
+                .copied()
+                .filter(|s| !self.truth_sent.contains(s))
+                .collect(),
+            partly_drawn: self
+                .pinged
+                .iter()
+                .filter_map(|s| {
+                    let drawn = self.drawn.get(s).cloned().unwrap_or_default();
+                    (drawn != self.fleet).then(|| (*s, drawn.into_iter().collect()))
+                })
+                .collect(),
+        }
+    }
+
+    /// The scans whose truth is out, in order.
+    pub fn truths_out(&self) -> impl Iterator<Item = u64> + '_ {
+        self.truth_sent.iter().copied()
+    }
+
+    /// The last scan pinged (0 before the first).
+    pub fn last_ping(&self) -> u64 {
+        self.last_ping
+    }
+
+    /// This (fresh) pairing taken up at `state`; refused, naming the field, if `state` is
+    /// not of this run.
+    pub fn resumed(mut self, state: SensingState) -> Result<Self, String> {
+        if state.last_ping > self.scans {
+            return Err(format!(
+                "last_ping: scan {} of a run of {}",
+                state.last_ping, self.scans
+            ));
+        }
+        let ids = state
+            .live
+            .iter()
+            .chain(state.poses.iter().map(|(a, _, _)| a))
+            .chain(state.partly_drawn.iter().flat_map(|(_, d)| d));
+        if let Some(stranger) = ids.into_iter().find(|a| !self.fleet.contains(a)) {
+            return Err(format!("AUV {stranger} is not of this fleet"));
+        }
+        let in_run = |s: &u64| (1..=state.last_ping).contains(s);
+        if let Some(s) = state
+            .truth_pending
+            .iter()
+            .chain(state.partly_drawn.iter().map(|(s, _)| s))
+            .find(|s| !in_run(s))
+        {
+            return Err(format!("scan {s} was not pinged"));
+        }
+        self.last_ping = state.last_ping;
+        self.ended = state.ended;
+        self.live = state.live.into_iter().collect();
+        self.poses = state
+            .poses
+            .into_iter()
+            .map(|(a, s, p)| ((a, s), p))
+            .collect();
+        self.pinged = (1..=state.last_ping).collect();
+        self.truth_sent = self
+            .pinged
+            .iter()
+            .copied()
+            .filter(|s| !state.truth_pending.contains(s))
+            .collect();
+        let partly: BTreeMap<u64, BTreeSet<u32>> = state
+            .partly_drawn
+            .into_iter()
+            .map(|(s, d)| (s, d.into_iter().collect()))
+            .collect();
+        self.drawn = self
+            .pinged
+            .iter()
+            .map(|&s| {
+                (
+                    s,
+                    partly
+                        .get(&s)
+                        .cloned()
+                        .unwrap_or_else(|| self.fleet.clone()),
+                )
+            })
+            .collect();
+        Ok(self)
     }
 
     /// The ping of `scan`: the next one, within the run.

@@ -7,6 +7,11 @@
 //! query counts as its token being back ([`Schedule::on_back`]), so that from the answer
 //! on no scan past the one answered is pinged without it (up to the deadline), and a
 //! peer's replica of an earlier scan is known to be stale.
+//!
+//! Restarted with `--rejoin --checkpoint DIR` ([`crate::resume`]) it takes up its schedule
+//! from `DIR/source.json`, written before each ping and at the end, pings its last scan
+//! again (a world that already has it refuses it as a duplicate) and waits, up to a
+//! deadline, for the live AUVs' navigation, which they publish again on seeing it back.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -19,10 +24,11 @@ use zenoh::Session;
 
 use crate::convert::position_to_wire;
 use crate::net::{
-    shutdown_requested, sleep_until, Event, Inbound, Intake, Membership, NodeConfig, NodeError,
-    Outbox,
+    shutdown_requested, sleep_until, Departure, Event, Inbound, Intake, Membership, NodeConfig,
+    NodeError, Outbox,
 };
-use crate::schedule::{Action, Schedule};
+use crate::resume::Resume;
+use crate::schedule::{Action, Schedule, ScheduleState};
 
 /// What the source did.
 #[derive(Debug, Clone, Default)]
@@ -43,11 +49,15 @@ const END_REPEAT: Duration = Duration::from_millis(500);
 /// Runs the source until the schedule is finished and the recorder is gone, or shutdown.
 pub async fn run(
     config: NodeConfig,
+    resume: Resume,
     session: Session,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<SourceReport, NodeError> {
     let me = NodeName::source();
-    let keys = [Pattern::AllNav.key_expr(&config.run)];
+    let keys = [
+        Pattern::AllNav.key_expr(&config.run),
+        Topic::Written.key(&config.run),
+    ];
     let mut inbound =
         Inbound::declare(&session, &config.run, &keys, &me, &config.members()).await?;
     let mut out = Outbox::new(session.clone(), &config, me);
@@ -62,22 +72,61 @@ pub async fn run(
         source: position_to_wire(config.scenario.source_position()),
     };
     let mut report = SourceReport::default();
+    if let Some(state) = resume.load::<ScheduleState>(&config, "source") {
+        schedule = schedule
+            .resumed(state, Instant::now())
+            .map_err(|e| NodeError::Output(format!("source checkpoint: {e}")))?;
+        members = members.resumed();
+        report.pinged = schedule.pinged();
+        tracing::info!(pinged = report.pinged, misses = ?schedule.misses(), "resumed from the checkpoint");
+        if report.pinged > 0 && schedule.state().finished {
+            report.finished = true;
+        } else if report.pinged > 0 {
+            out.put(&Topic::Ping, report.pinged, ping).await?;
+        }
+    }
     let mut due = None;
     let queryable = session
         .declare_queryable(Topic::Ping.key(&config.run))
         .await
         .map_err(crate::net::zerr)?;
     let mut answered = 0u64;
+    let mut departure = Departure::default();
+    // AUVs waited for again on a `?for=` query alone, with when: one whose token is not up
+    // a deadline later is not waited for any more (a forged query, or an AUV that died
+    // again), so that a query never holds the schedule for longer than one deadline.
+    let mut asked: BTreeMap<u32, Instant> = BTreeMap::new();
     loop {
+        if departure.should_leave(Instant::now()) {
+            break;
+        }
+        let now = Instant::now();
+        asked.retain(|&auv, at| {
+            if members.is_alive(&NodeName::auv(auv)) {
+                return false;
+            }
+            if now.duration_since(*at) < config.scan_deadline {
+                return true;
+            }
+            tracing::info!(
+                auv,
+                "asked for it, but its token never came: not waited for"
+            );
+            schedule.on_gone(auv);
+            false
+        });
         if members.complete() && !report.finished {
             loop {
                 match schedule.poll(Instant::now()) {
                     Action::Ping(scan) => {
                         tracing::debug!(scan, "ping");
+                        // Written first: killed before the ping is out, it pings it again.
+                        resume.save(&config, "source", &schedule.state())?;
                         out.put(&Topic::Ping, scan, ping).await?;
                         report.pinged = scan;
                     }
                     Action::Finished => {
+                        resume.save(&config, "source", &schedule.state())?;
                         report.finished = true;
                         tracing::info!(scans = report.pinged, misses = ?schedule.misses(), "schedule finished");
                         due = None;
@@ -90,10 +139,9 @@ pub async fn run(
                 }
             }
         }
-        if report.finished {
-            if !members.is_alive(&NodeName::recorder()) {
-                break;
-            }
+        if report.finished && members.complete() && !departure.written() {
+            // Repeated until the recorder says it has written the run: a recorder killed
+            // and restarted meanwhile still hears it.
             let misses = schedule
                 .misses()
                 .iter()
@@ -106,12 +154,17 @@ pub async fn run(
         tokio::select! {
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(due) => {}
+            _ = sleep_until(departure.due()) => {}
+            _ = sleep_until(asked.values().min().map(|&at| at + config.scan_deadline)) => {}
             query = queryable.recv_async() => {
                 let Ok(query) = query else { continue };
                 let asker = query.parameters().get("for").and_then(|a| a.parse::<u32>().ok());
                 if let Some(auv) = asker.filter(|_| members.complete() && !report.finished) {
                     if !schedule.live().contains(&auv) {
                         tracing::info!(auv, pinged = report.pinged, "asked by a rejoining AUV: waiting for it again");
+                    }
+                    if !members.is_alive(&NodeName::auv(auv)) {
+                        asked.insert(auv, Instant::now());
                     }
                     schedule.on_back(auv);
                 }
@@ -140,6 +193,11 @@ pub async fn run(
                         }
                     }
                 }
+                Some(Event::Sample { topic: Topic::Written, bytes }) => {
+                    if intake.take::<RunEnd>(&Topic::Written, &bytes).is_some() {
+                        departure.on_written();
+                    }
+                }
                 Some(Event::Sample { .. }) | Some(Event::BadKey(_)) => {
                     intake.refuse(Reason::UnexpectedKey);
                 }
@@ -153,8 +211,12 @@ pub async fn run(
                         tracing::info!(%node, "back");
                         schedule.on_back(auv);
                     }
+                    let recorder = node == NodeName::recorder();
                     if members.on_member(node, alive) {
                         tracing::info!("every node is up");
+                    }
+                    if recorder && members.complete() {
+                        departure.on_recorder(alive, Instant::now());
                     }
                 }
             },

@@ -485,7 +485,7 @@ pub struct Delivery {
 }
 
 /// One directed link's tally: `sent == delivered + blocked_total()` always.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LinkCounts {
     pub sent: u64,
     pub delivered: u64,
@@ -513,6 +513,15 @@ struct OnAir {
     start_s: f64,
     duration_s: f64,
     position: Vec2,
+}
+
+/// What a [`LinkModel`] carries from one scan to the next: each sender's last sent ping
+/// time and every link's counts. Its draws are keyed by (seed, scan, link), so with this a
+/// model made again (a restarted channel) decides the next scans as the first would have.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkState {
+    pub last_sent: Vec<Option<f64>>,
+    pub counts: Vec<((u32, u32), LinkCounts)>,
 }
 
 /// The link model of a fleet for one run.
@@ -558,6 +567,36 @@ impl LinkModel {
 
     pub fn config(&self) -> &LinkConfig {
         &self.config
+    }
+
+    /// What the model carries between scans (see [`LinkState`]).
+    pub fn state(&self) -> LinkState {
+        LinkState {
+            last_sent: self.last_sent.clone(),
+            counts: self.counts.iter().map(|(&l, &c)| (l, c)).collect(),
+        }
+    }
+
+    /// Takes up `state` (of a model of the same fleet); refused, naming what does not fit,
+    /// if it is another fleet's.
+    pub fn restore(&mut self, state: LinkState) -> Result<(), String> {
+        if state.last_sent.len() != self.fleet {
+            return Err(format!(
+                "last_sent: {} senders, the fleet has {}",
+                state.last_sent.len(),
+                self.fleet
+            ));
+        }
+        let mut counts = self.counts.clone();
+        for (link, c) in state.counts {
+            match counts.get_mut(&link) {
+                Some(slot) => *slot = c,
+                None => return Err(format!("counts: link {link:?} is not of this fleet")),
+            }
+        }
+        self.last_sent = state.last_sent;
+        self.counts = counts;
+        Ok(())
     }
 
     pub fn is_perfect(&self) -> bool {

@@ -30,6 +30,9 @@ struct Args {
     /// Serve the run to the Foxglove app over its WebSocket protocol at HOST:PORT.
     #[arg(long, value_name = "HOST:PORT")]
     live: Option<std::net::SocketAddr>,
+    /// It was restarted mid-run: it goes on from its journal (OUT/recorder.journal).
+    #[arg(long)]
+    rejoin: bool,
 }
 
 #[tokio::main]
@@ -44,6 +47,7 @@ async fn main() -> ExitCode {
                 out: args.out.clone(),
                 mcap: !args.no_mcap,
                 live: args.live,
+                rejoin: args.rejoin,
             })
         },
         |config, session, shutdown| async move {

@@ -17,6 +17,8 @@ struct Args {
     zenoh: ZenohArgs,
     #[command(flatten)]
     node: NodeArgs,
+    #[command(flatten)]
+    resume: auvnet_nodes::resume::Resume,
 }
 
 #[tokio::main]
@@ -27,7 +29,8 @@ async fn main() -> ExitCode {
         &args.zenoh,
         || Ok(NodeConfig::load(&args.node)?),
         |config, session, shutdown| async move {
-            let report = auvnet_nodes::world::run(config, session, shutdown).await?;
+            let report =
+                auvnet_nodes::world::run(config, args.resume.clone(), session, shutdown).await?;
             Ok(report)
         },
     )

@@ -1,0 +1,318 @@
+//! The recorder's journal, from which a recorder killed mid-run and started again with
+//! `--rejoin` goes on: `OUT/recorder.journal`, one JSON line per scan record released, per
+//! particle snapshot, per rejoin heard, and one when the source's end of the schedule was
+//! heard, appended as they come (a line is one write: a kill leaves at most a torn last
+//! line, which is left aside on reading). Its first line names the run and seed; a journal
+//! of another run is refused.
+//!
+//! Restarted, the recorder takes the journal's records as released and waits for the next
+//! scan; it asks the world for the truths it missed (`truth?from=<scan>`), and the channel
+//! sends it the latest link counts on seeing it back. What else it missed while down (the
+//! AUVs' navigation, contacts, summaries and plans of those scans) nobody keeps: those rows
+//! are left out, counted in `missing_rows` as an AUV's gap is, and the run is written at
+//! the end as usual, every file (CSV, figures, `run.mcap`) whole from the journal's records
+//! and those after it. The journal is removed once the files are written.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use auvnet_science::engine::{RejoinRecord, ScanRecord, Snapshot};
+use serde::{Deserialize, Serialize};
+
+use crate::net::{NodeConfig, NodeError};
+
+/// The journal file in the output folder `out`.
+pub fn path(out: &Path) -> PathBuf {
+    out.join("recorder.journal")
+}
+
+#[derive(Debug, Serialize, Deserialize, PartialEq)]
+struct Head {
+    run: String,
+    seed: u64,
+}
+
+/// One line of the journal after the first.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub enum Entry {
+    Record(ScanRecord),
+    Snapshot(Snapshot),
+    Rejoin(RejoinRecord),
+    /// The source's end of the schedule was heard.
+    End,
+}
+
+/// What a journal held.
+#[derive(Debug, Clone, Default)]
+pub struct Resumed {
+    pub records: Vec<ScanRecord>,
+    pub snapshots: Vec<Snapshot>,
+    pub rejoins: Vec<RejoinRecord>,
+    pub ended: bool,
+    /// A torn last line left aside.
+    pub torn: bool,
+    /// The bytes of whole lines.
+    whole: u64,
+}
+
+/// The journal being written.
+pub struct Journal {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl Journal {
+    /// Opens the journal in `out`: with `resume`, reads what it holds and appends to it;
+    /// without, starts it afresh.
+    pub fn open(
+        out: &Path,
+        node: &NodeConfig,
+        resume: bool,
+    ) -> Result<(Self, Option<Resumed>), NodeError> {
+        let path = path(out);
+        let err = |source| NodeError::Write {
+            path: path.clone(),
+            source,
+        };
+        std::fs::create_dir_all(out).map_err(err)?;
+        let head = Head {
+            run: node.run.to_string(),
+            seed: node.seed,
+        };
+        let resumed = if resume { read(&path, &head)? } else { None };
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(resumed.is_some())
+            .write(true)
+            .truncate(resumed.is_none())
+            .open(&path)
+            .map_err(err)?;
+        match &resumed {
+            None => {
+                let mut line =
+                    serde_json::to_vec(&head).map_err(|e| NodeError::Output(e.to_string()))?;
+                line.push(b'\n');
+                file.write_all(&line).map_err(err)?;
+            }
+            // What follows starts where the whole lines end.
+            Some(r) if r.torn => file.set_len(r.whole).map_err(err)?,
+            Some(_) => {}
+        }
+        Ok((Self { path, file }, resumed))
+    }
+
+    /// Appends `entries`, one line each, in one write.
+    pub fn append(&mut self, entries: &[Entry]) -> Result<(), NodeError> {
+        if entries.is_empty() {
+            return Ok(());
+        }
+        let mut bytes = Vec::new();
+        for entry in entries {
+            serde_json::to_writer(&mut bytes, entry)
+                .map_err(|e| NodeError::Output(e.to_string()))?;
+            bytes.push(b'\n');
+        }
+        self.file
+            .write_all(&bytes)
+            .map_err(|source| NodeError::Write {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    /// Removes the journal (the run's files are written).
+    pub fn remove(self) {
+        if let Err(e) = std::fs::remove_file(&self.path) {
+            tracing::warn!(path = %self.path.display(), error = %e, "could not remove the journal");
+        }
+    }
+}
+
+/// The journal at `path`, if there is one of this run (`head`); another run's is an error
+/// (its records must not be mixed with this one's).
+fn read(path: &Path, head: &Head) -> Result<Option<Resumed>, NodeError> {
+    let text = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => {
+            return Err(NodeError::Write {
+                path: path.to_owned(),
+                source,
+            })
+        }
+    };
+    let mut resumed = Resumed::default();
+    let mut at = 0;
+    let mut number = 0;
+    while at < text.len() {
+        number += 1;
+        let end = text[at..].iter().position(|&b| b == b'\n').map(|i| at + i);
+        let line = &text[at..end.unwrap_or(text.len())];
+        if number == 1 {
+            match serde_json::from_slice::<Head>(line) {
+                Ok(h) if &h == head && end.is_some() => {}
+                Ok(h) if &h != head => {
+                    return Err(NodeError::Output(format!(
+                        "{}: the journal of run {} seed {}, not of this run (move it away to start afresh)",
+                        path.display(),
+                        h.run,
+                        h.seed
+                    )))
+                }
+                // Killed before its first line was whole: nothing in it.
+                _ => return Ok(None),
+            }
+        } else {
+            match (serde_json::from_slice::<Entry>(line), end) {
+                (Ok(Entry::Record(r)), Some(_)) => resumed.records.push(r),
+                (Ok(Entry::Snapshot(s)), Some(_)) => resumed.snapshots.push(s),
+                (Ok(Entry::Rejoin(r)), Some(_)) => resumed.rejoins.push(r),
+                (Ok(Entry::End), Some(_)) => resumed.ended = true,
+                // The last line, cut short by the kill: left aside (and cut off).
+                (_, None) => {
+                    resumed.torn = true;
+                    break;
+                }
+                (Err(e), Some(_)) => {
+                    return Err(NodeError::Output(format!(
+                        "{} line {number}: {e}",
+                        path.display()
+                    )))
+                }
+            }
+        }
+        resumed.whole = end.map_or(at, |e| e + 1) as u64;
+        at = end.map_or(text.len(), |e| e + 1);
+    }
+    Ok(Some(resumed))
+}
+
+/// The journal's part of the recorder's loop: what was released since the last call
+/// (`written`: records and snapshots already in the journal) goes in.
+pub fn sync(
+    journal: &mut Journal,
+    recording: &crate::recording::Recording,
+    written: &mut (usize, usize),
+) -> Result<(), NodeError> {
+    let records = &recording.records()[written.0..];
+    let snapshots = &recording.snapshots()[written.1..];
+    let entries: Vec<Entry> = records
+        .iter()
+        .cloned()
+        .map(Entry::Record)
+        .chain(snapshots.iter().cloned().map(Entry::Snapshot))
+        .collect();
+    journal.append(&entries)?;
+    *written = (recording.records().len(), recording.snapshots().len());
+    Ok(())
+}
+
+/// The truths the world has out from scan `from` on (its answer to `truth?from=<scan>`),
+/// checked as the ones it publishes are; empty if no world answers within `wait`.
+pub async fn missed_truths(
+    session: &zenoh::Session,
+    node: &NodeConfig,
+    from: u64,
+    intake: &mut crate::net::Intake,
+    wait: std::time::Duration,
+) -> Result<Vec<auvnet_msgs::Envelope<auvnet_msgs::Truth>>, NodeError> {
+    use auvnet_msgs::Topic;
+    let selector = format!("{}?from={from}", Topic::Truth.key(&node.run));
+    let replies = session
+        .get(selector.as_str())
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(wait)
+        .await
+        .map_err(crate::net::zerr)?;
+    let mut truths = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else { continue };
+        let bytes = sample.payload().to_bytes();
+        if let Some(m) = intake.take::<auvnet_msgs::Truth>(&Topic::Truth, &bytes) {
+            truths.push(m);
+        }
+    }
+    Ok(truths)
+}
+
+/// How long a restarted recorder waits for the world's truths.
+const TRUTHS_WAIT: std::time::Duration = std::time::Duration::from_millis(1500);
+
+/// Where a recorder's journal stands.
+#[derive(Debug, Default)]
+pub struct Journaled {
+    /// Records and snapshots in the journal.
+    pub written: (usize, usize),
+    /// The end of the schedule was heard before a restart.
+    pub ended: bool,
+    /// Taken up from a journal, and the world's truths not had yet.
+    pub needs_truths: bool,
+}
+
+/// The recorder's start: its journal opened (afresh, or with `rejoin` taken up into
+/// `recording` and `rejoins`, and the truths it missed asked of the world).
+pub async fn take_up(
+    out: &Path,
+    node: &NodeConfig,
+    rejoin: bool,
+    session: &zenoh::Session,
+    recording: &mut crate::recording::Recording,
+    rejoins: &mut Vec<RejoinRecord>,
+    intake: &mut crate::net::Intake,
+) -> Result<(Journal, Journaled), NodeError> {
+    let (journal, resumed) = Journal::open(out, node, rejoin)?;
+    let Some(resumed) = resumed else {
+        if rejoin {
+            tracing::info!(path = %path(out).display(), "no journal: recording from the start");
+        }
+        return Ok((journal, Journaled::default()));
+    };
+    let mut journaled = Journaled {
+        written: (resumed.records.len(), resumed.snapshots.len()),
+        ended: resumed.ended,
+        needs_truths: true,
+    };
+    recording.resume(resumed.records, resumed.snapshots);
+    *rejoins = resumed.rejoins;
+    tracing::info!(
+        next = recording.next_scan(),
+        ended = resumed.ended,
+        torn = resumed.torn,
+        "resumed from the journal: rows of the scans it was down that nobody replays are left out"
+    );
+    fetch_truths(&mut journaled, session, node, recording, intake).await?;
+    Ok((journal, journaled))
+}
+
+/// Asks the world for the truths a restarted recorder missed, if it has none of them yet;
+/// again (the caller's turn) when the world's token is seen and before the finish, since a
+/// session just opened may not reach the world yet.
+pub async fn fetch_truths(
+    journaled: &mut Journaled,
+    session: &zenoh::Session,
+    node: &NodeConfig,
+    recording: &mut crate::recording::Recording,
+    intake: &mut crate::net::Intake,
+) -> Result<(), NodeError> {
+    if !journaled.needs_truths {
+        return Ok(());
+    }
+    let from = recording.next_scan();
+    let truths = missed_truths(session, node, from, intake, TRUTHS_WAIT).await?;
+    tracing::info!(from, truths = truths.len(), "the world's truths it missed");
+    journaled.needs_truths = truths.is_empty();
+    for m in truths {
+        let hits = m
+            .body
+            .target_contacts
+            .iter()
+            .map(|t| (t.auv, t.contact as usize));
+        recording.on_truth(
+            m.header.scan,
+            m.body.target.map(crate::convert::state_from_wire),
+            hits,
+        );
+    }
+    Ok(())
+}

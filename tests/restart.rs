@@ -1,0 +1,271 @@
+//! Multi-process tests of the source, the world and the channel SIGKILLed mid-run and
+//! started again with `--rejoin --checkpoint DIR`: in a perfect network the run completes
+//! and its records (scans.csv, contacts.csv, summary.json) equal the in-process run's, as
+//! an uninterrupted fleet's do (`fleet.rs`). And of the recorder killed and started again
+//! with `--rejoin`: the run completes, every scan has its record, the rows it has equal
+//! the in-process run's, and the rows of the scans it was down are the only ones missing.
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use auvnet_msgs::{decode, FilterSummary};
+use auvnet_science::agent::Mission;
+use auvnet_science::engine;
+use auvnet_science::planner::Strategy;
+use auvnet_science::records::{contacts_csv, scans_csv};
+use auvnet_science::scenario::Scenario;
+use common::*;
+
+const SCANS: u64 = 16;
+const KILL_AT: u64 = 5;
+
+fn bin(node: &str) -> &'static str {
+    match node {
+        "recorder" => env!("CARGO_BIN_EXE_auvnet-recorder"),
+        "source" => env!("CARGO_BIN_EXE_auvnet-source"),
+        "world" => env!("CARGO_BIN_EXE_auvnet-world"),
+        "channel" => env!("CARGO_BIN_EXE_auvnet-channel"),
+        other => panic!("{other}"),
+    }
+}
+
+/// Runs a 2-AUV fleet whose source, world and channel checkpoint, SIGKILLs `victim` once
+/// AUV 0 has fused scan `KILL_AT`, starts it again with `--rejoin`, and returns the
+/// scratch folder and the output folder once every node has exited cleanly.
+async fn kill_and_restart(victim: &str) -> (PathBuf, PathBuf) {
+    let strategy = Strategy::Cnet;
+    let run = format!("test-{strategy}");
+    let dir = scratch(&format!("restart-{victim}"));
+    let checkpoints = dir.join("checkpoints");
+    let sets = vec!["--set".to_owned(), format!("scans={SCANS}")];
+    let mut core = sets.clone();
+    core.extend(["--checkpoint".to_owned(), checkpoints.display().to_string()]);
+    let port = free_port();
+    let seed = format!("tcp/127.0.0.1:{port}");
+    let connect = vec![
+        "-l".to_owned(),
+        "tcp/127.0.0.1:0".to_owned(),
+        "-e".to_owned(),
+        seed.clone(),
+    ];
+    let out = dir.join("out");
+    let mut recorder = vec!["--out".to_owned(), out.display().to_string()];
+    recorder.extend(sets.clone());
+    // The seed every node connects to is not the victim's: it listens again elsewhere.
+    let hub = if victim == "recorder" {
+        "source"
+    } else {
+        "recorder"
+    };
+    let args = |node: &str| -> Vec<String> {
+        if node == "recorder" {
+            recorder.clone()
+        } else {
+            core.clone()
+        }
+    };
+    let zenoh = |node: &str| -> Vec<String> {
+        if node == hub {
+            vec!["-l".to_owned(), seed.clone()]
+        } else {
+            connect.clone()
+        }
+    };
+    let mut fleet = Fleet(Vec::new());
+    for node in ["recorder", "source", "world", "channel"] {
+        fleet.0.push(spawn(
+            node,
+            bin(node),
+            &args(node),
+            &zenoh(node),
+            strategy,
+            &run,
+            &dir,
+        ));
+    }
+    let session = test_session(&connect).await;
+    let fused = Arc::new(AtomicU64::new(0));
+    let sink = fused.clone();
+    let _sub = session
+        .declare_subscriber(format!("auvnet/{run}/auv/0/summary"))
+        .callback(move |sample| {
+            if let Ok(m) = decode::<FilterSummary>(&sample.payload().to_bytes()) {
+                sink.fetch_max(m.header.scan, Ordering::SeqCst);
+            }
+        })
+        .await
+        .unwrap();
+    wait_for_members(&session, &run, &["source", "world", "channel", "recorder"]).await;
+    for auv in [0, 1] {
+        spawn_auv_with(&mut fleet, auv, &connect, strategy, &dir, &sets);
+    }
+    let started = Instant::now();
+    while fused.load(Ordering::SeqCst) < KILL_AT {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "AUV 0 never fused scan {KILL_AT}; logs in {}",
+            dir.display()
+        );
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let at = fleet.0.iter().position(|(n, _)| n == victim).unwrap();
+    let (_, mut killed) = fleet.0.remove(at);
+    killed.kill().unwrap(); // SIGKILL
+    killed.wait().unwrap();
+    let down_at = fused.load(Ordering::SeqCst);
+    eprintln!("{victim} SIGKILLed with AUV 0 at scan {down_at} of {SCANS}");
+    std::fs::rename(
+        dir.join(format!("{victim}.log")),
+        dir.join(format!("{victim}-first.log")),
+    )
+    .unwrap();
+    let mut again = args(victim);
+    again.push("--rejoin".to_owned());
+    fleet.0.push(spawn(
+        victim,
+        bin(victim),
+        &again,
+        &connect,
+        strategy,
+        &run,
+        &dir,
+    ));
+    wait(fleet, strategy, &dir);
+    assert!(
+        down_at < SCANS,
+        "{victim} was killed after the last scan: the test would not tell"
+    );
+    let resumed = if victim == "recorder" {
+        "resumed from the journal"
+    } else {
+        "resumed from the checkpoint"
+    };
+    assert!(
+        log_of(&dir, victim).contains(resumed),
+        "{victim} did not resume:\n{}",
+        log_of(&dir, victim)
+    );
+    (dir, out)
+}
+
+/// The in-process run of the tests' scenario.
+fn in_process() -> engine::RunOutcome {
+    let mut sets: Vec<(String, String)> = SETS
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    sets.push(("scans".to_owned(), SCANS.to_string()));
+    let text = std::fs::read_to_string(scenario_path()).unwrap();
+    let scenario = Scenario::from_toml(&text, &sets).unwrap();
+    let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
+    engine::run(&scenario, mission, Strategy::Cnet, 3, |_| {}).unwrap()
+}
+
+/// The files of the run equal the in-process run's.
+fn assert_same_as_in_process(dir: &std::path::Path, out: &std::path::Path) {
+    let expected = in_process();
+    let read = |f: &str| read_text(out, f);
+    let logs = dir.display();
+    assert_eq!(
+        read("scans.csv"),
+        scans_csv(&expected.records),
+        "logs in {logs}"
+    );
+    assert_eq!(
+        read("contacts.csv"),
+        contacts_csv(&expected.records),
+        "logs in {logs}"
+    );
+    let summary = serde_json::to_string_pretty(&expected.summary).unwrap() + "\n";
+    assert_eq!(read("summary.json"), summary, "logs in {logs}");
+}
+
+async fn restart_test(victim: &str) {
+    let (dir, out) = kill_and_restart(victim).await;
+    assert_same_as_in_process(&dir, &out);
+    // Kept for a look on failure (the asserts above panic first); gone on success.
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_source_killed_mid_run_takes_up_its_checkpoint_and_the_records_are_unchanged() {
+    restart_test("source").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_world_killed_mid_run_takes_up_its_checkpoint_and_the_records_are_unchanged() {
+    restart_test("world").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_channel_killed_mid_run_takes_up_its_checkpoint_and_the_records_are_unchanged() {
+    restart_test("channel").await;
+}
+
+/// The recorder SIGKILLed mid-run and started again with `--rejoin`: it takes up its
+/// journal, gets the truths it missed from the world, and writes the run at the end. The
+/// rows of the scans it was down (the AUVs' summaries and contacts nobody keeps) are
+/// missing, and only those: every row it wrote is the in-process run's (with a row of the
+/// scan missing, the replica-divergence columns of the others differ, as they must).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorder_killed_mid_run_goes_on_from_its_journal_with_the_gap_noted() {
+    let (dir, out) = kill_and_restart("recorder").await;
+    let expected = in_process();
+    let logs = dir.display();
+    let rows = |csv: &str| -> std::collections::BTreeMap<(u64, u32), Vec<String>> {
+        csv.lines()
+            .skip(1)
+            .map(|l| {
+                let fields: Vec<String> = l.split(',').map(str::to_owned).collect();
+                (
+                    (fields[0].parse().unwrap(), fields[1].parse().unwrap()),
+                    fields,
+                )
+            })
+            .collect()
+    };
+    let want = rows(&scans_csv(&expected.records));
+    let got = rows(&read_text(&out, "scans.csv"));
+    let summary: serde_json::Value =
+        serde_json::from_str(&read_text(&out, "summary.json")).unwrap();
+    assert_eq!(summary["scans"], SCANS, "logs in {logs}");
+    let missing: u64 = summary["missing_rows"]
+        .as_object()
+        .map_or(0, |m| m.values().map(|v| v.as_u64().unwrap()).sum());
+    assert_eq!(
+        got.len() as u64 + missing,
+        want.len() as u64,
+        "logs in {logs}"
+    );
+    for (key, fields) in &got {
+        let whole = (0..2).all(|a| got.contains_key(&(key.0, a)));
+        let cut = if whole { fields.len() } else { 20 };
+        assert_eq!(
+            fields[..cut],
+            want[key][..cut],
+            "row {key:?}; logs in {logs}"
+        );
+    }
+    // The scans lacking rows are one stretch (the scans it was down), after the kill.
+    let lacking: Vec<u64> = (1..=SCANS)
+        .filter(|&s| (0..2).any(|a| !got.contains_key(&(s, a))))
+        .collect();
+    eprintln!("the recorder's gap: {missing} rows missing, scans {lacking:?}");
+    if let (Some(first), Some(last)) = (lacking.first(), lacking.last()) {
+        assert_eq!(
+            (last - first + 1) as usize,
+            lacking.len(),
+            "{lacking:?}; logs in {logs}"
+        );
+        assert!(*first >= KILL_AT, "{lacking:?}; logs in {logs}");
+    }
+    assert!(
+        !out.join("recorder.journal").exists(),
+        "the journal is removed once the run is written"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
