@@ -46,6 +46,9 @@ pub enum Route {
     },
 }
 
+/// (AUV, scan): a report's sender and scan, or a receiver and the scan it fuses at.
+pub type ReportId = (u32, u64);
+
 /// What a restarted channel takes up ([`Router::state`], [`Router::resumed`]): everything
 /// decided so far. The reports being collected for the next scan are not in it: each AUV
 /// sends its last report again when it sees the channel back.
@@ -55,7 +58,8 @@ pub struct RouterState {
     pub live: Vec<u32>,
     pub positions: Vec<Vec2>,
     pub next: u64,
-    pub due: Vec<((u32, u64), Vec<(u32, u64)>)>,
+    /// (receiver, scan to fuse at) and the (sender, scan) of the reports due there.
+    pub due: Vec<(ReportId, Vec<ReportId>)>,
     pub heard: Vec<(u64, Vec<u32>)>,
     pub cut_contacts: Vec<u64>,
 }
