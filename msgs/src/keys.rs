@@ -14,6 +14,7 @@
 //! auvnet/<run>/auv/<id>/snapshot         AUV -> recorder         Snapshot
 //! auvnet/<run>/auv/<id>/particles        AUV -> recorder         Particles
 //! auvnet/<run>/end                       source -> all           RunEnd
+//! auvnet/<run>/written                   recorder -> all         RunEnd (rows missing)
 //! auvnet/<run>/modem/<to>/<from>/report  bridge of <to> -> <to>  ContactReport
 //! auvnet/<run>/modem/<id>/stats          bridge of <id> -> rec.  ModemStats
 //! auvnet/<run>/auv/<id>/replica          AUV <id>'s queryable    Replica (reply)
@@ -72,6 +73,9 @@ pub enum Topic {
         auv: u32,
     },
     End,
+    /// The recorder has written the run: the others may leave (its token going away alone
+    /// may be a crash it is restarted from).
+    Written,
     Alive {
         node: NodeName,
     },
@@ -125,6 +129,7 @@ impl Topic {
             Topic::Snapshot { auv } => format!("auv/{auv}/snapshot"),
             Topic::Particles { auv } => format!("auv/{auv}/particles"),
             Topic::End => "end".to_owned(),
+            Topic::Written => "written".to_owned(),
             Topic::Alive { node } => format!("alive/{node}"),
             Topic::ModemReport { to, from } => format!("modem/{to}/{from}/report"),
             Topic::ModemStats { auv } => format!("modem/{auv}/stats"),
@@ -161,6 +166,7 @@ impl Topic {
             ["truth"] => Topic::Truth,
             ["link", "stats"] => Topic::LinkStats,
             ["end"] => Topic::End,
+            ["written"] => Topic::Written,
             ["auv", auv, what] => {
                 let auv = id(auv)?;
                 match *what {
@@ -214,7 +220,7 @@ impl Topic {
             Topic::Snapshot { .. } => Some(MsgKind::Snapshot),
             Topic::Particles { .. } => Some(MsgKind::Particles),
             Topic::LinkClosed { .. } => Some(MsgKind::LinkClosed),
-            Topic::End => Some(MsgKind::RunEnd),
+            Topic::End | Topic::Written => Some(MsgKind::RunEnd),
             Topic::Replica { .. } => Some(MsgKind::Replica),
             Topic::Rejoin { .. } => Some(MsgKind::Rejoin),
             Topic::Alive { .. } => None,
@@ -467,6 +473,7 @@ mod tests {
             Just(Topic::Truth),
             Just(Topic::LinkStats),
             Just(Topic::End),
+            Just(Topic::Written),
             id.prop_map(|to| Topic::LinkClosed { to }),
             id.prop_map(|auv| Topic::Snapshot { auv }),
             id.prop_map(|auv| Topic::Particles { auv }),
