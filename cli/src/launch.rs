@@ -22,8 +22,9 @@
 //! stderr and lists the restart in `launch.json`, and the recorder lists an AUV's rejoin in
 //! `summary.json` (its rows of the scans it was down are missing there). One that fails by
 //! itself [`MAX_RESTARTS_IN_WINDOW`] times within [`RESTART_WINDOW_S`] is left down (a
-//! core node left down then ends the launch). The recorder and the modem bridges are not
-//! restarted: one of them gone still ends the launch.
+//! core node left down then ends the launch). The recorder is restarted too: it takes up
+//! its journal (`OUT/recorder.journal`), and the rows of the scans it was down are missing.
+//! The modem bridges are not restarted: one gone still ends the launch.
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read};
