@@ -132,7 +132,10 @@ fn the_live_view_serves_the_scene_with_every_auv() {
         let deadline = Instant::now() + Duration::from_secs(90);
         let mut ws = connect(&format!("ws://{at}"), deadline).await;
         let mut subscribed = false;
-        let mut scene: Option<(Vec<String>, u64)> = None;
+        // The clock and the data travel on separate queues of the server, so a scan's Time
+        // may come before or after its scene: pair them by time.
+        let mut ids: Option<Vec<String>> = None;
+        let (mut scene_times, mut clocks) = (Vec::new(), Vec::new());
         loop {
             let remaining = deadline.saturating_duration_since(Instant::now());
             let message = tokio::time::timeout(remaining, ws.next())
@@ -170,24 +173,26 @@ fn the_live_view_serves_the_scene_with_every_auv() {
                     subscribed = true;
                 }
                 // Message data: opcode 1, subscription id (u32), log time (u64), payload.
-                Message::Binary(bytes)
-                    if bytes.first() == Some(&1) && bytes.len() > 13 && scene.is_none() =>
-                {
+                Message::Binary(bytes) if bytes.first() == Some(&1) && bytes.len() > 13 => {
                     assert_eq!(u32::from_le_bytes(bytes[1..5].try_into().unwrap()), 7);
                     let log_time = u64::from_le_bytes(bytes[5..13].try_into().unwrap());
                     let update = SceneUpdate::decode(&bytes[13..]).expect("a SceneUpdate");
-                    let ids = update.entities.iter().map(|e| e.id.clone()).collect();
-                    scene = Some((ids, log_time));
+                    ids.get_or_insert_with(|| {
+                        update.entities.iter().map(|e| e.id.clone()).collect()
+                    });
+                    scene_times.push(log_time);
                 }
-                // Time: opcode 2, the server's clock (u64 ns), sent after each scan's
-                // messages: the simulated time the scene was stamped with.
+                // Time: opcode 2, the server's clock (u64 ns), sent with each scan: the
+                // simulated time its messages are stamped with.
                 Message::Binary(bytes) if bytes.first() == Some(&2) && bytes.len() == 9 => {
-                    let clock = u64::from_le_bytes(bytes[1..9].try_into().unwrap());
-                    if let Some((ids, log_time)) = scene.take_if(|(_, t)| *t == clock) {
-                        break (ids, log_time);
-                    }
+                    clocks.push(u64::from_le_bytes(bytes[1..9].try_into().unwrap()));
                 }
                 _ => {}
+            }
+            if let (Some(found), Some(&clock)) =
+                (&ids, clocks.iter().find(|c| scene_times.contains(c)))
+            {
+                break (found.clone(), clock);
             }
         }
     });
