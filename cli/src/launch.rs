@@ -108,15 +108,16 @@ pub struct LaunchArgs {
     pub no_mcap: bool,
     /// Serve the run live to the Foxglove app over its WebSocket protocol while the fleet
     /// runs (the recorder serves it; with --realtime --warp X it is watchable).
-    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765", value_parser = parse_live_address)]
     pub live: Option<std::net::SocketAddr>,
     /// With --secure: serve --live anyway. The live view is plain WebSocket, neither
     /// encrypted nor access-controlled, so a secure launch refuses it without this flag.
     #[arg(long, requires = "live")]
     pub live_plaintext: bool,
-    /// An AUV, source, world or channel that dies mid-run is started again with
+    /// An AUV, source, world, channel or recorder that dies mid-run is started again with
     /// `--rejoin`: an AUV takes a peer's replica, or its own checkpoint, or the prior, and
-    /// goes on from the fleet's scan; the others take up their checkpoints.
+    /// goes on from the fleet's scan; the source, world and channel take up their
+    /// checkpoints, the recorder its journal.
     #[arg(long)]
     pub restart: bool,
     /// With --restart: where the nodes write their checkpoints (default: OUT/checkpoints).
@@ -153,8 +154,9 @@ pub struct NodeOutcome {
     /// The exit code; None if killed by a signal.
     pub exit_code: Option<i32>,
     pub success: bool,
-    /// Its peak resident memory, MB (`ru_maxrss` of wait4(2) when it was reaped); None if
-    /// the launcher did not reap it itself.
+    /// Its peak resident memory, MiB (`ru_maxrss` of wait4(2) when it was reaped; at least
+    /// the launcher's own resident memory when it forked the node); None if the launcher
+    /// did not reap it itself.
     pub peak_rss_mb: Option<f64>,
     /// The CPU time it used, user and system, seconds (the same wait4(2)).
     pub cpu_s: Option<f64>,
@@ -693,6 +695,19 @@ pub fn launch_fleet_observed(
 /// Whether `--restart` starts node `name` again when it dies mid-run: the AUVs, the
 /// source, world and channel (from their checkpoints) and the recorder (from its journal);
 /// not a modem bridge.
+/// `--live`'s address: an IP address and port, or a host name (`localhost:8765`) resolved
+/// to its first address.
+fn parse_live_address(text: &str) -> Result<std::net::SocketAddr, String> {
+    use std::net::ToSocketAddrs;
+    if let Ok(at) = text.parse() {
+        return Ok(at);
+    }
+    text.to_socket_addrs()
+        .map_err(|e| format!("{text}: {e} (give HOST:PORT, e.g. 127.0.0.1:8765)"))?
+        .next()
+        .ok_or_else(|| format!("{text}: the host has no address"))
+}
+
 fn restartable(name: &str) -> bool {
     name.starts_with("auv-") || matches!(name, "source" | "world" | "channel" | "recorder")
 }
@@ -1469,6 +1484,21 @@ fn loadavg_1m() -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn live_takes_an_address_or_a_host_name() {
+        assert_eq!(parse_live_address("127.0.0.1:0").unwrap().port(), 0);
+        assert_eq!(
+            parse_live_address("[::1]:8765").unwrap().to_string(),
+            "[::1]:8765"
+        );
+        assert!(parse_live_address("localhost:0")
+            .unwrap()
+            .ip()
+            .is_loopback());
+        let e = parse_live_address("localhost").unwrap_err();
+        assert!(e.contains("localhost") && e.contains("HOST:PORT"), "{e}");
+    }
 
     #[test]
     fn node_kinds_and_their_usage() {

@@ -74,7 +74,7 @@ pub async fn run(
         Router::new(link, start, config.scan_deadline * 2 / 5).carrying(mission.carrier.clone());
     let mut report = ChannelReport::default();
     let mut resumed: Vec<Route> = Vec::new();
-    if let Some(state) = resume.load::<ChannelState>(&config, "channel") {
+    if let Some(state) = resume.load::<ChannelState>(&config, "channel")? {
         router = router
             .resumed(state.router)
             .map_err(|e| NodeError::Output(format!("channel checkpoint: {e}")))?;

@@ -79,7 +79,11 @@ impl Journal {
             run: node.run.to_string(),
             seed: node.seed,
         };
-        let resumed = if resume { read(&path, &head)? } else { None };
+        let resumed = if resume {
+            read(&path, &head, node.scenario.scans)?
+        } else {
+            None
+        };
         let mut file = std::fs::OpenOptions::new()
             .create(true)
             .append(resumed.is_some())
@@ -130,7 +134,7 @@ impl Journal {
 
 /// The journal at `path`, if there is one of this run (`head`); another run's is an error
 /// (its records must not be mixed with this one's).
-fn read(path: &Path, head: &Head) -> Result<Option<Resumed>, NodeError> {
+fn read(path: &Path, head: &Head, scans: u64) -> Result<Option<Resumed>, NodeError> {
     let text = match std::fs::read(path) {
         Ok(bytes) => bytes,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
@@ -149,9 +153,11 @@ fn read(path: &Path, head: &Head) -> Result<Option<Resumed>, NodeError> {
         let end = text[at..].iter().position(|&b| b == b'\n').map(|i| at + i);
         let line = &text[at..end.unwrap_or(text.len())];
         if number == 1 {
-            match serde_json::from_slice::<Head>(line) {
-                Ok(h) if &h == head && end.is_some() => {}
-                Ok(h) if &h != head => {
+            match (serde_json::from_slice::<Head>(line), end) {
+                // Killed before its first line was whole: nothing in it.
+                (_, None) => return Ok(None),
+                (Ok(h), Some(_)) if &h == head => {}
+                (Ok(h), Some(_)) => {
                     return Err(NodeError::Output(format!(
                         "{}: the journal of run {} seed {}, not of this run (move it away to start afresh)",
                         path.display(),
@@ -159,12 +165,27 @@ fn read(path: &Path, head: &Head) -> Result<Option<Resumed>, NodeError> {
                         h.seed
                     )))
                 }
-                // Killed before its first line was whole: nothing in it.
-                _ => return Ok(None),
+                // A whole first line that is not a journal's head: not ours to wipe.
+                (Err(e), Some(_)) => {
+                    return Err(NodeError::Output(format!(
+                        "{} line 1: not the head of a recorder journal ({e}); move it away to record afresh",
+                        path.display()
+                    )))
+                }
             }
         } else {
             match (serde_json::from_slice::<Entry>(line), end) {
-                (Ok(Entry::Record(r)), Some(_)) => resumed.records.push(r),
+                (Ok(Entry::Record(r)), Some(_)) => {
+                    let last = resumed.records.last().map_or(0, |l| l.scan);
+                    if r.scan == 0 || r.scan > scans || r.scan < last {
+                        return Err(NodeError::Output(format!(
+                            "{} line {number}: a record of scan {} (after scan {last}) in a run of {scans} scans",
+                            path.display(),
+                            r.scan
+                        )));
+                    }
+                    resumed.records.push(r)
+                }
                 (Ok(Entry::Snapshot(s)), Some(_)) => resumed.snapshots.push(s),
                 (Ok(Entry::Rejoin(r)), Some(_)) => resumed.rejoins.push(r),
                 (Ok(Entry::End), Some(_)) => resumed.ended = true,
@@ -315,4 +336,50 @@ pub async fn fetch_truths(
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn head() -> Head {
+        Head {
+            run: "r".into(),
+            seed: 3,
+        }
+    }
+
+    fn journal(name: &str, text: &str) -> PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("auvnet-journal-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("recorder.journal");
+        std::fs::write(&file, text).unwrap();
+        file
+    }
+
+    #[test]
+    fn a_whole_first_line_that_is_no_head_is_refused_naming_line_1() {
+        let file = journal("garbage", "garbage\n");
+        let e = read(&file, &head(), 10).unwrap_err().to_string();
+        assert!(
+            e.contains("line 1") && e.contains("recorder.journal"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(file.parent().unwrap());
+    }
+
+    #[test]
+    fn a_torn_first_line_is_an_empty_journal_and_another_runs_is_refused() {
+        let torn = journal("torn", "{\"run\":\"r\",\"se");
+        assert!(read(&torn, &head(), 10).unwrap().is_none());
+        let other = journal("other", "{\"run\":\"q\",\"seed\":3}\n");
+        let e = read(&other, &head(), 10).unwrap_err().to_string();
+        assert!(e.contains("run q seed 3"), "{e}");
+        let ours = journal("ours", "{\"run\":\"r\",\"seed\":3}\n");
+        assert!(read(&ours, &head(), 10).unwrap().is_some());
+        for f in [torn, other, ours] {
+            let _ = std::fs::remove_dir_all(f.parent().unwrap());
+        }
+    }
 }

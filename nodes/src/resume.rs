@@ -90,34 +90,44 @@ impl Resume {
     }
 
     /// Node `node`'s state to take up: its checkpoint, on a `--rejoin`, if there is one of
-    /// this run. A file that cannot be read or is another run's is logged and left aside.
-    pub fn load<T: DeserializeOwned>(&self, config: &NodeConfig, node: &str) -> Option<T> {
-        let dir = self.checkpoint.as_ref().filter(|_| self.rejoin)?;
+    /// this run. A file that cannot be read, does not decode or is another run's or node's
+    /// is an error naming it.
+    pub fn load<T: DeserializeOwned>(
+        &self,
+        config: &NodeConfig,
+        node: &str,
+    ) -> Result<Option<T>, NodeError> {
+        let Some(dir) = self.checkpoint.as_ref().filter(|_| self.rejoin) else {
+            return Ok(None);
+        };
         let path = path(dir, node);
+        // A missing file is a node that died before its first publication (it writes the
+        // checkpoint first): it has nothing to take up. A file that is there but cannot be
+        // used is refused: starting afresh mid-run would republish scans the fleet has
+        // left, and the run would go on with wrong records and a clean exit.
+        let refuse = |why: String| {
+            NodeError::Output(format!(
+                "{node} checkpoint {}: {why} (remove it to start this node afresh)",
+                path.display()
+            ))
+        };
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                tracing::info!(path = %path.display(), "no checkpoint: starting from the beginning");
-                return None;
+                tracing::warn!(path = %path.display(), "no checkpoint: starting from the beginning");
+                return Ok(None);
             }
-            Err(e) => {
-                tracing::warn!(path = %path.display(), error = %e, "checkpoint unreadable: left aside");
-                return None;
-            }
+            Err(e) => return Err(refuse(format!("unreadable: {e}"))),
         };
         match serde_json::from_slice::<Tagged<T>>(&bytes) {
             Ok(f) if f.run == config.run.as_str() && f.seed == config.seed && f.node == node => {
-                Some(f.state)
+                Ok(Some(f.state))
             }
-            Ok(f) => {
-                tracing::warn!(path = %path.display(), run = f.run, seed = f.seed, node = f.node,
-                    "a checkpoint of another run or node: left aside");
-                None
-            }
-            Err(e) => {
-                tracing::warn!(path = %path.display(), error = %e, "checkpoint undecodable: left aside");
-                None
-            }
+            Ok(f) => Err(refuse(format!(
+                "written by {} of run {} seed {}, not {node} of run {} seed {}",
+                f.node, f.run, f.seed, config.run, config.seed
+            ))),
+            Err(e) => Err(refuse(format!("undecodable: {e}"))),
         }
     }
 }

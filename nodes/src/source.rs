@@ -72,7 +72,7 @@ pub async fn run(
         source: position_to_wire(config.scenario.source_position()),
     };
     let mut report = SourceReport::default();
-    if let Some(state) = resume.load::<ScheduleState>(&config, "source") {
+    if let Some(state) = resume.load::<ScheduleState>(&config, "source")? {
         schedule = schedule
             .resumed(state, Instant::now())
             .map_err(|e| NodeError::Output(format!("source checkpoint: {e}")))?;

@@ -85,7 +85,7 @@ pub async fn run(
     // What a restarted world publishes first: its checkpoint's pending tasks, then those
     // of the pings it missed.
     let mut resumed: Vec<WorldTask> = Vec::new();
-    if let Some(state) = resume.load::<WorldState>(&config, "world") {
+    if let Some(state) = resume.load::<WorldState>(&config, "world")? {
         sensing = sensing
             .resumed(state.sensing)
             .map_err(|e| NodeError::Output(format!("world checkpoint: {e}")))?;
