@@ -57,10 +57,51 @@ fn run_and_launch_record_the_same_messages_and_the_python_reader_checks_them() {
     );
     // Every AUV row of scans.csv had its position checked in the scene.
     assert_eq!(a["scene_auv_positions"], rows(&ran) as u64);
+    assert_same_link_counts(&a, &b, scans);
     // The same scene, byte for byte, at every scan: the records are the same.
     assert_eq!(
         std::fs::read(ran.join("scans.csv")).unwrap(),
         std::fs::read(launched.join("scans.csv")).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// One `/link_counts` message per scan in both recordings, the same bytes.
+fn assert_same_link_counts(a: &Value, b: &Value, scans: u64) {
+    assert_eq!(
+        a["link_counts"], scans,
+        "one /link_counts message per scan from run"
+    );
+    assert_eq!(
+        a["link_counts_digest"], b["link_counts_digest"],
+        "the link counters differ"
+    );
+}
+
+/// Lossy links (30% drops; as tests/launch.rs's lossy run): the launch's channel counts
+/// the same drops at the same scans as the engine, so `/link_counts` is the same.
+#[test]
+fn under_loss_run_and_launch_record_the_same_link_counters() {
+    let dir = scratch("foxglove-lossy");
+    let (ran, launched) = (dir.join("run"), dir.join("launch"));
+    let scans = 6;
+    let args = ["--auvs", "3", "--set", "link.drop_percentage=30"];
+    run(&ran, scans, &args);
+    launch(&launched, scans, &args);
+    let (a, b) = (read_mcap(&ran), read_mcap(&launched));
+    assert_same_link_counts(&a, &b, scans);
+    assert_eq!(a["counts"], b["counts"], "message counts per scan differ");
+    // Some reports were dropped by the loss, every one counted by the end.
+    let total = &a["link_counts_last_total"];
+    assert!(total["dropped"].as_u64().unwrap() > 0, "{total}");
+    assert_eq!(
+        total["sent"],
+        total["delivered"].as_u64().unwrap() + total["blocked"].as_u64().unwrap()
+    );
+    let links = std::fs::read_to_string(ran.join("links.csv")).unwrap();
+    assert_eq!(
+        links,
+        std::fs::read_to_string(launched.join("links.csv")).unwrap()
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -33,7 +33,7 @@ except ImportError as e:
 
 
 class JsonDecoderFactory(McapDecoderFactory):
-    """The JSON channels (/presence, /declaration, /links) decode as JSON."""
+    """The JSON channels (/presence, /declaration, /links, /link_counts) decode as JSON."""
 
     def decoder_for(self, message_encoding, schema):
         return json.loads if message_encoding == "json" else None
@@ -42,6 +42,24 @@ class JsonDecoderFactory(McapDecoderFactory):
 def fail(message):
     print(f"read_mcap.py: {message}", file=sys.stderr)
     sys.exit(1)
+
+
+def check_link_counts(body, scan, previous):
+    """One /link_counts message: its scan, each link's sent = delivered + blocked, the total
+    the sum of the links, and no counter smaller than at the scan before (cumulative)."""
+    if body["scan"] != scan:
+        fail(f"/link_counts says scan {body['scan']} at the time of scan {scan}")
+    names = ("sent", "delivered", "blocked", "dropped")
+    total = {n: 0 for n in names}
+    for link, c in body["links"].items():
+        if c["sent"] != c["delivered"] + c["blocked"] or c["dropped"] > c["blocked"]:
+            fail(f"/link_counts link {link} at scan {scan}: {c}")
+        for n in names:
+            total[n] += c[n]
+            if c[n] < previous.get(link, {}).get(n, 0):
+                fail(f"/link_counts link {link} {n} went down at scan {scan}: {c}")
+    if body["total"] != total:
+        fail(f"/link_counts total at scan {scan}: {body['total']}, links sum to {total}")
 
 
 def main(run_dir):
@@ -73,6 +91,7 @@ def main(run_dir):
         "/presence": "auvnet.Presence",
         "/declaration": "auvnet.Declaration",
         "/links": "auvnet.Links",
+        "/link_counts": "auvnet.LinkCounts",
     }
 
     with open(run_dir / "run.mcap", "rb") as f:
@@ -89,8 +108,8 @@ def main(run_dir):
         expected = {t: (n, "protobuf", "protobuf") for t, n in protobuf.items()}
         expected.update({t: (n, "jsonschema", "json") for t, n in json_channels.items()})
         # Channels are written when first logged: /auv{i}/plan only for planning
-        # strategies, /links only with link counts, /log only with events.
-        optional = {t for t in expected if t.endswith("/plan")} | {"/links", "/log"}
+        # strategies, /links and /link_counts only with link counts, /log only with events.
+        optional = {t for t in expected if t.endswith("/plan")} | {"/links", "/link_counts", "/log"}
         for topic, want in expected.items():
             got = channels.get(topic)
             if got is None and topic not in optional:
@@ -108,6 +127,10 @@ def main(run_dir):
         bytes_per_scan = defaultdict(int)
         # The particle messages' bytes per replica, for comparing two runs' clouds.
         particle_digests = defaultdict(hashlib.sha256)
+        link_counts_digest = hashlib.sha256()
+        # The previous scan's /link_counts links, to check that the counters only grow.
+        previous_links = {}
+        last_link_total = None
         for schema, channel, message, decoded in reader.iter_decoded_messages():
             scan = round(message.log_time / period_ns)
             if abs(message.log_time - scan * period_ns) > 1e3:
@@ -136,6 +159,11 @@ def main(run_dir):
                 auv = int(channel.topic.split("/")[1][3:])
                 clouds[(scan, auv)] = (len(weights), sum(weights))
                 particle_digests[channel.topic].update(message.data)
+            if channel.topic == "/link_counts":
+                link_counts_digest.update(message.data)
+                check_link_counts(decoded, scan, previous_links)
+                previous_links = decoded["links"]
+                last_link_total = decoded["total"]
             if channel.topic == "/presence":
                 body = decoded
                 if body["scan"] != scan:
@@ -172,6 +200,11 @@ def main(run_dir):
         want = 1 if scan in snapshot_scans and 0 in auvs else 0
         if counts["/auv0/pd_map"][scan] != want:
             fail(f"/auv0/pd_map: {counts['/auv0/pd_map'][scan]} at scan {scan}, expected {want}")
+    # The link counters: one message at every scan, when there are any.
+    if "/link_counts" in channels:
+        for scan in rows:
+            if counts["/link_counts"][scan] != 1:
+                fail(f"/link_counts: {counts['/link_counts'][scan]} messages at scan {scan}, expected 1")
     stray = {s for c in counts.values() for s in c} - set(rows)
     if stray:
         fail(f"messages at scans {sorted(stray)} that scans.csv lacks")
@@ -184,6 +217,9 @@ def main(run_dir):
                 "scene_auv_positions": len(scene_positions),
                 "clouds": len(clouds),
                 "particle_digests": {t: d.hexdigest() for t, d in sorted(particle_digests.items())},
+                "link_counts": sum(counts["/link_counts"].values()),
+                "link_counts_digest": link_counts_digest.hexdigest(),
+                "link_counts_last_total": last_link_total,
                 "mean_bytes_per_scan": sum(bytes_per_scan.values()) / max(1, len(bytes_per_scan)),
             },
             sort_keys=True,

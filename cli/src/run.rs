@@ -116,6 +116,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
         },
     )?;
     progress.finish_and_clear();
+    let scan_links: Vec<_> = outcome
+        .scan_links
+        .iter()
+        .map(|(scan, links)| auvnet_report::view::ScanLinks {
+            scan: *scan,
+            links: links.clone(),
+        })
+        .collect();
 
     auvnet_report::write_run(
         &args.out,
@@ -129,6 +137,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             mission: Some(&mission),
             summary: &outcome.summary,
             links_csv: Some(&links_csv(&scenario, &outcome)),
+            scan_links: &scan_links,
             mcap: !args.no_mcap,
         },
     )?;

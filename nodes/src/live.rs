@@ -103,6 +103,11 @@ impl LiveView {
         });
     }
 
+    /// The links' cumulative counters after a scan, as the file logs them.
+    pub fn link_counts(&mut self, counts: &auvnet_report::view::ScanLinks) {
+        self.live.view().link_counts(counts);
+    }
+
     /// The end of the run: the link counters (`links.csv`) and the rows left out, at the
     /// last scan served, as in the file; only the first call does anything.
     pub fn finish(&mut self, recording: &Recording, links_csv: Option<&str>) {

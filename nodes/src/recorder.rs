@@ -11,6 +11,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
+use auvnet_report::view::ScanLinks;
 use auvnet_report::{write_run, RunFiles};
 use auvnet_science::engine::summarize;
 use auvnet_science::link::{links_csv, links_csv_with_cut, Encoding};
@@ -106,6 +107,8 @@ pub async fn run(
     let mut end_due: Option<Instant> = None;
     // The channel's latest cumulative link counts, with the last scan they include.
     let mut links: Option<(u64, wire::LinkStats)> = None;
+    // Every scan's counts, for the recording's per-scan link counters.
+    let mut scan_links: BTreeMap<u64, wire::LinkStats> = BTreeMap::new();
     let mut ended = false;
     let scans = node.scenario.scans;
     let fleet = node.fleet().len() as u32;
@@ -185,8 +188,14 @@ pub async fn run(
                             let scan = m.header.scan;
                             if scan > scans {
                                 intake.refuse(Reason::OutOfWindow);
-                            } else if links.as_ref().is_none_or(|(latest, _)| scan >= *latest) {
-                                links = Some((scan, m.body));
+                            } else {
+                                let first = keep_scan_links(&mut scan_links, scan, &m.body);
+                                if let (Some(live), Some(counts)) = (&mut live, first) {
+                                    live.link_counts(&counts);
+                                }
+                                if links.as_ref().is_none_or(|(latest, _)| scan >= *latest) {
+                                    links = Some((scan, m.body));
+                                }
                             }
                         }
                     }
@@ -321,7 +330,15 @@ pub async fn run(
         if let Some(live) = &mut live {
             live.finish(&recording, Some(&csv));
         }
-        write_outputs(&config, &recording, &csv, &report.rejoins, mission.as_ref())?;
+        let scan_links = scan_links_of(&scan_links);
+        write_outputs(
+            &config,
+            &recording,
+            &csv,
+            &scan_links,
+            &report.rejoins,
+            mission.as_ref(),
+        )?;
         if node.modem {
             // The faults of each bridge's line to its modem (not of the acoustic links,
             // which links.csv counts): checksums, garbage, overlong lines, resends.
@@ -368,6 +385,33 @@ impl RecorderConfig {
     }
 }
 
+/// Keeps the channel's cumulative counts stamped `scan` (the scan it last decided), the
+/// first that came for that scan (a resent one holds the same counts); that first, for
+/// the live view, or none.
+fn keep_scan_links(
+    kept: &mut BTreeMap<u64, wire::LinkStats>,
+    scan: u64,
+    stats: &wire::LinkStats,
+) -> Option<ScanLinks> {
+    match kept.entry(scan) {
+        std::collections::btree_map::Entry::Occupied(_) => None,
+        std::collections::btree_map::Entry::Vacant(e) => Some(ScanLinks {
+            scan,
+            links: link_stats_from_wire(e.insert(stats.clone())),
+        }),
+    }
+}
+
+/// The kept counts as the recording's per-scan link counters, in scan order.
+fn scan_links_of(kept: &BTreeMap<u64, wire::LinkStats>) -> Vec<ScanLinks> {
+    kept.iter()
+        .map(|(&scan, stats)| ScanLinks {
+            scan,
+            links: link_stats_from_wire(stats),
+        })
+        .collect()
+}
+
 /// The run's mission for the recording's P_D map, built at the first call; a scenario
 /// whose model does not build leaves the map out (logged), not the recording.
 fn view_mission(
@@ -391,6 +435,7 @@ fn write_outputs(
     config: &RecorderConfig,
     recording: &Recording,
     links_csv: &str,
+    scan_links: &[ScanLinks],
     rejoins: &[auvnet_science::engine::RejoinRecord],
     mission: Option<&std::sync::Arc<auvnet_science::agent::Mission>>,
 ) -> Result<(), NodeError> {
@@ -417,6 +462,7 @@ fn write_outputs(
             mission,
             summary: &summary,
             links_csv: Some(links_csv),
+            scan_links,
             mcap: config.mcap,
         },
     )?;

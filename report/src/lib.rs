@@ -52,6 +52,8 @@ pub struct RunFiles<'a> {
     pub summary: &'a RunSummary,
     /// `links.csv`, when the run had a link model to count.
     pub links_csv: Option<&'a str>,
+    /// Every link's cumulative counts after each scan (`/link_counts`); empty: none.
+    pub scan_links: &'a [view::ScanLinks],
     /// Whether to write `run.mcap` (`--no-mcap` turns it off).
     pub mcap: bool,
 }
@@ -178,6 +180,7 @@ pub fn write_run_mcap(path: &Path, run: &RunFiles) -> Result<()> {
                 by: run.summary.declared_by,
             },
             links_csv: run.links_csv,
+            scan_links: run.scan_links,
             logs: &logs,
         },
     )

@@ -22,16 +22,20 @@
 //!   port and starboard, red from the target and grey for clutter;
 //! - `/presence`, `/declaration` (JSON): per scan, each replica's q_k, and whether and by
 //!   whom the target is declared; `/links` (JSON): the link counters at the end of the run;
+//! - `/link_counts` (JSON): per scan, the links' cumulative counters (sent, delivered,
+//!   blocked for any reason, of which dropped by the link model's loss) in total and per directed link `"{from}-{to}"`, numbers a Plot panel draws;
 //! - `/auv0/pd_map` (`Grid`, field pd): AUV 0's P_D map at the snapshot scans;
 //! - `/log` (`Log`): the run's events (the declaration, rejoins, rows left out); the nodes' own
 //!   log lines stay in `DIR/logs/` (they carry wall-clock times).
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
 use auvnet_science::agent::Mission;
 use auvnet_science::detection::DetectionModel;
 use auvnet_science::engine::{Cloud, ScanRecord, Snapshot};
+use auvnet_science::link::{BlockReason, LinkCounts};
 use auvnet_science::planner::Pose as AuvPose;
 use auvnet_science::scenario::Scenario;
 use auvnet_science::sensor::{Contact, Side};
@@ -123,6 +127,7 @@ pub struct View {
     presence: Arc<RawChannel>,
     declaration: Arc<RawChannel>,
     links: Arc<RawChannel>,
+    link_counts: Arc<RawChannel>,
     pd_map: Channel<Grid>,
     log: Channel<Log>,
     track_so_far: Vec<Vec<Pose>>,
@@ -213,6 +218,25 @@ impl View {
                 }),
             ),
         )?;
+        let counters = || {
+            json!({"type": "object", "properties": number_properties(
+                ["sent", "delivered", "blocked", "dropped"].into_iter().map(String::from))})
+        };
+        let link_counts = json_channel(
+            ctx,
+            "/link_counts",
+            json_schema(
+                "auvnet.LinkCounts",
+                json!({
+                    "type": "object",
+                    "properties": {
+                        "scan": {"type": "integer"},
+                        "total": counters(),
+                        "links": {"type": "object", "additionalProperties": counters()},
+                    },
+                }),
+            ),
+        )?;
         Ok(Self {
             scenario: scenario.clone(),
             mission,
@@ -234,6 +258,7 @@ impl View {
             presence,
             declaration,
             links,
+            link_counts,
             pd_map: ctx.channel_builder("/auv0/pd_map").build(),
             log: ctx.channel_builder("/log").build(),
             track_so_far: vec![Vec::new(); fleet],
@@ -362,6 +387,37 @@ impl View {
             .collect();
         let message = json!({"scan": scan, "links": rows});
         self.links.log_with_meta(
+            message.to_string().as_bytes(),
+            foxglove::PartialMetadata::with_log_time(t),
+        );
+    }
+
+    /// Logs every link's cumulative counters after `counts.scan`, at that scan's time.
+    pub fn link_counts(&self, counts: &ScanLinks) {
+        let t = self.scan_time_ns(counts.scan);
+        let counters = |c: &LinkCounts| {
+            json!({
+                "sent": c.sent,
+                "delivered": c.delivered,
+                "blocked": c.blocked_total(),
+                "dropped": c.blocked(BlockReason::Dropped),
+            })
+        };
+        let mut total = LinkCounts::default();
+        let links: serde_json::Map<String, Value> = counts
+            .links
+            .iter()
+            .map(|(&(from, to), c)| {
+                total.sent += c.sent;
+                total.delivered += c.delivered;
+                for (sum, n) in total.blocked.iter_mut().zip(c.blocked) {
+                    *sum += n;
+                }
+                (format!("{from}-{to}"), counters(c))
+            })
+            .collect();
+        let message = json!({"scan": counts.scan, "total": counters(&total), "links": links});
+        self.link_counts.log_with_meta(
             message.to_string().as_bytes(),
             foxglove::PartialMetadata::with_log_time(t),
         );
@@ -617,7 +673,16 @@ impl View {
 pub struct Extras<'a> {
     pub declared: Declared,
     pub links_csv: Option<&'a str>,
+    /// Every link's cumulative counts after each scan, logged with that scan's record.
+    pub scan_links: &'a [ScanLinks],
     pub logs: &'a [LogLine],
+}
+
+/// Every directed link's cumulative counts after one scan (`/link_counts`).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ScanLinks {
+    pub scan: u64,
+    pub links: BTreeMap<(u32, u32), LinkCounts>,
 }
 
 /// Logs a whole run's records on `view`, in scan order, with its logs at their times.
@@ -646,6 +711,10 @@ pub fn replay(
         let mut of_clouds = clouds_of.remove(&record.scan).unwrap_or_default();
         of_clouds.sort_by_key(|c| c.auv);
         view.scan(record, &of_scan, &of_clouds, extras.declared);
+        // A scan the channel's counts never came for (a lost message) has none.
+        for counts in extras.scan_links.iter().filter(|c| c.scan == record.scan) {
+            view.link_counts(counts);
+        }
     }
     for line in logs {
         view.log_line(line);

@@ -142,6 +142,9 @@ pub struct RunOutcome {
     /// Per AUV, contacts its reports lost because the link's frame held no more
     /// (`link.encoding = "compact"`).
     pub cut_contacts: Vec<u64>,
+    /// Every directed link's cumulative counts after each scan, in scan order (the
+    /// recording's per-scan link counters).
+    pub scan_links: Vec<(u64, BTreeMap<(u32, u32), LinkCounts>)>,
 }
 
 impl ScanRecord {
@@ -198,6 +201,7 @@ pub fn run_observed(
     // Per receiver: the scan at which a peer's report is handed over -> the reports.
     let mut in_flight: Vec<BTreeMap<u64, Vec<ContactReport>>> = vec![BTreeMap::new(); fleet];
     let mut records = Vec::with_capacity(scenario.scans as usize);
+    let mut scan_links = Vec::with_capacity(scenario.scans as usize);
     let mut snapshots = Vec::new();
     for scan in 1..=scenario.scans {
         let drawn: Vec<_> = agents
@@ -240,6 +244,7 @@ pub fn run_observed(
                     .extend(sent);
             }
         }
+        scan_links.push((scan, link.counts().clone()));
         let truth = world.truth(scan);
         let auvs: Vec<AuvScanRecord> = agents
             .iter_mut()
@@ -283,6 +288,7 @@ pub fn run_observed(
         summary,
         links: link.counts().clone(),
         cut_contacts,
+        scan_links,
     })
 }
 
