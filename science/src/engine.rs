@@ -131,6 +131,9 @@ pub struct RunSummary {
     pub replica_position_divergence_median_m: Option<f64>,
 }
 
+/// Every directed link's counts, by (from, to).
+pub type LinkTally = BTreeMap<(u32, u32), LinkCounts>;
+
 /// The records and summary of a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunOutcome {
@@ -144,7 +147,7 @@ pub struct RunOutcome {
     pub cut_contacts: Vec<u64>,
     /// Every directed link's cumulative counts after each scan, in scan order (the
     /// recording's per-scan link counters).
-    pub scan_links: Vec<(u64, BTreeMap<(u32, u32), LinkCounts>)>,
+    pub scan_links: Vec<(u64, LinkTally)>,
 }
 
 impl ScanRecord {
