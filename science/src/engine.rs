@@ -131,6 +131,9 @@ pub struct RunSummary {
     pub replica_position_divergence_median_m: Option<f64>,
 }
 
+/// Every directed link's counts, by (from, to).
+pub type LinkTally = BTreeMap<(u32, u32), LinkCounts>;
+
 /// The records and summary of a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunOutcome {
@@ -142,6 +145,9 @@ pub struct RunOutcome {
     /// Per AUV, contacts its reports lost because the link's frame held no more
     /// (`link.encoding = "compact"`).
     pub cut_contacts: Vec<u64>,
+    /// Every directed link's cumulative counts after each scan, in scan order (the
+    /// recording's per-scan link counters).
+    pub scan_links: Vec<(u64, LinkTally)>,
 }
 
 impl ScanRecord {
@@ -198,6 +204,7 @@ pub fn run_observed(
     // Per receiver: the scan at which a peer's report is handed over -> the reports.
     let mut in_flight: Vec<BTreeMap<u64, Vec<ContactReport>>> = vec![BTreeMap::new(); fleet];
     let mut records = Vec::with_capacity(scenario.scans as usize);
+    let mut scan_links = Vec::with_capacity(scenario.scans as usize);
     let mut snapshots = Vec::new();
     for scan in 1..=scenario.scans {
         let drawn: Vec<_> = agents
@@ -240,6 +247,7 @@ pub fn run_observed(
                     .extend(sent);
             }
         }
+        scan_links.push((scan, link.counts().clone()));
         let truth = world.truth(scan);
         let auvs: Vec<AuvScanRecord> = agents
             .iter_mut()
@@ -283,6 +291,7 @@ pub fn run_observed(
         summary,
         links: link.counts().clone(),
         cut_contacts,
+        scan_links,
     })
 }
 
