@@ -192,10 +192,20 @@ fn a_killed_auv_leaves_the_run_written_without_it_and_the_launch_failing() {
     let scans = 30;
     let run_id = format!("kill-{}", std::process::id());
     let out = dir.join("out");
+    // Paced (60 s scans at warp 600: a scan every 100 ms) so that the kill lands mid-run:
+    // unpaced, a fast build can finish all 30 scans before it (the test failed so).
     let child = spawn_launch(
         &out,
         scans,
-        &["--run", &run_id, "--scan-deadline-ms", "2000"],
+        &[
+            "--run",
+            &run_id,
+            "--scan-deadline-ms",
+            "2000",
+            "--realtime",
+            "--warp",
+            "600",
+        ],
     );
     wait_for(&out, "auv-1", "every node is up");
     std::thread::sleep(Duration::from_millis(100));
