@@ -412,13 +412,15 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_scan_waits_for_every_piece_and_stale_or_foreign_pieces_are_dropped() {
-        let pose = Pose {
+    fn some_pose() -> Pose {
+        Pose {
             position: auvnet_science::Vec2::new(1.0, 2.0),
             heading_rad: 0.5,
-        };
-        let estimate = |scan| ScanEstimate {
+        }
+    }
+
+    fn estimate(scan: u64) -> ScanEstimate {
+        ScanEstimate {
             scan,
             presence: 0.5,
             predicted_presence: 0.5,
@@ -427,7 +429,12 @@ mod tests {
             effective_sample_size: 1.0,
             log_likelihood_ratio: 0.0,
             mass_outside_area: 0.0,
-        };
+        }
+    }
+
+    #[test]
+    fn a_scan_waits_for_every_piece_and_stale_or_foreign_pieces_are_dropped() {
+        let pose = some_pose();
         let mut rec = Recording::new(2, [0], true, &[]);
         rec.on_truth(1, None, []);
         rec.on_nav(0, 0, pose);
@@ -452,20 +459,7 @@ mod tests {
     /// cloud at a snapshot scan, or when none is awaited, is refused.
     #[test]
     fn clouds_are_awaited_off_the_snapshot_scans_and_refused_elsewhere() {
-        let pose = Pose {
-            position: auvnet_science::Vec2::new(1.0, 2.0),
-            heading_rad: 0.5,
-        };
-        let estimate = |scan| ScanEstimate {
-            scan,
-            presence: 0.5,
-            predicted_presence: 0.5,
-            mean: State::zeros(),
-            covariance: nalgebra::Matrix4::zeros(),
-            effective_sample_size: 1.0,
-            log_likelihood_ratio: 0.0,
-            mass_outside_area: 0.0,
-        };
+        let pose = some_pose();
         let points = vec![(auvnet_science::Vec2::new(3.0, 4.0), 1.0)];
         let mut rec = Recording::new(2, [0], false, &[2]).with_clouds(true);
         for scan in 1..=2 {
