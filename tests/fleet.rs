@@ -64,6 +64,7 @@ fn a_fleet_of_processes_writes_the_same_files_as_the_in_process_run() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn nodes_fed_garbage_keep_running_and_count_it() {
     use auvnet_msgs::{encode, Envelope, Header, NodeName, Ping, Position, RunId, Topic};
+    use zenoh::qos::CongestionControl;
 
     let strategy = Strategy::Cmnet;
     let dir = std::env::temp_dir().join(format!("auvnet-nodes-garbage-{}", std::process::id()));
@@ -145,14 +146,25 @@ async fn nodes_fed_garbage_keep_running_and_count_it() {
         Topic::LinkStats,
         Topic::Snapshot { auv: 0 },
     ];
+    // Every piece is counted by the test, so none may be lost on the way. A put is droppable
+    // by default (`CongestionControl::Drop`): it is dropped when the link's queue (two 64 KiB
+    // batches) has no room within 1 ms, and every droppable put after it is dropped until
+    // the queue drains. The oversized piece takes 9 batches, so on a loaded machine the
+    // puts right after it could go nowhere (CI once counted 39 of 42 at the recorder: the
+    // 3 after one key's oversized piece). Block waits for room instead.
     for topic in &topics {
         for bytes in &garbage {
-            session.put(topic.key(&run), bytes.clone()).await.unwrap();
+            session
+                .put(topic.key(&run), bytes.clone())
+                .congestion_control(CongestionControl::Block)
+                .await
+                .unwrap();
         }
         // A well-formed message of the wrong kind for the key.
         let wrong_kind = if *topic == Topic::Ping { &nav } else { &ping };
         session
             .put(topic.key(&run), wrong_kind.clone())
+            .congestion_control(CongestionControl::Block)
             .await
             .unwrap();
     }
