@@ -38,8 +38,16 @@ pub enum Entry {
     Record(ScanRecord),
     Snapshot(Snapshot),
     Rejoin(RejoinRecord),
-    /// The source's end of the schedule was heard.
-    End,
+    /// The source's end of the schedule was heard, at its last scan `scan` (the run's),
+    /// with the records of scans up to `journaled` already in the journal (the last
+    /// records may follow it: they are released after the end when their summaries come
+    /// late). Read back, an End whose scan is not the run's last, that claims records the
+    /// lines before it do not hold, or a second one, is refused naming its line: a
+    /// restarted recorder that took it would end the run early.
+    End {
+        scan: u64,
+        journaled: u64,
+    },
 }
 
 /// What a journal held.
@@ -188,7 +196,30 @@ fn read(path: &Path, head: &Head, scans: u64) -> Result<Option<Resumed>, NodeErr
                 }
                 (Ok(Entry::Snapshot(s)), Some(_)) => resumed.snapshots.push(s),
                 (Ok(Entry::Rejoin(r)), Some(_)) => resumed.rejoins.push(r),
-                (Ok(Entry::End), Some(_)) => resumed.ended = true,
+                (Ok(Entry::End { scan, journaled }), Some(_)) => {
+                    let last = resumed.records.last().map_or(0, |l| l.scan);
+                    let problem = if resumed.ended {
+                        Some("a second end of the schedule".to_owned())
+                    } else if scan != scans {
+                        Some(format!(
+                            "an end of the schedule at scan {scan} in a run of {scans} scans"
+                        ))
+                    } else if journaled > last {
+                        Some(format!(
+                            "an end of the schedule after the record of scan {journaled}, \
+                             but the records before it reach scan {last}"
+                        ))
+                    } else {
+                        None
+                    };
+                    if let Some(problem) = problem {
+                        return Err(NodeError::Output(format!(
+                            "{} line {number}: {problem}",
+                            path.display()
+                        )));
+                    }
+                    resumed.ended = true;
+                }
                 // The last line, cut short by the kill: left aside (and cut off).
                 (_, None) => {
                     resumed.torn = true;
@@ -367,6 +398,76 @@ mod tests {
             "{e}"
         );
         let _ = std::fs::remove_dir_all(file.parent().unwrap());
+    }
+
+    /// A journal of `records` (scans 1..), a head first, with `end` (an End entry's
+    /// JSON) after the first `end_after` records.
+    fn with_end(name: &str, records: u64, end_after: u64, end: &str) -> PathBuf {
+        let mut text = "{\"run\":\"r\",\"seed\":3}\n".to_owned();
+        for scan in 1..=records {
+            if scan == end_after + 1 {
+                text.push_str(end);
+                text.push('\n');
+            }
+            let record = Entry::Record(ScanRecord {
+                scan,
+                truth: None,
+                auvs: Vec::new(),
+            });
+            text.push_str(&serde_json::to_string(&record).unwrap());
+            text.push('\n');
+        }
+        if end_after >= records {
+            text.push_str(end);
+            text.push('\n');
+        }
+        journal(name, &text)
+    }
+
+    /// An End is checked against the records: one that names the run's last scan after
+    /// the records it says came before it is taken (the last records may follow it); one
+    /// that claims records the journal does not hold before it, names another scan than
+    /// the run's last, or comes twice is refused naming its line.
+    #[test]
+    fn a_forged_end_is_refused_naming_its_line() {
+        let end = |scan: u64, journaled: u64| {
+            serde_json::to_string(&Entry::End { scan, journaled }).unwrap()
+        };
+        // Heard after the record of scan 9; scan 10's released after it.
+        let ok = with_end("end-ok", 10, 9, &end(10, 9));
+        let resumed = read(&ok, &head(), 10).unwrap().unwrap();
+        assert!(resumed.ended);
+        assert_eq!(resumed.records.len(), 10);
+        // Line 1 the head, lines 2..=4 the records of scans 1..=3, line 5 the End.
+        for (name, line, forged, problem) in [
+            ("end-early", 5, end(10, 9), "after the record of scan 9"),
+            ("end-scan", 5, end(12, 3), "at scan 12 in a run of 10 scans"),
+        ] {
+            let file = with_end(name, 6, 3, &forged);
+            let e = read(&file, &head(), 10).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("recorder.journal line {line}: ")) && e.contains(problem),
+                "{name}: {e}"
+            );
+            let _ = std::fs::remove_dir_all(file.parent().unwrap());
+        }
+        // Before every record, claiming one.
+        let first = with_end("end-first", 4, 0, &end(10, 1));
+        let e = read(&first, &head(), 10).unwrap_err().to_string();
+        assert!(e.contains("line 2: ") && e.contains("reach scan 0"), "{e}");
+        let twice = journal(
+            "end-twice",
+            &format!(
+                "{{\"run\":\"r\",\"seed\":3}}\n{}\n{}\n",
+                end(10, 0),
+                end(10, 0)
+            ),
+        );
+        let e = read(&twice, &head(), 10).unwrap_err().to_string();
+        assert!(e.contains("line 3: a second end"), "{e}");
+        for f in [ok, first, twice] {
+            let _ = std::fs::remove_dir_all(f.parent().unwrap());
+        }
     }
 
     #[test]

@@ -245,7 +245,11 @@ pub async fn run(
                             if m.header.scan != scans {
                                 intake.refuse(Reason::OutOfWindow);
                             } else if end_due.is_none() {
-                                journal.append(&[crate::journal::Entry::End])?;
+                                // The records released so far go in first, so that the
+                                // end names the last of them (checked on reading).
+                                crate::journal::sync(&mut journal, &recording, &mut journaled.written)?;
+                                let journaled_to = recording.records().last().map_or(0, |r| r.scan);
+                                journal.append(&[crate::journal::Entry::End { scan: m.header.scan, journaled: journaled_to }])?;
                                 end_due = Some(Instant::now() + END_GRACE);
                             }
                         }
