@@ -4,8 +4,12 @@
 //! certificate, one with a certificate of another authority, and one with AUV 2's own
 //! certificate publishing as AUV 1. None of their messages may reach any node (every
 //! node's final report counts no undecodable and no refused message), and the run must
-//! come out exactly as the in-process engine's (the same run without intruders). Loopback
-//! only, multicast scouting off, a hard timeout on every wait.
+//! come out exactly as the in-process engine's (the same run without intruders). Each
+//! intruder also serves queries in others' places (AUV 1's replica, the world's truths,
+//! the source's last ping), and answers the replica queries it rightfully gets (as AUV 2)
+//! with forged replies in AUV 1's name: a member that enforces the policy and asks those
+//! queries all run long hears the rightful answers only. Loopback only, multicast
+//! scouting off, a hard timeout on every wait.
 
 mod common;
 
@@ -15,7 +19,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use auvnet_msgs::{encode, ContactReport, Envelope, Header, NodeName, RunId, Topic};
+use auvnet_msgs::{decode, encode, ContactReport, Envelope, Header, NodeName, RunId, Topic};
 use auvnet_science::agent::Mission;
 use auvnet_science::engine;
 use auvnet_science::planner::Strategy;
@@ -135,22 +139,163 @@ fn forgeries(run: &RunId) -> Vec<(String, Vec<u8>)> {
 }
 
 /// One intruder: its session, how many samples of the run it heard, the most peers it
-/// had at once, and the sender task.
+/// had at once, the sender task, and how many queries reached its queryables in others'
+/// places (`asked_wrong`) and, on a second session of its own (a session dispatches a
+/// query it gets to each of its matching queryables, so the two are kept apart), on AUV
+/// 2's replica (`asked_own`, rightful for AUV 2's certificate, answered with forgeries on
+/// AUV 1's key).
 struct Intruder {
     name: &'static str,
     session: zenoh::Session,
+    answering: zenoh::Session,
     heard: Arc<AtomicU64>,
     peers: Arc<AtomicU64>,
+    asked_wrong: Arc<AtomicU64>,
+    asked_own: Arc<AtomicU64>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
+    _queryables: Vec<zenoh::query::Queryable<()>>,
     sender: tokio::task::JoinHandle<u64>,
 }
 
+/// What an intruder answers a query with: bytes no node decodes, so that any that got
+/// through would be counted by the asker.
+const FORGED_REPLY: [u8; 64] = [0x5A; 64];
+
+/// The intruder's queryables: on `session` in the places of AUV 1 (its replica), the world
+/// (the truths) and the source (the last ping), each query answered with a forgery on its
+/// key; on `answering`, on AUV 2's replica, answered with a forgery on AUV 1's.
+async fn serve_forgeries(
+    session: &zenoh::Session,
+    answering: &zenoh::Session,
+    run: &RunId,
+    asked_wrong: &Arc<AtomicU64>,
+    asked_own: &Arc<AtomicU64>,
+) -> Vec<zenoh::query::Queryable<()>> {
+    let forged_key = Topic::Replica { auv: 1 }.key(run);
+    let mut queryables = Vec::new();
+    for (topic, own) in [
+        (Topic::Replica { auv: 1 }, false),
+        (Topic::Truth, false),
+        (Topic::Ping, false),
+        (Topic::Replica { auv: 2 }, true),
+    ] {
+        let key = topic.key(run);
+        let count = if own { asked_own } else { asked_wrong }.clone();
+        let reply_on = if own { forged_key.clone() } else { key.clone() };
+        let on = if own { answering } else { session };
+        let queryable = on
+            .declare_queryable(key)
+            .callback(move |query| {
+                count.fetch_add(1, Ordering::Relaxed);
+                let reply_on = reply_on.clone();
+                tokio::spawn(async move {
+                    let _ = query.reply(reply_on, FORGED_REPLY.to_vec()).await;
+                });
+            })
+            .await
+            .unwrap();
+        queryables.push(queryable);
+    }
+    queryables
+}
+
+/// What a member of the run heard in answer to its queries: rightful replies per key kind
+/// (replica, truth, ping) and any other reply (undecodable, or not from the key's
+/// rightful sender).
+#[derive(Debug, Default)]
+struct Answers {
+    replica: AtomicU64,
+    truth: AtomicU64,
+    ping: AtomicU64,
+    forged: AtomicU64,
+}
+
+/// Asks, as a member of the secure run enforcing its policy (the launcher's certificate),
+/// for every AUV's replica, the truths and the last ping, over and over until `done`.
+async fn ask_all_run(keys: &Path, seed: &str, run: RunId, done: Arc<AtomicBool>) -> Arc<Answers> {
+    let zenoh = auvnet_nodes::ZenohArgs {
+        mode: Some("peer".into()),
+        listen: vec!["tls/127.0.0.1:0".into()],
+        connect: vec![seed.to_owned()],
+        no_multicast_scouting: true,
+        secure: Some(keys.to_path_buf()),
+        ..Default::default()
+    };
+    let config = zenoh.to_config(NodeName::LAUNCHER).unwrap();
+    let session = zenoh::open(config).await.unwrap();
+    let answers = Arc::new(Answers::default());
+    let tally = answers.clone();
+    tokio::spawn(async move {
+        let selectors = [
+            format!("auvnet/{run}/auv/*/replica"),
+            Topic::Truth.key(&run),
+            Topic::Ping.key(&run),
+        ];
+        while !done.load(Ordering::Relaxed) {
+            for selector in &selectors {
+                let replies = session
+                    .get(selector.as_str())
+                    .target(zenoh::query::QueryTarget::All)
+                    .consolidation(zenoh::query::ConsolidationMode::None)
+                    .timeout(Duration::from_millis(500))
+                    .await
+                    .unwrap();
+                while let Ok(reply) = replies.recv_async().await {
+                    let Ok(sample) = reply.result() else {
+                        tally.forged.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    };
+                    let bytes = sample.payload().to_bytes();
+                    let sender = |s: Option<NodeName>| s.map(|s| s.to_string());
+                    let (counter, heard) = match Topic::parse(sample.key_expr().as_str()) {
+                        Ok((_, topic @ Topic::Replica { .. })) => (
+                            &tally.replica,
+                            decode::<auvnet_msgs::Replica>(&bytes)
+                                .ok()
+                                .filter(|m| {
+                                    Some(&m.header.sender)
+                                        == auvnet_nodes::admission::rightful_sender(&topic).as_ref()
+                                })
+                                .map(|m| m.header.sender),
+                        ),
+                        Ok((_, Topic::Truth)) => (
+                            &tally.truth,
+                            decode::<auvnet_msgs::Truth>(&bytes)
+                                .ok()
+                                .filter(|m| m.header.sender == NodeName::world())
+                                .map(|m| m.header.sender),
+                        ),
+                        Ok((_, Topic::Ping)) => (
+                            &tally.ping,
+                            decode::<auvnet_msgs::Ping>(&bytes)
+                                .ok()
+                                .filter(|m| m.header.sender == NodeName::source())
+                                .map(|m| m.header.sender),
+                        ),
+                        _ => (&tally.forged, None),
+                    };
+                    match sender(heard) {
+                        Some(_) => counter.fetch_add(1, Ordering::Relaxed),
+                        None => tally.forged.fetch_add(1, Ordering::Relaxed),
+                    };
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        session.close().await.unwrap();
+    });
+    answers
+}
+
+/// An intruder on `seed` with `cert`, if any (two sessions: see [`Intruder`]).
 async fn intruder(
     name: &'static str,
-    session: zenoh::Session,
+    (seed, ca, cert): (&str, &Path, Option<(PathBuf, PathBuf)>),
     run: &RunId,
     done: Arc<AtomicBool>,
 ) -> Intruder {
+    let session = tls_peer(seed, ca, cert.clone()).await;
+    let answering = tls_peer(seed, ca, cert).await;
     let heard = Arc::new(AtomicU64::new(0));
     let count = heard.clone();
     let forged = forgeries(run);
@@ -180,12 +325,18 @@ async fn intruder(
         Duration::from_millis(5),
         done,
     );
+    let (asked_wrong, asked_own) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let queryables = serve_forgeries(&session, &answering, run, &asked_wrong, &asked_own).await;
     Intruder {
         name,
         session,
+        answering,
         heard,
         peers,
+        asked_wrong,
+        asked_own,
         _subscriber: subscriber,
+        _queryables: queryables,
         sender,
     }
 }
@@ -235,44 +386,39 @@ async fn intruders_reach_no_node_and_change_nothing() {
     // The intruders are up and sending before any other node starts, and until the end.
     let done = Arc::new(AtomicBool::new(false));
     let mut intruders = vec![
-        intruder(
-            "no certificate",
-            tls_peer(&seed, &ca, None).await,
-            &run,
-            done.clone(),
-        )
-        .await,
+        intruder("no certificate", (&seed, &ca, None), &run, done.clone()).await,
         intruder(
             "another authority's certificate",
-            tls_peer(
+            (
                 &seed,
                 &ca,
                 Some((
                     rogue.join("nodes/auv-1.pem"),
                     rogue.join("nodes/auv-1-key.pem"),
                 )),
-            )
-            .await,
+            ),
             &run,
             done.clone(),
         )
         .await,
         intruder(
             "AUV 2's certificate",
-            tls_peer(
+            (
                 &seed,
                 &ca,
                 Some((
                     keys.join("nodes/auv-2.pem"),
                     keys.join("nodes/auv-2-key.pem"),
                 )),
-            )
-            .await,
+            ),
             &run,
             done.clone(),
         )
         .await,
     ];
+
+    // A member asking the run's queries for the whole run, after the intruders are up.
+    let answers = ask_all_run(&keys, &seed, run.clone(), done.clone()).await;
 
     for (name, bin) in [
         ("source", env!("CARGO_BIN_EXE_auvnet-source")),
@@ -319,8 +465,42 @@ async fn intruders_reach_no_node_and_change_nothing() {
     assert_eq!(peers[..2], [0, 0], "peers of the intruders: {peers:?}");
     assert_eq!(heard[..2], [0, 0], "samples heard: {heard:?}");
     assert!(peers[2] > 0 && heard[2] > 0, "{peers:?} {heard:?}");
+    // Asked nothing in another's place (its queryables there were never declared to the
+    // members), and its forged answers to the queries it rightfully got never arrived: the
+    // member heard every rightful answerer, and nothing else.
+    let asked: Vec<(u64, u64)> = intruders
+        .iter()
+        .map(|i| {
+            (
+                i.asked_wrong.load(Ordering::Relaxed),
+                i.asked_own.load(Ordering::Relaxed),
+            )
+        })
+        .collect();
+    let heard_answers = format!("{answers:?}");
+    eprintln!(
+        "intruders asked (in others' places, as AUV 2) {asked:?}; the member heard {heard_answers}"
+    );
+    assert!(asked.iter().all(|&(wrong, _)| wrong == 0), "{asked:?}");
+    assert_eq!(asked[..2].iter().map(|a| a.1).sum::<u64>(), 0, "{asked:?}");
+    assert!(
+        asked[2].1 > 0,
+        "AUV 2's replica query never reached its holder: {asked:?}"
+    );
+    assert_eq!(answers.forged.load(Ordering::Relaxed), 0, "{heard_answers}");
+    for (what, count) in [
+        ("replica", &answers.replica),
+        ("truth", &answers.truth),
+        ("ping", &answers.ping),
+    ] {
+        assert!(
+            count.load(Ordering::Relaxed) > 0,
+            "no rightful {what} answer: {heard_answers}"
+        );
+    }
     for intruder in intruders {
         intruder.session.close().await.unwrap();
+        intruder.answering.close().await.unwrap();
     }
 
     for node in [

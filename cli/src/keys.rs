@@ -142,7 +142,9 @@ pub fn init(args: &InitArgs) -> Result<Vec<String>> {
     }
     let policy = format!(
         "// auvnet's access-control policy for a fleet of {} AUVs (Zenoh `access_control`),\n\
-         // written by `auvnet keys init`: each node may put only its own keys.\n{}\n",
+         // written by `auvnet keys init`: each node may put only its own keys, and serve\n\
+         // and answer only its own queries (an AUV its replica, the world the truths, the\n\
+         // source the last ping).\n{}\n",
         args.auvs,
         serde_json::to_string_pretty(&secure::policy(&names))?
     );

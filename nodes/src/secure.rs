@@ -16,8 +16,11 @@
 //! of, or declare its liveliness token. Zenoh checks it on ingress, before a sample reaches
 //! a subscriber, so a peer that holds a valid certificate but publishes under another
 //! node's name is refused by every receiver that loaded the policy (in peer mode each node
-//! enforces its own). A peer without a certificate of the authority never completes the
-//! TLS handshake.
+//! enforces its own). The same holds for the queries of a rejoin: only AUV `i` may declare
+//! the queryable of `auv/i/replica` and reply on it, only the world on `truth` and only the
+//! source on `ping` ([`answers`]), so a member that answers in another's place is never
+//! asked (its queryable's declaration is dropped) and its replies are dropped on arrival.
+//! A peer without a certificate of the authority never completes the TLS handshake.
 
 use std::path::{Path, PathBuf};
 
@@ -94,25 +97,41 @@ pub fn publishes(node: &str) -> (Vec<String>, Vec<String>) {
     (allow, deny)
 }
 
+/// The keys `node` may serve a queryable on and reply on (each with `*` for the run): the
+/// source its last ping, the world its truths, an AUV its own replica; nobody else any.
+/// The rightful sender of each, as for a put (a test checks it).
+pub fn answers(node: &str) -> Vec<String> {
+    let key = |rest: &str| format!("{ROOT}/*/{rest}");
+    match node {
+        NodeName::SOURCE => vec![key("ping")],
+        NodeName::WORLD => vec![key("truth")],
+        _ => match node.strip_prefix("auv-") {
+            Some(id) if id.parse::<u32>().is_ok() => vec![key(&format!("auv/{id}/replica"))],
+            _ => Vec::new(),
+        },
+    }
+}
+
 /// The access-control policy of a fleet whose members are `names` (as Zenoh's
 /// `access_control` section): by default everything is denied; every member may declare
-/// subscribers, liveliness subscribers, queryables, queries and replies under
+/// subscribers and liveliness subscribers, ask queries and liveliness queries under
 /// `auvnet/**`, and send anything under it; on ingress each member may put only the keys
-/// [`publishes`] gives it and declare only its own liveliness token.
+/// [`publishes`] gives it, declare a queryable and reply only on the keys [`answers`] gives
+/// it, and declare only its own liveliness token.
 pub fn policy(names: &[String]) -> Value {
     let everything = format!("{ROOT}/**");
     let mut rules = vec![
         json!({
             "id": "members-listen",
             "messages": ["declare_subscriber", "declare_liveliness_subscriber",
-                         "liveliness_query", "declare_queryable", "query", "reply"],
+                         "liveliness_query", "query"],
             "flows": ["ingress", "egress"],
             "permission": "allow",
             "key_exprs": [everything],
         }),
         json!({
             "id": "members-send",
-            "messages": ["put", "delete", "liveliness_token"],
+            "messages": ["put", "delete", "liveliness_token", "declare_queryable", "reply"],
             "flows": ["egress"],
             "permission": "allow",
             "key_exprs": [everything],
@@ -142,6 +161,17 @@ pub fn policy(names: &[String]) -> Value {
                 "flows": ["ingress"],
                 "permission": "allow",
                 "key_exprs": allow,
+            }));
+        }
+        let served = answers(name);
+        if !served.is_empty() {
+            own.push(format!("{name}-answers"));
+            rules.push(json!({
+                "id": format!("{name}-answers"),
+                "messages": ["declare_queryable", "reply"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": served,
             }));
         }
         if !deny.is_empty() {
@@ -296,6 +326,38 @@ mod tests {
             let rightful = rightful_sender(topic).unwrap().to_string();
             let putters: Vec<&String> = names.iter().filter(|n| may_put(n, &key)).collect();
             assert_eq!(putters, vec![&rightful], "{key}");
+        }
+    }
+
+    /// Every queryable key of a run (the last ping, the truths, each AUV's replica) may be
+    /// served and answered on by its rightful sender and by no other member.
+    #[test]
+    fn each_query_is_answered_by_its_rightful_sender_alone() {
+        let run = RunId::new("r1").unwrap();
+        let names = fleet_names(3);
+        let mut topics = vec![Topic::Ping, Topic::Truth];
+        topics.extend((0..3).map(|auv| Topic::Replica { auv }));
+        for topic in &topics {
+            let key = topic.key(&run);
+            let rightful = rightful_sender(topic).unwrap().to_string();
+            let answerers: Vec<&String> = names
+                .iter()
+                .filter(|n| answers(n).iter().any(|p| includes(p, &key)))
+                .collect();
+            assert_eq!(answerers, vec![&rightful], "{key}");
+        }
+        // Nothing else: a wildcard queryable is nobody's.
+        for name in &names {
+            for pattern in answers(name) {
+                assert!(
+                    !includes(&pattern, &format!("{ROOT}/r1/**")),
+                    "{name}: {pattern}"
+                );
+                assert!(
+                    !includes(&pattern, &format!("{ROOT}/r1/auv/*/replica")),
+                    "{name}"
+                );
+            }
         }
     }
 
