@@ -4,6 +4,8 @@
 //! an uninterrupted fleet's do (`fleet.rs`). And of the recorder killed and started again
 //! with `--rejoin`: the run completes, every scan has its record, the rows it has equal
 //! the in-process run's, and the rows of the scans it was down are the only ones missing.
+//! And of `auvnet launch --restart` bringing back each of the four, SIGKILLed one after
+//! the other in one run.
 
 mod common;
 
@@ -154,11 +156,16 @@ async fn kill_and_restart(victim: &str) -> (PathBuf, PathBuf) {
 
 /// The in-process run of the tests' scenario.
 fn in_process() -> engine::RunOutcome {
+    in_process_of(SCANS)
+}
+
+/// The in-process run of the tests' scenario with `scans` scans.
+fn in_process_of(scans: u64) -> engine::RunOutcome {
     let mut sets: Vec<(String, String)> = SETS
         .iter()
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect();
-    sets.push(("scans".to_owned(), SCANS.to_string()));
+    sets.push(("scans".to_owned(), scans.to_string()));
     let text = std::fs::read_to_string(scenario_path()).unwrap();
     let scenario = Scenario::from_toml(&text, &sets).unwrap();
     let mission = Arc::new(Mission::from_scenario(&scenario).unwrap());
@@ -167,7 +174,11 @@ fn in_process() -> engine::RunOutcome {
 
 /// The files of the run equal the in-process run's.
 fn assert_same_as_in_process(dir: &std::path::Path, out: &std::path::Path) {
-    let expected = in_process();
+    assert_same_as(&in_process(), dir, out);
+}
+
+/// The files of the run in `out` equal those of `expected`.
+fn assert_same_as(expected: &engine::RunOutcome, dir: &std::path::Path, out: &std::path::Path) {
     let read = |f: &str| read_text(out, f);
     let logs = dir.display();
     assert_eq!(
@@ -214,7 +225,27 @@ async fn a_channel_killed_mid_run_takes_up_its_checkpoint_and_the_records_are_un
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_recorder_killed_mid_run_goes_on_from_its_journal_with_the_gap_noted() {
     let (dir, out) = kill_and_restart("recorder").await;
-    let expected = in_process();
+    let lacking = assert_same_but_the_recorders_gap(&in_process(), SCANS, KILL_AT, &dir, &out);
+    eprintln!("the recorder's gap: scans {lacking:?}");
+    assert!(
+        !out.join("recorder.journal").exists(),
+        "the journal is removed once the run is written"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The run in `out` (of a 2-AUV fleet, `scans` scans) equals `expected` but for the rows
+/// of the scans a recorder killed at scan `kill_at` was down: `summary.json` counts them in
+/// `missing_rows`, they are one stretch from the kill on, and every row written is
+/// `expected`'s (with a row of the scan missing, the replica-divergence columns of the
+/// others differ, as they must). Returns the scans lacking rows.
+fn assert_same_but_the_recorders_gap(
+    expected: &engine::RunOutcome,
+    scans: u64,
+    kill_at: u64,
+    dir: &std::path::Path,
+    out: &std::path::Path,
+) -> Vec<u64> {
     let logs = dir.display();
     let rows = |csv: &str| -> std::collections::BTreeMap<(u64, u32), Vec<String>> {
         csv.lines()
@@ -229,10 +260,9 @@ async fn a_recorder_killed_mid_run_goes_on_from_its_journal_with_the_gap_noted()
             .collect()
     };
     let want = rows(&scans_csv(&expected.records));
-    let got = rows(&read_text(&out, "scans.csv"));
-    let summary: serde_json::Value =
-        serde_json::from_str(&read_text(&out, "summary.json")).unwrap();
-    assert_eq!(summary["scans"], SCANS, "logs in {logs}");
+    let got = rows(&read_text(out, "scans.csv"));
+    let summary: serde_json::Value = serde_json::from_str(&read_text(out, "summary.json")).unwrap();
+    assert_eq!(summary["scans"], scans, "logs in {logs}");
     let missing: u64 = summary["missing_rows"]
         .as_object()
         .map_or(0, |m| m.values().map(|v| v.as_u64().unwrap()).sum());
@@ -251,21 +281,186 @@ async fn a_recorder_killed_mid_run_goes_on_from_its_journal_with_the_gap_noted()
         );
     }
     // The scans lacking rows are one stretch (the scans it was down), after the kill.
-    let lacking: Vec<u64> = (1..=SCANS)
+    let lacking: Vec<u64> = (1..=scans)
         .filter(|&s| (0..2).any(|a| !got.contains_key(&(s, a))))
         .collect();
-    eprintln!("the recorder's gap: {missing} rows missing, scans {lacking:?}");
     if let (Some(first), Some(last)) = (lacking.first(), lacking.last()) {
         assert_eq!(
             (last - first + 1) as usize,
             lacking.len(),
             "{lacking:?}; logs in {logs}"
         );
-        assert!(*first >= KILL_AT, "{lacking:?}; logs in {logs}");
+        assert!(*first >= kill_at, "{lacking:?}; logs in {logs}");
     }
+    lacking
+}
+
+/// The scans in a `launch --restart` run: room for four kills, each a scan or two after
+/// the last node killed was back.
+const LAUNCH_SCANS: u64 = 14;
+/// Its pace: 60 s scans at warp 20, a ping every 3 s, so that a node killed just after
+/// both AUVs fused a scan is back (its mission built, its session open) before the next
+/// ping, and the fleet keeps up, computing what lockstep computes.
+const LAUNCH_WARP: &str = "20";
+
+/// The pid and command line of the running process of run `run` whose program is
+/// `auvnet-<node>`, from /proc (a zombie, killed but not reaped yet, is not running).
+fn process_of(run: &str, node: &str) -> Option<(u32, Vec<String>)> {
+    let program = format!("auvnet-{node}");
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let ours = args
+            .first()
+            .is_some_and(|a| a.rsplit('/').next() == Some(program.as_str()));
+        let zombie = std::fs::read_to_string(entry.path().join("stat")).is_ok_and(|s| {
+            s.rsplit(')')
+                .next()
+                .is_some_and(|r| r.trim_start().starts_with('Z'))
+        });
+        if ours && !zombie && args.windows(2).any(|w| w[0] == "--run" && w[1] == run) {
+            return Some((pid, args));
+        }
+    }
+    None
+}
+
+/// `auvnet launch --restart` of a 2-AUV run paced by the clock: the source, the world,
+/// the channel and the recorder are SIGKILLed one after the other mid-run (each once the
+/// one before is back and the fleet has fused a scan with it). The launcher starts each
+/// again with `--rejoin`, says so on stderr and in `launch.json`, the run completes with
+/// exit 0, and its records equal the uninterrupted (in-process) run's but for the rows
+/// of the scans the recorder was down.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn launch_restart_brings_back_each_core_node_killed_mid_run() {
+    let dir = scratch("launch-restart");
+    let out = dir.join("out");
+    let run = format!("launch-restart-{}", std::process::id());
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_auvnet"));
+    cmd.arg("launch").arg(scenario_path());
+    for (k, v) in SETS {
+        cmd.args(["--set", &format!("{k}={v}")]);
+    }
+    let launcher = cmd
+        .args(["--set", &format!("scans={LAUNCH_SCANS}")])
+        .args(["--seed", "3", "--strategy", "cnet", "--run", &run])
+        .args(["--restart", "--realtime", "--warp", LAUNCH_WARP])
+        .args(["--timeout-s", "170", "--out"])
+        .arg(&out)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(dir.join("launch.stderr")).unwrap())
+        .spawn()
+        .unwrap();
+    // Killed if the test fails; its nodes then die with it (their parent-death signal).
+    let mut fleet = Fleet(vec![("launch".to_owned(), launcher)]);
+    let started = Instant::now();
+    let logs = out.join("logs");
+    let within = |what: &str| {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "{what}: not within {HARD_TIMEOUT:?}; logs in {}",
+            logs.display()
+        );
+    };
+    // The endpoint every node connects to, from an AUV's command line.
+    let endpoint = loop {
+        if let Some((_, args)) = process_of(&run, "auv") {
+            let at = args.iter().position(|a| a == "-e").unwrap();
+            break args[at + 1].clone();
+        }
+        within("an AUV started");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let session = test_session(&[String::new(), String::new(), String::new(), endpoint]).await;
+    let fused: Arc<std::sync::Mutex<[u64; 2]>> = Arc::default();
+    let sink = fused.clone();
+    let _sub = session
+        .declare_subscriber(format!("auvnet/{run}/auv/*/summary"))
+        .callback(move |sample| {
+            if let Ok(m) = decode::<FilterSummary>(&sample.payload().to_bytes()) {
+                if let Some(at) = sink.lock().unwrap().get_mut(m.body.auv as usize) {
+                    *at = (*at).max(m.header.scan);
+                }
+            }
+        })
+        .await
+        .unwrap();
+    // The scan both AUVs have fused.
+    let both = || *fused.lock().unwrap().iter().min().unwrap();
+    let mut kills: Vec<(&str, u32, u64)> = Vec::new();
+    let mut next = 2;
+    for victim in ["source", "world", "channel", "recorder"] {
+        while both() < next {
+            within(&format!("both AUVs fused scan {next}"));
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        let (pid, _) = process_of(&run, victim).expect("the victim's process");
+        let scan = both();
+        nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(pid as i32),
+            nix::sys::signal::Signal::SIGKILL,
+        )
+        .unwrap();
+        eprintln!("{victim} (pid {pid}) SIGKILLed with both AUVs at scan {scan} of {LAUNCH_SCANS}");
+        assert!(
+            scan + 2 < LAUNCH_SCANS,
+            "{victim} killed at scan {scan}: too late to tell"
+        );
+        kills.push((victim, pid, scan));
+        // Back (another process of it, with --rejoin), and then a scan fused with it.
+        let args = loop {
+            match process_of(&run, victim) {
+                Some((p, args)) if p != pid => break args,
+                _ => within(&format!("{victim} restarted")),
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        };
+        assert!(args.iter().any(|a| a == "--rejoin"), "{victim}: {args:?}");
+        next = scan + 2;
+    }
+    let (_, launcher) = fleet.0.pop().unwrap();
+    let output = wait_with_timeout(launcher, "auvnet launch --restart");
+    let stderr = read_text(&dir, "launch.stderr");
     assert!(
-        !out.join("recorder.journal").exists(),
-        "the journal is removed once the run is written"
+        output.status.success(),
+        "the launch failed ({}): {stderr}",
+        output.status
     );
+    let launch: serde_json::Value = serde_json::from_str(&read_text(&out, "launch.json")).unwrap();
+    let restarts = launch["restarts"].as_array().unwrap();
+    assert_eq!(restarts.len(), kills.len(), "{launch}");
+    for ((victim, pid, _), restart) in kills.iter().zip(restarts) {
+        assert_eq!(restart["name"], *victim, "{restart}");
+        assert_eq!(restart["signal"], 9, "{restart}");
+        assert_eq!(restart["pid_before"], *pid, "{restart}");
+        let said = format!("[launch] {victim} (pid {pid}) exited with signal: 9");
+        assert!(stderr.contains(&said), "{said:?} not in: {stderr}");
+        let log = read_text(&logs, &format!("{victim}.log"));
+        let resumed = if *victim == "recorder" {
+            "resumed from the journal"
+        } else {
+            "resumed from the checkpoint"
+        };
+        assert!(log.contains(resumed), "{victim} did not resume: {log}");
+    }
+    let nodes = launch["nodes"].as_array().unwrap();
+    assert!(nodes.iter().all(|n| n["success"] == true), "{launch}");
+    let expected = in_process_of(LAUNCH_SCANS);
+    let recorder_at = kills.last().unwrap().2;
+    let lacking =
+        assert_same_but_the_recorders_gap(&expected, LAUNCH_SCANS, recorder_at, &logs, &out);
+    eprintln!("the recorder's gap: scans {lacking:?}");
+    if lacking.is_empty() {
+        assert_same_as(&expected, &logs, &out);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -151,6 +151,8 @@ fn check_modem_flags(args: &LaunchArgs) -> Result<()> {
 #[derive(Debug, Clone, Serialize)]
 pub struct NodeOutcome {
     pub name: String,
+    /// Its process id (the last incarnation's).
+    pub pid: u32,
     /// The exit code; None if killed by a signal.
     pub exit_code: Option<i32>,
     pub success: bool,
@@ -193,6 +195,9 @@ pub struct Restart {
     /// How the incarnation before ended: an exit code, or the signal that killed it.
     pub exit_code: Option<i32>,
     pub signal: Option<i32>,
+    /// The process ids of the incarnation that died and of the one started.
+    pub pid_before: u32,
+    pub pid: u32,
 }
 
 /// What a launch's observer sees, every turn of the launcher's loop (about every 20 ms):
@@ -550,18 +555,23 @@ pub fn launch_fleet_observed(
                     given_up.push(node.name.clone());
                     continue;
                 }
+                let pid_before = node.child.id();
+                node.restart(&logs, echo)?;
                 eprintln!(
-                    "[launch] {} exited with {status} at scan {scan}: restarting it with --rejoin",
-                    node.name
+                    "[launch] {} (pid {pid_before}) exited with {status} at scan {scan}: \
+                     restarted it with --rejoin (pid {})",
+                    node.name,
+                    node.child.id()
                 );
                 restarts.push(Restart {
                     name: node.name.clone(),
                     scan,
-                    at_s: started.elapsed().as_secs_f64(),
+                    at_s: now,
                     exit_code: status.code(),
                     signal: status.signal(),
+                    pid_before,
+                    pid: node.child.id(),
                 });
-                node.restart(&logs, echo)?;
             }
         }
         observe(&Observation {
@@ -672,6 +682,7 @@ pub fn launch_fleet_observed(
             let status = n.status.expect("every node exited");
             NodeOutcome {
                 name: n.name.clone(),
+                pid: n.child.id(),
                 exit_code: status.code(),
                 success: status.success(),
                 peak_rss_mb: n.usage.map(|u| u.peak_rss_mb),
@@ -692,9 +703,6 @@ pub fn launch_fleet_observed(
     Ok(outcome)
 }
 
-/// Whether `--restart` starts node `name` again when it dies mid-run: the AUVs, the
-/// source, world and channel (from their checkpoints) and the recorder (from its journal);
-/// not a modem bridge.
 /// `--live`'s address: an IP address and port, or a host name (`localhost:8765`) resolved
 /// to its first address.
 fn parse_live_address(text: &str) -> Result<std::net::SocketAddr, String> {
@@ -708,6 +716,9 @@ fn parse_live_address(text: &str) -> Result<std::net::SocketAddr, String> {
         .ok_or_else(|| format!("{text}: the host has no address"))
 }
 
+/// Whether `--restart` starts node `name` again when it dies mid-run: the AUVs, the
+/// source, world and channel (from their checkpoints) and the recorder (from its journal);
+/// not a modem bridge.
 fn restartable(name: &str) -> bool {
     name.starts_with("auv-") || matches!(name, "source" | "world" | "channel" | "recorder")
 }
@@ -1508,6 +1519,7 @@ mod tests {
         assert_eq!(node_kind("modem-sim"), "modem-sim");
         let node = |name: &str, mb: Option<f64>, cpu: Option<f64>| NodeOutcome {
             name: name.into(),
+            pid: 1,
             exit_code: Some(0),
             success: true,
             peak_rss_mb: mb,
