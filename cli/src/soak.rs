@@ -1,14 +1,21 @@
 //! `auvnet soak`: a fleet run under faults, checked. It launches the fleet with `--restart`
-//! over lossy links, SIGKILLs an AUV every few scans (which one and when drawn from the
-//! seed; one down at a time; none in the last scans, so that each has time to rejoin),
-//! feeds every node's keys seeded garbage for the whole run (`auvnet_nodes::garbage`) and
-//! samples every node's resident memory from `/proc`. It then checks, and prints as JSON:
+//! over lossy links, SIGKILLs an AUV every few scans and, every [`SoakArgs::core_every`]th
+//! kill, the source, world, channel or recorder in their turn instead (which AUV and when
+//! drawn from the seed; one node down at a time, an AUV until its rejoin is heard, a core
+//! node until its liveliness token is back; none in the last scans, so that each has time
+//! to come back), feeds every node's keys seeded garbage for the whole run
+//! (`auvnet_nodes::garbage`) and samples every node's resident memory from `/proc`. It
+//! then checks, and prints as JSON:
 //!
 //! - the run completed: the recorder wrote it, every node's last incarnation exited
-//!   cleanly, each kill was restarted and is listed once among the rejoins;
-//! - the records are whole: each AUV has a row in `scans.csv` at every scan it was alive,
-//!   that is every scan but those from the one pinged when it was killed to the one before
-//!   it fused again (its rejoin's scan, from `summary.json`);
+//!   cleanly, each kill was restarted, each AUV's is listed once among the rejoins;
+//! - the records are whole: each AUV has a row in `scans.csv` at every scan it was alive
+//!   and the recorder was up, that is every scan but those from the one pinged when the
+//!   AUV was killed to the one before it fused again (its rejoin's scan, from
+//!   `summary.json`), and those of the recorder's gaps (from the scan before the one
+//!   pinged at its kill to two after the one pinged when its token was back: what was
+//!   published while it was down, or before its subscriptions reached the publishers);
+//!   and `summary.json`'s `missing_rows` counts every row missing, AUV by AUV;
 //! - memory stayed flat: for every process sampled at least [`MIN_SAMPLES`] times, the
 //!   peak of the last third of its samples is at most the peak of its first third plus
 //!   [`GROWTH_FRACTION`] of it, or plus [`GROWTH_FLOOR_KB`] if that is more (allocator
@@ -65,6 +72,10 @@ pub struct SoakArgs {
     /// An AUV is killed every MIN to MAX scans (default 3-8; 2-4 with --short).
     #[arg(long, value_name = "MIN-MAX", value_parser = parse_range)]
     pub kill_every: Option<(u64, u64)>,
+    /// Every Nth kill is of a core node instead of an AUV: the source, world, channel and
+    /// recorder in turn (default 8; 12 with --short). 0: AUVs only.
+    #[arg(long, value_name = "N")]
+    pub core_every: Option<usize>,
     /// Seed of the run and of the kills and the garbage.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -85,7 +96,8 @@ pub struct SoakArgs {
     /// Gives up after this many seconds.
     #[arg(long, default_value_t = 7200.0)]
     pub timeout_s: f64,
-    /// The short form for CI: 6 AUVs, 400 scans, a kill every 2-4 scans.
+    /// The short form for CI: 6 AUVs, 400 scans, a kill every 2-4 scans, every 12th of a
+    /// core node.
     #[arg(long)]
     pub short: bool,
     /// Where the run is written (default: a folder under the system's temp dir, removed
@@ -115,11 +127,19 @@ fn parse_range(text: &str) -> Result<(u64, u64), String> {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Kill {
-    pub auv: u32,
+    /// The node killed: `auv-<id>`, `source`, `world`, `channel` or `recorder`.
+    pub node: String,
+    /// Its AUV id, for an AUV.
+    pub auv: Option<u32>,
     /// The last scan pinged when it was killed.
     pub scan: u64,
     pub at_s: f64,
+    /// For a core node: the last scan pinged when its token was seen back (None if never).
+    pub back_scan: Option<u64>,
 }
+
+/// The core nodes the soak kills, in turn.
+pub const CORE_NODES: [&str; 4] = ["source", "world", "channel", "recorder"];
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ProcessMemory {
@@ -150,10 +170,15 @@ pub struct Memory {
 pub struct Records {
     /// Rows of scans.csv.
     pub rows: usize,
-    /// Rows allowed to be missing (the scans an AUV was down).
+    /// Rows allowed to be missing (the scans an AUV was down, and the recorder's gaps).
     pub allowed_gaps: u64,
-    /// (AUV, scan) rows missing at a scan the AUV was alive.
+    /// Of those, the (AUV, scan) rows of the scans the recorder was down.
+    pub recorder_gaps: u64,
+    /// (AUV, scan) rows missing at a scan the AUV was alive (and the recorder up).
     pub missing_while_alive: Vec<(u32, u64)>,
+    /// (AUV, rows missing from scans.csv, rows summary.json's missing_rows counts) where the
+    /// two differ.
+    pub unaccounted: Vec<(u32, u64, u64)>,
     pub whole: bool,
 }
 
@@ -189,6 +214,10 @@ struct Watch {
     next_kill: Option<u64>,
     /// Rejoins heard per AUV (from their own `auv/<id>/rejoin`).
     rejoined: Arc<Mutex<BTreeMap<u32, usize>>>,
+    /// How many times each node's liveliness token has come up.
+    tokens: Arc<Mutex<BTreeMap<String, u64>>>,
+    /// The core node down: its kill's index and its token count at the kill.
+    core_down: Option<(usize, u64)>,
 }
 
 pub fn soak(args: &SoakArgs) -> Result<()> {
@@ -229,6 +258,7 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
     let (kill_min, kill_max) = args
         .kill_every
         .unwrap_or(if short { (2, 4) } else { (3, 8) });
+    let core_every = args.core_every.unwrap_or(if short { 12 } else { 8 });
     if auvs < 2 {
         bail!("--auvs {auvs}: a soak needs two AUVs at least (a peer to rejoin from)");
     }
@@ -278,7 +308,9 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
         .build()?;
     let done = Arc::new(AtomicBool::new(false));
     let mut garbage: Option<(zenoh::Session, tokio::task::JoinHandle<u64>, usize)> = None;
-    let mut rejoin_sub: Option<zenoh::pubsub::Subscriber<()>> = None;
+    // The soak's subscribers to the rejoins and to the tokens.
+    type Subscribers = (zenoh::pubsub::Subscriber<()>, zenoh::pubsub::Subscriber<()>);
+    let mut rejoin_sub: Option<Subscribers> = None;
     let mut watch = Watch::default();
     let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(args.seed ^ 0x50a6);
     let rss_period = Duration::from_millis(args.rss_period_ms.max(1));
@@ -286,11 +318,18 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
     let started = Instant::now();
     let outcome = crate::launch::launch_fleet_observed(&launch, false, &mut |seen| {
         if garbage.is_none() && setup_error.is_none() {
-            let opened = runtime.block_on(feed(seen, args, auvs, &done, &watch.rejoined));
+            let opened = runtime.block_on(feed(
+                seen,
+                args,
+                auvs,
+                &done,
+                &watch.rejoined,
+                &watch.tokens,
+            ));
             match opened {
-                Ok((session, task, pieces, sub)) => {
+                Ok((session, task, pieces, subs)) => {
                     garbage = Some((session, task, pieces));
-                    rejoin_sub = Some(sub);
+                    rejoin_sub = Some(subs);
                 }
                 Err(e) => setup_error = Some(e),
             }
@@ -299,7 +338,7 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
             seen,
             &mut watch,
             &mut rng,
-            (kill_min, kill_max),
+            (kill_min, kill_max, core_every),
             scans,
             rss_period,
         );
@@ -367,11 +406,25 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
             outcome.restarts.len()
         ));
     }
-    if rejoins.len() != watch.kills.len() {
+    let auv_kills = watch.kills.iter().filter(|k| k.auv.is_some()).count();
+    if rejoins.len() != auv_kills {
         problems.push(format!(
-            "{} kills but {} rejoins in summary.json",
-            watch.kills.len(),
+            "{auv_kills} AUV kills but {} rejoins in summary.json",
             rejoins.len()
+        ));
+    }
+    for kill in watch.kills.iter().filter(|k| k.auv.is_none()) {
+        if kill.back_scan.is_none() {
+            problems.push(format!(
+                "{} killed at scan {} never came back",
+                kill.node, kill.scan
+            ));
+        }
+    }
+    if core_every > 0 && watch.kills.len() >= core_every && auv_kills == watch.kills.len() {
+        problems.push(format!(
+            "{} kills and none of a core node",
+            watch.kills.len()
         ));
     }
     if garbage_rounds == 0 {
@@ -382,7 +435,18 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
             problems.push(format!("{name} panicked"));
         }
     }
-    let records = check_records(&out, auvs as u32, scans, &watch.kills, &rejoins)?;
+    let missing_rows = summary
+        .as_ref()
+        .map(|s| s.missing_rows.clone())
+        .unwrap_or_default();
+    let records = check_records(
+        &out,
+        auvs as u32,
+        scans,
+        &watch.kills,
+        &rejoins,
+        &missing_rows,
+    )?;
     let memory = judge_memory(&watch.rss, records.rows as u64);
     let completed = problems.is_empty();
     let passed = completed && records.whole && memory.flat;
@@ -409,18 +473,19 @@ pub fn run_soak(args: &SoakArgs) -> Result<SoakReport> {
 }
 
 /// Joins the run with a Zenoh session of the soak's own, starts the garbage publisher on
-/// every key of the fleet and listens for rejoins.
+/// every key of the fleet, and listens for rejoins and for the nodes' liveliness tokens.
 async fn feed(
     seen: &Observation<'_>,
     args: &SoakArgs,
     auvs: usize,
     done: &Arc<AtomicBool>,
     rejoined: &Arc<Mutex<BTreeMap<u32, usize>>>,
+    tokens: &Arc<Mutex<BTreeMap<String, u64>>>,
 ) -> Result<(
     zenoh::Session,
     tokio::task::JoinHandle<u64>,
     usize,
-    zenoh::pubsub::Subscriber<()>,
+    (zenoh::pubsub::Subscriber<()>, zenoh::pubsub::Subscriber<()>),
 )> {
     let zenoh = auvnet_nodes::ZenohArgs {
         mode: Some("peer".into()),
@@ -463,15 +528,37 @@ async fn feed(
         })
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    Ok((session, task, count, sub))
+    let (run, sink) = (seen.run.clone(), tokens.clone());
+    let alive = session
+        .liveliness()
+        .declare_subscriber(auvnet_msgs::Pattern::AllAlive.key_expr(seen.run))
+        .history(true)
+        .callback(move |sample| {
+            let up = sample.kind() == zenoh::sample::SampleKind::Put;
+            if let Ok((r, auvnet_msgs::Topic::Alive { node })) =
+                auvnet_msgs::Topic::parse(sample.key_expr().as_str())
+            {
+                if up && r == run {
+                    *sink
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .entry(node.to_string())
+                        .or_default() += 1;
+                }
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok((session, task, count, (sub, alive)))
 }
 
-/// One turn of the launcher's loop: memory samples when due, and a kill when due.
+/// One turn of the launcher's loop: memory samples when due, a core node's return noted,
+/// and a kill when due.
 fn observe(
     seen: &Observation<'_>,
     watch: &mut Watch,
     rng: &mut impl Rng,
-    (kill_min, kill_max): (u64, u64),
+    (kill_min, kill_max, core_every): (u64, u64, usize),
     scans: u64,
     rss_period: Duration,
 ) {
@@ -488,6 +575,23 @@ fn observe(
         }
     }
     let Some(scan) = seen.scan else { return };
+    let tokens = |watch: &Watch, node: &str| {
+        watch
+            .tokens
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(node)
+            .copied()
+            .unwrap_or(0)
+    };
+    if let Some((at, before)) = watch.core_down {
+        if tokens(watch, &watch.kills[at].node) > before {
+            watch.kills[at].back_scan = Some(scan);
+            watch.core_down = None;
+        } else {
+            return;
+        }
+    }
     let next = *watch
         .next_kill
         .get_or_insert_with(|| scan.max(2) + rng.random_range(kill_min..=kill_max));
@@ -504,13 +608,37 @@ fn observe(
     let pending = watch
         .kills
         .iter()
-        .fold(BTreeMap::<u32, usize>::new(), |mut m, k| {
-            *m.entry(k.auv).or_default() += 1;
+        .filter_map(|k| k.auv)
+        .fold(BTreeMap::<u32, usize>::new(), |mut m, auv| {
+            *m.entry(auv).or_default() += 1;
             m
         })
         .into_iter()
         .any(|(auv, n)| rejoined.get(&auv).copied().unwrap_or(0) < n);
     if pending {
+        return;
+    }
+    // Every core_every-th kill is of a core node, the four in turn.
+    let core = (core_every > 0 && (watch.kills.len() + 1) % core_every == 0).then(|| {
+        let turn = (watch.kills.len() + 1) / core_every - 1;
+        CORE_NODES[turn % CORE_NODES.len()]
+    });
+    if let Some(node) = core {
+        let Some(&(_, pid)) = seen.running.iter().find(|(n, _)| *n == node) else {
+            return;
+        };
+        let before = tokens(watch, node);
+        if kill(pid) {
+            watch.core_down = Some((watch.kills.len(), before));
+            watch.kills.push(Kill {
+                node: node.to_owned(),
+                auv: None,
+                scan,
+                at_s: seen.elapsed.as_secs_f64(),
+                back_scan: None,
+            });
+        }
+        watch.next_kill = Some(scan + rng.random_range(kill_min..=kill_max));
         return;
     }
     // AUV 0 is never killed: its one process lives the whole run, so the memory check
@@ -525,20 +653,28 @@ fn observe(
         return;
     }
     let (auv, pid) = alive[rng.random_range(0..alive.len())];
-    let Ok(raw) = i32::try_from(pid) else { return };
-    if nix::sys::signal::kill(
+    if kill(pid) {
+        watch.kills.push(Kill {
+            node: format!("auv-{auv}"),
+            auv: Some(auv),
+            scan,
+            at_s: seen.elapsed.as_secs_f64(),
+            back_scan: None,
+        });
+    }
+    watch.next_kill = Some(scan + rng.random_range(kill_min..=kill_max));
+}
+
+/// SIGKILL to process `pid`; whether it was sent.
+fn kill(pid: u32) -> bool {
+    let Ok(raw) = i32::try_from(pid) else {
+        return false;
+    };
+    nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(raw),
         nix::sys::signal::Signal::SIGKILL,
     )
     .is_ok()
-    {
-        watch.kills.push(Kill {
-            auv,
-            scan,
-            at_s: seen.elapsed.as_secs_f64(),
-        });
-    }
-    watch.next_kill = Some(scan + rng.random_range(kill_min..=kill_max));
 }
 
 fn rss_kb(pid: u32) -> Option<u64> {
@@ -569,16 +705,31 @@ pub fn allowed_gaps(
 ) -> BTreeSet<(u32, u64)> {
     let mut gaps = BTreeSet::new();
     let mut used: BTreeMap<u32, usize> = BTreeMap::new();
-    for kill in kills {
-        let n = used.entry(kill.auv).or_default();
+    for (kill, auv) in kills.iter().filter_map(|k| Some((k, k.auv?))) {
+        let n = used.entry(auv).or_default();
         let back = rejoins
             .iter()
-            .filter(|r| r.auv == kill.auv)
+            .filter(|r| r.auv == auv)
             .nth(*n)
             .map_or(scans + 1, |r| r.scan);
         *n += 1;
         for scan in kill.scan.max(1)..back {
-            gaps.insert((kill.auv, scan));
+            gaps.insert((auv, scan));
+        }
+    }
+    gaps
+}
+
+/// The scans every AUV may lack a row at because the recorder was down: from the one
+/// before the scan pinged at its kill (that scan's summaries may not all have been in) to
+/// two after the one pinged when its token was back (the publishers may not have had its
+/// subscriptions yet), to the end if it never came back.
+pub fn recorder_gaps(kills: &[Kill], auvs: u32, scans: u64) -> BTreeSet<(u32, u64)> {
+    let mut gaps = BTreeSet::new();
+    for kill in kills.iter().filter(|k| k.node == "recorder") {
+        let back = kill.back_scan.map_or(scans, |b| (b + 2).min(scans));
+        for scan in kill.scan.saturating_sub(1).max(1)..=back {
+            gaps.extend((0..auvs).map(|auv| (auv, scan)));
         }
     }
     gaps
@@ -590,6 +741,7 @@ fn check_records(
     scans: u64,
     kills: &[Kill],
     rejoins: &[auvnet_science::engine::RejoinRecord],
+    missing_rows: &BTreeMap<u32, u64>,
 ) -> Result<Records> {
     let path = out.join("scans.csv");
     let text = std::fs::read_to_string(&path).unwrap_or_default();
@@ -602,16 +754,27 @@ fn check_records(
             rows.insert((auv, scan));
         }
     }
-    let gaps = allowed_gaps(kills, rejoins, scans);
+    let recorder = recorder_gaps(kills, auvs, scans);
+    let mut gaps = allowed_gaps(kills, rejoins, scans);
+    gaps.extend(recorder.iter().copied());
     let missing_while_alive: Vec<(u32, u64)> = (0..auvs)
         .flat_map(|auv| (1..=scans).map(move |scan| (auv, scan)))
         .filter(|key| !rows.contains(key) && !gaps.contains(key))
         .collect();
+    let unaccounted: Vec<(u32, u64, u64)> = (0..auvs)
+        .map(|auv| {
+            let absent = (1..=scans).filter(|&s| !rows.contains(&(auv, s))).count() as u64;
+            (auv, absent, missing_rows.get(&auv).copied().unwrap_or(0))
+        })
+        .filter(|(_, absent, counted)| absent != counted)
+        .collect();
     Ok(Records {
         rows: rows.len(),
         allowed_gaps: gaps.len() as u64,
-        whole: missing_while_alive.is_empty() && !rows.is_empty(),
+        recorder_gaps: recorder.len() as u64,
+        whole: missing_while_alive.is_empty() && unaccounted.is_empty() && !rows.is_empty(),
         missing_while_alive,
+        unaccounted,
     })
 }
 
@@ -670,10 +833,12 @@ mod tests {
 
     #[test]
     fn a_gap_runs_from_the_kill_to_the_scan_before_the_rejoin() {
-        let kill = |auv, scan| Kill {
-            auv,
+        let kill = |auv: u32, scan| Kill {
+            node: format!("auv-{auv}"),
+            auv: Some(auv),
             scan,
             at_s: 0.0,
+            back_scan: None,
         };
         let rejoin = |auv, scan| auvnet_science::engine::RejoinRecord {
             auv,
@@ -690,6 +855,29 @@ mod tests {
                 .into_iter()
                 .collect();
         assert_eq!(gaps, expect);
+        // A core node's kill is no AUV's gap; the recorder's is every AUV's.
+        let recorder = Kill {
+            node: "recorder".into(),
+            auv: None,
+            scan: 6,
+            at_s: 0.0,
+            back_scan: Some(8),
+        };
+        let world = Kill {
+            node: "world".into(),
+            ..recorder.clone()
+        };
+        let kills = [kill(1, 5), recorder.clone(), world];
+        assert_eq!(allowed_gaps(&kills, &[rejoin(1, 7)], 15).len(), 2);
+        let gaps = recorder_gaps(&kills, 2, 15);
+        let expect: BTreeSet<(u32, u64)> = (5..=10).flat_map(|s| [(0, s), (1, s)]).collect();
+        assert_eq!(gaps, expect);
+        // Never back: to the end of the run.
+        let lost = Kill {
+            back_scan: None,
+            ..recorder
+        };
+        assert_eq!(recorder_gaps(&[lost], 1, 15).len(), 11);
     }
 
     #[test]

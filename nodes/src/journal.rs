@@ -327,6 +327,10 @@ pub async fn take_up(
     };
     recording.resume(resumed.records, resumed.snapshots);
     *rejoins = resumed.rejoins;
+    // The gaps of the AUVs that rejoined before the restart hold back no release either.
+    for r in rejoins.iter() {
+        recording.on_rejoin(r.auv, r.scan);
+    }
     tracing::info!(
         next = recording.next_scan(),
         ended = resumed.ended,

@@ -202,6 +202,8 @@ pub async fn run(
                                 };
                                 journal.append(&[crate::journal::Entry::Rejoin(rejoin.clone())])?;
                                 report.rejoins.push(rejoin);
+                                // Its gap holds back no release (journaled at the loop's top).
+                                recording.on_rejoin(auv, m.header.scan);
                             }
                         }
                     }

@@ -13,7 +13,10 @@
 //! When the schedule is over ([`Recording::finish`]) nothing more will come: every scan
 //! still pending is released with the AUVs whose part of it is whole, so that an AUV that
 //! died or fell behind leaves a gap in its own rows instead of keeping the run from being
-//! written.
+//! written. An AUV that rejoined at scan r ([`Recording::on_rejoin`]) will never send its
+//! missing parts of the scans before r (the incarnation that would have is gone): those
+//! scans are released at once without its rows, not held to the finish, so that the
+//! journal of a recorder killed later holds them.
 
 use std::collections::BTreeMap;
 
@@ -63,8 +66,12 @@ pub struct Recording {
     clouds: Vec<Cloud>,
     /// Messages refused: for released scans, scans beyond the run, unknown AUVs, repeats.
     rejected: Rejections,
-    /// AUV rows left out of released scans because they were incomplete at the finish.
+    /// AUV rows left out of released scans because they were incomplete at the finish, or
+    /// excused by a rejoin.
     missing: BTreeMap<u32, u64>,
+    /// Per AUV that rejoined, the scan it rejoined at: its rows of the scans before that
+    /// hold back no release.
+    excused: BTreeMap<u32, u64>,
 }
 
 impl Recording {
@@ -92,6 +99,7 @@ impl Recording {
             clouds: Vec::new(),
             rejected: Rejections::default(),
             missing: BTreeMap::new(),
+            excused: BTreeMap::new(),
         }
     }
 
@@ -204,18 +212,42 @@ impl Recording {
         self.fill(scan, auv, |a| &mut a.cloud, points);
     }
 
+    /// AUV `auv` rejoined the run at `scan`, the first scan it fuses again: its rows of
+    /// the earlier scans that are not whole yet never will be, so they hold back no release
+    /// (they are left out, and counted in [`Recording::missing`]).
+    pub fn on_rejoin(&mut self, auv: u32, scan: u64) {
+        if self.fleet.binary_search(&auv).is_err() {
+            self.rejected.count(Reason::WrongId);
+            return;
+        }
+        let until = self.excused.entry(auv).or_insert(0);
+        *until = (*until).max(scan.min(self.scans + 1));
+        self.release();
+    }
+
     fn release(&mut self) {
         while let Some(part) = self.pending.get(&self.next) {
-            let Some(auvs) = self
-                .fleet
-                .iter()
-                .map(|&auv| self.row(self.next, part, auv))
-                .collect::<Option<Vec<_>>>()
-            else {
-                return;
-            };
-            let part = self.pending.remove(&self.next).expect("looked up above");
-            self.push(self.next, part, auvs);
+            let scan = self.next;
+            let mut auvs = Vec::new();
+            let mut left_out = Vec::new();
+            for &auv in &self.fleet {
+                match self.row(scan, part, auv) {
+                    Some(row) => auvs.push(row),
+                    // Excused only once the world's truth is in: the scan is then whole
+                    // but for the parts that will never come.
+                    None if part.truth.is_some()
+                        && self.excused.get(&auv).is_some_and(|&until| scan < until) =>
+                    {
+                        left_out.push(auv)
+                    }
+                    None => return,
+                }
+            }
+            for auv in left_out {
+                *self.missing.entry(auv).or_insert(0) += 1;
+            }
+            let part = self.pending.remove(&scan).expect("looked up above");
+            self.push(scan, part, auvs);
         }
     }
 
@@ -537,5 +569,47 @@ mod tests {
         short.on_nav(0, 1, pose);
         assert!(!short.finish());
         assert_eq!(short.records().len(), 1);
+    }
+
+    /// AUV 1 is killed after its summary of scan 1 and rejoins at scan 3: scan 2 waits
+    /// for it until the rejoin, is then released without its row (counted missing), and
+    /// scan 3 waits for its row again.
+    #[test]
+    fn a_rejoin_releases_the_scans_before_it_without_the_rejoined_auvs_gap() {
+        let pose = some_pose();
+        let mut rec = Recording::new(4, [0, 1], false, &[]);
+        for scan in 1..=3 {
+            rec.on_truth(scan, None, []);
+            for auv in [0, 1] {
+                if auv == 1 && scan == 2 {
+                    continue;
+                }
+                rec.on_nav(auv, scan - 1, pose);
+                rec.on_contacts(auv, scan, Vec::new());
+                if auv == 0 || scan != 3 {
+                    rec.on_summary(auv, estimate(scan));
+                }
+            }
+        }
+        assert_eq!(rec.records().len(), 1, "scan 2 waits for AUV 1");
+        rec.on_rejoin(7, 3); // not in the fleet
+        assert_eq!(rec.rejected().total(), 1);
+        rec.on_rejoin(1, 3);
+        assert_eq!(rec.records().len(), 2, "scan 3 still waits for AUV 1");
+        assert_eq!(rec.records()[1].auvs.len(), 1);
+        assert_eq!(rec.records()[1].auvs[0].auv, 0);
+        assert_eq!(rec.missing().get(&1), Some(&1));
+        rec.on_summary(1, estimate(3));
+        assert_eq!(rec.records().len(), 3);
+        assert_eq!(rec.records()[2].auvs.len(), 2);
+        // A scan the world has not drawn yet is not excused: it waits for the truth.
+        rec.on_nav(0, 3, pose);
+        rec.on_contacts(0, 4, Vec::new());
+        rec.on_summary(0, estimate(4));
+        rec.on_rejoin(1, 5);
+        assert_eq!(rec.records().len(), 3);
+        rec.on_truth(4, None, []);
+        assert!(rec.is_complete());
+        assert_eq!(rec.missing().get(&1), Some(&2));
     }
 }
