@@ -24,7 +24,9 @@
 //! itself [`MAX_RESTARTS_IN_WINDOW`] times within [`RESTART_WINDOW_S`] is left down (a
 //! core node left down then ends the launch). The recorder is restarted too: it takes up
 //! its journal (`OUT/recorder.journal`), and the rows of the scans it was down are missing.
-//! The modem bridges are not restarted: one gone still ends the launch.
+//! The modem bridges are not restarted: one gone still ends the launch (a bridge keeps no
+//! checkpoint of its cumulative link counts, so one started afresh would report counts
+//! that went backwards).
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read};
@@ -202,7 +204,7 @@ pub struct Restart {
 
 /// What a launch's observer sees, every turn of the launcher's loop (about every 20 ms):
 /// the run, the endpoint every node connects to, the last scan pinged, and each running
-/// node's name and process id. `auvnet soak` samples memory and kills AUVs with it.
+/// node's name and process id. `auvnet soak` samples memory and kills nodes with it.
 pub struct Observation<'a> {
     pub run: &'a auvnet_msgs::RunId,
     pub endpoint: &'a str,
