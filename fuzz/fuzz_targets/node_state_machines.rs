@@ -8,7 +8,8 @@
 //! - the schedule pings in order, never beyond the run, and never a scan more than one
 //!   ahead of what the slowest live AUV said it is done with, unless its deadline passed;
 //! - the world draws contacts only for a scan pinged and an AUV of the fleet;
-//! - the recording releases rows in scan order, one per scan of the run at most.
+//! - the recording releases rows in scan order, one per scan of the run at most (rejoins,
+//!   which excuse an AUV's gap, included).
 //!
 //! The router runs on a lossy, slow acoustic link (late deliveries, drops, collisions); the
 //! recording waits for one AUV, so that the events the input holds can complete rows.
@@ -187,7 +188,7 @@ fuzz_target!(|data: &[u8]| {
                     .collect();
                 recording.on_contacts(auv, scan, contacts);
             }
-            14 => match input.u8() % 3 {
+            14 => match input.u8() % 4 {
                 0 => {
                     let (auv, scan, cost) = (input.id(), input.u64(), input.f64());
                     let poses = (0..input.u8() % 4).map(|_| input.pose()).collect();
@@ -202,6 +203,7 @@ fuzz_target!(|data: &[u8]| {
                         .collect();
                     recording.on_truth(scan, target, hits);
                 }
+                3 => recording.on_rejoin(input.id(), input.u64()),
                 _ => {
                     let auv = input.id();
                     let estimate = ScanEstimate {
