@@ -48,6 +48,12 @@ pub trait DetectionModel: Send + Sync {
         self.detection_probability(&leg.target, receiver, source)
     }
 
+    /// The P_D of every target, receiver and source, if the model's is one number: a
+    /// caller may then skip the source legs ([`ConstantDetection`]).
+    fn constant_probability(&self) -> Option<f64> {
+        None
+    }
+
     /// The source legs of many targets, in order, as columns.
     fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
         let mut legs = SourceLegs::with_capacity(targets.len());
@@ -204,6 +210,10 @@ impl<D: DetectionModel + ?Sized> DetectionModel for &D {
         (**self).detection_probability_with_leg(leg, receiver, source)
     }
 
+    fn constant_probability(&self) -> Option<f64> {
+        (**self).constant_probability()
+    }
+
     fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
         (**self).source_legs(targets, source)
     }
@@ -256,6 +266,10 @@ impl DetectionModel for ConstantDetection {
     #[inline]
     fn detection_probability(&self, _: &State, _: &Receiver, _: Vec2) -> f64 {
         self.probability
+    }
+
+    fn constant_probability(&self) -> Option<f64> {
+        Some(self.probability)
     }
 }
 

@@ -34,16 +34,19 @@
 use std::sync::{Arc, Mutex, OnceLock};
 
 use nalgebra::Matrix4;
-use rand::{Rng, RngCore, SeedableRng};
+use rand::{Rng, RngCore};
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{non_negative, positive, probability, ConfigError};
-use crate::detection::{sanitized_probability, DetectionModel, SourceLeg};
+use crate::detection::{sanitized_probability, DetectionModel, SourceLegs};
 use crate::geometry::{Area, Vec2};
+use crate::normals::LaneNormals;
 use crate::rng::{stream, Purpose, StreamRng};
-use crate::sensor::{ArrayKind, Contact, ContactLikelihood, Receiver, SensorModel, Side};
+use crate::sensor::{
+    ArrayKind, Contact, ContactLikelihood, Receiver, SensorModel, Side, LIKELIHOOD_BLOCK,
+};
 use crate::target::{position, state, MotionSampler, State, TargetModel};
 
 /// Settings of the particle machinery (the models themselves are in [`TargetModel`] and
@@ -383,12 +386,17 @@ impl BernoulliFilter {
         data: &[ReceiverScan],
         detection: &D,
     ) -> ScanEstimate {
-        let predicted_presence = self.predict(scan);
-        let estimate = self.update(scan, predicted_presence, data, detection);
-        self.resample(scan);
-        self.previous.clear();
-        self.previous.extend_from_slice(data);
-        estimate
+        // With threads, the whole scan runs on one of the pool's threads: each pass then
+        // hands its chunks to the pool from inside it, rather than this thread queueing
+        // every pass from outside and sleeping until it is done (a wake-up per pass).
+        on_pool(self.config.threads, || {
+            let predicted_presence = self.predict(scan);
+            let estimate = self.update(scan, predicted_presence, data, detection);
+            self.resample(scan);
+            self.previous.clear();
+            self.previous.extend_from_slice(data);
+            estimate
+        })
     }
 
     /// Step 1, with the surveillance area as the target's support: survivors move with the
@@ -418,8 +426,7 @@ impl BernoulliFilter {
             .zip(self.weights.chunks_mut(CHUNK))
             .collect();
         let moved = map_chunks(self.config.threads, jobs, |c, (xs, ws)| {
-            let mut rng = StreamRng::seed_from_u64(keys[c]);
-            motion.sample_all(xs, &mut rng);
+            motion.sample_all(xs, &mut LaneNormals::seed_from_u64(keys[c]));
             let mut kept = ChunkKept::default();
             for i in 0..xs.len() {
                 let x = xs[i];
@@ -538,15 +545,21 @@ impl BernoulliFilter {
             (births as f64 * self.config.uniform_birth_fraction).round() as usize
         };
         let noise = &self.sensor.noise;
+        // Every birth's eight normal draws (the contact's range and bearing noise, the
+        // velocity, the move) are drawn in one batch, in that order per birth, from lanes
+        // keyed by the scan's birth stream; the sides and the uniform places come from the
+        // stream itself.
+        let mut normals = vec![0.0; 8 * births];
+        LaneNormals::seed_from_u64(rng.next_u64()).fill(&mut normals);
+        let velocity_std = self.config.birth_velocity_std_mps;
         (0..births)
-            .filter_map(|i| {
+            .zip(normals.chunks_exact(8))
+            .filter_map(|(i, n)| {
                 let from_contact = (i < births - uniform).then(|| {
                     let (data, contact) = sources[i % sources.len()];
                     let sampled = Contact {
-                        range_m: contact.range_m
-                            + noise.sigma_range_m * rng.sample::<f64, _>(StandardNormal),
-                        bearing_rad: contact.bearing_rad
-                            + noise.sigma_bearing_rad() * rng.sample::<f64, _>(StandardNormal),
+                        range_m: contact.range_m + noise.sigma_range_m * n[0],
+                        bearing_rad: contact.bearing_rad + noise.sigma_bearing_rad() * n[1],
                     };
                     let side = match data.receiver.kind {
                         ArrayKind::TowedLine if rng.random::<bool>() => Side::Starboard,
@@ -560,17 +573,10 @@ impl BernoulliFilter {
                     Some(Some(p)) => Some(p),
                     None => Some(self.area.sample_uniform(&mut rng)),
                 };
-                // The velocity and the move are drawn for every slot, kept or not, so that
-                // the stream's use does not depend on where the draws land.
-                let born = state(
-                    place.unwrap_or_else(Vec2::zeros),
-                    birth_velocity(&self.config, &mut rng),
-                );
-                let moved = self.motion.sample(&born, &mut rng);
-                place
-                    .filter(|p| self.area.contains(*p))
-                    .map(|_| moved)
-                    .filter(|x| self.area.contains(position(x)))
+                let place = place.filter(|p| self.area.contains(*p))?;
+                let born = state(place, Vec2::new(velocity_std * n[2], velocity_std * n[3]));
+                let moved = self.motion.apply(&born, &[n[4], n[5], n[6], n[7]]);
+                self.area.contains(position(&moved)).then_some(moved)
             })
             .collect()
     }
@@ -612,9 +618,9 @@ impl BernoulliFilter {
             .zip(self.particles.chunks(CHUNK).zip(self.weights.chunks(CHUNK)))
             .collect();
         let likelihoods = map_chunks(threads, jobs, |_, (ratios, (xs, ws))| {
+            chunk_likelihood_ratios(xs, data, &terms, detection, ratios);
             let mut sums = ChunkLikelihood::default();
-            for ((r, x), &w) in ratios.iter_mut().zip(xs).zip(ws) {
-                *r = likelihood_ratio(x, data, &terms, detection);
+            for (r, &w) in ratios.iter().zip(ws) {
                 sums.prior += w;
                 sums.posterior += w * r.product;
                 sums.needs_logs |= r.log_scale != 0.0;
@@ -912,6 +918,16 @@ fn map_chunks<J: Send, R: Send>(
     }
 }
 
+/// Runs `work` on the pool of `threads` threads (on the caller for 1, or without a pool):
+/// the passes inside then run their chunks from within the pool. The same results either
+/// way, as for [`map_chunks`].
+fn on_pool<R: Send>(threads: usize, work: impl FnOnce() -> R + Send) -> R {
+    match (threads > 1).then(|| pool(threads)).flatten() {
+        Some(pool) => pool.install(work),
+        None => work(),
+    }
+}
+
 /// The process's pool of `threads` threads, built at first use and shared by every filter
 /// (the replicas of a fleet in one process take turns on it rather than each starting its
 /// own). `None` if the threads cannot be started: the chunks then run on the caller, with
@@ -968,7 +984,108 @@ impl ScaledRatio {
     }
 }
 
-/// l(x) = prod_s [1 - P_D,s(x) + P_D,s(x) sum_j f_t(z_sj | x) / (lambda c)] for one particle.
+/// [`likelihood_ratio`] of every particle of a chunk into `ratios`, the same bits, by
+/// columns: each receiver's P_D for the whole chunk at once (the model's batched P_D, with
+/// the source legs taken once per source), then its l_s block by block
+/// ([`ContactLikelihood::block_ratios`]), folded into each particle's product in receiver
+/// order as [`likelihood_ratio`] does. The arithmetic is compiled twice, for the baseline
+/// and for AVX2 (chosen at run time), and gives the same bits both ways: every operation
+/// rounds as in scalar code (no multiply-add is fused; Rust never contracts).
+fn chunk_likelihood_ratios<D: DetectionModel + ?Sized>(
+    xs: &[State],
+    data: &[ReceiverScan],
+    terms: &[ContactLikelihood],
+    detection: &D,
+    ratios: &mut [ScaledRatio],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { chunk_likelihood_ratios_avx2(xs, data, terms, detection, ratios) };
+        return;
+    }
+    chunk_likelihood_ratios_columns(xs, data, terms, detection, ratios);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn chunk_likelihood_ratios_avx2<D: DetectionModel + ?Sized>(
+    xs: &[State],
+    data: &[ReceiverScan],
+    terms: &[ContactLikelihood],
+    detection: &D,
+    ratios: &mut [ScaledRatio],
+) {
+    chunk_likelihood_ratios_columns(xs, data, terms, detection, ratios);
+}
+
+#[inline(always)]
+fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
+    xs: &[State],
+    data: &[ReceiverScan],
+    terms: &[ContactLikelihood],
+    detection: &D,
+    ratios: &mut [ScaledRatio],
+) {
+    let n = xs.len();
+    debug_assert_eq!(ratios.len(), n);
+    let px: Vec<f64> = xs.iter().map(|x| x[0]).collect();
+    let py: Vec<f64> = xs.iter().map(|x| x[2]).collect();
+    let mut product = vec![1.0f64; n];
+    let mut log_scale = vec![0.0f64; n];
+    let mut pd = Vec::with_capacity(n);
+    let mut ls = vec![0.0f64; n];
+    let mut legs: Option<SourceLegs> = None;
+    let constant = detection.constant_probability();
+    for (d, term) in data.iter().zip(terms) {
+        match constant {
+            Some(p) => {
+                pd.clear();
+                pd.resize(n, p);
+            }
+            None => {
+                if legs.as_ref().is_none_or(|l| l.source != d.source) {
+                    legs = Some(detection.source_legs(xs, d.source));
+                }
+                let legs = legs.as_ref().expect("just set");
+                detection.detection_probabilities(legs, &d.receiver, d.source, &mut pd);
+            }
+        }
+        for p in pd.iter_mut() {
+            *p = sanitized_probability(*p);
+        }
+        for start in (0..n).step_by(LIKELIHOOD_BLOCK) {
+            let end = (start + LIKELIHOOD_BLOCK).min(n);
+            term.block_ratios(
+                &px[start..end],
+                &py[start..end],
+                &pd[start..end],
+                &mut ls[start..end],
+            );
+        }
+        // A receiver that cannot detect the particle leaves its product alone (times 1,
+        // exactly), as the scalar loop's `continue` does.
+        for ((p, &l), &d) in product.iter_mut().zip(&ls).zip(&pd) {
+            *p *= if d <= 0.0 { 1.0 } else { l };
+        }
+        for (p, s) in product.iter_mut().zip(log_scale.iter_mut()) {
+            if !(1e-200..=1e200).contains(p) {
+                *s += p.ln();
+                *p = 1.0;
+            }
+        }
+    }
+    for ((r, &p), &s) in ratios.iter_mut().zip(&product).zip(&log_scale) {
+        *r = ScaledRatio {
+            product: p,
+            log_scale: s,
+        };
+    }
+}
+
+/// l(x) = prod_s [1 - P_D,s(x) + P_D,s(x) sum_j f_t(z_sj | x) / (lambda c)] for one particle:
+/// the scalar reference of [`chunk_likelihood_ratios`].
+#[cfg(test)]
 #[inline]
 fn likelihood_ratio<D: DetectionModel + ?Sized>(
     x: &State,
@@ -981,7 +1098,7 @@ fn likelihood_ratio<D: DetectionModel + ?Sized>(
     let mut log_scale = 0.0;
     // Every receiver of a scan hears the same source: the particle's source leg is taken
     // once, not once per receiver (the same bits, see `crate::detection`).
-    let mut kept: Option<SourceLeg> = None;
+    let mut kept: Option<crate::detection::SourceLeg> = None;
     for (d, term) in data.iter().zip(terms) {
         let leg = match kept.filter(|leg| leg.source == d.source) {
             Some(leg) => leg,

@@ -22,7 +22,7 @@ pub fn wrap_angle(angle: f64) -> f64 {
 
 /// Wraps a difference of two angles that are each in [-pi, pi] to (-pi, pi]; a single
 /// conditional instead of a division, for the filter's inner loop.
-#[inline]
+#[inline(always)]
 pub(crate) fn wrap_difference(d: f64) -> f64 {
     use std::f64::consts::{PI, TAU};
     if d > PI {
@@ -38,8 +38,9 @@ pub(crate) fn wrap_difference(d: f64) -> f64 {
 /// least squares at Chebyshev nodes) and octant reduction. The filter's inner loop needs a
 /// bearing per particle, and libm's atan2 dominated its profile; the error is 1e-6 of the
 /// smallest bearing noise anyone configures. Pure arithmetic, so it gives the same bits on
-/// every platform.
-#[inline]
+/// every platform; the octant is chosen by selects, not branches, so that a loop over
+/// particles vectorises with the same bits per lane.
+#[inline(always)]
 pub fn fast_atan2(y: f64, x: f64) -> f64 {
     use std::f64::consts::{FRAC_PI_2, PI};
     const C: [f64; 9] = [
@@ -54,25 +55,21 @@ pub fn fast_atan2(y: f64, x: f64) -> f64 {
         0.002_468_246_624_644_273,
     ];
     let (ax, ay) = (x.abs(), y.abs());
-    let (num, den) = if ay > ax { (ax, ay) } else { (ay, ax) };
-    if den == 0.0 {
-        return 0.0;
-    }
+    let steep = ay > ax;
+    let (num, den) = if steep { (ax, ay) } else { (ay, ax) };
+    // At the origin a = 0 / 0: the lane is computed anyway and its result replaced by 0.
     let a = num / den;
     let s = a * a;
     let mut p = C[8];
     for &c in C[..8].iter().rev() {
         p = p * s + c;
     }
-    let mut r = a * p;
-    if ay > ax {
-        r = FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = PI - r;
-    }
-    if y < 0.0 {
-        -r
+    let r = a * p;
+    let r = if steep { FRAC_PI_2 - r } else { r };
+    let r = if x < 0.0 { PI - r } else { r };
+    let r = if y < 0.0 { -r } else { r };
+    if den == 0.0 {
+        0.0
     } else {
         r
     }
@@ -139,6 +136,7 @@ impl Area {
         Ok(())
     }
 
+    #[inline]
     pub fn contains(&self, p: Vec2) -> bool {
         (self.x_min_m..=self.x_max_m).contains(&p.x) && (self.y_min_m..=self.y_max_m).contains(&p.y)
     }

@@ -551,6 +551,14 @@ impl DetectionModel for ScenarioDetection {
         }
     }
 
+    fn constant_probability(&self) -> Option<f64> {
+        match self {
+            ScenarioDetection::Constant(m) => m.constant_probability(),
+            ScenarioDetection::Range(m) => m.constant_probability(),
+            ScenarioDetection::Acoustic(m) => m.constant_probability(),
+        }
+    }
+
     fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
         match self {
             ScenarioDetection::Constant(m) => m.source_legs(targets, source),

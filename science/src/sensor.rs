@@ -11,6 +11,7 @@ use rand_distr::{Distribution, Poisson, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{positive, ConfigError};
+use crate::fastmath::exp_neg;
 use crate::geometry::{fast_atan2, wrap_angle, wrap_difference, Vec2};
 use crate::target::{position, State};
 
@@ -467,19 +468,124 @@ impl ContactLikelihood {
             let dt = wrap_difference(bearing - theta);
             let e = range_exponent + dt * dt * self.half_inv_var_bearing;
             if e < self.max_exponent {
-                sum += (-e).exp();
+                sum += exp_neg(e);
             }
             if self.folded {
                 let dm = wrap_difference(bearing + theta);
                 let e = range_exponent + dm * dm * self.half_inv_var_bearing;
                 if e < self.max_exponent {
-                    sum += (-e).exp();
+                    sum += exp_neg(e);
                 }
             }
         }
         sum * self.scale
     }
+
+    /// [`Self::likelihood_ratio`] of each target of a block of at most [`LIKELIHOOD_BLOCK`]
+    /// (positions `x[i]`, `y[i]`, detection probability `pd[i]`) into `out[i]`: the same
+    /// bits, in passes the compiler vectorises. Every pass runs over the whole block with
+    /// selects instead of branches: the bistatic range and the bearing of every target,
+    /// then each contact's gated terms. A contact whose range is farther than the gate from
+    /// every target of the block is skipped for the block (its terms would all be 0), which
+    /// is how the clutter far from the particles costs a test, not an exp, per block.
+    #[inline(always)]
+    pub(crate) fn block_ratios(&self, x: &[f64], y: &[f64], pd: &[f64], out: &mut [f64]) {
+        let m = x.len();
+        assert!(m <= LIKELIHOOD_BLOCK && y.len() == m && pd.len() == m && out.len() == m);
+        let mut b = [0.0f64; LIKELIHOOD_BLOCK];
+        let mut theta = [0.0f64; LIKELIHOOD_BLOCK];
+        let mut sum = [0.0f64; LIKELIHOOD_BLOCK];
+        let (b, theta, sum) = (&mut b[..m], &mut theta[..m], &mut sum[..m]);
+        let (rx, ry) = (self.receiver.x, self.receiver.y);
+        let (sx, sy) = (self.source.x, self.source.y);
+        // Written as `bistatic` computes them (nalgebra's norm is sqrt(x x + y y)).
+        if self.monostatic {
+            for i in 0..m {
+                let (dx, dy) = (x[i] - rx, y[i] - ry);
+                b[i] = 2.0 * (dx * dx + dy * dy).sqrt();
+            }
+        } else {
+            for i in 0..m {
+                let (dx, dy) = (x[i] - rx, y[i] - ry);
+                let (ux, uy) = (x[i] - sx, y[i] - sy);
+                b[i] = (dx * dx + dy * dy).sqrt() + (ux * ux + uy * uy).sqrt();
+            }
+        }
+        if !self.ranges.is_empty() {
+            for i in 0..m {
+                theta[i] = wrap_difference(fast_atan2(y[i] - ry, x[i] - rx) - self.heading_rad);
+            }
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for &v in b.iter() {
+                lo = if v < lo { v } else { lo };
+                hi = if v > hi { v } else { hi };
+            }
+            let gate = self.range_gate_m;
+            for (&range, &bearing) in self.ranges.iter().zip(&self.bearings) {
+                // Rounding is monotonic, so range - b >= range - hi and b - range >=
+                // lo - range for every target: each has |range - b| > gate, and the
+                // per-target test would skip it.
+                if range - hi > gate || lo - range > gate {
+                    continue;
+                }
+                if self.folded {
+                    for i in 0..m {
+                        let (direct, mirror) = self.terms(range, bearing, b[i], theta[i]);
+                        sum[i] += direct;
+                        sum[i] += mirror;
+                    }
+                } else {
+                    for i in 0..m {
+                        sum[i] += self.terms(range, bearing, b[i], theta[i]).0;
+                    }
+                }
+            }
+            for s in sum.iter_mut() {
+                *s *= self.scale;
+            }
+        }
+        for i in 0..m {
+            let l = 1.0 - pd[i] + pd[i] * sum[i];
+            out[i] = if b[i] > self.range_max_m { 1.0 } else { l };
+        }
+    }
+
+    /// One contact's term at a target (bistatic range `b`, bearing `theta`) and its mirror
+    /// image's (for a folded array), each 0 where [`Self::sum_at`] skips it: adding 0 to
+    /// the sum leaves its bits as the skip does.
+    #[inline(always)]
+    fn terms(&self, range: f64, bearing: f64, b: f64, theta: f64) -> (f64, f64) {
+        let db = range - b;
+        // `<=` where the scalar path skips on `>`: they differ only for a NaN, whose
+        // exponent is NaN too and fails the second test either way.
+        let near = db.abs() <= self.range_gate_m;
+        let range_exponent = db * db * self.half_inv_var_range;
+        let dt = wrap_difference(bearing - theta);
+        let e = range_exponent + dt * dt * self.half_inv_var_bearing;
+        let direct = exp_neg(e);
+        let direct = if near && e < self.max_exponent {
+            direct
+        } else {
+            0.0
+        };
+        if !self.folded {
+            return (direct, 0.0);
+        }
+        let dm = wrap_difference(bearing + theta);
+        let e = range_exponent + dm * dm * self.half_inv_var_bearing;
+        let mirror = exp_neg(e);
+        let mirror = if near && e < self.max_exponent {
+            mirror
+        } else {
+            0.0
+        };
+        (direct, mirror)
+    }
 }
+
+/// Targets per block of [`ContactLikelihood::block_ratios`]: its columns (three of them) sit
+/// on the stack and in the L1 cache.
+pub(crate) const LIKELIHOOD_BLOCK: usize = 64;
 
 #[cfg(test)]
 mod tests {

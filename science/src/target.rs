@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{positive, probability, ConfigError};
 use crate::geometry::Vec2;
+use crate::normals::LaneNormals;
 
 /// A target state `[x, vx, y, vy]`: metres and metres per second.
 pub type State = nalgebra::Vector4<f64>;
@@ -153,20 +154,24 @@ impl MotionSampler {
         self.model.propagate(x) + self.noise.draw(rng)
     }
 
-    /// Moves every state of `states` one scan: the same draws, in the same order, and the
-    /// same bits as [`Self::sample`] on each state in turn. The draws are taken first, a
-    /// batch at a time, from one call site in a loop of its own, where the compiler inlines
-    /// the normal sampler (the four call sites of `sample` each paid a call), then applied
-    /// in a loop of their own.
-    pub fn sample_all<R: Rng + ?Sized>(&self, states: &mut [State], rng: &mut R) {
-        let mut draws = [[0.0; 4]; BATCH];
+    /// F x + v for the four standard normal draws `n` of v (as [`ProcessNoise::apply`]
+    /// takes them).
+    #[inline]
+    pub fn apply(&self, x: &State, n: &[f64; 4]) -> State {
+        self.model.propagate(x) + self.noise.apply(n)
+    }
+
+    /// Moves every state of `states` one scan, F x + v with v ~ N(0, Q) as [`Self::sample`]
+    /// draws it, but with the standard normals drawn a batch at a time by [`LaneNormals`]
+    /// (four per state, in the order of [`ProcessNoise::apply`]), which is several times
+    /// cheaper than one at a time through rand_distr.
+    pub fn sample_all(&self, states: &mut [State], normals: &mut LaneNormals) {
+        let mut draws = [0.0; 4 * BATCH];
         for batch in states.chunks_mut(BATCH) {
-            let draws = &mut draws[..batch.len()];
-            for n in draws.iter_mut().flatten() {
-                *n = rng.sample(StandardNormal);
-            }
-            for (x, n) in batch.iter_mut().zip(draws.iter()) {
-                *x = self.model.propagate(x) + self.noise.apply(n);
+            let draws = &mut draws[..4 * batch.len()];
+            normals.fill(draws);
+            for (x, n) in batch.iter_mut().zip(draws.chunks_exact(4)) {
+                *x = self.apply(x, &[n[0], n[1], n[2], n[3]]);
             }
         }
     }
@@ -225,7 +230,8 @@ mod tests {
         spec_proposal_model()
     }
 
-    /// Checks that `sampler` draws around F x with covariance `expected`, from 200k draws.
+    /// Checks that `sampler` draws around F x with covariance `expected`, from 200k draws,
+    /// one at a time and in batches.
     fn assert_sampled_covariance(
         m: &TargetModel,
         sampler: &MotionSampler,
@@ -234,25 +240,34 @@ mod tests {
     ) {
         let mut rng = stream(seed, 0, Purpose::FilterPredict);
         let x = State::new(100.0, 1.0, -50.0, 0.5);
-        let mean = m.propagate(&x);
         let n = 200_000;
-        let mut cov = nalgebra::Matrix4::zeros();
-        for _ in 0..n {
-            let d = sampler.sample(&x, &mut rng) - mean;
-            cov += d * d.transpose();
+        let one_by_one: Vec<State> = (0..n).map(|_| sampler.sample(&x, &mut rng)).collect();
+        let mut batched = vec![x; n];
+        // Batches of uneven lengths, as the prediction's chunks end.
+        let mut normals = LaneNormals::seed_from_u64(seed);
+        for part in batched.chunks_mut(1_021) {
+            sampler.sample_all(part, &mut normals);
         }
-        cov /= n as f64;
-        for i in 0..4 {
-            for j in 0..4 {
-                let scale = (expected[(i, i)] * expected[(j, j)]).sqrt();
-                // 200k samples: the standard error of a covariance entry is about
-                // scale * sqrt(2 / n) = 0.3% of scale; allow 2%.
-                assert!(
-                    (cov[(i, j)] - expected[(i, j)]).abs() < 0.02 * scale,
-                    "entry ({i},{j}): sampled {} vs {}",
-                    cov[(i, j)],
-                    expected[(i, j)]
-                );
+        let mean = m.propagate(&x);
+        for draws in [one_by_one, batched] {
+            let mut cov = nalgebra::Matrix4::zeros();
+            for d in &draws {
+                let d = d - mean;
+                cov += d * d.transpose();
+            }
+            cov /= n as f64;
+            for i in 0..4 {
+                for j in 0..4 {
+                    let scale = (expected[(i, i)] * expected[(j, j)]).sqrt();
+                    // 200k samples: the standard error of a covariance entry is about
+                    // scale * sqrt(2 / n) = 0.3% of scale; allow 2%.
+                    assert!(
+                        (cov[(i, j)] - expected[(i, j)]).abs() < 0.02 * scale,
+                        "entry ({i},{j}): sampled {} vs {}",
+                        cov[(i, j)],
+                        expected[(i, j)]
+                    );
+                }
             }
         }
     }
@@ -273,18 +288,20 @@ mod tests {
     }
 
     #[test]
-    fn sample_all_gives_the_bits_of_sample_in_turn() {
+    fn sample_all_depends_on_the_key_alone() {
         let sampler = model().jittered_sampler(0.3);
         // More than one batch, the last one partial.
         let states: Vec<State> = (0..600)
             .map(|i| State::new(i as f64, 0.5, -(i as f64), -0.25))
             .collect();
-        let mut rng = stream(3, 1, Purpose::FilterPredict);
-        let one_by_one: Vec<State> = states.iter().map(|x| sampler.sample(x, &mut rng)).collect();
-        let mut all = states.clone();
-        sampler.sample_all(&mut all, &mut stream(3, 1, Purpose::FilterPredict));
-        assert_eq!(all, one_by_one);
-        assert_ne!(all, states);
+        let run = |key: u64| {
+            let mut all = states.clone();
+            sampler.sample_all(&mut all, &mut LaneNormals::seed_from_u64(key));
+            all
+        };
+        assert_eq!(run(3), run(3));
+        assert_ne!(run(3), run(4));
+        assert_ne!(run(3), states);
     }
 
     #[test]
