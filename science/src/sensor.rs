@@ -585,7 +585,7 @@ impl ContactLikelihood {
 
 /// Targets per block of [`ContactLikelihood::block_ratios`]: its columns (three of them) sit
 /// on the stack and in the L1 cache.
-pub(crate) const LIKELIHOOD_BLOCK: usize = 64;
+pub(crate) const LIKELIHOOD_BLOCK: usize = 16;
 
 #[cfg(test)]
 mod tests {
