@@ -5,13 +5,16 @@ the channel list and schemas, the message counts per scan (each replica's partic
 every scan, their weights summing to 1), and that every AUV's position in the /scene
 channel equals its row of scans.csv. Prints a JSON summary of the recording
 (channels with their schemas, message counts per topic and scan) for the caller to compare
-with another run's.
+with another run's. /log is summarised apart: the run's events (the same in `run` and
+`launch`: a digest) and the nodes' own lines (`launch` only: per node, its count and the
+scans it logged at), every line stamped with its log time, within the run.
 
 Usage: read_mcap.py RUN_DIR   (exit 0: checks passed; 1: a check failed; 2: missing package)
 """
 
 import csv
 import hashlib
+import re
 import json
 import struct
 import sys
@@ -60,6 +63,10 @@ def check_link_counts(body, scan, previous):
                 fail(f"/link_counts link {link} {n} went down at scan {scan}: {c}")
     if body["total"] != total:
         fail(f"/link_counts total at scan {scan}: {body['total']}, links sum to {total}")
+
+
+# The nodes' names; every other name on /log is one of the run's events.
+NODE_NAME = re.compile(r"^(source|world|channel|recorder|auv-\d+|modem-\d+)$")
 
 
 def main(run_dir):
@@ -131,12 +138,34 @@ def main(run_dir):
         # The previous scan's /link_counts links, to check that the counters only grow.
         previous_links = {}
         last_link_total = None
+        last_scan = max(rows)
+        events_digest = hashlib.sha256()
+        node_lines = defaultdict(int)
+        node_scans = defaultdict(set)
+        event_names = defaultdict(int)
         for schema, channel, message, decoded in reader.iter_decoded_messages():
             scan = round(message.log_time / period_ns)
             if abs(message.log_time - scan * period_ns) > 1e3:
                 fail(f"{channel.topic}: log time {message.log_time} ns is not a scan time")
-            counts[channel.topic][scan] += 1
             bytes_per_scan[scan] += len(message.data)
+            if channel.topic == "/log":
+                stamp = decoded.timestamp.seconds * 10**9 + decoded.timestamp.nanos
+                if stamp != message.log_time:
+                    fail(f"/log line stamped {stamp} ns logged at {message.log_time} ns")
+                if not 0 <= scan <= last_scan:
+                    fail(f"/log line at scan {scan}, outside the run's 0..{last_scan}: {decoded.message!r}")
+                if not decoded.name or not decoded.message:
+                    fail(f"/log line without a name or message at scan {scan}")
+                if NODE_NAME.match(decoded.name):
+                    node_lines[decoded.name] += 1
+                    node_scans[decoded.name].add(scan)
+                else:
+                    event_names[decoded.name] += 1
+                    events_digest.update(
+                        f"{message.log_time} {decoded.level} {decoded.name} {decoded.message}\n".encode()
+                    )
+                continue
+            counts[channel.topic][scan] += 1
             if channel.topic == "/scene":
                 for entity in decoded.entities:
                     if entity.frame_id != "world":
@@ -220,7 +249,13 @@ def main(run_dir):
                 "link_counts": sum(counts["/link_counts"].values()),
                 "link_counts_digest": link_counts_digest.hexdigest(),
                 "link_counts_last_total": last_link_total,
-                "mean_bytes_per_scan": sum(bytes_per_scan.values()) / max(1, len(bytes_per_scan)),
+                "mean_bytes_per_scan": sum(bytes_per_scan.values()) / len(rows),
+                "log": {
+                    "events": dict(sorted(event_names.items())),
+                    "events_digest": events_digest.hexdigest(),
+                    "node_lines": dict(sorted(node_lines.items())),
+                    "node_scans": {n: sorted(s) for n, s in sorted(node_scans.items())},
+                },
             },
             sort_keys=True,
         )

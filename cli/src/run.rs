@@ -138,6 +138,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
             summary: &outcome.summary,
             links_csv: Some(&links_csv(&scenario, &outcome)),
             scan_links: &scan_links,
+            // The engine's own lines are not recorded: it logs nothing per scan.
+            logs: &[],
             mcap: !args.no_mcap,
         },
     )?;

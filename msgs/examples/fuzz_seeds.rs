@@ -89,6 +89,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             .into(),
         ),
+        (
+            NodeName::auv(1),
+            NodeLog {
+                lines: vec![LogRecord {
+                    scan: 7,
+                    level: LogSeverity::Warn,
+                    message: "a report came late scan=6".into(),
+                    file: "nodes/src/auv.rs".into(),
+                    line: 120,
+                }],
+                dropped: 2,
+            }
+            .into(),
+        ),
     ];
     let wire = root.join("wire");
     std::fs::create_dir_all(&wire)?;

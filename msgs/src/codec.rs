@@ -27,11 +27,12 @@ use thiserror::Error;
 
 use crate::types::{
     Body, ContactReport, Contacts, Envelope, FilterSummary, Header, LinkClosed, LinkStats, Message,
-    ModemStats, MsgKind, Nav, Particles, Ping, Plan, Rejoin, Replica, RunEnd, Snapshot, Truth,
+    ModemStats, MsgKind, Nav, NodeLog, Particles, Ping, Plan, Rejoin, Replica, RunEnd, Snapshot,
+    Truth,
 };
 
 /// The schema version every message starts with. Bump it on any change to a wire type.
-pub const SCHEMA_VERSION: u16 = 6;
+pub const SCHEMA_VERSION: u16 = 7;
 
 /// The largest message, in bytes, that is encoded or decoded: 512 KiB. The largest
 /// legitimate message is a [`LinkStats`] of [`MAX_LINKS`] links with every counter at
@@ -68,6 +69,14 @@ pub const MAX_PARTICLES: usize = 1 << 18;
 
 /// Stored scans in one [`Replica`]: the deepest out-of-sequence processing.
 pub const MAX_REPLAY_SCANS: usize = 32;
+
+/// Lines in one [`NodeLog`] batch: what a node logs between two sends many times over.
+pub const MAX_LOG_LINES: usize = 128;
+
+/// Bytes of a [`crate::types::LogRecord`]'s message, and of its file: a line with its
+/// fields, a path in the source tree (a node truncates longer ones). A batch at every
+/// bound, 128 lines of two 1 KiB strings, is about 264 KB: within [`MAX_MESSAGE_BYTES`].
+pub const MAX_LOG_TEXT: usize = 1024;
 
 /// Directed links in one [`LinkStats`]: every ordered pair of a full fleet.
 pub const MAX_LINKS: usize = MAX_FLEET * (MAX_FLEET - 1);
@@ -291,6 +300,7 @@ pub fn decode_any(bytes: &[u8]) -> Result<Envelope<Body>, DecodeError> {
         MsgKind::Replica => wrap::<Replica>(bytes),
         MsgKind::Rejoin => wrap::<Rejoin>(bytes),
         MsgKind::Particles => wrap::<Particles>(bytes),
+        MsgKind::NodeLog => wrap::<NodeLog>(bytes),
     }
 }
 
@@ -313,6 +323,7 @@ pub fn encode_any(envelope: &Envelope<Body>) -> Result<Vec<u8>, EncodeError> {
         Body::Replica(body) => encode_parts(header, body),
         Body::Rejoin(body) => encode_parts(header, body),
         Body::Particles(body) => encode_parts(header, body),
+        Body::NodeLog(body) => encode_parts(header, body),
     }
 }
 

@@ -19,6 +19,7 @@
 //! auvnet/<run>/modem/<id>/stats          bridge of <id> -> rec.  ModemStats
 //! auvnet/<run>/auv/<id>/replica          AUV <id>'s queryable    Replica (reply)
 //! auvnet/<run>/auv/<id>/rejoin           AUV -> recorder         Rejoin
+//! auvnet/<run>/log/<node>                each node -> recorder   NodeLog
 //! auvnet/<run>/alive/<node>              liveliness token of each node
 //! ```
 //!
@@ -95,6 +96,10 @@ pub enum Topic {
     Rejoin {
         auv: u32,
     },
+    /// Node `node`'s log lines, for the recording.
+    Log {
+        node: NodeName,
+    },
 }
 
 /// Why a key is not one of auvnet's.
@@ -135,6 +140,7 @@ impl Topic {
             Topic::ModemStats { auv } => format!("modem/{auv}/stats"),
             Topic::Replica { auv } => format!("auv/{auv}/replica"),
             Topic::Rejoin { auv } => format!("auv/{auv}/rejoin"),
+            Topic::Log { node } => format!("log/{node}"),
         };
         format!("{ROOT}/{run}/{rest}")
     }
@@ -198,6 +204,12 @@ impl Topic {
                     source,
                 })?,
             },
+            ["log", node] => Topic::Log {
+                node: NodeName::new(*node).map_err(|source| KeyError::BadNode {
+                    key: err_key(),
+                    source,
+                })?,
+            },
             _ => return Err(KeyError::UnknownTopic { key: err_key() }),
         };
         Ok((run, topic))
@@ -223,6 +235,7 @@ impl Topic {
             Topic::End | Topic::Written => Some(MsgKind::RunEnd),
             Topic::Replica { .. } => Some(MsgKind::Replica),
             Topic::Rejoin { .. } => Some(MsgKind::Rejoin),
+            Topic::Log { .. } => Some(MsgKind::NodeLog),
             Topic::Alive { .. } => None,
         }
     }
@@ -263,6 +276,8 @@ pub enum Pattern {
     AllReplicas,
     /// `auv/*/rejoin`: the AUVs that rejoined (recorder).
     AllRejoins,
+    /// `log/*`: every node's log lines (recorder).
+    AllLogs,
 }
 
 impl Pattern {
@@ -284,6 +299,7 @@ impl Pattern {
             Pattern::AllModemStats => "modem/*/stats".to_owned(),
             Pattern::AllReplicas => "auv/*/replica".to_owned(),
             Pattern::AllRejoins => "auv/*/rejoin".to_owned(),
+            Pattern::AllLogs => "log/*".to_owned(),
         };
         format!("{ROOT}/{run}/{rest}")
     }
@@ -303,6 +319,7 @@ impl Pattern {
             | (Pattern::AllModemStats, Topic::ModemStats { .. })
             | (Pattern::AllReplicas, Topic::Replica { .. })
             | (Pattern::AllRejoins, Topic::Rejoin { .. })
+            | (Pattern::AllLogs, Topic::Log { .. })
             | (Pattern::Everything, _) => true,
             (Pattern::ModemReportsTo { to }, Topic::ModemReport { to: t, .. }) => to == t,
             (Pattern::LinkReportsTo { to }, Topic::LinkReport { to: t, .. }) => to == t,
@@ -382,6 +399,12 @@ mod tests {
                 },
                 "auvnet/collab13-cnet-s1/alive/auv-4",
             ),
+            (
+                Topic::Log {
+                    node: NodeName::auv(4),
+                },
+                "auvnet/collab13-cnet-s1/log/auv-4",
+            ),
         ];
         for (topic, key) in cases {
             assert_eq!(topic.key(&run), key);
@@ -458,7 +481,13 @@ mod tests {
         ] {
             assert!(unknown(key), "{key:?}");
         }
-        for key in ["auvnet/r/alive/", "auvnet/r/alive/*", "auvnet/r/alive/a#b"] {
+        for key in [
+            "auvnet/r/alive/",
+            "auvnet/r/alive/*",
+            "auvnet/r/alive/a#b",
+            "auvnet/r/log/",
+            "auvnet/r/log/a$b",
+        ] {
             assert!(
                 matches!(Topic::parse(key), Err(KeyError::BadNode { .. })),
                 "{key:?}"
@@ -488,6 +517,9 @@ mod tests {
             id.prop_map(|auv| Topic::Replica { auv }),
             id.prop_map(|auv| Topic::Rejoin { auv }),
             "[A-Za-z0-9_.-]{1,64}".prop_map(|n| Topic::Alive {
+                node: NodeName::new(n).unwrap()
+            }),
+            "[A-Za-z0-9_.-]{1,64}".prop_map(|n| Topic::Log {
                 node: NodeName::new(n).unwrap()
             }),
         ]

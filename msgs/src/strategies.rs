@@ -262,6 +262,25 @@ pub fn rejoin() -> impl Strategy<Value = Rejoin> {
         })
 }
 
+pub fn node_log() -> impl Strategy<Value = NodeLog> {
+    let level = prop_oneof![
+        Just(LogSeverity::Debug),
+        Just(LogSeverity::Info),
+        Just(LogSeverity::Warn),
+        Just(LogSeverity::Error)
+    ];
+    let line = (any::<u64>(), level, ".{0,60}", ".{0,30}", any::<u32>()).prop_map(
+        |(scan, level, message, file, line)| LogRecord {
+            scan,
+            level,
+            message,
+            file,
+            line,
+        },
+    );
+    (vec(line, 0..10), any::<u64>()).prop_map(|(lines, dropped)| NodeLog { lines, dropped })
+}
+
 pub fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         ping().prop_map(Body::from),
@@ -278,5 +297,6 @@ pub fn body() -> impl Strategy<Value = Body> {
         link_closed().prop_map(Body::from),
         replica().prop_map(Body::from),
         rejoin().prop_map(Body::from),
+        node_log().prop_map(Body::from),
     ]
 }

@@ -396,6 +396,42 @@ pub struct Rejoin {
     pub replica_scan: u64,
 }
 
+/// How severe a [`LogRecord`] is (tracing's levels but TRACE, which is never recorded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum LogSeverity {
+    Debug,
+    #[default]
+    Info,
+    Warn,
+    Error,
+}
+
+/// One line of a node's log for the recording: the scan the node was at when it logged
+/// (its time in the run), the level, the message with its fields, and where in the source
+/// it was logged (empty and 0 when unknown). `message` and `file` are at most
+/// [`crate::codec::MAX_LOG_TEXT`] bytes each (the node truncates longer ones).
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LogRecord {
+    pub scan: u64,
+    pub level: LogSeverity,
+    #[serde(with = "bounded::log_text")]
+    pub message: String,
+    #[serde(with = "bounded::log_text")]
+    pub file: String,
+    pub line: u32,
+}
+
+/// A batch of the sending node's log lines, in the order logged (node -> recorder, on
+/// `log/<node>`). `dropped` counts, since the node started, the lines its bounded queue
+/// dropped because the node logged faster than it could send: cumulative, so a lost batch
+/// loses nothing of the count.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct NodeLog {
+    #[serde(with = "bounded::log_lines")]
+    pub lines: Vec<LogRecord>,
+    pub dropped: u64,
+}
+
 /// Which body an envelope carries: the second field on the wire, after the schema
 /// version, so that a message published on the wrong key is recognised as such instead of
 /// being decoded as something it is not.
@@ -417,10 +453,11 @@ pub enum MsgKind {
     Replica = 13,
     Rejoin = 14,
     Particles = 15,
+    NodeLog = 16,
 }
 
 impl MsgKind {
-    pub const ALL: [MsgKind; 15] = [
+    pub const ALL: [MsgKind; 16] = [
         MsgKind::Ping,
         MsgKind::Nav,
         MsgKind::Contacts,
@@ -436,6 +473,7 @@ impl MsgKind {
         MsgKind::Replica,
         MsgKind::Rejoin,
         MsgKind::Particles,
+        MsgKind::NodeLog,
     ];
 
     /// The kind of wire tag `tag`, if it is one.
@@ -497,7 +535,8 @@ messages!(
     ModemStats,
     Replica,
     Rejoin,
-    Particles
+    Particles,
+    NodeLog
 );
 
 /// What every message carries besides its body.

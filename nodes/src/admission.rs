@@ -163,6 +163,8 @@ pub fn rightful_sender(topic: &Topic) -> Option<NodeName> {
         | Topic::Rejoin { auv } => NodeName::auv(*auv),
         // What a modem heard for AUV `to` comes from the bridge on its hull, nobody else.
         Topic::ModemReport { to: auv, .. } | Topic::ModemStats { auv } => NodeName::modem(*auv),
+        // Each node's log lines come from that node alone.
+        Topic::Log { node } => node.clone(),
         Topic::Alive { .. } => return None,
     })
 }
@@ -184,6 +186,7 @@ fn key_ids(topic: &Topic) -> impl Iterator<Item = u32> {
         }
         Topic::ModemStats { auv } => (Some(*auv), None),
         Topic::LinkClosed { to } => (Some(*to), None),
+        Topic::Log { node } => (node_id(node), None),
         Topic::Ping
         | Topic::End
         | Topic::Written
@@ -194,6 +197,28 @@ fn key_ids(topic: &Topic) -> impl Iterator<Item = u32> {
     a.into_iter().chain(b)
 }
 
+/// The AUV id of an `auv-<id>` or `modem-<id>` name.
+fn node_id(node: &NodeName) -> Option<u32> {
+    node.auv_id().or_else(|| {
+        let digits = node.as_str().strip_prefix("modem-")?;
+        let id: u32 = digits.parse().ok()?;
+        (id.to_string() == digits).then_some(id)
+    })
+}
+
+/// Whether `node` is a name a member of a run has (the source, world, channel, recorder,
+/// an AUV or a modem bridge; the ids are checked against the fleet apart).
+fn is_member_name(node: &NodeName) -> bool {
+    [
+        NodeName::SOURCE,
+        NodeName::WORLD,
+        NodeName::CHANNEL,
+        NodeName::RECORDER,
+    ]
+    .contains(&node.as_str())
+        || node_id(node).is_some()
+}
+
 /// The checks every message passes whatever its body: the run, the rightful sender, and
 /// the key's AUV ids in a fleet of `fleet`.
 pub fn check_header(header: &Header, topic: &Topic, run: &RunId, fleet: u32) -> Result<(), Reason> {
@@ -202,6 +227,13 @@ pub fn check_header(header: &Header, topic: &Topic, run: &RunId, fleet: u32) -> 
     }
     if key_ids(topic).any(|id| id >= fleet) {
         return Err(Reason::WrongId);
+    }
+    // A log key names its node: only a member's, so that the names a receiver keeps a
+    // queue for stay the run's.
+    if let Topic::Log { node } = topic {
+        if !is_member_name(node) {
+            return Err(Reason::WrongId);
+        }
     }
     match rightful_sender(topic) {
         Some(sender) if sender == header.sender => Ok(()),
@@ -326,6 +358,18 @@ mod tests {
             (Topic::Plan { auv: 1 }, NodeName::auv(1)),
             (Topic::Snapshot { auv: 1 }, NodeName::auv(1)),
             (Topic::Particles { auv: 1 }, NodeName::auv(1)),
+            (
+                Topic::Log {
+                    node: NodeName::auv(1),
+                },
+                NodeName::auv(1),
+            ),
+            (
+                Topic::Log {
+                    node: NodeName::world(),
+                },
+                NodeName::world(),
+            ),
         ];
         let everybody = [
             NodeName::source(),
@@ -369,6 +413,29 @@ mod tests {
                 2
             ),
             Err(Reason::WrongId)
+        );
+        // A log key of a stranger, or of an AUV or bridge beyond the fleet, is refused even
+        // from that name: the receiver keeps queues for the run's members only.
+        for stranger in [
+            NodeName::new("mallory").unwrap(),
+            NodeName::auv(2),
+            NodeName::modem(7),
+            NodeName::launcher(),
+        ] {
+            let topic = Topic::Log {
+                node: stranger.clone(),
+            };
+            assert_eq!(
+                check_header(&header(stranger), &topic, &run, 2),
+                Err(Reason::WrongId)
+            );
+        }
+        let modem = Topic::Log {
+            node: NodeName::modem(1),
+        };
+        assert_eq!(
+            check_header(&header(NodeName::modem(1)), &modem, &run, 2),
+            Ok(())
         );
     }
 

@@ -59,6 +59,12 @@ pub struct AuvConfig {
     pub serve_replica: bool,
 }
 
+impl crate::net::OfRun for AuvConfig {
+    fn run_config(&self) -> &NodeConfig {
+        &self.node
+    }
+}
+
 /// How long a rejoining AUV waits for its peers' replicas per query, and how many times
 /// it asks while they are all mid-scan.
 const REPLICA_WAIT: Duration = Duration::from_millis(1500);

@@ -186,9 +186,17 @@ pub async fn run(
                 }
             }
         }
-        if decided {
+        // Each scan decided gets its own counts, also when several were decided at once
+        // (the recorder's `/link_counts` has one message per scan); the last is stamped
+        // with the last scan decided, which the recorder waits for.
+        let per_scan = router.take_scan_counts();
+        for counts in &per_scan {
+            let stats = link_stats_to_wire(&counts.counts, &counts.cut_contacts);
+            out.put(&Topic::LinkStats, counts.scan, stats).await?;
+        }
+        if decided && per_scan.is_empty() {
+            // Routes of a checkpoint, published again: the counts are the router's now.
             let stats = link_stats_to_wire(router.counts(), router.cut_contacts());
-            // Stamped with the last scan decided: the recorder waits for the last one.
             out.put(&Topic::LinkStats, router.decided(), stats).await?;
         }
     }

@@ -18,6 +18,7 @@
 //! `link.encoding = "compact"`); `net` holds what the
 //! shells share (Zenoh configuration from the command line, the scenario arguments,
 //! publishing with sequence numbers, decoding with counters, membership by liveliness);
+//! [`nodelog`] copies each node's own log lines into the recording;
 //! [`admission`] is what every message is checked against before a core sees it, and
 //! [`limits`] what a scenario is checked against before any node starts; `resume` the
 //! checkpoints with which a source, world or channel is restarted mid-run, `journal` the
@@ -57,6 +58,8 @@ pub mod limits;
 pub mod live;
 #[cfg(feature = "runtime")]
 pub mod net;
+#[cfg(feature = "runtime")]
+pub mod nodelog;
 #[cfg(feature = "runtime")]
 pub mod recorder;
 pub mod recording;

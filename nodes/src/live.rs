@@ -101,7 +101,14 @@ impl LiveView {
             level: LogLevel::Info,
             name: format!("auv{auv}"),
             message: format!("AUV {auv} rejoined at scan {scan} from {from}"),
+            file: String::new(),
+            line: 0,
         });
+    }
+
+    /// One of a node's log lines, as it comes (the file has them all at the end).
+    pub fn node_log(&mut self, line: &LogLine) {
+        self.live.view().log_line(line);
     }
 
     /// The links' cumulative counters after a scan, as the file logs them.
@@ -124,8 +131,10 @@ impl LiveView {
             self.live.view().log_line(&LogLine {
                 time_ns,
                 level: LogLevel::Warning,
-                name: "recorder".into(),
+                name: "missing-rows".into(),
                 message: format!("AUV {auv}: {rows} scans recorded without its row"),
+                file: String::new(),
+                line: 0,
             });
         }
         if let Some(csv) = links_csv {

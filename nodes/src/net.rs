@@ -319,6 +319,11 @@ impl Outbox {
             sim_time_s: scan as f64 * self.sim_period_s,
         };
         *seq += 1;
+        // The node's simulated clock for its log lines: the scan of what it publishes,
+        // but a delivery's, which is the later scan it is to be fused at.
+        if !matches!(topic, Topic::LinkReport { .. } | Topic::ModemReport { .. }) {
+            crate::nodelog::at_scan(scan);
+        }
         let bytes = encode(&Envelope::new(header, body))?;
         self.session.put(&*expr, bytes).await.map_err(zerr)
     }
@@ -800,9 +805,21 @@ impl Departure {
     }
 }
 
-/// The body of every node binary: logging under the node's name, the configuration, a
-/// Zenoh session from the flags, `run` until it ends or a signal stops it, the session
-/// closed, and any error printed in full (`{:#}`) with a non-zero exit code.
+/// A node's configuration: the run it is part of.
+pub trait OfRun {
+    fn run_config(&self) -> &NodeConfig;
+}
+
+impl OfRun for NodeConfig {
+    fn run_config(&self) -> &NodeConfig {
+        self
+    }
+}
+
+/// The body of every node binary: logging under the node's name (and into the recording,
+/// [`crate::nodelog`]), the configuration, a Zenoh session from the flags, `run` until it
+/// ends or a signal stops it, the last log lines sent, the session closed, and any error
+/// printed in full (`{:#}`) with a non-zero exit code.
 pub async fn node_main<C, R, Fut>(
     name: &str,
     zenoh: &ZenohArgs,
@@ -810,14 +827,25 @@ pub async fn node_main<C, R, Fut>(
     run: impl FnOnce(C, Session, watch::Receiver<bool>) -> Fut,
 ) -> std::process::ExitCode
 where
+    C: OfRun,
     Fut: std::future::Future<Output = anyhow::Result<R>>,
     R: std::fmt::Debug,
 {
-    init_tracing(name);
+    let queue = init_tracing(name);
     let outcome = async {
         let config = config()?;
+        let node = config.run_config().clone();
+        queue.set_level(node.scenario.recording.log_level);
         let session = zenoh.open(name).await?;
+        let shipper =
+            crate::nodelog::ship(queue.clone(), session.clone(), &node, NodeName::new(name)?)
+                .await?;
         let result = run(config, session.clone(), shutdown_on_signal()).await;
+        if let Err(e) = &result {
+            // Into the recording too, if a recorder is still there to take it.
+            tracing::error!("{e:#}");
+        }
+        shipper.finish().await;
         let closed = session
             .close()
             .await
@@ -836,19 +864,32 @@ where
     }
 }
 
-/// Logs to stderr, each line prefixed with the node's name; `RUST_LOG` filters (default
-/// `info`).
-pub fn init_tracing(node: &str) {
+/// Logs to stderr, each line prefixed with the node's name, `RUST_LOG` filtering (default
+/// `info`); and, whatever `RUST_LOG` says, auvnet's own lines at the recording's level into
+/// the queue returned ([`crate::nodelog`]), INFO until the scenario says otherwise.
+pub fn init_tracing(node: &str) -> Arc<crate::nodelog::LogQueue> {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         .with_target(false)
         .with_ansi(false)
         .fmt_fields(tracing_subscriber::fmt::format::DefaultFields::new())
         .event_format(Prefixed(node.to_owned()))
+        .with_filter(filter);
+    let queue = crate::nodelog::install(Default::default());
+    // The layer's own level check is the queue's (it changes once the scenario is loaded);
+    // this filter only keeps TRACE, which is never recorded, from reaching it.
+    let recorded = crate::nodelog::RecordLayer::new(queue.clone())
+        .with_filter(tracing_subscriber::filter::LevelFilter::DEBUG);
+    let _ = tracing_subscriber::registry()
+        .with(stderr)
+        .with(recorded)
         .try_init();
+    queue
 }
 
 struct Prefixed(String);

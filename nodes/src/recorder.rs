@@ -9,13 +9,19 @@
 //!
 //! It journals what it releases ([`crate::journal`]), so that one killed mid-run and
 //! started again with `--rejoin` goes on from its journal.
+//!
+//! It also takes every node's log lines (`log/<node>`, [`crate::nodelog`]) for the
+//! recording's `/log`, at most [`MAX_RECORDED_LOG_LINES`] of them (the rest counted), each
+//! at the simulated time of the scan its node was at. Lines that come after the files are
+//! written (the nodes' last words) are only in `DIR/logs/`; a restarted recorder has only
+//! the lines that came after its restart.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use auvnet_msgs::{self as wire, DecodeStats, NodeName, Pattern, Topic};
-use auvnet_report::view::ScanLinks;
+use auvnet_report::view::{LogLevel, LogLine, ScanLinks};
 use auvnet_report::{write_run, RunFiles};
 use auvnet_science::engine::summarize;
 use auvnet_science::link::{links_csv, links_csv_with_cut, Encoding};
@@ -45,6 +51,12 @@ pub struct RecorderConfig {
     pub rejoin: bool,
 }
 
+impl crate::net::OfRun for RecorderConfig {
+    fn run_config(&self) -> &NodeConfig {
+        &self.node
+    }
+}
+
 /// What the recorder did.
 #[derive(Debug, Clone, Default)]
 pub struct RecorderReport {
@@ -61,7 +73,15 @@ pub struct RecorderReport {
     pub missing: BTreeMap<u32, u64>,
     /// The AUVs that rejoined, as `summary.json` lists them.
     pub rejoins: Vec<auvnet_science::engine::RejoinRecord>,
+    /// The nodes' log lines recorded, and those left out (over the recorder's bound, or
+    /// dropped at their node for its queue was full).
+    pub log_lines: u64,
+    pub log_lines_lost: u64,
 }
+
+/// The nodes' log lines a recording holds at most (about 200 bytes each in memory): far
+/// more than a run logs at INFO (a few per node and scan); beyond it they are counted.
+pub const MAX_RECORDED_LOG_LINES: usize = 200_000;
 
 /// How long after the end of the schedule the recorder still takes messages: the AUVs'
 /// last summaries are published before the navigation the source waited for, but travel
@@ -70,6 +90,10 @@ const END_GRACE: Duration = Duration::from_millis(300);
 
 /// How long after the last records the recorder waits for the bridges' last counts.
 const MODEM_STATS_GRACE: Duration = Duration::from_millis(500);
+
+/// How long after the last records and counts the recorder still takes the nodes' log
+/// lines in flight (a node sends each line as soon as it is logged) before it writes.
+const LOG_GRACE: Duration = Duration::from_millis(100);
 
 /// Runs the recorder until every scan is recorded, or the schedule is over, and then
 /// writes the files; at shutdown before either it writes nothing and reports the
@@ -92,6 +116,7 @@ pub async fn run(
         Pattern::AllSnapshots.key_expr(run),
         Pattern::AllParticles.key_expr(run),
         Pattern::AllRejoins.key_expr(run),
+        Pattern::AllLogs.key_expr(run),
         if node.modem {
             Pattern::AllModemStats.key_expr(run)
         } else {
@@ -138,6 +163,8 @@ pub async fn run(
     // last fates and frames come a little after the last summaries).
     let mut modem_stats: BTreeMap<u32, wire::ModemStats> = BTreeMap::new();
     let mut complete_at: Option<Instant> = None;
+    let mut logs = NodeLogs::default();
+    let mut logs_until: Option<Instant> = None;
     // The mission (its P_D tables) for the recording's P_D map, built once for the live
     // view and the file.
     let mut mission = None;
@@ -148,6 +175,8 @@ pub async fn run(
         }
     };
     loop {
+        // The recorder's own lines are at the scan it has recorded.
+        crate::nodelog::at_scan(recording.next_scan().saturating_sub(1));
         crate::journal::sync(&mut journal, &recording, &mut journaled.written)?;
         if let Some(live) = &mut live {
             live.show(&recording);
@@ -160,7 +189,10 @@ pub async fn run(
                 links_final(&links)
             };
             if done {
-                break;
+                let at = *logs_until.get_or_insert_with(|| Instant::now() + LOG_GRACE);
+                if Instant::now() >= at {
+                    break;
+                }
             }
         }
         if end_due.is_some_and(|due| Instant::now() >= due) {
@@ -180,6 +212,7 @@ pub async fn run(
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(end_due) => {}
             _ = sleep_until(complete_at) => {}
+            _ = sleep_until(logs_until) => {}
             event = inbound.next() => match event {
                 None => break,
                 Some(Event::Sample { topic, bytes }) => match topic {
@@ -225,6 +258,16 @@ pub async fn run(
                                 }
                                 if links.as_ref().is_none_or(|(latest, _)| scan >= *latest) {
                                     links = Some((scan, m.body));
+                                }
+                            }
+                        }
+                    }
+                    Topic::Log { node: ref who } => {
+                        if let Some(m) = intake.take::<wire::NodeLog>(&topic, &bytes) {
+                            let period = node.scenario.target.scan_period_s;
+                            for line in logs.take(&who, m.body, scans, period, &mut intake) {
+                                if let Some(live) = &mut live {
+                                    live.node_log(&line);
                                 }
                             }
                         }
@@ -322,7 +365,9 @@ pub async fn run(
                         crate::journal::fetch_truths(&mut journaled, &session, node, &mut recording, &mut intake)
                             .await?;
                     }
-                    members.on_member(who, alive);
+                    if members.on_member(who, alive) {
+                        tracing::info!(scans, fleet, "every node is up: recording");
+                    }
                 }
             },
         }
@@ -366,11 +411,19 @@ pub async fn run(
             live.finish(&recording, Some(&csv));
         }
         let scan_links = scan_links_of(&scan_links);
+        let last = recording.records().last().map_or(0, |r| r.scan);
+        let node_logs = logs.finish(last, node.scenario.target.scan_period_s);
+        if let Some(live) = &mut live {
+            for line in &node_logs[logs.lines.len()..] {
+                live.node_log(line);
+            }
+        }
         write_outputs(
             &config,
             &recording,
             &csv,
             &scan_links,
+            &node_logs,
             &report.rejoins,
             mission.as_ref(),
         )?;
@@ -418,7 +471,99 @@ pub async fn run(
     }
     inbound.withdraw();
     report.overflowed = inbound.overflowed();
+    report.log_lines = logs.lines.len() as u64;
+    report.log_lines_lost = logs.lost();
     Ok(report)
+}
+
+/// The nodes' log lines taken so far, and what was lost of them.
+#[derive(Debug, Default)]
+struct NodeLogs {
+    lines: Vec<LogLine>,
+    /// Lines over [`MAX_RECORDED_LOG_LINES`].
+    over: u64,
+    /// Per node, the lines its queue dropped (cumulative: the latest count stands).
+    dropped: BTreeMap<NodeName, u64>,
+}
+
+impl NodeLogs {
+    /// Takes `who`'s batch: its lines at their scans' times, a line of a scan beyond the
+    /// run refused (counted out of window); returns the lines kept.
+    fn take(
+        &mut self,
+        who: &NodeName,
+        batch: wire::NodeLog,
+        scans: u64,
+        period_s: f64,
+        intake: &mut Intake,
+    ) -> &[LogLine] {
+        let first = self.lines.len();
+        let dropped = self.dropped.entry(who.clone()).or_insert(0);
+        *dropped = (*dropped).max(batch.dropped);
+        for line in batch.lines {
+            if line.scan > scans {
+                intake.refuse(Reason::OutOfWindow);
+                continue;
+            }
+            if self.lines.len() >= MAX_RECORDED_LOG_LINES {
+                self.over += 1;
+                continue;
+            }
+            self.lines.push(LogLine {
+                time_ns: scan_time_ns(line.scan, period_s),
+                level: match line.level {
+                    wire::LogSeverity::Debug => LogLevel::Debug,
+                    wire::LogSeverity::Info => LogLevel::Info,
+                    wire::LogSeverity::Warn => LogLevel::Warning,
+                    wire::LogSeverity::Error => LogLevel::Error,
+                },
+                name: who.to_string(),
+                message: line.message,
+                file: line.file,
+                line: line.line,
+            });
+        }
+        &self.lines[first..]
+    }
+
+    fn lost(&self) -> u64 {
+        self.over + self.dropped.values().sum::<u64>()
+    }
+
+    /// The lines for the recording, with a warning at the last scan for each node that
+    /// lost some and for the recorder's bound.
+    fn finish(&self, last: u64, period_s: f64) -> Vec<LogLine> {
+        let mut lines = self.lines.clone();
+        let warning = |name: &str, message: String| LogLine {
+            time_ns: scan_time_ns(last, period_s),
+            level: LogLevel::Warning,
+            name: name.to_owned(),
+            message,
+            file: String::new(),
+            line: 0,
+        };
+        for (who, &n) in self.dropped.iter().filter(|(_, &n)| n > 0) {
+            lines.push(warning(
+                who.as_str(),
+                format!("{n} log lines dropped at the node (its queue was full)"),
+            ));
+        }
+        if self.over > 0 {
+            lines.push(warning(
+                NodeName::RECORDER,
+                format!(
+                    "{} log lines left out of the recording (more than {MAX_RECORDED_LOG_LINES})",
+                    self.over
+                ),
+            ));
+        }
+        lines
+    }
+}
+
+/// Simulated time of `scan`, nanoseconds (as `auvnet_report::view::View::scan_time_ns`).
+fn scan_time_ns(scan: u64, period_s: f64) -> u64 {
+    (scan as f64 * period_s * 1e9).round() as u64
 }
 
 impl RecorderConfig {
@@ -481,6 +626,7 @@ fn write_outputs(
     recording: &Recording,
     links_csv: &str,
     scan_links: &[ScanLinks],
+    logs: &[LogLine],
     rejoins: &[auvnet_science::engine::RejoinRecord],
     mission: Option<&std::sync::Arc<auvnet_science::agent::Mission>>,
 ) -> Result<(), NodeError> {
@@ -508,6 +654,7 @@ fn write_outputs(
             summary: &summary,
             links_csv: Some(links_csv),
             scan_links,
+            logs,
             mcap: config.mcap,
         },
     )?;

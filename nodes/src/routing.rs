@@ -91,6 +91,18 @@ pub struct Router {
     carrier: Option<Arc<dyn ReportCarrier>>,
     /// Per sender, the contacts its carried frames left out.
     cut_contacts: Vec<u64>,
+    /// The counts after each scan decided and not yet taken ([`Router::take_scan_counts`]):
+    /// one poll may decide several scans, each of which has its own counts.
+    scan_counts: std::collections::VecDeque<ScanCounts>,
+}
+
+/// Every directed link's counts and each sender's cut contacts just after `scan` was
+/// decided.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanCounts {
+    pub scan: u64,
+    pub counts: BTreeMap<(u32, u32), LinkCounts>,
+    pub cut_contacts: Vec<u64>,
 }
 
 impl Router {
@@ -109,6 +121,7 @@ impl Router {
             heard: BTreeMap::new(),
             carrier: None,
             cut_contacts: vec![0; fleet as usize],
+            scan_counts: Default::default(),
         }
     }
 
@@ -302,6 +315,21 @@ impl Router {
                 reports: self.due.remove(&(to, scan)).unwrap_or_default(),
             });
         }
+        // Kept for the window only: a caller that never takes them holds no more.
+        if self.scan_counts.len() as u64 > SCAN_SLACK {
+            self.scan_counts.pop_front();
+        }
+        self.scan_counts.push_back(ScanCounts {
+            scan,
+            counts: self.link.counts().clone(),
+            cut_contacts: self.cut_contacts.clone(),
+        });
+    }
+
+    /// The counts after each scan decided since the last call, in scan order (the last
+    /// [`SCAN_SLACK`] + 1 at most).
+    pub fn take_scan_counts(&mut self) -> Vec<ScanCounts> {
+        self.scan_counts.drain(..).collect()
     }
 
     /// The last scan decided (0 before the first).
@@ -461,6 +489,48 @@ mod tests {
             })
             .collect();
         assert_eq!(to_1, vec![&real]);
+    }
+
+    /// Scans decided together (the deadline of the first passed with the later ones whole)
+    /// each have their own counts, in order, the last of them the router's.
+    #[test]
+    fn scans_decided_together_each_have_their_counts() {
+        let t = Instant::now();
+        let mut r = router(LinkConfig::default(), 2);
+        // AUV 1 is silent at scan 1, and both report scans 2 and 3: nothing is decided
+        // until scan 1's wait is over.
+        r.on_report(report(0, 1), t).unwrap();
+        for scan in [2, 3] {
+            r.on_report(report(0, scan), t).unwrap();
+            assert!(r.on_report(report(1, scan), t).unwrap().is_empty());
+        }
+        assert!(r.take_scan_counts().is_empty());
+        let out = r.poll(t + WAIT);
+        let closed_scans: Vec<u64> = out
+            .iter()
+            .filter_map(|route| match route {
+                Route::Closed { to: 0, scan, .. } => Some(*scan),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(closed_scans, [1, 2, 3]);
+        let per_scan = r.take_scan_counts();
+        assert_eq!(
+            per_scan.iter().map(|c| c.scan).collect::<Vec<_>>(),
+            [1, 2, 3]
+        );
+        let sent = |c: &ScanCounts, link| c.counts.get(&link).map_or(0, |l| l.sent);
+        // AUV 0 sent once per scan, AUV 1 from scan 2 on.
+        assert_eq!(
+            per_scan.iter().map(|c| sent(c, (0, 1))).collect::<Vec<_>>(),
+            [1, 2, 3]
+        );
+        assert_eq!(
+            per_scan.iter().map(|c| sent(c, (1, 0))).collect::<Vec<_>>(),
+            [0, 1, 2]
+        );
+        assert_eq!(&per_scan[2].counts, r.counts());
+        assert!(r.take_scan_counts().is_empty(), "taken once");
     }
 
     /// A stale report replayed is counted late once, not once per replay, and one older

@@ -75,7 +75,7 @@ pub const MODEM_SIM: &str = "modem-sim";
 pub fn publishes(node: &str) -> (Vec<String>, Vec<String>) {
     let key = |rest: &str| format!("{ROOT}/*/{rest}");
     let mut deny = Vec::new();
-    let allow = match node {
+    let mut allow = match node {
         NodeName::SOURCE => vec![key("ping"), key("end")],
         NodeName::WORLD => vec![key("truth"), key("auv/*/contacts")],
         NodeName::CHANNEL => vec![key("link/**")],
@@ -88,9 +88,11 @@ pub fn publishes(node: &str) -> (Vec<String>, Vec<String>) {
             }
             (_, Some(id)) if id.parse::<u32>().is_ok() => vec![key(&format!("modem/{id}/**"))],
             // The launcher and the emulator only listen.
-            _ => Vec::new(),
+            _ => return (Vec::new(), deny),
         },
     };
+    // Every node that publishes sends its own log lines, on its own key alone.
+    allow.push(key(&format!("log/{node}")));
     (allow, deny)
 }
 
@@ -274,6 +276,11 @@ mod tests {
             Topic::Truth,
             Topic::LinkStats,
         ];
+        for node in ["source", "world", "channel", "recorder"] {
+            topics.push(Topic::Log {
+                node: auvnet_msgs::NodeName::new(node).unwrap(),
+            });
+        }
         for a in 0..3 {
             topics.extend([
                 Topic::Nav { auv: a },
@@ -285,6 +292,12 @@ mod tests {
                 Topic::Particles { auv: a },
                 Topic::LinkClosed { to: a },
                 Topic::ModemStats { auv: a },
+                Topic::Log {
+                    node: auvnet_msgs::NodeName::auv(a),
+                },
+                Topic::Log {
+                    node: auvnet_msgs::NodeName::modem(a),
+                },
             ]);
             for b in 0..3 {
                 topics.push(Topic::LinkReport { from: a, to: b });

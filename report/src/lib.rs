@@ -54,6 +54,8 @@ pub struct RunFiles<'a> {
     pub links_csv: Option<&'a str>,
     /// Every link's cumulative counts after each scan (`/link_counts`); empty: none.
     pub scan_links: &'a [view::ScanLinks],
+    /// The nodes' own log lines for `/log` (the recorder's, of `launch`); empty: none.
+    pub logs: &'a [view::LogLine],
     /// Whether to write `run.mcap` (`--no-mcap` turns it off).
     pub mcap: bool,
 }
@@ -136,7 +138,8 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     Ok(())
 }
 
-/// The run's events for the recording's `/log`: rejoins and rows left out.
+/// The run's events for the recording's `/log`: rejoins and rows left out (named so that
+/// no node's name is one of theirs).
 fn run_events(run: &RunFiles, view_time: impl Fn(u64) -> u64) -> Vec<view::LogLine> {
     let mut lines: Vec<view::LogLine> = run
         .summary
@@ -147,6 +150,8 @@ fn run_events(run: &RunFiles, view_time: impl Fn(u64) -> u64) -> Vec<view::LogLi
             level: view::LogLevel::Info,
             name: format!("auv{}", r.auv),
             message: format!("AUV {} rejoined at scan {} from {}", r.auv, r.scan, r.from),
+            file: String::new(),
+            line: 0,
         })
         .collect();
     let last = run.records.last().map_or(0, |r| r.scan);
@@ -154,17 +159,21 @@ fn run_events(run: &RunFiles, view_time: impl Fn(u64) -> u64) -> Vec<view::LogLi
         lines.push(view::LogLine {
             time_ns: view_time(last),
             level: view::LogLevel::Warning,
-            name: "recorder".into(),
+            name: "missing-rows".into(),
             message: format!("AUV {auv}: {rows} scans recorded without its row"),
+            file: String::new(),
+            line: 0,
         });
     }
     lines
 }
 
-/// Writes `run.mcap` with the run's records, declaration, link counters and events.
+/// Writes `run.mcap` with the run's records, declaration, link counters, events and the
+/// nodes' log lines.
 pub fn write_run_mcap(path: &Path, run: &RunFiles) -> Result<()> {
     let period = run.scenario.target.scan_period_s;
-    let logs = run_events(run, |scan| (scan as f64 * period * 1e9).round() as u64);
+    let mut logs = run_events(run, |scan| (scan as f64 * period * 1e9).round() as u64);
+    logs.extend(run.logs.iter().cloned());
     view::write_mcap(
         path,
         view::Run {

@@ -25,8 +25,10 @@
 //! - `/link_counts` (JSON): per scan, the links' cumulative counters (sent, delivered,
 //!   blocked for any reason, of which dropped by the link model's loss) in total and per directed link `"{from}-{to}"`, numbers a Plot panel draws;
 //! - `/auv0/pd_map` (`Grid`, field pd): AUV 0's P_D map at the snapshot scans;
-//! - `/log` (`Log`): the run's events (the declaration, rejoins, rows left out); the nodes' own
-//!   log lines stay in `DIR/logs/` (they carry wall-clock times).
+//! - `/log` (`Log`): the run's events (the declaration, rejoins, rows left out) and, in
+//!   `launch`, the nodes' own log lines (named after the node, with file and line), each at
+//!   the simulated time of the scan its node was at when it logged it (see
+//!   `auvnet_nodes::nodelog`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -69,9 +71,13 @@ pub struct LogLine {
     /// Simulated time, nanoseconds.
     pub time_ns: u64,
     pub level: LogLevel,
-    /// The node (or `engine`).
+    /// The node (`auv-3`, `recorder`, ...) or the event (`declaration`, `auv3` for its
+    /// rejoin, `missing-rows`).
     pub name: String,
     pub message: String,
+    /// Where in the source it was logged: empty and 0 for the run's events.
+    pub file: String,
+    pub line: u32,
 }
 
 /// The levels of [`LogLine`].
@@ -355,6 +361,8 @@ impl View {
                 level: LogLevel::Info,
                 name: "declaration".into(),
                 message: format!("target declared by {by} at scan {}", record.scan),
+                file: String::new(),
+                line: 0,
             });
         }
         if self.scenario.report.snapshot_scans.contains(&record.scan) {
@@ -431,8 +439,8 @@ impl View {
                 level: line.level.level() as i32,
                 message: line.message.clone(),
                 name: line.name.clone(),
-                file: String::new(),
-                line: 0,
+                file: line.file.clone(),
+                line: line.line,
             },
             line.time_ns,
         );

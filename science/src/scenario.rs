@@ -169,6 +169,23 @@ pub struct RecordingConfig {
     /// posterior's mass is, and 3 AUVs' clouds add about 12 KB a scan to the recording.
     #[serde(default = "default_particles_per_scan")]
     pub particles_per_scan: usize,
+    /// The most verbose of the nodes' own log lines written to the recording's `/log`
+    /// (`launch`): off, error, warn, info (the default) or debug; independent of
+    /// `RUST_LOG`, which filters what the nodes print.
+    #[serde(default)]
+    pub log_level: RecordLogLevel,
+}
+
+/// [`RecordingConfig::log_level`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RecordLogLevel {
+    Off,
+    Error,
+    Warn,
+    #[default]
+    Info,
+    Debug,
 }
 
 fn default_particles_per_scan() -> usize {
@@ -179,6 +196,7 @@ impl Default for RecordingConfig {
     fn default() -> Self {
         Self {
             particles_per_scan: default_particles_per_scan(),
+            log_level: RecordLogLevel::default(),
         }
     }
 }

@@ -17,12 +17,12 @@ use serde::ser::{Error as _, Serializer};
 use serde::{Deserialize, Serialize};
 
 use super::{
-    MAX_CLOUD_POINTS, MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_PARTICLES, MAX_PLAN_POSES,
-    MAX_REPLAY_SCANS, MAX_SNAPSHOT_POSITIONS,
+    MAX_CLOUD_POINTS, MAX_CONTACTS, MAX_FLEET, MAX_LINKS, MAX_LOG_LINES, MAX_LOG_TEXT,
+    MAX_PARTICLES, MAX_PLAN_POSES, MAX_REPLAY_SCANS, MAX_SNAPSHOT_POSITIONS,
 };
 use crate::types::{
-    AuvMisses, Contact, ContactReport, FusedScan, LinkCounts, ModemPeerCounts, Pose, Position,
-    ReceiverData, ReportId, TargetContact, WeightedPosition,
+    AuvMisses, Contact, ContactReport, FusedScan, LinkCounts, LogRecord, ModemPeerCounts, Pose,
+    Position, ReceiverData, ReportId, TargetContact, WeightedPosition,
 };
 
 /// Elements reserved ahead of a sequence at most; it grows with what is really there.
@@ -127,9 +127,40 @@ bound!(auv_misses, AuvMisses, MAX_FLEET);
 bound!(report_ids, ReportId, MAX_FLEET * 16);
 
 bound!(modem_peers, ModemPeerCounts, MAX_FLEET);
+bound!(log_lines, LogRecord, MAX_LOG_LINES);
 
 bound!(particles, [f64; 4], MAX_PARTICLES);
 bound!(weights, f64, MAX_PARTICLES);
 bound!(receivers, ReceiverData, MAX_FLEET);
 bound!(fused_reports, ContactReport, MAX_FLEET);
 bound!(history, FusedScan, MAX_REPLAY_SCANS);
+
+/// A string of at most [`MAX_LOG_TEXT`] bytes (a log line's message or file). The decode's
+/// size limit already bounds what the string allocates; this bound is the field's own.
+pub(crate) mod log_text {
+    use super::*;
+
+    pub(crate) fn serialize<S: Serializer>(text: &str, serializer: S) -> Result<S::Ok, S::Error> {
+        if text.len() > MAX_LOG_TEXT {
+            return Err(S::Error::custom(format!(
+                "{MARKER}log text: {} bytes, at most {MAX_LOG_TEXT}",
+                text.len()
+            )));
+        }
+        serializer.serialize_str(text)
+    }
+
+    pub(crate) fn deserialize<'de, D: Deserializer<'de>>(
+        deserializer: D,
+    ) -> Result<String, D::Error> {
+        use serde::de::Error as _;
+        let text = String::deserialize(deserializer)?;
+        if text.len() > MAX_LOG_TEXT {
+            return Err(D::Error::custom(format!(
+                "{MARKER}log text: {} bytes, at most {MAX_LOG_TEXT}",
+                text.len()
+            )));
+        }
+        Ok(text)
+    }
+}

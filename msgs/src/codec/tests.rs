@@ -88,6 +88,7 @@ fn decode_everything(bytes: &[u8], stats: &mut DecodeStats) {
     stats.record(&decode::<LinkClosed>(bytes));
     stats.record(&decode::<Replica>(bytes));
     stats.record(&decode::<Rejoin>(bytes));
+    stats.record(&decode::<NodeLog>(bytes));
     stats.record(&decode_any(bytes));
 }
 
@@ -125,6 +126,7 @@ round_trips!(
     link_closed_round_trips: LinkClosed from link_closed,
     replica_round_trips: Replica from replica,
     rejoin_round_trips: Rejoin from rejoin,
+    node_log_round_trips: NodeLog from node_log,
 );
 
 proptest! {
@@ -139,19 +141,19 @@ proptest! {
     fn random_bytes_never_panic_nor_allocate_much(bytes in vec(any::<u8>(), 0..4096)) {
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 15);
+        prop_assert_eq!(stats.decoded + stats.failures(), 16);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
     /// Random bytes behind a valid version and kind, so that the header and body decoders
     /// see them rather than the version check.
     #[test]
-    fn random_bodies_never_panic(kind in 0u8..=15, rest in vec(any::<u8>(), 0..4096)) {
+    fn random_bodies_never_panic(kind in 0u8..=16, rest in vec(any::<u8>(), 0..4096)) {
         let mut bytes = vec![SCHEMA_VERSION as u8, kind];
         bytes.extend(rest);
         let mut stats = DecodeStats::default();
         let ((), allocated) = allocated_by(|| decode_everything(&bytes, &mut stats));
-        prop_assert_eq!(stats.decoded + stats.failures(), 15);
+        prop_assert_eq!(stats.decoded + stats.failures(), 16);
         prop_assert!(allocated <= 2 * MAX_MESSAGE_BYTES, "{allocated} bytes");
     }
 
@@ -230,7 +232,7 @@ fn wrong_and_unknown_kinds() {
             expected: MsgKind::Nav
         })
     );
-    for tag in [0u8, 16, 200, 255] {
+    for tag in [0u8, 17, 200, 255] {
         let bytes = raw((SCHEMA_VERSION, tag, header(), Ping::default()));
         assert_eq!(decode_any(&bytes), Err(DecodeError::UnknownKind(tag)));
         assert_eq!(
@@ -431,6 +433,20 @@ fn worst_cases() -> Vec<Envelope<Body>> {
             ],
         }
         .into(),
+        NodeLog {
+            lines: vec![
+                LogRecord {
+                    scan: u64::MAX,
+                    level: LogSeverity::Error,
+                    message: "m".repeat(MAX_LOG_TEXT),
+                    file: "f".repeat(MAX_LOG_TEXT),
+                    line: u32::MAX,
+                };
+                MAX_LOG_LINES
+            ],
+            dropped: u64::MAX,
+        }
+        .into(),
         FilterSummary::default().into(),
     ];
     bodies
@@ -492,6 +508,48 @@ fn encode_refuses_what_decode_would() {
         }
         .into(),
     );
+    too_many(
+        NodeLog {
+            lines: vec![LogRecord::default(); MAX_LOG_LINES + 1],
+            dropped: 0,
+        }
+        .into(),
+    );
+    // A log line's text beyond its bound is refused both ways too.
+    let long = LogRecord {
+        message: "x".repeat(MAX_LOG_TEXT + 1),
+        ..LogRecord::default()
+    };
+    too_many(
+        NodeLog {
+            lines: vec![long.clone()],
+            dropped: 0,
+        }
+        .into(),
+    );
+    let mut forged = encode(&Envelope::new(
+        header(),
+        NodeLog {
+            lines: vec![LogRecord {
+                message: "x".repeat(MAX_LOG_TEXT),
+                ..LogRecord::default()
+            }],
+            dropped: 0,
+        },
+    ))
+    .unwrap();
+    // The message's varint length (1024: two bytes, 0xfb then u16) patched to 1025, and
+    // one more byte of text: a well-formed message whose line is one byte too long.
+    let at = forged
+        .windows(3)
+        .position(|w| w == [0xfb, 0x00, 0x04])
+        .expect("the message's length prefix");
+    forged[at + 1] = 0x01;
+    forged.insert(at + 3, b'x');
+    assert!(matches!(
+        decode::<NodeLog>(&forged),
+        Err(DecodeError::LengthLimit(_))
+    ));
 }
 
 #[test]

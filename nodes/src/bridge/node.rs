@@ -53,6 +53,12 @@ pub struct BridgeConfig {
     pub offset: Duration,
 }
 
+impl crate::net::OfRun for BridgeConfig {
+    fn run_config(&self) -> &NodeConfig {
+        &self.node
+    }
+}
+
 impl BridgeConfig {
     pub fn load(node: &NodeArgs, args: &BridgeArgs) -> Result<Self, NodeError> {
         let mut node_args = node.clone();
