@@ -58,12 +58,49 @@ fn run_and_launch_record_the_same_messages_and_the_python_reader_checks_them() {
     // Every AUV row of scans.csv had its position checked in the scene.
     assert_eq!(a["scene_auv_positions"], rows(&ran) as u64);
     assert_same_link_counts(&a, &b, scans);
+    assert_node_logs(&a, &b, &launched, scans);
     // The same scene, byte for byte, at every scan: the records are the same.
     assert_eq!(
         std::fs::read(ran.join("scans.csv")).unwrap(),
         std::fs::read(launched.join("scans.csv")).unwrap()
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `/log`: the same events from `run` and `launch`; the nodes' own lines in the launch's
+/// alone, from every node of it (read_mcap.py checked each line's stamp, within the run),
+/// the source's at its last scan too.
+fn assert_node_logs(ran: &Value, launched: &Value, dir: &Path, scans: u64) {
+    let (a, b) = (&ran["log"], &launched["log"]);
+    assert_eq!(a["events"], b["events"], "the run's events differ");
+    assert_eq!(
+        a["events_digest"], b["events_digest"],
+        "the run's events differ"
+    );
+    assert_eq!(
+        a["node_lines"],
+        serde_json::json!({}),
+        "node lines from run"
+    );
+    let fleet = rows(dir) as u64 / scans;
+    let mut nodes: Vec<String> = ["source", "world", "channel", "recorder"]
+        .map(String::from)
+        .to_vec();
+    nodes.extend((0..fleet).map(|i| format!("auv-{i}")));
+    for node in &nodes {
+        let lines = b["node_lines"][node].as_u64().unwrap_or(0);
+        assert!(lines > 0, "no /log lines of {node}: {b}");
+    }
+    let source_scans: Vec<u64> = b["node_scans"]["source"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_u64().unwrap())
+        .collect();
+    assert!(
+        source_scans.contains(&scans),
+        "the source's end of the schedule is not at scan {scans}: {source_scans:?}"
+    );
 }
 
 /// One `/link_counts` message per scan in both recordings, the same bytes.

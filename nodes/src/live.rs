@@ -34,7 +34,9 @@ impl LiveView {
         node: &NodeConfig,
         mission: Option<Arc<Mission>>,
     ) -> Result<Self, NodeError> {
-        let live = Live::start(at, &node.scenario, mission).await?;
+        let mut live = Live::start(at, &node.scenario, mission).await?;
+        let start = auvnet_report::view::start_line(&node.scenario, node.strategy, node.seed);
+        live.view().log_line(&start);
         tracing::info!(url = %live.url(), app = %live.app_url(),
             "live view: in the Foxglove app, Open connection, Foxglove WebSocket, this url");
         Ok(Self {

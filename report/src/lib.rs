@@ -138,22 +138,18 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     Ok(())
 }
 
-/// The run's events for the recording's `/log`: rejoins and rows left out (named so that
-/// no node's name is one of theirs).
+/// The run's events for the recording's `/log`: its start, rejoins and rows left out
+/// (named so that no node's name is one of theirs).
 fn run_events(run: &RunFiles, view_time: impl Fn(u64) -> u64) -> Vec<view::LogLine> {
-    let mut lines: Vec<view::LogLine> = run
-        .summary
-        .rejoins
-        .iter()
-        .map(|r| view::LogLine {
-            time_ns: view_time(r.scan),
-            level: view::LogLevel::Info,
-            name: format!("auv{}", r.auv),
-            message: format!("AUV {} rejoined at scan {} from {}", r.auv, r.scan, r.from),
-            file: String::new(),
-            line: 0,
-        })
-        .collect();
+    let mut lines = vec![view::start_line(run.scenario, run.strategy, run.seed)];
+    lines.extend(run.summary.rejoins.iter().map(|r| view::LogLine {
+        time_ns: view_time(r.scan),
+        level: view::LogLevel::Info,
+        name: format!("auv{}", r.auv),
+        message: format!("AUV {} rejoined at scan {} from {}", r.auv, r.scan, r.from),
+        file: String::new(),
+        line: 0,
+    }));
     let last = run.records.last().map_or(0, |r| r.scan);
     for (auv, rows) in &run.summary.missing_rows {
         lines.push(view::LogLine {

@@ -111,6 +111,29 @@ impl LogLevel {
     }
 }
 
+/// The first line of every run's `/log`, at time 0: what runs (so that the channel is
+/// there from the start, in the file and the live view).
+pub fn start_line(
+    scenario: &Scenario,
+    strategy: auvnet_science::planner::Strategy,
+    seed: u64,
+) -> LogLine {
+    LogLine {
+        time_ns: 0,
+        level: LogLevel::Info,
+        name: "run".into(),
+        message: format!(
+            "{} {strategy} seed {seed}: {} AUVs, {} scans of {} s",
+            scenario.name,
+            scenario.auvs.len(),
+            scenario.scans,
+            scenario.target.scan_period_s
+        ),
+        file: String::new(),
+        line: 0,
+    }
+}
+
 /// Whether and by whom the target is declared at a scan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Declared {
