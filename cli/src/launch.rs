@@ -285,13 +285,21 @@ pub fn launch_fleet_observed(
         eprintln!(
             "[launch] live view at ws://{at}: in the Foxglove app, Open connection, Foxglove \
              WebSocket, ws://{at} (or https://app.foxglove.dev/?ds=foxglove-websocket&ds.url=ws://{at}); \
-             layout: launch/foxglove-layout.json"
+             layout: {}/foxglove-layout.json",
+            args.out.display()
         );
     }
     check_modem_flags(args)?;
     let bin_dir = node_bin_dir()?;
     let logs = args.out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    if live.is_some() {
+        // The layout for the live view now; the recorder writes it again with run.mcap.
+        auvnet_report::write_file(
+            &args.out.join("foxglove-layout.json"),
+            &auvnet_report::layout::layout(&scenario)?,
+        )?;
+    }
     let run = args
         .run
         .clone()

@@ -1,6 +1,7 @@
 //! What a run leaves in its output folder: `summary.json`, `scans.csv`, `contacts.csv`,
-//! the effective `scenario.toml`, the figures and `run.mcap` (the run as Foxglove
-//! messages, [`view`]). `auvnet run` (one process) and the
+//! the effective `scenario.toml`, the figures, `run.mcap` (the run as Foxglove
+//! messages, [`view`]) and `foxglove-layout.json` (a layout for the run's fleet,
+//! [`layout`]). `auvnet run` (one process) and the
 //! distributed recorder both write through [`write_run`], so that the two give the same
 //! files for the same records.
 
@@ -16,6 +17,7 @@ use auvnet_science::scenario::Scenario;
 use serde::Serialize;
 
 pub mod figures;
+pub mod layout;
 pub mod view;
 
 /// Why a run's files could not be written.
@@ -100,6 +102,10 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     write_file(&out.join("scenario.toml"), &toml)?;
     if run.mcap {
         write_run_mcap(&out.join("run.mcap"), run)?;
+        write_file(
+            &out.join("foxglove-layout.json"),
+            &layout::layout(scenario)?,
+        )?;
     }
     let title = |what: &str| {
         format!(
