@@ -265,9 +265,9 @@ pub async fn run(
                     Topic::Log { node: ref who } => {
                         if let Some(m) = intake.take::<wire::NodeLog>(&topic, &bytes) {
                             let period = node.scenario.target.scan_period_s;
-                            for line in logs.take(&who, m.body, scans, period, &mut intake) {
+                            for line in logs.take(who, m.body, scans, period, &mut intake) {
                                 if let Some(live) = &mut live {
-                                    live.node_log(&line);
+                                    live.node_log(line);
                                 }
                             }
                         }
