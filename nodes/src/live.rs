@@ -34,7 +34,9 @@ impl LiveView {
         node: &NodeConfig,
         mission: Option<Arc<Mission>>,
     ) -> Result<Self, NodeError> {
-        let live = Live::start(at, &node.scenario, mission).await?;
+        let mut live = Live::start(at, &node.scenario, mission).await?;
+        let start = auvnet_report::view::start_line(&node.scenario, node.strategy, node.seed);
+        live.view().log_line(&start);
         tracing::info!(url = %live.url(), app = %live.app_url(),
             "live view: in the Foxglove app, Open connection, Foxglove WebSocket, this url");
         Ok(Self {
@@ -101,7 +103,14 @@ impl LiveView {
             level: LogLevel::Info,
             name: format!("auv{auv}"),
             message: format!("AUV {auv} rejoined at scan {scan} from {from}"),
+            file: String::new(),
+            line: 0,
         });
+    }
+
+    /// One of a node's log lines, as it comes (the file has them all at the end).
+    pub fn node_log(&mut self, line: &LogLine) {
+        self.live.view().log_line(line);
     }
 
     /// The links' cumulative counters after a scan, as the file logs them.
@@ -124,8 +133,10 @@ impl LiveView {
             self.live.view().log_line(&LogLine {
                 time_ns,
                 level: LogLevel::Warning,
-                name: "recorder".into(),
+                name: "missing-rows".into(),
                 message: format!("AUV {auv}: {rows} scans recorded without its row"),
+                file: String::new(),
+                line: 0,
             });
         }
         if let Some(csv) = links_csv {

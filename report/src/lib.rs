@@ -1,6 +1,7 @@
 //! What a run leaves in its output folder: `summary.json`, `scans.csv`, `contacts.csv`,
-//! the effective `scenario.toml`, the figures and `run.mcap` (the run as Foxglove
-//! messages, [`view`]). `auvnet run` (one process) and the
+//! the effective `scenario.toml`, the figures, `run.mcap` (the run as Foxglove
+//! messages, [`view`]) and `foxglove-layout.json` (a layout for the run's fleet,
+//! [`layout`]). `auvnet run` (one process) and the
 //! distributed recorder both write through [`write_run`], so that the two give the same
 //! files for the same records.
 
@@ -16,6 +17,7 @@ use auvnet_science::scenario::Scenario;
 use serde::Serialize;
 
 pub mod figures;
+pub mod layout;
 pub mod view;
 
 /// Why a run's files could not be written.
@@ -54,6 +56,8 @@ pub struct RunFiles<'a> {
     pub links_csv: Option<&'a str>,
     /// Every link's cumulative counts after each scan (`/link_counts`); empty: none.
     pub scan_links: &'a [view::ScanLinks],
+    /// The nodes' own log lines for `/log` (the recorder's, of `launch`); empty: none.
+    pub logs: &'a [view::LogLine],
     /// Whether to write `run.mcap` (`--no-mcap` turns it off).
     pub mcap: bool,
 }
@@ -98,6 +102,10 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     write_file(&out.join("scenario.toml"), &toml)?;
     if run.mcap {
         write_run_mcap(&out.join("run.mcap"), run)?;
+        write_file(
+            &out.join("foxglove-layout.json"),
+            &layout::layout(scenario)?,
+        )?;
     }
     let title = |what: &str| {
         format!(
@@ -136,35 +144,38 @@ pub fn write_run(out: &Path, run: &RunFiles) -> Result<()> {
     Ok(())
 }
 
-/// The run's events for the recording's `/log`: rejoins and rows left out.
+/// The run's events for the recording's `/log`: its start, rejoins and rows left out
+/// (named so that no node's name is one of theirs).
 fn run_events(run: &RunFiles, view_time: impl Fn(u64) -> u64) -> Vec<view::LogLine> {
-    let mut lines: Vec<view::LogLine> = run
-        .summary
-        .rejoins
-        .iter()
-        .map(|r| view::LogLine {
-            time_ns: view_time(r.scan),
-            level: view::LogLevel::Info,
-            name: format!("auv{}", r.auv),
-            message: format!("AUV {} rejoined at scan {} from {}", r.auv, r.scan, r.from),
-        })
-        .collect();
+    let mut lines = vec![view::start_line(run.scenario, run.strategy, run.seed)];
+    lines.extend(run.summary.rejoins.iter().map(|r| view::LogLine {
+        time_ns: view_time(r.scan),
+        level: view::LogLevel::Info,
+        name: format!("auv{}", r.auv),
+        message: format!("AUV {} rejoined at scan {} from {}", r.auv, r.scan, r.from),
+        file: String::new(),
+        line: 0,
+    }));
     let last = run.records.last().map_or(0, |r| r.scan);
     for (auv, rows) in &run.summary.missing_rows {
         lines.push(view::LogLine {
             time_ns: view_time(last),
             level: view::LogLevel::Warning,
-            name: "recorder".into(),
+            name: "missing-rows".into(),
             message: format!("AUV {auv}: {rows} scans recorded without its row"),
+            file: String::new(),
+            line: 0,
         });
     }
     lines
 }
 
-/// Writes `run.mcap` with the run's records, declaration, link counters and events.
+/// Writes `run.mcap` with the run's records, declaration, link counters, events and the
+/// nodes' log lines.
 pub fn write_run_mcap(path: &Path, run: &RunFiles) -> Result<()> {
     let period = run.scenario.target.scan_period_s;
-    let logs = run_events(run, |scan| (scan as f64 * period * 1e9).round() as u64);
+    let mut logs = run_events(run, |scan| (scan as f64 * period * 1e9).round() as u64);
+    logs.extend(run.logs.iter().cloned());
     view::write_mcap(
         path,
         view::Run {
