@@ -625,6 +625,12 @@ async fn rejoin(
                 intake.refuse(Reason::WrongId);
                 continue;
             }
+            // As for the ping: a replica past the run's end would have this AUV go on from
+            // a scan that never comes (u64::MAX: the next scan overflows).
+            if m.header.scan > node.scenario.scans {
+                intake.refuse(Reason::OutOfWindow);
+                continue;
+            }
             offers.push(Offer {
                 peer,
                 scan: m.header.scan,
@@ -635,6 +641,7 @@ async fn rejoin(
             &offers,
             checkpoint.clone(),
             fleet_at,
+            node.scenario.scans,
             tries >= REPLICA_TRIES,
         ) {
             Choice::AskAgain => {

@@ -41,9 +41,10 @@ pub enum Entry {
     /// The source's end of the schedule was heard, at its last scan `scan` (the run's),
     /// with the records of scans up to `journaled` already in the journal (the last
     /// records may follow it: they are released after the end when their summaries come
-    /// late). Read back, an End whose scan is not the run's last, that claims records the
-    /// lines before it do not hold, or a second one, is refused naming its line: a
-    /// restarted recorder that took it would end the run early.
+    /// late). Read back, an End whose scan is not the run's last, whose `journaled` is not
+    /// the last record before it (the recorder journals every record released before it
+    /// writes the End), or a second one, is refused naming its line: a restarted recorder
+    /// that took it would end the run early.
     End {
         scan: u64,
         journaled: u64,
@@ -185,7 +186,7 @@ fn read(path: &Path, head: &Head, scans: u64) -> Result<Option<Resumed>, NodeErr
             match (serde_json::from_slice::<Entry>(line), end) {
                 (Ok(Entry::Record(r)), Some(_)) => {
                     let last = resumed.records.last().map_or(0, |l| l.scan);
-                    if r.scan == 0 || r.scan > scans || r.scan < last {
+                    if r.scan == 0 || r.scan > scans || r.scan <= last {
                         return Err(NodeError::Output(format!(
                             "{} line {number}: a record of scan {} (after scan {last}) in a run of {scans} scans",
                             path.display(),
@@ -204,7 +205,7 @@ fn read(path: &Path, head: &Head, scans: u64) -> Result<Option<Resumed>, NodeErr
                         Some(format!(
                             "an end of the schedule at scan {scan} in a run of {scans} scans"
                         ))
-                    } else if journaled > last {
+                    } else if journaled != last {
                         Some(format!(
                             "an end of the schedule after the record of scan {journaled}, \
                              but the records before it reach scan {last}"
@@ -455,6 +456,17 @@ mod tests {
             );
             let _ = std::fs::remove_dir_all(file.parent().unwrap());
         }
+        // After the record of scan 3, naming none (or an earlier one): not where the
+        // recorder writes its End.
+        for (name, journaled) in [("end-none", 0), ("end-before", 2)] {
+            let file = with_end(name, 6, 3, &end(10, journaled));
+            let e = read(&file, &head(), 10).unwrap_err().to_string();
+            assert!(
+                e.contains("line 5: ") && e.contains("reach scan 3"),
+                "{name}: {e}"
+            );
+            let _ = std::fs::remove_dir_all(file.parent().unwrap());
+        }
         // Before every record, claiming one.
         let first = with_end("end-first", 4, 0, &end(10, 1));
         let e = read(&first, &head(), 10).unwrap_err().to_string();
@@ -472,6 +484,50 @@ mod tests {
         for f in [ok, first, twice] {
             let _ = std::fs::remove_dir_all(f.parent().unwrap());
         }
+    }
+
+    /// A record line twice (or one out of order) is refused naming its line: taken, the
+    /// recorder would count the duplicate as a scan released (`is_complete` counts records)
+    /// and write the run one scan short, with a row twice.
+    #[test]
+    fn a_repeated_record_is_refused_naming_its_line() {
+        let record = |scan| {
+            serde_json::to_string(&Entry::Record(ScanRecord {
+                scan,
+                truth: None,
+                auvs: Vec::new(),
+            }))
+            .unwrap()
+        };
+        for (name, scans, problem) in [
+            (
+                "record-twice",
+                [1, 2, 2],
+                "a record of scan 2 (after scan 2)",
+            ),
+            (
+                "record-back",
+                [1, 3, 2],
+                "a record of scan 2 (after scan 3)",
+            ),
+        ] {
+            let mut text = "{\"run\":\"r\",\"seed\":3}\n".to_owned();
+            for scan in scans {
+                text.push_str(&record(scan));
+                text.push('\n');
+            }
+            let file = journal(name, &text);
+            let e = read(&file, &head(), 10).unwrap_err().to_string();
+            assert!(e.contains("line 4: ") && e.contains(problem), "{name}: {e}");
+            let _ = std::fs::remove_dir_all(file.parent().unwrap());
+        }
+        // CRLF line ends read as LF ones (JSON whitespace).
+        let crlf = journal(
+            "record-crlf",
+            &format!("{{\"run\":\"r\",\"seed\":3}}\r\n{}\r\n", record(1)),
+        );
+        assert_eq!(read(&crlf, &head(), 10).unwrap().unwrap().records.len(), 1);
+        let _ = std::fs::remove_dir_all(crlf.parent().unwrap());
     }
 
     #[test]
