@@ -72,6 +72,10 @@ pub async fn run(
         source: position_to_wire(config.scenario.source_position()),
     };
     let mut report = SourceReport::default();
+    // The last ping again, once the world's token is seen: put at start-up, before the
+    // peers know this session's routes, it could be lost, and the world takes no ping
+    // beyond the one after its last, so the run would wait out every deadline after it.
+    let mut reping: Option<u64> = None;
     if let Some(state) = resume.load::<ScheduleState>(&config, "source")? {
         schedule = schedule
             .resumed(state, Instant::now())
@@ -82,7 +86,7 @@ pub async fn run(
         if report.pinged > 0 && schedule.state().finished {
             report.finished = true;
         } else if report.pinged > 0 {
-            out.put(&Topic::Ping, report.pinged, ping).await?;
+            reping = Some(report.pinged);
         }
     }
     let mut due = None;
@@ -115,6 +119,10 @@ pub async fn run(
             schedule.on_gone(auv);
             false
         });
+        if let Some(scan) = reping.filter(|_| members.is_alive(&NodeName::world())) {
+            out.put(&Topic::Ping, scan, ping).await?;
+            reping = None;
+        }
         if members.complete() && !report.finished {
             loop {
                 match schedule.poll(Instant::now()) {
@@ -124,6 +132,7 @@ pub async fn run(
                         resume.save(&config, "source", &schedule.state())?;
                         out.put(&Topic::Ping, scan, ping).await?;
                         report.pinged = scan;
+                        reping = None;
                     }
                     Action::Finished => {
                         resume.save(&config, "source", &schedule.state())?;
