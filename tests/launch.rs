@@ -146,25 +146,12 @@ fn realtime_pings_follow_the_clock_and_give_the_lockstep_result() {
 
 /// The pid of the process whose command line has every one of `needles`, from /proc.
 fn find_process(needles: &[&str]) -> Option<u32> {
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
-            continue;
-        };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmdline
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        if needles
+    common::processes().into_iter().find_map(|(pid, args)| {
+        needles
             .iter()
             .all(|n| args.windows(2).any(|w| format!("{} {}", w[0], w[1]) == *n))
-        {
-            return Some(pid);
-        }
-    }
-    None
+            .then_some(pid)
+    })
 }
 
 fn wait_for(dir: &Path, node: &str, needle: &str) {

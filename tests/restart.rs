@@ -307,30 +307,17 @@ const LAUNCH_WARP: &str = "20";
 /// `auvnet-<node>`, from /proc (a zombie, killed but not reaped yet, is not running).
 fn process_of(run: &str, node: &str) -> Option<(u32, Vec<String>)> {
     let program = format!("auvnet-{node}");
-    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
-            continue;
-        };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmdline
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
+    processes().into_iter().find(|(pid, args)| {
         let ours = args
             .first()
             .is_some_and(|a| a.rsplit('/').next() == Some(program.as_str()));
-        let zombie = std::fs::read_to_string(entry.path().join("stat")).is_ok_and(|s| {
+        let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
             s.rsplit(')')
                 .next()
                 .is_some_and(|r| r.trim_start().starts_with('Z'))
         });
-        if ours && !zombie && args.windows(2).any(|w| w[0] == "--run" && w[1] == run) {
-            return Some((pid, args));
-        }
-    }
-    None
+        ours && !zombie && args.windows(2).any(|w| w[0] == "--run" && w[1] == run)
+    })
 }
 
 /// `auvnet launch --restart` of a 2-AUV run paced by the clock: the source, the world,

@@ -590,19 +590,12 @@ impl BernoulliFilter {
         data: &[ReceiverScan],
         detection: &D,
     ) -> ScanEstimate {
-        let terms: Vec<ContactLikelihood> = data
-            .iter()
-            .map(|d| {
-                ContactLikelihood::new(
-                    &d.receiver,
-                    d.source,
-                    &d.contacts,
-                    &self.sensor,
-                    self.config.gate_sigmas,
-                    detection.blanking_m(),
-                )
-            })
-            .collect();
+        let terms = contact_terms(
+            data,
+            &self.sensor,
+            self.config.gate_sigmas,
+            detection.blanking_m(),
+        );
         self.ratio.clear();
         self.ratio.resize(
             self.particles.len(),
@@ -1155,6 +1148,28 @@ pub fn weighted_moments(particles: &[State], weights: &[f64]) -> (State, Matrix4
     });
     let (mean, covariance, _) = moments_from_chunks(1, particles, weights, &firsts);
     (mean, covariance)
+}
+
+/// Each receiver's contacts of a scan, prepared for the likelihood (gated at
+/// `gate_sigmas`, blanked within `blanking_m` of the direct blast).
+pub(crate) fn contact_terms(
+    data: &[ReceiverScan],
+    sensor: &SensorModel,
+    gate_sigmas: f64,
+    blanking_m: f64,
+) -> Vec<ContactLikelihood> {
+    data.iter()
+        .map(|d| {
+            ContactLikelihood::new(
+                &d.receiver,
+                d.source,
+                &d.contacts,
+                sensor,
+                gate_sigmas,
+                blanking_m,
+            )
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -403,3 +403,23 @@ pub fn decode_failures(report: &str) -> u64 {
         .filter_map(|(_, n)| n.trim().parse::<u64>().ok())
         .sum()
 }
+
+/// Every process's pid and command line, from /proc (processes that end meanwhile are
+/// skipped).
+pub fn processes() -> Vec<(u32, Vec<String>)> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|entry| {
+            let pid = entry.file_name().to_string_lossy().parse::<u32>().ok()?;
+            let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
+            let args = cmdline
+                .split(|&b| b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            Some((pid, args))
+        })
+        .collect()
+}

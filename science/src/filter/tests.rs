@@ -520,19 +520,7 @@ fn the_update_cannot_tell_a_line_array_ghost_from_the_target() {
     let mut informative = 0;
     for scan in 1..=12 {
         let data = scenario.data(3, scan);
-        let terms: Vec<ContactLikelihood> = data
-            .iter()
-            .map(|d| {
-                ContactLikelihood::new(
-                    &d.receiver,
-                    d.source,
-                    &d.contacts,
-                    &scenario.sensor,
-                    6.0,
-                    0.0,
-                )
-            })
-            .collect();
+        let terms = contact_terms(&data, &scenario.sensor, 6.0, 0.0);
         for x in filter.particles() {
             let a = likelihood_ratio(x, &data, &terms, &scenario.detection).ln();
             let b = likelihood_ratio(&mirror(x), &data, &terms, &scenario.detection).ln();
@@ -826,19 +814,7 @@ fn the_chunked_likelihood_gives_the_bits_of_the_scalar_reference() {
             source: scenario.source,
             contacts: Vec::new(),
         });
-        let terms: Vec<ContactLikelihood> = data
-            .iter()
-            .map(|d| {
-                ContactLikelihood::new(
-                    &d.receiver,
-                    d.source,
-                    &d.contacts,
-                    &scenario.sensor,
-                    6.0,
-                    0.0,
-                )
-            })
-            .collect();
+        let terms = contact_terms(&data, &scenario.sensor, 6.0, 0.0);
         let xs = filter.particles().to_vec();
         for detection in [
             &scenario.detection as &dyn DetectionModel,
