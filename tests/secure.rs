@@ -210,9 +210,27 @@ struct Answers {
     forged: AtomicU64,
 }
 
+/// How long the asker waits, once the certified intruder's sessions are its peers, before
+/// its first query. Zenoh (1.10, `hat/peer/queries.rs`) routes a query to every peer whose
+/// answer to its initial interest has not arrived yet, since it cannot know what they
+/// serve; a query sent in that window reaches the intruder's queryables in others' places
+/// whatever the policy (their declarations are refused, not the query). Its replies are
+/// refused all the same; the test waits the window out so that `asked_wrong` counts only
+/// what the policy decides. On loopback the window is one round trip.
+const INTEREST_SETTLE: Duration = Duration::from_secs(1);
+
 /// Asks, as a member of the secure run enforcing its policy (the launcher's certificate),
 /// for every AUV's replica, the truths and the last ping, over and over until `done`.
-async fn ask_all_run(keys: &Path, seed: &str, run: RunId, done: Arc<AtomicBool>) -> Arc<Answers> {
+/// Returns once every session of `known` has been its peer for [`INTEREST_SETTLE`] (or
+/// after 20 s, when the test's assertions on the peers say what went wrong), so that the
+/// fleet starts after that.
+async fn ask_all_run(
+    keys: &Path,
+    seed: &str,
+    run: RunId,
+    known: Vec<zenoh::session::ZenohId>,
+    done: Arc<AtomicBool>,
+) -> Arc<Answers> {
     let zenoh = auvnet_nodes::ZenohArgs {
         mode: Some("peer".into()),
         listen: vec!["tls/127.0.0.1:0".into()],
@@ -223,6 +241,15 @@ async fn ask_all_run(keys: &Path, seed: &str, run: RunId, done: Arc<AtomicBool>)
     };
     let config = zenoh.to_config(NodeName::LAUNCHER).unwrap();
     let session = zenoh::open(config).await.unwrap();
+    let give_up = tokio::time::Instant::now() + Duration::from_secs(20);
+    while tokio::time::Instant::now() < give_up {
+        let peers: Vec<_> = session.info().peers_zid().await.collect();
+        if known.iter().all(|zid| peers.contains(zid)) {
+            tokio::time::sleep(INTEREST_SETTLE).await;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     let answers = Arc::new(Answers::default());
     let tally = answers.clone();
     tokio::spawn(async move {
@@ -417,8 +444,10 @@ async fn intruders_reach_no_node_and_change_nothing() {
         .await,
     ];
 
-    // A member asking the run's queries for the whole run, after the intruders are up.
-    let answers = ask_all_run(&keys, &seed, run.clone(), done.clone()).await;
+    // A member asking the run's queries for the whole run, after the intruders are up
+    // and known to it.
+    let known = vec![intruders[2].session.zid(), intruders[2].answering.zid()];
+    let answers = ask_all_run(&keys, &seed, run.clone(), known, done.clone()).await;
 
     for (name, bin) in [
         ("source", env!("CARGO_BIN_EXE_auvnet-source")),
