@@ -16,7 +16,9 @@
 //! written. An AUV that rejoined at scan r ([`Recording::on_rejoin`]) will never send its
 //! missing parts of the scans before r (the incarnation that would have is gone): those
 //! scans are released at once without its rows, not held to the finish, so that the
-//! journal of a recorder killed later holds them.
+//! journal of a recorder killed later holds them. The same goes for a row that is
+//! overtaken, the AUV's row two scans later being whole: its missing pieces were lost
+//! (see [`Recording::overtaken`]).
 
 use std::collections::BTreeMap;
 
@@ -28,6 +30,11 @@ use auvnet_science::sensor::Contact;
 use auvnet_science::target::{position, State};
 
 use crate::admission::{Reason, Rejections};
+
+/// How many scans later a whole row of an AUV must be for its incomplete row to be left
+/// out ([`Recording::overtaken`]): one would do by the order of delivery; two leave a
+/// scan's margin.
+const OVERTAKEN_AFTER: u64 = 2;
 
 #[derive(Debug, Clone, Default)]
 struct AuvPart {
@@ -236,7 +243,8 @@ impl Recording {
                     // Excused only once the world's truth is in: the scan is then whole
                     // but for the parts that will never come.
                     None if part.truth.is_some()
-                        && self.excused.get(&auv).is_some_and(|&until| scan < until) =>
+                        && (self.excused.get(&auv).is_some_and(|&until| scan < until)
+                            || self.overtaken(scan, auv)) =>
                     {
                         left_out.push(auv)
                     }
@@ -298,6 +306,22 @@ impl Recording {
         }
         self.records.push(ScanRecord { scan, truth, auvs });
         self.next = scan + 1;
+    }
+
+    /// Whether AUV `auv`'s row of `scan` is overtaken: its row of a scan at least
+    /// [`OVERTAKEN_AFTER`] later is whole. A row's pieces come from the AUV's session (its
+    /// navigation, summary, plan and cloud) and the world's (truth and contacts), each of
+    /// which puts its scans in order on one reliable lane, and Zenoh delivers one
+    /// session's puts in order: once a later row is whole, what is missing of this one was
+    /// lost (published while the recorder was down, or a put dropped under congestion) and
+    /// will not come. Left out then, instead of at the finish, the scan holding it holds
+    /// back no release: a restarted recorder journals again, and one killed later loses
+    /// nothing it had (the soak found a restarted recorder journaling nothing to its next
+    /// kill, 183 scans of every AUV lost).
+    fn overtaken(&self, scan: u64, auv: u32) -> bool {
+        self.pending
+            .range(scan.saturating_add(OVERTAKEN_AFTER)..)
+            .any(|(&later, part)| self.row(later, part, auv).is_some())
     }
 
     /// AUV `auv`'s row of `scan`, if every piece of it is there.
@@ -611,5 +635,46 @@ mod tests {
         rec.on_truth(4, None, []);
         assert!(rec.is_complete());
         assert_eq!(rec.missing().get(&1), Some(&2));
+    }
+    /// AUV 1's summary of scan 2 is lost (a dropped put, or published while a restarted
+    /// recorder was down): scan 2 is held while AUV 1's row of scan 3 is whole, and
+    /// released without that row once its row of scan 4 is, with AUV 0's rows whole.
+    #[test]
+    fn a_row_overtaken_two_scans_later_is_left_out_instead_of_holding_the_run() {
+        let pose = some_pose();
+        let mut rec = Recording::new(6, [0, 1], false, &[]);
+        let mut feed = |rec: &mut Recording, scan: u64, auvs: &[u32]| {
+            rec.on_truth(scan, None, []);
+            for &auv in auvs {
+                rec.on_nav(auv, scan - 1, pose);
+                rec.on_contacts(auv, scan, Vec::new());
+                if !(auv == 1 && scan == 2) {
+                    rec.on_summary(auv, estimate(scan));
+                }
+            }
+        };
+        feed(&mut rec, 1, &[0, 1]);
+        feed(&mut rec, 2, &[0, 1]);
+        feed(&mut rec, 3, &[0, 1]);
+        assert_eq!(rec.records().len(), 1, "one scan later is not enough");
+        // Scan 4 whole for AUV 0 only: AUV 1's row of scan 2 is not overtaken yet.
+        feed(&mut rec, 4, &[0]);
+        assert_eq!(rec.records().len(), 1);
+        feed(&mut rec, 4, &[1]);
+        assert_eq!(rec.records().len(), 4, "scans 2 and 3 released, 4 too");
+        assert_eq!(rec.records()[1].auvs.len(), 1);
+        assert_eq!(rec.records()[1].auvs[0].auv, 0);
+        assert_eq!(rec.records()[2].auvs.len(), 2);
+        assert_eq!(rec.missing().get(&1), Some(&1));
+        assert!(rec.missing().get(&0).is_none());
+        // The lost summary coming after all is refused: its scan is out.
+        rec.on_summary(1, estimate(2));
+        assert_eq!(rec.rejected().total(), 1);
+        // No truth, no leaving out: scan 5 waits for the world even when overtaken.
+        rec.on_nav(0, 4, pose);
+        rec.on_contacts(0, 5, Vec::new());
+        rec.on_summary(0, estimate(5));
+        feed(&mut rec, 6, &[0, 1]);
+        assert_eq!(rec.records().len(), 4);
     }
 }
