@@ -255,6 +255,90 @@ impl Schedule {
     }
 }
 
+/// The longest an AUV's asks go unheard after asks for it that came to nothing, in scans.
+const MAX_ASK_BACKOFF_SCANS: u64 = 64;
+
+/// The source's record of rejoin asks: queries `ping?for=<auv>` for an AUV whose
+/// liveliness token is not up. An ask makes the schedule wait for that AUV again, up to
+/// the deadline, so that a restarted AUV is in the next ping before its token has spread.
+/// Any member may ask (Zenoh does not say who asked a query), so an ask is taken at its
+/// word once, but one whose deadline passes without the AUV's token is a strike: that
+/// AUV's next ask is heard only 2, 4, 8, ... scans later (at most
+/// [`MAX_ASK_BACKOFF_SCANS`]), and its token clears the strikes. Asks repeated without end
+/// (forged, or an AUV that dies at every start) thus cost a run a number of deadlines
+/// logarithmic in its scans, not one a scan. An AUV whose ask is not heard still joins when
+/// its token comes, a scan or so later.
+#[derive(Debug, Clone)]
+pub struct RejoinAsks {
+    deadline: Duration,
+    /// AUVs waited for on an ask alone, with when they were asked for.
+    waiting: BTreeMap<u32, Instant>,
+    /// Per AUV, its strikes and the first scan from which an ask is heard again.
+    strikes: BTreeMap<u32, (u32, u64)>,
+}
+
+impl RejoinAsks {
+    pub fn new(deadline: Duration) -> Self {
+        Self {
+            deadline,
+            waiting: BTreeMap::new(),
+            strikes: BTreeMap::new(),
+        }
+    }
+
+    /// An ask for `auv` (its token not up) at `now`, the last scan pinged being `pinged`:
+    /// true if the schedule should wait for it again. An ask while one is pending does not
+    /// extend it.
+    pub fn on_ask(&mut self, auv: u32, now: Instant, pinged: u64) -> bool {
+        if self.waiting.contains_key(&auv) {
+            return false;
+        }
+        if self
+            .strikes
+            .get(&auv)
+            .is_some_and(|&(_, heard_from)| pinged < heard_from)
+        {
+            return false;
+        }
+        self.waiting.insert(auv, now);
+        true
+    }
+
+    /// `auv`'s token is up: it was a real rejoin; nothing pending, no strikes.
+    pub fn on_token(&mut self, auv: u32) {
+        self.waiting.remove(&auv);
+        self.strikes.remove(&auv);
+    }
+
+    /// The AUVs whose ask's deadline passed by `now` with no token (each a strike): no
+    /// longer to be waited for.
+    pub fn expired(&mut self, now: Instant, pinged: u64) -> Vec<u32> {
+        let deadline = self.deadline;
+        let gone: Vec<u32> = self
+            .waiting
+            .iter()
+            .filter(|&(_, &at)| now.saturating_duration_since(at) >= deadline)
+            .map(|(&auv, _)| auv)
+            .collect();
+        for auv in &gone {
+            self.waiting.remove(auv);
+            let strikes = self.strikes.get(auv).map_or(0, |s| s.0).saturating_add(1);
+            let backoff = 1u64
+                .checked_shl(strikes)
+                .unwrap_or(u64::MAX)
+                .min(MAX_ASK_BACKOFF_SCANS);
+            self.strikes
+                .insert(*auv, (strikes, pinged.saturating_add(backoff)));
+        }
+        gone
+    }
+
+    /// When the first pending ask expires, if any is pending.
+    pub fn due(&self) -> Option<Instant> {
+        self.waiting.values().min().map(|&at| at + self.deadline)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -399,6 +483,52 @@ mod tests {
         assert_eq!(s.poll(t0), Action::Wait(None));
         s.on_done(0, 0).unwrap();
         assert_eq!(s.poll(t0), Action::Ping(1));
+    }
+
+    #[test]
+    fn repeated_asks_for_an_auv_that_never_comes_are_heard_less_and_less() {
+        let t0 = Instant::now();
+        let mut asks = RejoinAsks::new(DEADLINE);
+        let mut heard = Vec::new();
+        let mut now = t0;
+        // Asked for AUV 3 at every scan of a 200-scan run; it never comes.
+        for pinged in 1..=200u64 {
+            if asks.on_ask(3, now, pinged) {
+                heard.push(pinged);
+            }
+            // A second ask in the same scan does not extend the wait.
+            assert!(!asks.on_ask(3, now + Duration::from_millis(500), pinged));
+            assert_eq!(
+                asks.expired(now + Duration::from_millis(1999), pinged),
+                Vec::<u32>::new()
+            );
+            now += DEADLINE;
+            let gone = asks.expired(now, pinged);
+            assert_eq!(gone.is_empty(), heard.last() != Some(&pinged));
+        }
+        // Heard at 1, then 2, 4, 8, 16, 32 and 64 scans after each strike, then every 64.
+        assert_eq!(heard, vec![1, 3, 7, 15, 31, 63, 127, 191]);
+        assert_eq!(asks.due(), None);
+    }
+
+    #[test]
+    fn a_token_clears_the_strikes_and_the_pending_ask() {
+        let t0 = Instant::now();
+        let mut asks = RejoinAsks::new(DEADLINE);
+        assert!(asks.on_ask(1, t0, 5));
+        assert_eq!(asks.due(), Some(t0 + DEADLINE));
+        assert_eq!(asks.expired(t0 + DEADLINE, 5), vec![1]);
+        assert!(!asks.on_ask(1, t0 + DEADLINE, 6));
+        assert!(asks.on_ask(2, t0 + DEADLINE, 6), "strikes are per AUV");
+        asks.on_token(1);
+        asks.on_token(2);
+        assert_eq!(asks.due(), None);
+        assert!(
+            asks.on_ask(1, t0 + DEADLINE, 6),
+            "heard again once its token came"
+        );
+        asks.on_token(1);
+        assert_eq!(asks.expired(t0 + DEADLINE * 10, 20), Vec::<u32>::new());
     }
 }
 

@@ -28,7 +28,7 @@ use crate::net::{
     NodeError, Outbox,
 };
 use crate::resume::Resume;
-use crate::schedule::{Action, Schedule, ScheduleState};
+use crate::schedule::{Action, RejoinAsks, Schedule, ScheduleState};
 
 /// What the source did.
 #[derive(Debug, Clone, Default)]
@@ -96,29 +96,18 @@ pub async fn run(
         .map_err(crate::net::zerr)?;
     let mut answered = 0u64;
     let mut departure = Departure::default();
-    // AUVs waited for again on a `?for=` query alone, with when: one whose token is not up
-    // a deadline later is not waited for any more (a forged query, or an AUV that died
-    // again), so that a query never holds the schedule for longer than one deadline.
-    let mut asked: BTreeMap<u32, Instant> = BTreeMap::new();
+    let mut asks = RejoinAsks::new(config.scan_deadline);
     loop {
         if departure.should_leave(Instant::now()) {
             break;
         }
-        let now = Instant::now();
-        asked.retain(|&auv, at| {
-            if members.is_alive(&NodeName::auv(auv)) {
-                return false;
-            }
-            if now.duration_since(*at) < config.scan_deadline {
-                return true;
-            }
+        for auv in asks.expired(Instant::now(), report.pinged) {
             tracing::info!(
                 auv,
                 "asked for it, but its token never came: not waited for"
             );
             schedule.on_gone(auv);
-            false
-        });
+        }
         if let Some(scan) = reping.filter(|_| members.is_alive(&NodeName::world())) {
             out.put(&Topic::Ping, scan, ping).await?;
             reping = None;
@@ -164,18 +153,19 @@ pub async fn run(
             _ = shutdown_requested(&mut shutdown) => break,
             _ = sleep_until(due) => {}
             _ = sleep_until(departure.due()) => {}
-            _ = sleep_until(asked.values().min().map(|&at| at + config.scan_deadline)) => {}
+            _ = sleep_until(asks.due()) => {}
             query = queryable.recv_async() => {
                 let Ok(query) = query else { continue };
                 let asker = query.parameters().get("for").and_then(|a| a.parse::<u32>().ok());
                 if let Some(auv) = asker.filter(|_| members.complete() && !report.finished) {
-                    if !schedule.live().contains(&auv) {
+                    if members.is_alive(&NodeName::auv(auv)) {
+                        schedule.on_back(auv);
+                    } else if asks.on_ask(auv, Instant::now(), report.pinged) {
                         tracing::info!(auv, pinged = report.pinged, "asked by a rejoining AUV: waiting for it again");
+                        schedule.on_back(auv);
+                    } else {
+                        tracing::debug!(auv, pinged = report.pinged, "an ask for an AUV whose asks came to nothing: not heard yet");
                     }
-                    if !members.is_alive(&NodeName::auv(auv)) {
-                        asked.insert(auv, Instant::now());
-                    }
-                    schedule.on_back(auv);
                 }
                 let header = auvnet_msgs::Header {
                     run: config.run.clone(),
@@ -211,6 +201,9 @@ pub async fn run(
                     intake.refuse(Reason::UnexpectedKey);
                 }
                 Some(Event::Member { node, alive }) => {
+                    if let Some(auv) = node.auv_id().filter(|_| alive) {
+                        asks.on_token(auv);
+                    }
                     if !alive {
                         tracing::info!(%node, "gone");
                         if let Some(auv) = node.auv_id() {
