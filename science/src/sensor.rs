@@ -613,6 +613,23 @@ mod tests {
         }
     }
 
+    /// The case proptest found: a target 50 m from the receiver on its baseline to the
+    /// source. The target comes back; its ghost is the receiver itself.
+    #[test]
+    fn a_target_on_the_baseline_has_its_ghost_at_the_receiver() {
+        let receiver = line(-297.869, -1633.556, -1.35438);
+        let source = Vec2::new(-2260.005, -1329.696);
+        let bearing = -1.94113;
+        let direction = receiver.heading_rad + bearing;
+        let target = receiver.position + 50.0 * Vec2::new(direction.cos(), direction.sin());
+        let contact = receiver.observe(target, source);
+        let side = Side::of(bearing);
+        let back = receiver.invert(&contact, side, source).unwrap();
+        assert!((back - target).norm() < 1e-4, "{back:?} vs {target:?}");
+        let ghost = receiver.invert(&contact, side.mirror(), source).unwrap();
+        assert!((ghost - receiver.position).norm() < 1e-3, "{ghost:?}");
+    }
+
     proptest! {
         #[test]
         fn inverse_of_forward_is_identity_on_both_sides(
@@ -632,7 +649,14 @@ mod tests {
             let ghost = receiver.invert(&contact, side.mirror(), source).unwrap();
             let again = receiver.observe(ghost, source);
             prop_assert!((again.range_m - contact.range_m).abs() < 1e-6 * contact.range_m);
-            prop_assert!((again.bearing_rad - contact.bearing_rad).abs() < 1e-9);
+            // A target on the segment from the receiver to the source has a bistatic range
+            // equal to the baseline: its ellipse collapses onto the segment and the ghost
+            // onto the receiver, where a bearing means nothing (a case proptest found: the
+            // ghost 1e-6 m from the receiver, its bearing 5e-8 rad off). Elsewhere the
+            // ghost's bearing is the contact's to 1e-9 rad.
+            if (ghost - receiver.position).norm() >= 1.0 {
+                prop_assert!((again.bearing_rad - contact.bearing_rad).abs() < 1e-9);
+            }
         }
 
         #[test]
