@@ -145,3 +145,92 @@ async fn with_no_peer_answering_it_resumes_from_its_checkpoint() {
     assert_eq!(summary["scans"], SCANS, "{summary}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A peer asks `ping?for=1` every 10 ms for AUV 1, killed at scan `KILL_AT` and never
+/// back, and `ping?for=0` for AUV 0, alive (any member may ask: a query names no asker).
+/// The source hears an ask for the dead AUV only after backing off 2, 4, 8, ... scans
+/// (each costs the run one deadline), never the alive one's, and the run completes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn forged_asks_every_10_ms_cost_a_few_deadlines_not_one_a_scan() {
+    const FLOOD_SCANS: u64 = 40;
+    let strategy = Strategy::Ncnet;
+    let dir = scratch("rejoin-forged-asks");
+    let sets = vec![
+        "--set".to_owned(),
+        format!("scans={FLOOD_SCANS}"),
+        "--scan-deadline-ms".to_owned(),
+        "500".to_owned(),
+    ];
+    let (mut fleet, out, connect) = start(strategy, &dir, &[], &sets);
+    let session = test_session(&connect).await;
+    let run = format!("test-{strategy}");
+    wait_for_members(&session, &run, &["source", "world", "channel", "recorder"]).await;
+    let fused = Arc::new(Mutex::new(0u64));
+    let sink = fused.clone();
+    let _sub = session
+        .declare_subscriber(format!("auvnet/{run}/auv/1/summary"))
+        .callback(move |sample| {
+            if let Ok(m) = decode::<FilterSummary>(&sample.payload().to_bytes()) {
+                let mut last = sink.lock().unwrap();
+                *last = (*last).max(m.header.scan);
+            }
+        })
+        .await
+        .unwrap();
+    spawn_auv_with(&mut fleet, 0, &connect, strategy, &dir, &sets);
+    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
+    let started = Instant::now();
+    while *fused.lock().unwrap() < KILL_AT {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "AUV 1 never fused scan {KILL_AT}"
+        );
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let at = fleet.0.iter().position(|(n, _)| n == "auv-1").unwrap();
+    let (_, mut victim) = fleet.0.remove(at);
+    victim.kill().unwrap(); // SIGKILL: its token goes with its session
+    victim.wait().unwrap();
+    let killed = Instant::now();
+    let flooder = session.clone();
+    let flood = tokio::spawn(async move {
+        loop {
+            for auv in [1, 0] {
+                let selector = format!("auvnet/{run}/ping?for={auv}");
+                // The replies are not awaited: an asker need not listen.
+                let _ = flooder
+                    .get(selector.as_str())
+                    .timeout(Duration::from_millis(200))
+                    .await;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    });
+    wait(fleet, strategy, &dir);
+    let took = killed.elapsed();
+    flood.abort();
+    let source = log_of(&dir, "source");
+    // Each ask heard ends in this line a deadline later (the AUV's token never comes).
+    let heard = source.matches("its token never came").count() as u64;
+    eprintln!("from the kill to the end: {took:?}; asks heard: {heard}");
+    // Heard at most once per doubling of the scans left, and at least once (the test
+    // would not tell otherwise).
+    assert!(
+        (1..=2 + FLOOD_SCANS.ilog2() as u64).contains(&heard),
+        "{heard} asks heard:\n{source}"
+    );
+    // Before the backoff every ask extended the pending one, which then held every scan
+    // to its deadline: 34 deadlines, 17 s from the kill to the end (2 to 2.5 s with it).
+    assert!(
+        took < Duration::from_secs(15),
+        "{took:?} from the kill to the end"
+    );
+    assert!(
+        !source.contains("auv=0 pinged"),
+        "an alive AUV's ask was heard"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["scans"], FLOOD_SCANS, "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
