@@ -484,18 +484,19 @@ impl ContactLikelihood {
     /// [`Self::likelihood_ratio`] of each target of a block of at most [`LIKELIHOOD_BLOCK`]
     /// (positions `x[i]`, `y[i]`, detection probability `pd[i]`) into `out[i]`: the same
     /// bits, in passes the compiler vectorises. Every pass runs over the whole block with
-    /// selects instead of branches: the bistatic range and the bearing of every target,
-    /// then each contact's gated terms. A contact whose range is farther than the gate from
-    /// every target of the block is skipped for the block (its terms would all be 0), which
-    /// is how the clutter far from the particles costs a test, not an exp, per block.
+    /// selects instead of branches: the bistatic range of every target, then for each
+    /// contact the gated exponents and, only where one of them is inside the gate, the
+    /// exponentials. A contact whose range is farther than the gate from every target of
+    /// the block is skipped for the block (its terms would all be 0), which is how the
+    /// clutter far from the particles costs a test, not an exp, per block; the bearings are
+    /// taken only for a block that some contact reaches.
     #[inline(always)]
     pub(crate) fn block_ratios(&self, x: &[f64], y: &[f64], pd: &[f64], out: &mut [f64]) {
         let m = x.len();
         assert!(m <= LIKELIHOOD_BLOCK && y.len() == m && pd.len() == m && out.len() == m);
-        let mut b = [0.0f64; LIKELIHOOD_BLOCK];
-        let mut theta = [0.0f64; LIKELIHOOD_BLOCK];
+        // Lanes past m keep an infinite range, which no gate admits.
+        let mut b = [f64::INFINITY; LIKELIHOOD_BLOCK];
         let mut sum = [0.0f64; LIKELIHOOD_BLOCK];
-        let (b, theta, sum) = (&mut b[..m], &mut theta[..m], &mut sum[..m]);
         let (rx, ry) = (self.receiver.x, self.receiver.y);
         let (sx, sy) = (self.source.x, self.source.y);
         // Written as `bistatic` computes them (nalgebra's norm is sqrt(x x + y y)).
@@ -512,15 +513,13 @@ impl ContactLikelihood {
             }
         }
         if !self.ranges.is_empty() {
-            for i in 0..m {
-                theta[i] = wrap_difference(fast_atan2(y[i] - ry, x[i] - rx) - self.heading_rad);
-            }
             let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-            for &v in b.iter() {
+            for &v in &b[..m] {
                 lo = if v < lo { v } else { lo };
                 hi = if v > hi { v } else { hi };
             }
             let gate = self.range_gate_m;
+            let mut theta: Option<[f64; LIKELIHOOD_BLOCK]> = None;
             for (&range, &bearing) in self.ranges.iter().zip(&self.bearings) {
                 // Rounding is monotonic, so range - b >= range - hi and b - range >=
                 // lo - range for every target: each has |range - b| > gate, and the
@@ -528,17 +527,15 @@ impl ContactLikelihood {
                 if range - hi > gate || lo - range > gate {
                     continue;
                 }
-                if self.folded {
+                let theta = theta.get_or_insert_with(|| {
+                    let mut theta = [0.0f64; LIKELIHOOD_BLOCK];
                     for i in 0..m {
-                        let (direct, mirror) = self.terms(range, bearing, b[i], theta[i]);
-                        sum[i] += direct;
-                        sum[i] += mirror;
+                        theta[i] =
+                            wrap_difference(fast_atan2(y[i] - ry, x[i] - rx) - self.heading_rad);
                     }
-                } else {
-                    for i in 0..m {
-                        sum[i] += self.terms(range, bearing, b[i], theta[i]).0;
-                    }
-                }
+                    theta
+                });
+                self.add_terms(range, bearing, &b, theta, &mut sum);
             }
             for s in sum.iter_mut() {
                 *s *= self.scale;
@@ -550,38 +547,73 @@ impl ContactLikelihood {
         }
     }
 
-    /// One contact's term at a target (bistatic range `b`, bearing `theta`) and its mirror
-    /// image's (for a folded array), each 0 where [`Self::sum_at`] skips it: adding 0 to
-    /// the sum leaves its bits as the skip does.
+    /// Adds one contact's term at each target of a block (bistatic ranges `b`, bearings
+    /// `theta`) and, for a folded array, its mirror image's, to `sum`: each exactly what
+    /// [`Self::sum_at`] adds. The gated exponents are taken for the whole block first; the
+    /// exponential only for the groups of [`EXP_GROUP`] lanes with an exponent inside the
+    /// gate, since most contacts are far from most particles. A lane outside the gate gets
+    /// 0, and adding 0 leaves the sum's bits as the scalar path's skip does (the sum is
+    /// never -0).
     #[inline(always)]
-    fn terms(&self, range: f64, bearing: f64, b: f64, theta: f64) -> (f64, f64) {
-        let db = range - b;
-        // `<=` where the scalar path skips on `>`: they differ only for a NaN, whose
-        // exponent is NaN too and fails the second test either way.
-        let near = db.abs() <= self.range_gate_m;
-        let range_exponent = db * db * self.half_inv_var_range;
-        let dt = wrap_difference(bearing - theta);
-        let e = range_exponent + dt * dt * self.half_inv_var_bearing;
-        let direct = exp_neg(e);
-        let direct = if near && e < self.max_exponent {
-            direct
-        } else {
-            0.0
-        };
-        if !self.folded {
-            return (direct, 0.0);
+    fn add_terms(
+        &self,
+        range: f64,
+        bearing: f64,
+        b: &[f64; LIKELIHOOD_BLOCK],
+        theta: &[f64; LIKELIHOOD_BLOCK],
+        sum: &mut [f64; LIKELIHOOD_BLOCK],
+    ) {
+        let mut direct = [0.0f64; LIKELIHOOD_BLOCK];
+        let mut mirror = [0.0f64; LIKELIHOOD_BLOCK];
+        let mut direct_in = [false; LIKELIHOOD_BLOCK];
+        let mut mirror_in = [false; LIKELIHOOD_BLOCK];
+        for i in 0..LIKELIHOOD_BLOCK {
+            let db = range - b[i];
+            // `<=` where the scalar path skips on `>`: they differ only for a NaN, whose
+            // exponent is NaN too and fails the second test either way.
+            let near = db.abs() <= self.range_gate_m;
+            let range_exponent = db * db * self.half_inv_var_range;
+            let dt = wrap_difference(bearing - theta[i]);
+            direct[i] = range_exponent + dt * dt * self.half_inv_var_bearing;
+            direct_in[i] = near & (direct[i] < self.max_exponent);
+            if self.folded {
+                let dm = wrap_difference(bearing + theta[i]);
+                mirror[i] = range_exponent + dm * dm * self.half_inv_var_bearing;
+                mirror_in[i] = near & (mirror[i] < self.max_exponent);
+            }
         }
-        let dm = wrap_difference(bearing + theta);
-        let e = range_exponent + dm * dm * self.half_inv_var_bearing;
-        let mirror = exp_neg(e);
-        let mirror = if near && e < self.max_exponent {
-            mirror
-        } else {
-            0.0
-        };
-        (direct, mirror)
+        let groups = sum
+            .chunks_exact_mut(EXP_GROUP)
+            .zip(
+                direct
+                    .chunks_exact(EXP_GROUP)
+                    .zip(direct_in.chunks_exact(EXP_GROUP)),
+            )
+            .zip(
+                mirror
+                    .chunks_exact(EXP_GROUP)
+                    .zip(mirror_in.chunks_exact(EXP_GROUP)),
+            );
+        for ((sum, (direct, direct_in)), (mirror, mirror_in)) in groups {
+            if direct_in.iter().fold(false, |any, &x| any | x) {
+                for ((s, &e), &inside) in sum.iter_mut().zip(direct).zip(direct_in) {
+                    let t = exp_neg(e);
+                    *s += if inside { t } else { 0.0 };
+                }
+            }
+            if self.folded && mirror_in.iter().fold(false, |any, &x| any | x) {
+                for ((s, &e), &inside) in sum.iter_mut().zip(mirror).zip(mirror_in) {
+                    let t = exp_neg(e);
+                    *s += if inside { t } else { 0.0 };
+                }
+            }
+        }
     }
 }
+
+/// Lanes per exponential of [`ContactLikelihood::add_terms`]: one AVX2 register of f64.
+const EXP_GROUP: usize = 4;
+const _: () = assert!(LIKELIHOOD_BLOCK % EXP_GROUP == 0);
 
 /// Targets per block of [`ContactLikelihood::block_ratios`]: its columns (three of them) sit
 /// on the stack and in the L1 cache.
