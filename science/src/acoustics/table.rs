@@ -256,9 +256,15 @@ impl TabulatedDetection {
         self.detection_probabilities_batched(legs, receiver, source, out);
     }
 
-    /// The batched passes compiled for AVX2: four lanes where the baseline build has two.
-    /// The same bits: AVX2 without FMA rounds every operation as the scalar path does (no
-    /// multiply-add is fused, as Rust never contracts floating-point operations).
+    /// The batch in AVX2, four legs a register in one pass: the receiver leg, the blast,
+    /// the table's index, its two entries (gathers), the weight, the P_D table's two
+    /// entries (gathers) and the interpolation, with the legs off the table (or without
+    /// the source leg's terms) and the last `n % 4` redone one by one through
+    /// [`Self::with_source_leg`]. The same bits as the baseline's passes: every lane runs
+    /// the same IEEE operations in the same order (no multiply-add is fused), and the
+    /// index clamps are those of the scalar casts (see below). The baseline's passes keep
+    /// their columns on the stack and read the tables one element at a time; here nothing
+    /// leaves the registers but the result.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn detection_probabilities_avx2(
@@ -268,7 +274,154 @@ impl TabulatedDetection {
         source: Vec2,
         out: &mut Vec<f64>,
     ) {
-        self.detection_probabilities_batched(legs, receiver, source, out);
+        use std::arch::x86_64::*;
+        let n = legs.len();
+        out.clear();
+        out.reserve(n);
+        let baseline_sq = (receiver - source).norm_squared();
+        let reach = (self.entries.len() - 1) as f64;
+        let last = (self.entries.len() - 2) as f64;
+        let pd_last = (PD_INTERVALS - 1) as f64;
+        let levels = self.levels;
+        let entries = self.entries.as_ptr().cast::<f32>();
+        let pd = self.pd.as_ptr();
+        let whole = n - n % 4;
+        // SAFETY: AVX2 is enabled on this function; every load reads lanes j..j + 4 of
+        // columns of length n >= whole >= j + 4; every gather index is clamped into its
+        // table (entries: 0..=len - 2, each read with its successor; P_D: 0..=1023 of
+        // 1025); `out` has capacity n and its first `whole` lanes are written before its
+        // length is set.
+        unsafe {
+            let (rx, ry) = (_mm256_set1_pd(receiver.x), _mm256_set1_pd(receiver.y));
+            let zero = _mm256_setzero_pd();
+            let out_ptr = out.as_mut_ptr();
+            let mut j = 0;
+            while j < whole {
+                // Macros, not closures, so that the intrinsics stay in this AVX2 function.
+                macro_rules! load {
+                    ($column:expr) => {
+                        _mm256_loadu_pd($column.as_ptr().add(j))
+                    };
+                }
+                macro_rules! read {
+                    ($field:expr, $offset:expr) => {
+                        _mm256_cvtps_pd(_mm_i32gather_ps::<4>(entries.add($offset), $field))
+                    };
+                }
+                let r1 = load!(legs.range_m);
+                // As nalgebra's norm and dot of v = receiver - target.
+                let vx = _mm256_sub_pd(rx, load!(legs.x));
+                let vy = _mm256_sub_pd(ry, load!(legs.y));
+                let r2 =
+                    _mm256_sqrt_pd(_mm256_add_pd(_mm256_mul_pd(vx, vx), _mm256_mul_pd(vy, vy)));
+                let dot = _mm256_add_pd(
+                    _mm256_mul_pd(load!(legs.to_source_x), vx),
+                    _mm256_mul_pd(load!(legs.to_source_y), vy),
+                );
+                let excess = _mm256_sub_pd(_mm256_add_pd(r1, r2), _mm256_set1_pd(self.blanking_m));
+                let blanked = _mm256_or_pd(
+                    _mm256_cmp_pd::<_CMP_LE_OQ>(excess, zero),
+                    _mm256_cmp_pd::<_CMP_LT_OQ>(
+                        _mm256_mul_pd(excess, excess),
+                        _mm256_set1_pd(baseline_sq),
+                    ),
+                );
+                let at = _mm256_mul_pd(r2, _mm256_set1_pd(self.inv_step));
+                // NaN fails the ordered comparison, so it is off the table too.
+                let on_table = _mm256_cmp_pd::<_CMP_LT_OQ>(at, _mm256_set1_pd(reach));
+                let t = legs.tabulated.as_ptr().add(j);
+                let tabulated = _mm256_castsi256_pd(_mm256_cmpgt_epi64(
+                    _mm256_set_epi64x(
+                        i64::from(*t.add(3)),
+                        i64::from(*t.add(2)),
+                        i64::from(*t.add(1)),
+                        i64::from(*t),
+                    ),
+                    _mm256_setzero_si256(),
+                ));
+                let usable = _mm256_and_pd(on_table, tabulated);
+                // `at.max(0.0).min(last) as i32`: maxpd returns its second operand (0)
+                // for a NaN, as f64::max does, and the clamped value truncates exactly.
+                let index = _mm256_cvttpd_epi32(_mm256_min_pd(
+                    _mm256_max_pd(at, zero),
+                    _mm256_set1_pd(last),
+                ));
+                let frac = _mm256_sub_pd(at, _mm256_cvtepi32_pd(index));
+                // The receiver leg's range functions: fields 1 and 2 of the 4-float
+                // entries at `index` and `index + 1`.
+                let field = _mm_slli_epi32::<2>(index);
+                let (t2_lo, k2_lo, t2_hi, k2_hi) = (
+                    read!(field, 1),
+                    read!(field, 2),
+                    read!(field, 5),
+                    read!(field, 6),
+                );
+                let t2 = _mm256_add_pd(t2_lo, _mm256_mul_pd(frac, _mm256_sub_pd(t2_hi, t2_lo)));
+                let k2 = _mm256_add_pd(k2_lo, _mm256_mul_pd(frac, _mm256_sub_pd(k2_hi, k2_lo)));
+                // `inverse_snr_weight`, operation for operation.
+                let p = _mm256_mul_pd(r1, r2);
+                let d = _mm256_add_pd(p, dot);
+                let reverberation = _mm256_mul_pd(
+                    _mm256_mul_pd(
+                        _mm256_mul_pd(_mm256_set1_pd(levels.reverberation), r2),
+                        load!(legs.kernel),
+                    ),
+                    k2,
+                );
+                let interference = _mm256_mul_pd(
+                    _mm256_mul_pd(p, p),
+                    _mm256_add_pd(
+                        reverberation,
+                        _mm256_mul_pd(_mm256_set1_pd(levels.noise), d),
+                    ),
+                );
+                let signal = _mm256_mul_pd(
+                    _mm256_mul_pd(
+                        _mm256_mul_pd(_mm256_set1_pd(levels.signal), load!(legs.intensity)),
+                        t2,
+                    ),
+                    d,
+                );
+                let w = _mm256_div_pd(interference, _mm256_add_pd(interference, signal));
+                let at = _mm256_mul_pd(w, _mm256_set1_pd(PD_INTERVALS as f64));
+                // `(at as i32).clamp(0, 1023)`: the scalar cast takes NaN to 0 and
+                // saturates, so clamping first in f64 (NaN to 0, as above) and truncating
+                // gives the same index.
+                let k = _mm256_cvttpd_epi32(_mm256_min_pd(
+                    _mm256_max_pd(at, zero),
+                    _mm256_set1_pd(pd_last),
+                ));
+                let pd_frac = _mm256_sub_pd(at, _mm256_cvtepi32_pd(k));
+                let pd_lo = _mm256_i32gather_pd::<8>(pd, k);
+                let pd_hi = _mm256_i32gather_pd::<8>(pd.add(1), k);
+                let value =
+                    _mm256_add_pd(pd_lo, _mm256_mul_pd(pd_frac, _mm256_sub_pd(pd_hi, pd_lo)));
+                let value = _mm256_andnot_pd(blanked, value);
+                _mm256_storeu_pd(out_ptr.add(j), value);
+                let redo = _mm256_movemask_pd(_mm256_andnot_pd(
+                    blanked,
+                    _mm256_andnot_pd(usable, _mm256_castsi256_pd(_mm256_set1_epi64x(-1))),
+                ));
+                if redo != 0 {
+                    for lane in 0..4 {
+                        if redo & (1 << lane) != 0 {
+                            *out_ptr.add(j + lane) = self.with_source_leg_of(
+                                legs,
+                                j + lane,
+                                receiver,
+                                baseline_sq,
+                                source,
+                            );
+                        }
+                    }
+                }
+                j += 4;
+            }
+            out.set_len(whole);
+        }
+        for j in whole..n {
+            out.push(self.with_source_leg_of(legs, j, receiver, baseline_sq, source));
+        }
     }
 
     #[inline(always)]
@@ -603,6 +756,61 @@ mod tests {
             }
         }
         assert!(blanked > 0 && blanked < targets.len(), "{blanked} blanked");
+    }
+
+    /// The AVX2 kernel against the baseline's passes, bit for bit, on legs spread over the
+    /// fine table, the blast, the coarse table and beyond, with some legs lacking their
+    /// source terms, for batch lengths that are and are not multiples of four.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_kernel_gives_the_bits_of_the_baseline_passes() {
+        use rand::{Rng, SeedableRng};
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let table =
+            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 3000.0)
+                .unwrap();
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(7);
+        let source = Vec2::new(100.0, -200.0);
+        for n in [0usize, 1, 3, 4, 5, 64, 1001] {
+            let targets: Vec<State> = (0..n)
+                .map(|_| {
+                    let r = match rng.random_range(0..4) {
+                        0 => rng.random_range(0.0..3000.0),
+                        1 => rng.random_range(0.0..60.0),
+                        2 => rng.random_range(3000.0..30_000.0),
+                        _ => rng.random_range(30_000.0..40_000.0),
+                    };
+                    let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                    State::new(source.x + r * a.cos(), 0.0, source.y + r * a.sin(), 0.0)
+                })
+                .collect();
+            let mut legs = table.source_legs(&targets, source);
+            for j in (0..n).step_by(7) {
+                legs.tabulated[j] = false;
+            }
+            let (mut fast, mut slow) = (Vec::new(), Vec::new());
+            let mut zeros = 0;
+            for _ in 0..8 {
+                let receiver = Vec2::new(
+                    rng.random_range(-2000.0..2000.0),
+                    rng.random_range(-2000.0..2000.0),
+                );
+                // SAFETY: the CPU has AVX2, checked above.
+                unsafe { table.detection_probabilities_avx2(&legs, receiver, source, &mut fast) };
+                table.detection_probabilities_batched(&legs, receiver, source, &mut slow);
+                assert_eq!(fast.len(), n);
+                for (j, (a, b)) in fast.iter().zip(&slow).enumerate() {
+                    assert_eq!(a.to_bits(), b.to_bits(), "n {n}, leg {j}: {a} vs {b}");
+                }
+                zeros += fast.iter().filter(|&&p| p == 0.0).count();
+            }
+            assert!(
+                n < 64 || (zeros > 0 && zeros < 8 * n),
+                "{zeros} zeros of {n}"
+            );
+        }
     }
 
     #[test]
