@@ -51,6 +51,17 @@ struct Entry {
     kernel: f32,
 }
 
+/// One interval of the receiver leg's range functions: r^2 I(r) and its rise to the next
+/// entry, r K(r) and its rise, as [`interpolate`] takes them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(32))]
+struct ReceiverRow([f64; 4]);
+
+/// One interval of the P_D table: its start and its rise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(16))]
+struct PdRow([f64; 2]);
+
 /// An entry interpolated to one range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Interpolated {
@@ -70,6 +81,12 @@ pub struct TabulatedDetection {
     far_inv_step: f64,
     far_entries: Vec<Entry>,
     pd: Vec<f64>,
+    /// The AVX2 kernel's copies of the receiver leg's columns of `entries` and of `pd`,
+    /// each row an interval's start and its rise, in f64: one aligned load a lane where
+    /// the f32 entries need four gathers (slow on some CPUs: Zen 2's microcode them). The
+    /// rise is the difference the interpolation takes, so the same bits.
+    receiver_rows: Vec<ReceiverRow>,
+    pd_rows: Vec<PdRow>,
     step_m: f64,
     max_range_m: f64,
     exact: SonarModel,
@@ -109,7 +126,7 @@ impl TabulatedDetection {
                 kernel: kernel as f32,
             }
         };
-        let entries = (0..count).map(|i| entry_at(i as f64 * step_m)).collect();
+        let entries: Vec<Entry> = (0..count).map(|i| entry_at(i as f64 * step_m)).collect();
         let far_step_m = FAR_STEP_FACTOR * step_m;
         let far_count = (FAR_REACH_FACTOR * max_range_m / far_step_m).ceil() as usize + 2;
         let far_entries = (0..far_count)
@@ -123,7 +140,21 @@ impl TabulatedDetection {
                     i as f64 / PD_INTERVALS as f64,
                 )
             })
+            .collect::<Vec<f64>>();
+        let receiver_rows = entries
+            .windows(2)
+            .map(|pair: &[Entry]| {
+                let (a, b) = (pair[0], pair[1]);
+                let (t, k) = (f64::from(a.receiver_intensity), f64::from(a.kernel));
+                ReceiverRow([
+                    t,
+                    f64::from(b.receiver_intensity) - t,
+                    k,
+                    f64::from(b.kernel) - k,
+                ])
+            })
             .collect();
+        let pd_rows = pd.windows(2).map(|p| PdRow([p[0], p[1] - p[0]])).collect();
         Ok(Self {
             inv_step: 1.0 / step_m,
             blanking_m: exact.blanking_distance_m(),
@@ -132,6 +163,8 @@ impl TabulatedDetection {
             far_inv_step: 1.0 / far_step_m,
             far_entries,
             pd,
+            receiver_rows,
+            pd_rows,
             step_m,
             max_range_m: (count - 2) as f64 * step_m,
             exact,
@@ -257,8 +290,8 @@ impl TabulatedDetection {
     }
 
     /// The batch in AVX2, four legs a register in one pass: the receiver leg, the blast,
-    /// the table's index, its two entries (gathers), the weight, the P_D table's two
-    /// entries (gathers) and the interpolation, with the legs off the table (or without
+    /// the table's index, its row (a load a lane and a transpose), the weight, the P_D
+    /// table's row (likewise) and the interpolation, with the legs off the table (or without
     /// the source leg's terms) and the last `n % 4` redone one by one through
     /// [`Self::with_source_leg`]. The same bits as the baseline's passes: every lane runs
     /// the same IEEE operations in the same order (no multiply-add is fused), and the
@@ -283,14 +316,14 @@ impl TabulatedDetection {
         let last = (self.entries.len() - 2) as f64;
         let pd_last = (PD_INTERVALS - 1) as f64;
         let levels = self.levels;
-        let entries = self.entries.as_ptr().cast::<f32>();
-        let pd = self.pd.as_ptr();
+        let rows = self.receiver_rows.as_ptr();
+        let pd_rows = self.pd_rows.as_ptr();
         let whole = n - n % 4;
-        // SAFETY: AVX2 is enabled on this function; every load reads lanes j..j + 4 of
-        // columns of length n >= whole >= j + 4; every gather index is clamped into its
-        // table (entries: 0..=len - 2, each read with its successor; P_D: 0..=1023 of
-        // 1025); `out` has capacity n and its first `whole` lanes are written before its
-        // length is set.
+        // SAFETY: AVX2 is enabled on this function; every column load reads lanes j..j + 4
+        // of columns of length n >= whole >= j + 4; every row index is clamped into its
+        // table (receiver rows: 0..=len - 2 of len - 1; P_D rows: 0..=1023 of 1024), whose
+        // rows are aligned for the aligned loads; `out` has capacity n and its first
+        // `whole` lanes are written before its length is set.
         unsafe {
             let (rx, ry) = (_mm256_set1_pd(receiver.x), _mm256_set1_pd(receiver.y));
             let zero = _mm256_setzero_pd();
@@ -303,9 +336,16 @@ impl TabulatedDetection {
                         _mm256_loadu_pd($column.as_ptr().add(j))
                     };
                 }
-                macro_rules! read {
-                    ($field:expr, $offset:expr) => {
-                        _mm256_cvtps_pd(_mm_i32gather_ps::<4>(entries.add($offset), $field))
+                // Each lane's row of a table (`$load` of row `index[lane]`), one load a
+                // lane. The indices are in 0..=last and 0..=1023, the tables' rows.
+                macro_rules! rows {
+                    ($load:ident, $table:expr, $index:expr) => {
+                        [
+                            $load($table.add(_mm_cvtsi128_si32($index) as usize).cast()),
+                            $load($table.add(_mm_extract_epi32::<1>($index) as usize).cast()),
+                            $load($table.add(_mm_extract_epi32::<2>($index) as usize).cast()),
+                            $load($table.add(_mm_extract_epi32::<3>($index) as usize).cast()),
+                        ]
                     };
                 }
                 let r1 = load!(legs.range_m);
@@ -349,15 +389,17 @@ impl TabulatedDetection {
                 let frac = _mm256_sub_pd(at, _mm256_cvtepi32_pd(index));
                 // The receiver leg's range functions: fields 1 and 2 of the 4-float
                 // entries at `index` and `index + 1`.
-                let field = _mm_slli_epi32::<2>(index);
-                let (t2_lo, k2_lo, t2_hi, k2_hi) = (
-                    read!(field, 1),
-                    read!(field, 2),
-                    read!(field, 5),
-                    read!(field, 6),
-                );
-                let t2 = _mm256_add_pd(t2_lo, _mm256_mul_pd(frac, _mm256_sub_pd(t2_hi, t2_lo)));
-                let k2 = _mm256_add_pd(k2_lo, _mm256_mul_pd(frac, _mm256_sub_pd(k2_hi, k2_lo)));
+                // The receiver leg's range functions: each lane's row (start and rise of
+                // r^2 I and of r K), transposed into four columns.
+                let [a, b, c, e] = rows!(_mm256_load_pd, rows, index);
+                let (ab_lo, ab_hi) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+                let (ce_lo, ce_hi) = (_mm256_unpacklo_pd(c, e), _mm256_unpackhi_pd(c, e));
+                let t2_lo = _mm256_permute2f128_pd::<0x20>(ab_lo, ce_lo);
+                let t2_rise = _mm256_permute2f128_pd::<0x20>(ab_hi, ce_hi);
+                let k2_lo = _mm256_permute2f128_pd::<0x31>(ab_lo, ce_lo);
+                let k2_rise = _mm256_permute2f128_pd::<0x31>(ab_hi, ce_hi);
+                let t2 = _mm256_add_pd(t2_lo, _mm256_mul_pd(frac, t2_rise));
+                let k2 = _mm256_add_pd(k2_lo, _mm256_mul_pd(frac, k2_rise));
                 // `inverse_snr_weight`, operation for operation.
                 let p = _mm256_mul_pd(r1, r2);
                 let d = _mm256_add_pd(p, dot);
@@ -392,10 +434,10 @@ impl TabulatedDetection {
                     _mm256_set1_pd(pd_last),
                 ));
                 let pd_frac = _mm256_sub_pd(at, _mm256_cvtepi32_pd(k));
-                let pd_lo = _mm256_i32gather_pd::<8>(pd, k);
-                let pd_hi = _mm256_i32gather_pd::<8>(pd.add(1), k);
-                let value =
-                    _mm256_add_pd(pd_lo, _mm256_mul_pd(pd_frac, _mm256_sub_pd(pd_hi, pd_lo)));
+                let [a, b, c, e] = rows!(_mm_load_pd, pd_rows, k);
+                let (ac, be) = (_mm256_set_m128d(c, a), _mm256_set_m128d(e, b));
+                let (pd_lo, pd_rise) = (_mm256_unpacklo_pd(ac, be), _mm256_unpackhi_pd(ac, be));
+                let value = _mm256_add_pd(pd_lo, _mm256_mul_pd(pd_frac, pd_rise));
                 let value = _mm256_andnot_pd(blanked, value);
                 _mm256_storeu_pd(out_ptr.add(j), value);
                 let redo = _mm256_movemask_pd(_mm256_andnot_pd(
