@@ -549,11 +549,11 @@ impl ContactLikelihood {
 
     /// Adds one contact's term at each target of a block (bistatic ranges `b`, bearings
     /// `theta`) and, for a folded array, its mirror image's, to `sum`: each exactly what
-    /// [`Self::sum_at`] adds. The gated exponents are taken for the whole block first; the
-    /// exponential only for the groups of [`EXP_GROUP`] lanes with an exponent inside the
-    /// gate, since most contacts are far from most particles. A lane outside the gate gets
-    /// 0, and adding 0 leaves the sum's bits as the scalar path's skip does (the sum is
-    /// never -0).
+    /// [`Self::sum_at`] adds. By groups of [`EXP_GROUP`] lanes, each test only where the
+    /// one before passed for some lane of the group: the range gate, then the gated
+    /// exponents, then the exponentials, since most contacts are far from most particles.
+    /// A lane outside the gate gets 0, and adding 0 leaves the sum's bits as the scalar
+    /// path's skip does (the sum is never -0).
     #[inline(always)]
     fn add_terms(
         &self,
@@ -563,49 +563,39 @@ impl ContactLikelihood {
         theta: &[f64; LIKELIHOOD_BLOCK],
         sum: &mut [f64; LIKELIHOOD_BLOCK],
     ) {
-        let mut direct = [0.0f64; LIKELIHOOD_BLOCK];
-        let mut mirror = [0.0f64; LIKELIHOOD_BLOCK];
-        let mut direct_in = [false; LIKELIHOOD_BLOCK];
-        let mut mirror_in = [false; LIKELIHOOD_BLOCK];
-        for i in 0..LIKELIHOOD_BLOCK {
-            let db = range - b[i];
+        let any = |lanes: [bool; EXP_GROUP]| lanes.iter().fold(false, |any, &x| any | x);
+        for g in (0..LIKELIHOOD_BLOCK).step_by(EXP_GROUP) {
+            let lanes = g..g + EXP_GROUP;
+            let b: [f64; EXP_GROUP] = b[lanes.clone()].try_into().expect("a group");
+            let theta: [f64; EXP_GROUP] = theta[lanes.clone()].try_into().expect("a group");
+            let sum: &mut [f64; EXP_GROUP] = (&mut sum[lanes]).try_into().expect("a group");
+            let db = b.map(|b| range - b);
             // `<=` where the scalar path skips on `>`: they differ only for a NaN, whose
-            // exponent is NaN too and fails the second test either way.
-            let near = db.abs() <= self.range_gate_m;
-            let range_exponent = db * db * self.half_inv_var_range;
-            let dt = wrap_difference(bearing - theta[i]);
-            direct[i] = range_exponent + dt * dt * self.half_inv_var_bearing;
-            direct_in[i] = near & (direct[i] < self.max_exponent);
+            // exponent is NaN too and fails the exponent's test either way.
+            let near = db.map(|db| db.abs() <= self.range_gate_m);
+            if !any(near) {
+                continue;
+            }
+            let range_exponent = db.map(|db| db * db * self.half_inv_var_range);
+            let exponent = |angle: [f64; EXP_GROUP]| {
+                std::array::from_fn::<f64, EXP_GROUP, _>(|l| {
+                    let d = wrap_difference(angle[l]);
+                    range_exponent[l] + d * d * self.half_inv_var_bearing
+                })
+            };
+            let add = |sum: &mut [f64; EXP_GROUP], e: [f64; EXP_GROUP]| {
+                let inside: [bool; EXP_GROUP] =
+                    std::array::from_fn(|l| near[l] & (e[l] < self.max_exponent));
+                if any(inside) {
+                    for l in 0..EXP_GROUP {
+                        let t = exp_neg(e[l]);
+                        sum[l] += if inside[l] { t } else { 0.0 };
+                    }
+                }
+            };
+            add(sum, exponent(theta.map(|t| bearing - t)));
             if self.folded {
-                let dm = wrap_difference(bearing + theta[i]);
-                mirror[i] = range_exponent + dm * dm * self.half_inv_var_bearing;
-                mirror_in[i] = near & (mirror[i] < self.max_exponent);
-            }
-        }
-        let groups = sum
-            .chunks_exact_mut(EXP_GROUP)
-            .zip(
-                direct
-                    .chunks_exact(EXP_GROUP)
-                    .zip(direct_in.chunks_exact(EXP_GROUP)),
-            )
-            .zip(
-                mirror
-                    .chunks_exact(EXP_GROUP)
-                    .zip(mirror_in.chunks_exact(EXP_GROUP)),
-            );
-        for ((sum, (direct, direct_in)), (mirror, mirror_in)) in groups {
-            if direct_in.iter().fold(false, |any, &x| any | x) {
-                for ((s, &e), &inside) in sum.iter_mut().zip(direct).zip(direct_in) {
-                    let t = exp_neg(e);
-                    *s += if inside { t } else { 0.0 };
-                }
-            }
-            if self.folded && mirror_in.iter().fold(false, |any, &x| any | x) {
-                for ((s, &e), &inside) in sum.iter_mut().zip(mirror).zip(mirror_in) {
-                    let t = exp_neg(e);
-                    *s += if inside { t } else { 0.0 };
-                }
+                add(sum, exponent(theta.map(|t| bearing + t)));
             }
         }
     }
