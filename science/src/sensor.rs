@@ -541,9 +541,22 @@ impl ContactLikelihood {
                 *s *= self.scale;
             }
         }
-        for i in 0..m {
-            let l = 1.0 - pd[i] + pd[i] * sum[i];
-            out[i] = if b[i] > self.range_max_m { 1.0 } else { l };
+        // A whole block as arrays, so that the loop is over a known length and vectorises.
+        if m == LIKELIHOOD_BLOCK {
+            let pd: &[f64; LIKELIHOOD_BLOCK] = pd.try_into().expect("a whole block");
+            let out: &mut [f64; LIKELIHOOD_BLOCK] = out.try_into().expect("a whole block");
+            self.ratios(&b, pd, &sum, out);
+        } else {
+            self.ratios(&b[..m], pd, &sum[..m], out);
+        }
+    }
+
+    /// l = 1 - P_D + P_D sum, 1 beyond b_max, for each target of a block.
+    #[inline(always)]
+    fn ratios(&self, b: &[f64], pd: &[f64], sum: &[f64], out: &mut [f64]) {
+        for (((out, &b), &pd), &sum) in out.iter_mut().zip(b).zip(pd).zip(sum) {
+            let l = 1.0 - pd + pd * sum;
+            *out = if b > self.range_max_m { 1.0 } else { l };
         }
     }
 
@@ -583,19 +596,23 @@ impl ContactLikelihood {
                     range_exponent[l] + d * d * self.half_inv_var_bearing
                 })
             };
-            let add = |sum: &mut [f64; EXP_GROUP], e: [f64; EXP_GROUP]| {
-                let inside: [bool; EXP_GROUP] =
-                    std::array::from_fn(|l| near[l] & (e[l] < self.max_exponent));
-                if any(inside) {
-                    for l in 0..EXP_GROUP {
-                        let t = exp_neg(e[l]);
-                        sum[l] += if inside[l] { t } else { 0.0 };
-                    }
-                }
-            };
-            add(sum, exponent(theta.map(|t| bearing - t)));
+            self.add_group(sum, near, exponent(theta.map(|t| bearing - t)));
             if self.folded {
-                add(sum, exponent(theta.map(|t| bearing + t)));
+                self.add_group(sum, near, exponent(theta.map(|t| bearing + t)));
+            }
+        }
+    }
+
+    /// Adds e^-e of the lanes of a group whose exponent `e` is inside the gate (and that
+    /// are `near` in range) to `sum`, 0 to the others; nothing if none is inside.
+    #[inline(always)]
+    fn add_group(&self, sum: &mut [f64; EXP_GROUP], near: [bool; EXP_GROUP], e: [f64; EXP_GROUP]) {
+        let inside: [bool; EXP_GROUP] =
+            std::array::from_fn(|l| near[l] & (e[l] < self.max_exponent));
+        if inside.iter().fold(false, |any, &x| any | x) {
+            for l in 0..EXP_GROUP {
+                let t = exp_neg(e[l]);
+                sum[l] += if inside[l] { t } else { 0.0 };
             }
         }
     }
