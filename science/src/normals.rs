@@ -3,14 +3,15 @@
 //!
 //! Marsaglia and Tsang's ziggurat with 256 layers, as rand_distr's `StandardNormal` draws
 //! it, but run on [`LANES`] interleaved xoshiro256++ streams at once: slot j of a fill comes
-//! from lane j mod [`LANES`], so the generator's steps, the layer lookups and the fast
-//! acceptance test (about 99% of draws) run in vector registers. The rest of a rejected
-//! draw (the wedge test, the tail, and any redraw) is taken afterwards, slot by slot in
-//! order, from one scalar fallback stream. Rejection sampling stays exact whichever
-//! independent stream supplies the redraws, and the draws of a [`LaneNormals`] depend on
-//! its key alone, not on the vector width: the fast pass is integer arithmetic plus one
-//! multiply and one comparison per slot, rounded alike in every build, and the AVX2 build
-//! (chosen at run time) gives the same bits as the baseline one.
+//! from lane j mod [`LANES`]. On a CPU with AVX2 (chosen at run time) the generator's steps,
+//! the layer lookups and the fast acceptance test (about 99% of draws) run in vector
+//! registers, written with `std::arch` intrinsics (the compiler kept the 64-bit rotations
+//! scalar). The rest of a rejected draw (the wedge test, the tail, and any redraw) is taken
+//! from one scalar fallback stream, slot by slot in order. Rejection sampling stays exact
+//! whichever independent stream supplies the redraws, and the draws of a [`LaneNormals`]
+//! depend on its key alone: the fast pass is integer arithmetic plus one multiply and one
+//! comparison per slot, rounded alike in every build, and the AVX2 build gives the same bits
+//! as the baseline one (a test compares them).
 //!
 //! rand_distr keeps its tables private, so the layers are computed here, once, by the
 //! same recurrence.
@@ -32,13 +33,13 @@ const TAIL_START: f64 = 3.654_152_885_361_009;
 /// The area of each layer under f(x) = exp(-x^2 / 2): r f(r) + sqrt(pi / 2) erfc(r / sqrt 2)
 /// at r = [`TAIL_START`] (evaluated with an erfc accurate to 1e-16).
 const LAYER_AREA: f64 = 4.928_673_233_974_658e-3;
-/// Slots per pass of a fill: the fast pass's raw bits and verdicts stay on the stack.
-const PASS: usize = 256;
 
 /// The ziggurat's layer edges x_i (decreasing from the base strip's to 0) and f(x_i).
 struct Tables {
     x: [f64; LAYERS + 1],
     f: [f64; LAYERS + 1],
+    /// (x_i, x_(i+1)) for each layer i, for the vector pass's lookups.
+    pairs: [[f64; 2]; LAYERS],
 }
 
 fn tables() -> &'static Tables {
@@ -57,7 +58,11 @@ fn tables() -> &'static Tables {
         for (v, &xi) in fx.iter_mut().zip(&x) {
             *v = f(xi);
         }
-        Tables { x, f: fx }
+        let mut pairs = [[0.0; 2]; LAYERS];
+        for (i, pair) in pairs.iter_mut().enumerate() {
+            *pair = [x[i], x[i + 1]];
+        }
+        Tables { x, f: fx, pairs }
     })
 }
 
@@ -129,95 +134,172 @@ impl LaneNormals {
         self.fill_lanes(out);
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn fill_avx2(&mut self, out: &mut [f64]) {
-        self.fill_lanes(out);
-    }
-
-    #[inline(always)]
+    /// The baseline fill, lane by lane: a step of every lane fills [`LANES`] slots (the
+    /// last step's unused lanes are dropped), and a slot whose fast test fails is finished
+    /// there, from the fallback stream, so the fallback's draws go to the slots in order.
     fn fill_lanes(&mut self, out: &mut [f64]) {
         let t = tables();
-        let mut raw = [0u64; PASS];
-        let mut accepted = [false; PASS];
-        // The lanes' state in locals for the fast passes (written back before any return).
+        // The lanes' state in a local, so that it stays in registers.
         let mut s = self.s;
-        for pass in out.chunks_mut(PASS) {
-            let m = pass.len();
-            // The fast pass: a step of every lane fills LANES slots, as fixed-size arrays so
-            // that the lanes stay in registers (the last step's unused lanes are dropped).
-            let full = m - m % LANES;
-            let (steps, rest) = pass.split_at_mut(full);
-            let (raw_steps, raw_rest) = raw[..m].split_at_mut(full);
-            let (fast_steps, fast_rest) = accepted[..m].split_at_mut(full);
-            for ((x, r), a) in steps
-                .chunks_exact_mut(LANES)
-                .zip(raw_steps.chunks_exact_mut(LANES))
-                .zip(fast_steps.chunks_exact_mut(LANES))
-            {
-                let bits = step(&mut s);
-                for k in 0..LANES {
-                    let i = (bits[k] & 0xff) as usize;
-                    x[k] = signed_unit(bits[k]) * t.x[i];
-                    r[k] = bits[k];
-                    a[k] = x[k].abs() < t.x[i + 1];
-                }
-            }
-            if !rest.is_empty() {
-                let bits = step(&mut s);
-                for k in 0..rest.len() {
-                    let i = (bits[k] & 0xff) as usize;
-                    rest[k] = signed_unit(bits[k]) * t.x[i];
-                    raw_rest[k] = bits[k];
-                    fast_rest[k] = rest[k].abs() < t.x[i + 1];
-                }
-            }
-            for j in 0..m {
-                if !accepted[j] {
-                    pass[j] = self.finish(t, raw[j]);
-                }
+        for group in out.chunks_mut(LANES) {
+            let bits = step(&mut s);
+            for (slot, &b) in group.iter_mut().zip(&bits) {
+                let i = (b & 0xff) as usize;
+                let x = signed_unit(b) * t.x[i];
+                *slot = if x.abs() < t.x[i + 1] {
+                    x
+                } else {
+                    finish(&mut self.fallback, t, b)
+                };
             }
         }
         self.s = s;
     }
 
-    /// The rest of a ziggurat draw whose fast test failed, from the fallback stream:
-    /// the wedge test, the tail beyond r for the base strip, and redraws until accepted
-    /// (rand_distr's `ziggurat` with its normal `zero_case`).
-    #[cold]
-    fn finish(&mut self, t: &Tables, mut bits: u64) -> f64 {
-        loop {
-            let i = (bits & 0xff) as usize;
-            let u = signed_unit(bits);
-            let x = u * t.x[i];
-            if x.abs() < t.x[i + 1] {
-                return x;
-            }
-            if i == 0 {
-                return self.tail(u);
-            }
-            let wedge = t.f[i + 1] + (t.f[i] - t.f[i + 1]) * self.fallback.random::<f64>();
-            if wedge < (-0.5 * x * x).exp() {
-                return x;
-            }
-            bits = self.fallback.next_u64();
-        }
-    }
+    /// [`Self::fill_lanes`] with the four lanes in one AVX2 register each state word: the
+    /// generator's step (64-bit adds, shifts and xors; a rotation is two shifts and an or),
+    /// the layer lookups (two gathers, of x_i and x_(i+1)), the multiply and the fast test
+    /// run on all lanes at once. Every operation is the scalar one lane by lane (integer
+    /// arithmetic, one IEEE multiply and an ordered comparison), so the bits are the
+    /// baseline's.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn fill_avx2(&mut self, out: &mut [f64]) {
+        use std::arch::x86_64::*;
 
-    /// A draw beyond r (Marsaglia's tail method), on the side of `u`.
-    fn tail(&mut self, u: f64) -> f64 {
-        let (mut x, mut y) = (1.0f64, 0.0f64);
-        while -2.0 * y < x * x {
-            let a: f64 = self.fallback.sample(Open01);
-            let b: f64 = self.fallback.sample(Open01);
-            x = a.ln() / TAIL_START;
-            y = b.ln();
+        /// x rotated left by R (L = 64 - R): AVX2 has no 64-bit rotation.
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        fn rotl<const R: i32, const L: i32>(x: __m256i) -> __m256i {
+            _mm256_or_si256(_mm256_slli_epi64::<R>(x), _mm256_srli_epi64::<L>(x))
         }
-        if u < 0.0 {
-            x - TAIL_START
-        } else {
-            TAIL_START - x
+
+        let t = tables();
+        // SAFETY (the loads and stores below): every pointer is to an array of LANES u64
+        // or f64, or to `group`, a slice of exactly LANES slots; unaligned access is used
+        // throughout.
+        let load = |w: &[u64; LANES]| unsafe { _mm256_loadu_si256(w.as_ptr().cast()) };
+        let [mut s0, mut s1, mut s2, mut s3] = [
+            load(&self.s[0]),
+            load(&self.s[1]),
+            load(&self.s[2]),
+            load(&self.s[3]),
+        ];
+        let low_byte = _mm256_set1_epi64x(0xff);
+        let exponent = _mm256_set1_epi64x(1024 << 52);
+        let three = _mm256_set1_pd(3.0);
+        let magnitude = _mm256_castsi256_pd(_mm256_set1_epi64x(i64::MAX));
+        let pairs = t.pairs.as_ptr();
+        for group in out.chunks_mut(LANES) {
+            // xoshiro256++, as `step`.
+            let sum = _mm256_add_epi64(s0, s3);
+            let bits = _mm256_add_epi64(rotl::<23, 41>(sum), s0);
+            let shifted = _mm256_slli_epi64::<17>(s1);
+            s2 = _mm256_xor_si256(s2, s0);
+            s3 = _mm256_xor_si256(s3, s1);
+            s1 = _mm256_xor_si256(s1, s2);
+            s0 = _mm256_xor_si256(s0, s3);
+            s2 = _mm256_xor_si256(s2, shifted);
+            s3 = rotl::<45, 19>(s3);
+            // The ziggurat's fast pass, as `fill_lanes`.
+            let layer = _mm256_and_si256(bits, low_byte);
+            let unit = _mm256_sub_pd(
+                _mm256_castsi256_pd(_mm256_or_si256(_mm256_srli_epi64::<12>(bits), exponent)),
+                three,
+            );
+            // Each lane's (x_i, x_(i+1)) in one 16-byte load: cheaper here than two
+            // gathers, which are slow on some CPUs (Zen 2 among them).
+            let low = _mm256_castsi256_si128(layer);
+            let high = _mm256_extracti128_si256::<1>(layer);
+            let (i0, i1) = (
+                _mm_cvtsi128_si64(low) as usize,
+                _mm_extract_epi64::<1>(low) as usize,
+            );
+            let (i2, i3) = (
+                _mm_cvtsi128_si64(high) as usize,
+                _mm_extract_epi64::<1>(high) as usize,
+            );
+            // SAFETY: a layer is at most 255, and the table has LAYERS pairs.
+            let (even, odd) = unsafe {
+                let pair = |i: usize| _mm_loadu_pd(pairs.add(i).cast());
+                (
+                    _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(pair(i0)), pair(i2)),
+                    _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(pair(i1)), pair(i3)),
+                )
+            };
+            let edge = _mm256_unpacklo_pd(even, odd);
+            let next = _mm256_unpackhi_pd(even, odd);
+            let x = _mm256_mul_pd(unit, edge);
+            let fast = _mm256_cmp_pd::<_CMP_LT_OQ>(_mm256_and_pd(x, magnitude), next);
+            let accepted = _mm256_movemask_pd(fast);
+            if accepted == 0b1111 && group.len() == LANES {
+                // SAFETY: `group` has LANES slots.
+                unsafe { _mm256_storeu_pd(group.as_mut_ptr(), x) };
+                continue;
+            }
+            // A slow draw among the four (about one group in 25), or the fill's last,
+            // partial group.
+            let mut lanes = [0.0f64; LANES];
+            let mut raw = [0u64; LANES];
+            // SAFETY: both arrays have LANES elements.
+            unsafe {
+                _mm256_storeu_pd(lanes.as_mut_ptr(), x);
+                _mm256_storeu_si256(raw.as_mut_ptr().cast(), bits);
+            }
+            for (k, slot) in group.iter_mut().enumerate() {
+                *slot = if accepted & (1 << k) != 0 {
+                    lanes[k]
+                } else {
+                    finish(&mut self.fallback, t, raw[k])
+                };
+            }
         }
+        let store = |w: &mut [u64; LANES], v: __m256i| unsafe {
+            _mm256_storeu_si256(w.as_mut_ptr().cast(), v)
+        };
+        store(&mut self.s[0], s0);
+        store(&mut self.s[1], s1);
+        store(&mut self.s[2], s2);
+        store(&mut self.s[3], s3);
+    }
+}
+
+/// The rest of a ziggurat draw whose fast test failed, from the fallback stream: the wedge
+/// test, the tail beyond r for the base strip, and redraws until accepted (rand_distr's
+/// `ziggurat` with its normal `zero_case`).
+#[cold]
+fn finish(fallback: &mut StreamRng, t: &Tables, mut bits: u64) -> f64 {
+    loop {
+        let i = (bits & 0xff) as usize;
+        let u = signed_unit(bits);
+        let x = u * t.x[i];
+        if x.abs() < t.x[i + 1] {
+            return x;
+        }
+        if i == 0 {
+            return tail(fallback, u);
+        }
+        let wedge = t.f[i + 1] + (t.f[i] - t.f[i + 1]) * fallback.random::<f64>();
+        if wedge < (-0.5 * x * x).exp() {
+            return x;
+        }
+        bits = fallback.next_u64();
+    }
+}
+
+/// A draw beyond r (Marsaglia's tail method), on the side of `u`.
+fn tail(fallback: &mut StreamRng, u: f64) -> f64 {
+    let (mut x, mut y) = (1.0f64, 0.0f64);
+    while -2.0 * y < x * x {
+        let a: f64 = fallback.sample(Open01);
+        let b: f64 = fallback.sample(Open01);
+        x = a.ln() / TAIL_START;
+        y = b.ln();
+    }
+    if u < 0.0 {
+        x - TAIL_START
+    } else {
+        TAIL_START - x
     }
 }
 
@@ -316,6 +398,17 @@ mod tests {
         let mut y = vec![0.0; 10_007];
         a.fill(&mut x);
         b.fill_lanes(&mut y);
+        // Fills of every length modulo LANES, so that partial groups are followed by more
+        // fills (about 1% of the draws take the slow path, so both see many).
+        let mut start = 0;
+        for len in (1..=9).cycle() {
+            if start + len > x.len() {
+                break;
+            }
+            a.fill(&mut x[start..start + len]);
+            b.fill_lanes(&mut y[start..start + len]);
+            start += len;
+        }
         assert_eq!(
             x.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
             y.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
