@@ -747,22 +747,127 @@ impl BernoulliFilter {
             .zip(self.particles.chunks(CHUNK).zip(self.weights.chunks(CHUNK)))
             .collect();
         map_chunks(threads, jobs, |c, (out, (xs, ws))| {
-            let mut cumulative = prefixes[c];
-            let mut source = 0usize;
-            let last = xs.len() - 1;
-            for (k, slot) in (starts[c]..).zip(out.iter_mut()) {
-                let threshold = (k as f64 + offset) * step;
-                while source < last && cumulative + ws[source] < threshold {
-                    cumulative += ws[source];
-                    source += 1;
-                }
-                *slot = xs[source];
-            }
+            let draws = SystematicDraws { offset, step, n };
+            draws.place(prefixes[c], starts[c], xs, ws, out);
         });
         self.resampled_buffer = std::mem::replace(&mut self.particles, chosen);
         self.weights.clear();
         self.weights.resize(n, step);
         self.resampled = true;
+    }
+}
+
+/// The systematic resampler's draws u_k = (k + offset) step, k = 0..n, on the weights'
+/// cumulative sum.
+#[derive(Debug, Clone, Copy)]
+struct SystematicDraws {
+    offset: f64,
+    step: f64,
+    n: usize,
+}
+
+impl SystematicDraws {
+    #[inline]
+    fn threshold(&self, k: usize) -> f64 {
+        // Through i64, whose conversion is one instruction (usize's is several without
+        // AVX-512): the same value for any k below 2^63.
+        (k as i64 as f64 + self.offset) * self.step
+    }
+
+    /// How many of the draws first..first + m have u_k <= c (the draws increase with k, so
+    /// they are the first ones): a guess from c / step, which the rounding of u_k and of
+    /// the guess leave off by at most one for any n below about 10^15, checked and moved
+    /// by the draws' own formula; a guess still off falls back to a search, so the count
+    /// is exact whatever the rounding.
+    #[inline]
+    fn at_or_below(&self, c: f64, first: usize, m: usize) -> usize {
+        let end = first + m;
+        let guess = (c * self.n as f64 - self.offset + 1.0).clamp(first as f64, end as f64);
+        let mut count = guess as i64 as usize;
+        // Each branch checks the one bound it has not already shown.
+        if count < end && self.threshold(count) <= c {
+            count += 1;
+            if count < end && self.threshold(count) <= c {
+                return self.at_or_below_by_search(c, first, m);
+            }
+        } else if count > first && self.threshold(count - 1) > c {
+            count -= 1;
+            if count > first && self.threshold(count - 1) > c {
+                return self.at_or_below_by_search(c, first, m);
+            }
+        }
+        count - first
+    }
+
+    /// How many of the draws first..first + m have u_k <= c, by bisection over the draws.
+    #[cold]
+    #[inline(never)]
+    fn at_or_below_by_search(&self, c: f64, first: usize, m: usize) -> usize {
+        let (mut below, mut above) = (first, first + m);
+        while below < above {
+            let mid = below + (above - below) / 2;
+            if self.threshold(mid) <= c {
+                below = mid + 1;
+            } else {
+                above = mid;
+            }
+        }
+        below - first
+    }
+
+    /// Places the draws first..first + out.len() among one chunk's particles `xs` (weights
+    /// `ws`, the weight before them `prefix`): draw k takes the first particle whose
+    /// cumulative weight reaches u_k, or the chunk's last. Without the sequential merge of
+    /// draws and particles (a branch per step that the CPU cannot predict): the running
+    /// sum gives each particle i the count E_i of the chunk's draws at or below its
+    /// cumulative weight; slot E_(i-1) (E_(-1) = 0) is marked with i, in order so that the
+    /// last mark wins, and the slots' marks' running maximum is then each slot's source
+    /// (the sources increase along the slots). The same choice, bit for bit, as the
+    /// sequential merge ([`Self::place_by_merge`], the test's reference).
+    fn place(&self, prefix: f64, first: usize, xs: &[State], ws: &[f64], out: &mut [State]) {
+        let m = out.len();
+        let last = xs.len() - 1;
+        // One slot more, for the marks of particles after the chunk's last draw.
+        let mut marks = vec![0u32; m + 1];
+        let mut cumulative = prefix;
+        let mut before = 0;
+        for (i, &w) in ws.iter().enumerate() {
+            marks[before] = i as u32;
+            cumulative += w;
+            before = if i == last {
+                m
+            } else {
+                self.at_or_below(cumulative, first, m)
+            };
+        }
+        let mut source = 0;
+        for (slot, &mark) in out.iter_mut().zip(&marks) {
+            source = source.max(mark as usize);
+            *slot = xs[source];
+        }
+    }
+
+    /// The sequential merge that [`Self::place`] replaces, kept as its reference.
+    #[cfg(test)]
+    fn place_by_merge(
+        &self,
+        prefix: f64,
+        first: usize,
+        xs: &[State],
+        ws: &[f64],
+        out: &mut [State],
+    ) {
+        let mut cumulative = prefix;
+        let mut source = 0usize;
+        let last = xs.len() - 1;
+        for (k, slot) in (first..).zip(out.iter_mut()) {
+            let threshold = self.threshold(k);
+            while source < last && cumulative + ws[source] < threshold {
+                cumulative += ws[source];
+                source += 1;
+            }
+            *slot = xs[source];
+        }
     }
 }
 
@@ -849,37 +954,57 @@ fn moments_from_chunks(
     // Two passes, for accuracy when the spread is small against the coordinates; the
     // covariance's ten distinct entries only.
     let jobs = particles.chunks(CHUNK).zip(weights.chunks(CHUNK)).collect();
-    let uppers = map_chunks(threads, jobs, |_, (xs, ws)| {
-        let mut upper = [0.0; 10];
-        for (x, &w) in xs.iter().zip(ws) {
-            let d = x - mean;
-            let mut k = 0;
-            for i in 0..4 {
-                let wd = w * d[i];
-                for j in i..4 {
-                    upper[k] += wd * d[j];
-                    k += 1;
-                }
+    let scatters = map_chunks(threads, jobs, |_, (xs, ws)| chunk_scatter(xs, ws, &mean));
+    let mut covariance = Matrix4::zeros();
+    for rows in &scatters {
+        for i in 0..4 {
+            for j in i..4 {
+                covariance[(i, j)] += rows[i][j];
             }
         }
-        upper
-    });
-    let mut upper = [0.0; 10];
-    for u in &uppers {
-        for (a, b) in upper.iter_mut().zip(u) {
-            *a += b;
-        }
     }
-    let mut covariance = Matrix4::zeros();
-    let mut k = 0;
     for i in 0..4 {
-        for j in i..4 {
-            covariance[(i, j)] = upper[k];
-            covariance[(j, i)] = upper[k];
-            k += 1;
+        for j in 0..i {
+            covariance[(i, j)] = covariance[(j, i)];
         }
     }
     (mean, covariance, first)
+}
+
+/// sum w (x - mean)(x - mean)^T over one chunk, row i being the sum of (w d_i) d: the
+/// upper triangle is the covariance's (each entry summed in particle order, so the same
+/// bits however the rows are computed). All four columns of a row are formed, so that a
+/// row is one vector operation; compiled for the baseline and for AVX2 (chosen at run
+/// time), with the same bits (no multiply-add is fused).
+fn chunk_scatter(xs: &[State], ws: &[f64], mean: &State) -> [[f64; 4]; 4] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { chunk_scatter_avx2(xs, ws, mean) };
+    }
+    chunk_scatter_rows(xs, ws, mean)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn chunk_scatter_avx2(xs: &[State], ws: &[f64], mean: &State) -> [[f64; 4]; 4] {
+    chunk_scatter_rows(xs, ws, mean)
+}
+
+#[inline(always)]
+fn chunk_scatter_rows(xs: &[State], ws: &[f64], mean: &State) -> [[f64; 4]; 4] {
+    let m = [mean[0], mean[1], mean[2], mean[3]];
+    let mut rows = [[0.0; 4]; 4];
+    for (x, &w) in xs.iter().zip(ws) {
+        let d = [x[0] - m[0], x[1] - m[1], x[2] - m[2], x[3] - m[3]];
+        for (row, &di) in rows.iter_mut().zip(&d) {
+            let wd = w * di;
+            for (r, &dj) in row.iter_mut().zip(&d) {
+                *r += wd * dj;
+            }
+        }
+    }
+    rows
 }
 
 /// Runs `work(c, job)` on every job (the c-th chunk's slices) on `threads` threads (the

@@ -708,6 +708,125 @@ fn the_chunked_systematic_resampler_copies_each_particle_floor_or_ceil_of_n_w_ti
 }
 
 #[test]
+fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
+    // Chunks of uneven weights (zeros, runs of zeros, one heavy particle, equal weights
+    // whose sums land exactly on the draws), with the draw ranges and prefixes a chunk of
+    // the real resampler sees, and ranges that start before or end past the chunk's weight.
+    let mut rng = stream(5, 0, Purpose::Statistics);
+    let xs: Vec<State> = (0..CHUNK)
+        .map(|i| state(Vec2::new(i as f64, 0.0), Vec2::zeros()))
+        .collect();
+    let mut cases = 0;
+    for trial in 0..400 {
+        let len = [1, 2, 3, 17, 512, CHUNK][trial % 6];
+        let n = [1, 7, 1_000, 3_000, 10_000][(trial / 6) % 5];
+        let ws: Vec<f64> = (0..len)
+            .map(|i| match trial % 4 {
+                0 => rng.random::<f64>(),
+                1 if i % 3 == 0 => 0.0,
+                1 => rng.random::<f64>() * 1e-3,
+                2 => 1.0 / n as f64,
+                _ if i == len / 2 => 0.3,
+                _ => rng.random::<f64>() * 1e-5,
+            })
+            .collect();
+        let total: f64 = ws.iter().sum();
+        let prefix = if trial % 5 == 0 {
+            0.0
+        } else {
+            rng.random::<f64>() * 0.5
+        };
+        let offset = if trial % 7 == 0 {
+            0.0
+        } else {
+            rng.random::<f64>()
+        };
+        let draws = SystematicDraws {
+            offset,
+            step: 1.0 / n as f64,
+            n,
+        };
+        // The chunk's own range as the resampler computes it, and others around it.
+        let first = ((prefix * n as f64 - offset).ceil().clamp(0.0, n as f64)) as usize;
+        let end = (((prefix + total) * n as f64 - offset)
+            .ceil()
+            .clamp(0.0, n as f64)) as usize;
+        for (from, to) in [
+            (first, end.max(first)),
+            (first.saturating_sub(2), end + 2),
+            (first, first),
+            (first, end.max(first) + 5),
+        ] {
+            let mut fast = vec![State::zeros(); to - from];
+            let mut merged = fast.clone();
+            draws.place(prefix, from, &xs[..len], &ws, &mut fast);
+            draws.place_by_merge(prefix, from, &xs[..len], &ws, &mut merged);
+            assert_eq!(fast, merged, "trial {trial}, draws {from}..{to}");
+            cases += 1;
+        }
+        // The counts by the guess against the search, at and around the draws.
+        let m = end.max(first) - first;
+        for k in [first, end, first + m / 2] {
+            for c in [draws.threshold(k), prefix + total, prefix] {
+                for c in [c, c.next_down(), c.next_up()] {
+                    assert_eq!(
+                        draws.at_or_below(c, first, m),
+                        draws.at_or_below_by_search(c, first, m),
+                        "trial {trial}, c = {c}"
+                    );
+                }
+            }
+        }
+    }
+    assert_eq!(cases, 1_600);
+}
+
+#[test]
+fn the_scatter_by_rows_gives_the_bits_of_the_upper_triangle_both_builds() {
+    // The covariance pass's reference: the ten distinct entries, each summed in order.
+    let mut rng = stream(6, 0, Purpose::Statistics);
+    let xs: Vec<State> = (0..CHUNK - 3)
+        .map(|_| {
+            State::new(
+                5_000.0 + 300.0 * rng.random::<f64>(),
+                rng.random::<f64>() - 0.5,
+                -2_000.0 + 50.0 * rng.random::<f64>(),
+                0.1 * rng.random::<f64>(),
+            )
+        })
+        .collect();
+    let ws: Vec<f64> = xs
+        .iter()
+        .map(|_| rng.random::<f64>() / CHUNK as f64)
+        .collect();
+    let mean = State::new(5_150.0, 0.01, -1_975.0, 0.05);
+    let mut upper = [0.0; 10];
+    for (x, &w) in xs.iter().zip(&ws) {
+        let d = x - mean;
+        let mut k = 0;
+        for i in 0..4 {
+            let wd = w * d[i];
+            for j in i..4 {
+                upper[k] += wd * d[j];
+                k += 1;
+            }
+        }
+    }
+    let baseline = chunk_scatter_rows(&xs, &ws, &mean);
+    let dispatched = chunk_scatter(&xs, &ws, &mean);
+    let in_rows: Vec<f64> = (0..4)
+        .flat_map(|i| (i..4).map(move |j| (i, j)))
+        .map(|(i, j)| baseline[i][j])
+        .collect();
+    assert_eq!(
+        in_rows.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        upper.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+    let bits = |rows: &[[f64; 4]; 4]| rows.map(|r| r.map(f64::to_bits));
+    assert_eq!(bits(&dispatched), bits(&baseline));
+}
+
+#[test]
 fn a_bad_config_names_its_field() {
     let mut cfg = config();
     cfg.uniform_birth_fraction = 2.0;
