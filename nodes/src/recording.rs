@@ -643,7 +643,7 @@ mod tests {
     fn a_row_overtaken_two_scans_later_is_left_out_instead_of_holding_the_run() {
         let pose = some_pose();
         let mut rec = Recording::new(6, [0, 1], false, &[]);
-        let mut feed = |rec: &mut Recording, scan: u64, auvs: &[u32]| {
+        let feed = |rec: &mut Recording, scan: u64, auvs: &[u32]| {
             rec.on_truth(scan, None, []);
             for &auv in auvs {
                 rec.on_nav(auv, scan - 1, pose);
