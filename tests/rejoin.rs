@@ -67,10 +67,7 @@ async fn kill_and_rejoin(
         );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
-    let at = fleet.0.iter().position(|(n, _)| n == "auv-1").unwrap();
-    let (_, mut victim) = fleet.0.remove(at);
-    victim.kill().unwrap(); // SIGKILL
-    victim.wait().unwrap();
+    fleet.sigkill("auv-1");
     std::fs::rename(dir.join("auv-1.log"), dir.join("auv-1-first.log")).unwrap();
     let mut again = auv1.clone();
     again.push("--rejoin".to_owned());
@@ -187,10 +184,7 @@ async fn forged_asks_every_10_ms_cost_a_few_deadlines_not_one_a_scan() {
         );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
-    let at = fleet.0.iter().position(|(n, _)| n == "auv-1").unwrap();
-    let (_, mut victim) = fleet.0.remove(at);
-    victim.kill().unwrap(); // SIGKILL: its token goes with its session
-    victim.wait().unwrap();
+    fleet.sigkill("auv-1");
     let killed = Instant::now();
     let flooder = session.clone();
     let flood = tokio::spawn(async move {

@@ -114,10 +114,7 @@ async fn kill_and_restart(victim: &str) -> (PathBuf, PathBuf) {
         );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
-    let at = fleet.0.iter().position(|(n, _)| n == victim).unwrap();
-    let (_, mut killed) = fleet.0.remove(at);
-    killed.kill().unwrap(); // SIGKILL
-    killed.wait().unwrap();
+    fleet.sigkill(victim);
     let down_at = fused.load(Ordering::SeqCst);
     eprintln!("{victim} SIGKILLed with AUV 0 at scan {down_at} of {SCANS}");
     std::fs::rename(

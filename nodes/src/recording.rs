@@ -321,21 +321,35 @@ impl Recording {
     fn overtaken(&self, scan: u64, auv: u32) -> bool {
         self.pending
             .range(scan.saturating_add(OVERTAKEN_AFTER)..)
-            .any(|(&later, part)| self.row(later, part, auv).is_some())
+            .any(|(&later, part)| self.whole(later, part, auv).is_some())
+    }
+
+    /// AUV `auv`'s part of `scan`, if every piece of its row is there, with the scan's
+    /// target contacts.
+    fn whole<'a>(
+        &self,
+        scan: u64,
+        part: &'a ScanPart,
+        auv: u32,
+    ) -> Option<(&'a AuvPart, &'a BTreeMap<u32, usize>)> {
+        let (_, target_contacts) = part.truth.as_ref()?;
+        let a = part.auvs.get(&auv)?;
+        let awaited = if self.snapshot_scans.contains(&scan) {
+            a.snapshot.is_some()
+        } else {
+            !self.clouds_awaited || a.cloud.is_some()
+        };
+        let whole = awaited
+            && (!self.plans || a.plan.is_some())
+            && a.pose.is_some()
+            && a.contacts.is_some()
+            && a.estimate.is_some();
+        whole.then_some((a, target_contacts))
     }
 
     /// AUV `auv`'s row of `scan`, if every piece of it is there.
     fn row(&self, scan: u64, part: &ScanPart, auv: u32) -> Option<AuvScanRecord> {
-        let (_, target_contacts) = part.truth.as_ref()?;
-        let a = part.auvs.get(&auv)?;
-        if self.plans && a.plan.is_none() {
-            return None;
-        }
-        if self.snapshot_scans.contains(&scan) {
-            a.snapshot.as_ref()?;
-        } else if self.clouds_awaited {
-            a.cloud.as_ref()?;
-        }
+        let (a, target_contacts) = self.whole(scan, part, auv)?;
         Some(AuvScanRecord {
             auv,
             pose: a.pose?,

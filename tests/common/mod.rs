@@ -123,6 +123,20 @@ pub fn free_port() -> u16 {
 /// Kills every child still running when dropped, so a failing test leaves no process.
 pub struct Fleet(pub Vec<(String, Child)>);
 
+impl Fleet {
+    /// SIGKILLs the node `name` and reaps it; it is no longer in the fleet.
+    pub fn sigkill(&mut self, name: &str) {
+        let at = self
+            .0
+            .iter()
+            .position(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no {name} in the fleet"));
+        let (_, mut victim) = self.0.remove(at);
+        victim.kill().unwrap(); // SIGKILL: its token goes with its session
+        victim.wait().unwrap();
+    }
+}
+
 impl Drop for Fleet {
     fn drop(&mut self) {
         for (_, child) in &mut self.0 {

@@ -348,6 +348,22 @@ impl TabulatedDetection {
                         ]
                     };
                 }
+                // A table position's row and its fraction past it: the position clamped
+                // in f64 to 0..=$last and truncated. maxpd returns its second operand (0)
+                // for a NaN, as f64::max does, and the clamped value truncates exactly,
+                // so this is the scalar paths' `at.max(0.0).min(last) as i32` and, for
+                // the P_D table, `(at as i32).clamp(0, 1023)` (that cast takes NaN to 0
+                // and saturates).
+                macro_rules! row_and_fraction {
+                    ($at:expr, $last:expr) => {{
+                        let at = $at;
+                        let row = _mm256_cvttpd_epi32(_mm256_min_pd(
+                            _mm256_max_pd(at, zero),
+                            _mm256_set1_pd($last),
+                        ));
+                        (row, _mm256_sub_pd(at, _mm256_cvtepi32_pd(row)))
+                    }};
+                }
                 let r1 = load!(legs.range_m);
                 // As nalgebra's norm and dot of v = receiver - target.
                 let vx = _mm256_sub_pd(rx, load!(legs.x));
@@ -380,15 +396,7 @@ impl TabulatedDetection {
                     _mm256_setzero_si256(),
                 ));
                 let usable = _mm256_and_pd(on_table, tabulated);
-                // `at.max(0.0).min(last) as i32`: maxpd returns its second operand (0)
-                // for a NaN, as f64::max does, and the clamped value truncates exactly.
-                let index = _mm256_cvttpd_epi32(_mm256_min_pd(
-                    _mm256_max_pd(at, zero),
-                    _mm256_set1_pd(last),
-                ));
-                let frac = _mm256_sub_pd(at, _mm256_cvtepi32_pd(index));
-                // The receiver leg's range functions: fields 1 and 2 of the 4-float
-                // entries at `index` and `index + 1`.
+                let (index, frac) = row_and_fraction!(at, last);
                 // The receiver leg's range functions: each lane's row (start and rise of
                 // r^2 I and of r K), transposed into four columns.
                 let [a, b, c, e] = rows!(_mm256_load_pd, rows, index);
@@ -426,14 +434,7 @@ impl TabulatedDetection {
                 );
                 let w = _mm256_div_pd(interference, _mm256_add_pd(interference, signal));
                 let at = _mm256_mul_pd(w, _mm256_set1_pd(PD_INTERVALS as f64));
-                // `(at as i32).clamp(0, 1023)`: the scalar cast takes NaN to 0 and
-                // saturates, so clamping first in f64 (NaN to 0, as above) and truncating
-                // gives the same index.
-                let k = _mm256_cvttpd_epi32(_mm256_min_pd(
-                    _mm256_max_pd(at, zero),
-                    _mm256_set1_pd(pd_last),
-                ));
-                let pd_frac = _mm256_sub_pd(at, _mm256_cvtepi32_pd(k));
+                let (k, pd_frac) = row_and_fraction!(at, pd_last);
                 let [a, b, c, e] = rows!(_mm_load_pd, pd_rows, k);
                 let (ac, be) = (_mm256_set_m128d(c, a), _mm256_set_m128d(e, b));
                 let (pd_lo, pd_rise) = (_mm256_unpacklo_pd(ac, be), _mm256_unpackhi_pd(ac, be));
