@@ -15,6 +15,8 @@ use common::*;
 
 const SCANS: u64 = 60;
 const KILL_AT: u64 = 6;
+/// How many scans the fleet goes on without the killed AUV before it is back.
+const GAP: u64 = 3;
 
 type Summaries = Arc<Mutex<BTreeMap<(u32, u64), FilterSummary>>>;
 
@@ -52,6 +54,11 @@ async fn kill_and_rejoin(
         &["source", "world", "channel", "recorder"],
     )
     .await;
+    let alive = session
+        .liveliness()
+        .declare_subscriber(format!("auvnet/test-{strategy}/alive/auv-1"))
+        .await
+        .unwrap();
     let mut auv0 = sets.clone();
     auv0.extend_from_slice(peer_args);
     spawn_auv_with(&mut fleet, 0, &connect, strategy, &dir, &auv0);
@@ -69,13 +76,72 @@ async fn kill_and_rejoin(
     }
     fleet.sigkill("auv-1");
     std::fs::rename(dir.join("auv-1.log"), dir.join("auv-1-first.log")).unwrap();
+    // In lockstep the fleet does not wait for a dead AUV: AUV 0 alone runs the 50-odd
+    // scans left in well under a second, before a restarted process is up. At sea the
+    // pings keep their period and the AUV comes back mid-run. Here the fleet goes on
+    // without it for GAP scans past the last it fused (a gap to coast over), then the
+    // source is stopped (SIGSTOP) until the restarted AUV's token is up, so that it comes
+    // back mid-run whatever the machine's load. The source then hears the new token and
+    // waits for it.
+    wait_for_token(&alive, "auv-1", false).await;
+    let last = heard
+        .lock()
+        .unwrap()
+        .keys()
+        .filter(|(auv, _)| *auv == 1)
+        .map(|&(_, scan)| scan)
+        .max()
+        .unwrap();
+    while !heard.lock().unwrap().contains_key(&(0, last + GAP)) {
+        assert!(
+            started.elapsed() < HARD_TIMEOUT,
+            "AUV 0 never fused scan {}",
+            last + GAP
+        );
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    let source = fleet.pid("source");
+    signal(source, "-STOP");
     let mut again = auv1.clone();
     again.push("--rejoin".to_owned());
     spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &again);
+    wait_for_token(&alive, "auv-1", true).await;
+    signal(source, "-CONT");
     wait(fleet, strategy, &dir);
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     (heard, summary, dir)
+}
+
+/// Waits until AUV token `node` is seen to come (`up`) or go, as the test's session hears it.
+async fn wait_for_token(
+    alive: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    node: &str,
+    up: bool,
+) {
+    let kind = if up {
+        zenoh::sample::SampleKind::Put
+    } else {
+        zenoh::sample::SampleKind::Delete
+    };
+    loop {
+        let sample = tokio::time::timeout(Duration::from_secs(60), alive.recv_async())
+            .await
+            .unwrap_or_else(|_| panic!("{node}'s token never {}", if up { "came" } else { "went" }))
+            .unwrap();
+        if sample.kind() == kind {
+            return;
+        }
+    }
+}
+
+/// Sends `signal` (as `kill` spells it) to process `pid`.
+fn signal(pid: u32, signal: &str) {
+    let sent = std::process::Command::new("kill")
+        .args([signal, &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill {signal} {pid}");
 }
 
 fn rejoin_scan(summary: &serde_json::Value, from: &str) -> u64 {

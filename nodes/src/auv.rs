@@ -184,7 +184,9 @@ pub async fn run(
         report.scans = rejoined.scan;
         report.rejoined = Some(rejoined.from);
         inbox = inbox.resuming_at(rejoined.scan + 1);
-        members = Membership::new(node.members());
+        // Complete once the recorder's token is seen: whoever else is up, the run is on.
+        members = Membership::new(node.members()).resumed();
+        departure = Departure::rejoining(Instant::now());
         let body = wire::Rejoin {
             auv: id,
             from: rejoined.from,
@@ -282,7 +284,13 @@ pub async fn run(
         }
         // Done with the last scan, or behind when the recorder has written the run.
         if departure.should_leave(Instant::now()) {
-            if report.scans < scans {
+            if !departure.written() {
+                tracing::warn!(
+                    scans = report.scans,
+                    "no recorder for {} s (the run is over, or was never there): leaving",
+                    crate::net::RECORDER_RETURN.as_secs()
+                );
+            } else if report.scans < scans {
                 tracing::warn!(
                     scans = report.scans,
                     "the run was written before this AUV caught up"

@@ -86,7 +86,7 @@ pub async fn run(
             "resumed from the checkpoint"
         );
     }
-    let mut departure = Departure::default();
+    let mut departure = Departure::starting(&members, Instant::now());
     loop {
         if departure.should_leave(Instant::now()) {
             break;

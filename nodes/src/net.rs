@@ -761,6 +761,11 @@ impl Membership {
     pub fn is_alive(&self, node: &NodeName) -> bool {
         self.alive.contains(node)
     }
+
+    /// Whether this is the membership of a node restarted mid-run ([`Membership::resumed`]).
+    pub fn is_resumed(&self) -> bool {
+        self.resumed
+    }
 }
 
 /// How long the nodes wait for a recorder whose token went away without its word that the
@@ -777,6 +782,26 @@ pub struct Departure {
 }
 
 impl Departure {
+    /// How a node with `members` starts: [`Departure::rejoining`] if it was restarted
+    /// mid-run, else waiting for the recorder's word.
+    pub fn starting(members: &Membership, now: std::time::Instant) -> Self {
+        if members.is_resumed() {
+            Self::rejoining(now)
+        } else {
+            Self::default()
+        }
+    }
+
+    /// A node restarted mid-run: the recorder counts as gone from `now` until its token is
+    /// seen. A node started again into a run that is over, with nobody left to say so,
+    /// thus leaves after [`RECORDER_RETURN`] instead of waiting for ever.
+    pub fn rejoining(now: std::time::Instant) -> Self {
+        Self {
+            written: false,
+            recorder_gone_since: Some(now),
+        }
+    }
+
     /// The recorder said the run is written.
     pub fn on_written(&mut self) {
         self.written = true;
@@ -1043,5 +1068,30 @@ mod tests {
         assert!(m.on_member(NodeName::source(), true));
         assert!(!m.on_member(a.clone(), false));
         assert!(m.complete() && !m.is_alive(&a));
+    }
+
+    /// A node started with --rejoin into a run that is over (the recorder gone for good,
+    /// nobody left to say the run is written) leaves after RECORDER_RETURN; one whose
+    /// recorder is seen waits for its word as a fresh node does.
+    #[test]
+    fn a_rejoining_node_that_never_sees_the_recorder_leaves_after_the_recorders_return() {
+        let t0 = std::time::Instant::now();
+        let fresh = Membership::new(BTreeSet::from([NodeName::recorder()]));
+        let fresh = Departure::starting(&fresh, t0);
+        assert_eq!(fresh.due(), None);
+        assert!(!fresh.should_leave(t0 + RECORDER_RETURN * 10));
+
+        let mut members = Membership::new(BTreeSet::from([NodeName::recorder()])).resumed();
+        let mut departure = Departure::starting(&members, t0);
+        assert_eq!(departure.due(), Some(t0 + RECORDER_RETURN));
+        assert!(!departure.should_leave(t0 + RECORDER_RETURN / 2));
+        assert!(departure.should_leave(t0 + RECORDER_RETURN));
+
+        assert!(members.on_member(NodeName::recorder(), true));
+        departure.on_recorder(true, t0 + RECORDER_RETURN / 2);
+        assert_eq!(departure.due(), None);
+        assert!(!departure.should_leave(t0 + RECORDER_RETURN * 10));
+        departure.on_written();
+        assert!(departure.should_leave(t0));
     }
 }

@@ -95,7 +95,7 @@ pub async fn run(
         .await
         .map_err(crate::net::zerr)?;
     let mut answered = 0u64;
-    let mut departure = Departure::default();
+    let mut departure = Departure::starting(&members, Instant::now());
     let mut asks = RejoinAsks::new(config.scan_deadline);
     loop {
         if departure.should_leave(Instant::now()) {

@@ -117,7 +117,7 @@ pub async fn run(
         .await
         .map_err(crate::net::zerr)?;
     let mut answered = 0u64;
-    let mut departure = Departure::default();
+    let mut departure = Departure::starting(&members, std::time::Instant::now());
     loop {
         if departure.should_leave(std::time::Instant::now()) {
             break;

@@ -125,6 +125,16 @@ pub struct Fleet(pub Vec<(String, Child)>);
 
 impl Fleet {
     /// SIGKILLs the node `name` and reaps it; it is no longer in the fleet.
+    /// The process id of node `name`.
+    pub fn pid(&self, name: &str) -> u32 {
+        let (_, child) = self
+            .0
+            .iter()
+            .find(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no {name} in the fleet"));
+        child.id()
+    }
+
     pub fn sigkill(&mut self, name: &str) {
         let at = self
             .0
