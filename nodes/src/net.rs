@@ -907,9 +907,13 @@ pub fn init_tracing(node: &str) -> Arc<crate::nodelog::LogQueue> {
         .with_filter(filter);
     let queue = crate::nodelog::install(Default::default());
     // The layer's own level check is the queue's (it changes once the scenario is loaded);
-    // this filter only keeps TRACE, which is never recorded, from reaching it.
+    // this filter keeps TRACE, which is never recorded, and every other crate's callsites,
+    // which the layer drops, from reaching it. Without the target, each of Zenoh's
+    // debug-level spans (its routing functions are instrumented) and events would be built
+    // and dispatched on every message, only to be dropped: about 1% of a 16-AUV launch's
+    // CPU (perf record).
     let recorded = crate::nodelog::RecordLayer::new(queue.clone())
-        .with_filter(tracing_subscriber::filter::LevelFilter::DEBUG);
+        .with_filter(crate::nodelog::recorded_callsites());
     let _ = tracing_subscriber::registry()
         .with(stderr)
         .with(recorded)

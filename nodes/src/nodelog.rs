@@ -155,9 +155,19 @@ impl RecordLayer {
     }
 }
 
+/// The prefix of auvnet's own targets (its crates' module paths).
+pub const AUVNET_TARGET: &str = "auvnet";
+
+/// The callsites [`RecordLayer`] may record, as its per-layer filter: auvnet's own, DEBUG
+/// and above. The layer drops everything else anyway; the filter keeps the rest from being
+/// built and dispatched at all.
+pub fn recorded_callsites() -> tracing_subscriber::filter::Targets {
+    tracing_subscriber::filter::Targets::new().with_target(AUVNET_TARGET, tracing::Level::DEBUG)
+}
+
 /// Whether a target is auvnet's own code.
 fn is_auvnet(target: &str) -> bool {
-    target.starts_with("auvnet")
+    target.starts_with(AUVNET_TARGET)
 }
 
 impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for RecordLayer {
@@ -363,6 +373,30 @@ mod tests {
         assert!(lines[0].line > 0);
         assert_eq!(lines[1].message, "a report came late late=yes");
         assert_eq!((lines[1].scan, lines[1].level), (7, LogSeverity::Warn));
+    }
+
+    /// Through its filter, the layer is asked about auvnet's callsites down to DEBUG and
+    /// about no other crate's: Zenoh's debug spans and events are never built.
+    #[test]
+    fn the_filter_enables_only_auvnet_callsites() {
+        use tracing_subscriber::Layer;
+        let queue = Arc::new(LogQueue::new(16, RecordLogLevel::Debug));
+        let subscriber = tracing_subscriber::registry()
+            .with(RecordLayer::new(queue.clone()).with_filter(recorded_callsites()));
+        tracing::subscriber::with_default(subscriber, || {
+            assert!(tracing::enabled!(target: "auvnet_nodes::auv", tracing::Level::DEBUG));
+            assert!(tracing::enabled!(target: "auvnet", tracing::Level::INFO));
+            assert!(!tracing::enabled!(target: "auvnet_nodes::auv", tracing::Level::TRACE));
+            assert!(!tracing::enabled!(target: "zenoh::net::routing", tracing::Level::DEBUG));
+            assert!(!tracing::enabled!(target: "zenoh", tracing::Level::ERROR));
+            assert!(tracing::span!(target: "zenoh::net", tracing::Level::DEBUG, "route")
+                .is_disabled());
+            tracing::debug!(target: "auvnet_nodes::auv", "ours");
+            tracing::error!(target: "zenoh::net", "not ours");
+        });
+        let lines = queue.drain(10);
+        assert_eq!(lines.len(), 1, "{lines:?}");
+        assert_eq!(lines[0].message, "ours");
     }
 
     #[test]
