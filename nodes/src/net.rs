@@ -361,8 +361,50 @@ pub struct Inbound {
     door: Arc<Door>,
     membership: Arc<MembershipChanges>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    /// The keys the subscriptions' wildcards stand for, declared ([`expanded_keys`]).
+    _declared: Vec<zenoh::key_expr::KeyExpr<'static>>,
     _members: zenoh::pubsub::Subscriber<()>,
     token: Option<zenoh::liveliness::LivelinessToken>,
+}
+
+/// Every key a wildcard subscription `key` stands for in a fleet of `auvs`: each `*` chunk
+/// taken over the AUV ids, kept where it is the key of some topic (`auv/*/nav` gives
+/// `auv/0/nav`, `auv/1/nav`, ...; `link/*/*/report` every pair). A log or liveliness key's
+/// `*` is a node's name, and `**` anything: those are left out.
+///
+/// Why: Zenoh caches a sample's route on the resource of its key, and a peer's tables hold
+/// a resource only for what was declared there. Samples on a key that matches a wildcard
+/// subscription but was never declared on the receiving peer are routed from scratch, each
+/// (the tree's matches of the key, its subscribers' intersections: a quarter of the
+/// receive threads' samples in a `perf record` of a 16-AUV launch). Declared here, they
+/// take the cached route; what is delivered does not change.
+pub fn expanded_keys(key: &str, auvs: &[u32]) -> Vec<String> {
+    let chunks: Vec<&str> = key.split('/').collect();
+    if chunks.contains(&"**") || !chunks.contains(&"*") {
+        return Vec::new();
+    }
+    let mut keys = vec![String::new()];
+    for (i, chunk) in chunks.iter().enumerate() {
+        let sep = if i == 0 { "" } else { "/" };
+        keys = if *chunk == "*" {
+            keys.iter()
+                .flat_map(|k| auvs.iter().map(move |id| format!("{k}{sep}{id}")))
+                .collect()
+        } else {
+            keys.into_iter()
+                .map(|k| format!("{k}{sep}{chunk}"))
+                .collect()
+        };
+    }
+    keys.retain(|k| {
+        matches!(Topic::parse(k), Ok((_, topic)) if !matches!(topic, Topic::Log { .. } | Topic::Alive { .. }) && topic_key_is(k, &topic))
+    });
+    keys
+}
+
+/// Whether `key` is the canonical key of `topic` (the run is the key's own).
+fn topic_key_is(key: &str, topic: &Topic) -> bool {
+    Topic::parse(key).is_ok_and(|(run, _)| topic.key(&run) == key)
 }
 
 /// Samples one sender may have waiting: far more than a lockstep scan produces.
@@ -560,6 +602,13 @@ impl Inbound {
                 .map_err(zerr)?;
             subscribers.push(sub);
         }
+        let auvs: Vec<u32> = members.iter().filter_map(NodeName::auv_id).collect();
+        let mut declared = Vec::new();
+        for key in keys {
+            for concrete in expanded_keys(key, &auvs) {
+                declared.push(session.declare_keyexpr(concrete).await.map_err(zerr)?);
+            }
+        }
         let changes = Arc::new(MembershipChanges::default());
         let member_run = run.clone();
         let watched = members.clone();
@@ -595,6 +644,7 @@ impl Inbound {
             door,
             membership: changes,
             _subscribers: subscribers,
+            _declared: declared,
             _members: members,
             token: Some(token),
         })
@@ -994,6 +1044,41 @@ pub async fn shutdown_requested(shutdown: &mut watch::Receiver<bool>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wildcards_expand_over_the_fleet_into_topic_keys() {
+        let run = RunId::new("r1").unwrap();
+        let auvs = [0, 2];
+        assert_eq!(
+            expanded_keys(&Pattern::AllNav.key_expr(&run), &auvs),
+            ["auvnet/r1/auv/0/nav", "auvnet/r1/auv/2/nav"]
+        );
+        assert_eq!(
+            expanded_keys(&Pattern::LinkReportsTo { to: 2 }.key_expr(&run), &auvs),
+            ["auvnet/r1/link/0/2/report", "auvnet/r1/link/2/2/report"]
+        );
+        let pairs = expanded_keys(&Pattern::AllLinkReports.key_expr(&run), &auvs);
+        assert_eq!(pairs.len(), 4);
+        assert!(pairs.contains(&"auvnet/r1/link/2/0/report".to_owned()));
+        // Every expansion is the key of a topic the pattern matches.
+        for key in [Pattern::AllParticles, Pattern::ModemReportsTo { to: 0 }]
+            .iter()
+            .flat_map(|p| {
+                expanded_keys(&p.key_expr(&run), &auvs)
+                    .into_iter()
+                    .map(move |k| (p.clone(), k))
+            })
+        {
+            let (pattern, key) = key;
+            let (_, topic) = Topic::parse(&key).unwrap();
+            assert!(pattern.matches(&topic), "{key}");
+        }
+        // Names, not ids, and anything at all: not expanded; nor a key without a wildcard.
+        assert!(expanded_keys(&Pattern::AllLogs.key_expr(&run), &auvs).is_empty());
+        assert!(expanded_keys(&Pattern::Everything.key_expr(&run), &auvs).is_empty());
+        assert!(expanded_keys(&Topic::Ping.key(&run), &auvs).is_empty());
+        assert!(expanded_keys(&Pattern::AllNav.key_expr(&run), &[]).is_empty());
+    }
 
     #[test]
     fn flags_become_zenoh_configuration() {

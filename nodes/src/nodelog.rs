@@ -389,8 +389,9 @@ mod tests {
             assert!(!tracing::enabled!(target: "auvnet_nodes::auv", tracing::Level::TRACE));
             assert!(!tracing::enabled!(target: "zenoh::net::routing", tracing::Level::DEBUG));
             assert!(!tracing::enabled!(target: "zenoh", tracing::Level::ERROR));
-            assert!(tracing::span!(target: "zenoh::net", tracing::Level::DEBUG, "route")
-                .is_disabled());
+            assert!(
+                tracing::span!(target: "zenoh::net", tracing::Level::DEBUG, "route").is_disabled()
+            );
             tracing::debug!(target: "auvnet_nodes::auv", "ours");
             tracing::error!(target: "zenoh::net", "not ours");
         });
