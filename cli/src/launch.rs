@@ -740,6 +740,20 @@ fn recorder_succeeded(fleet: &Fleet) -> bool {
         .any(|n| n.name == "recorder" && n.status.is_some_and(|s| s.success()))
 }
 
+/// Zenoh's threads in each node a launch starts, as `ZENOH_RUNTIME` (when the launcher's
+/// own environment does not set it): one receive worker instead of two, and the acceptor's
+/// and the network's tasks on the application's thread instead of threads of their own.
+/// A fleet runs some twenty processes of about eleven Zenoh threads each on a couple of
+/// cores, and most of its Zenoh cost is threads waking each other (context switches), not
+/// work. Measured (`auvnet launch collab13 --auvs 16`, user + system time, six times each
+/// way, alternated, other sessions' work on the cores): 191.7-201.1 ms of CPU a scan
+/// against 202.0-209.4 with Zenoh's defaults, the same wall time (12.6-13.7 s against
+/// 12.7-14.1 s) and records. Handing the transmit and receive tasks over too cut a few ms
+/// more but was up to 30% slower in wall time with other work on the cores, so they keep
+/// their threads.
+const NODE_ZENOH_RUNTIME: &str =
+    "(rx: (worker_threads: 1), acc: (handover: app), net: (handover: app))";
+
 struct Node {
     name: String,
     /// The program and its arguments, to start it again.
@@ -779,6 +793,9 @@ impl Node {
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
+        if std::env::var_os("ZENOH_RUNTIME").is_none() {
+            command.env("ZENOH_RUNTIME", NODE_ZENOH_RUNTIME);
+        }
         stop_with_parent(&mut command);
         let mut child = command
             .spawn()
