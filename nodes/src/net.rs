@@ -1066,7 +1066,7 @@ mod tests {
             .flat_map(|p| {
                 expanded_keys(&p.key_expr(&run), &auvs)
                     .into_iter()
-                    .map(move |k| (p.clone(), k))
+                    .map(move |k| (*p, k))
             })
         {
             let (pattern, key) = key;
