@@ -6,7 +6,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -237,46 +236,44 @@ const KILL_SCANS: u64 = 40;
 /// SIGKILL of one AUV mid-run: the source and the other AUV finish every scan without it,
 /// each counting its misses; at the end of the schedule the recorder writes the run
 /// without the dead AUV's missing rows, saying so, and every live node exits cleanly.
-#[test]
-fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() {
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() {
     let strategy = Strategy::Coordinated;
     let dir = std::env::temp_dir().join(format!("auvnet-nodes-kill-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let sets = ["--set".to_owned(), format!("scans={KILL_SCANS}")];
-    let (mut fleet, out, _) = start(strategy, &dir, &[0, 1], &sets);
-    wait_for_log(&dir, "auv-1", "every node is up", Duration::from_secs(60));
-    std::thread::sleep(Duration::from_millis(20));
-    let victim = fleet.0.iter_mut().find(|(n, _)| n == "auv-1").unwrap();
-    victim.1.kill().unwrap(); // SIGKILL
-    victim.1.wait().unwrap();
-    wait_for_log(&dir, "source", "schedule finished", Duration::from_secs(60));
-    // The AUV may be in its last scan's fusion when the schedule finishes.
-    std::thread::sleep(Duration::from_millis(500));
-    for (name, child) in &fleet.0 {
-        if name != "auv-1" {
-            let _ = Command::new("kill")
-                .args(["-TERM", &child.id().to_string()])
-                .status();
-        }
-    }
-    let started = Instant::now();
-    for (name, child) in &mut fleet.0 {
-        if name == "auv-1" {
-            continue;
-        }
-        let status = loop {
-            if let Some(status) = child.try_wait().unwrap() {
-                break status;
-            }
-            assert!(
-                started.elapsed() < Duration::from_secs(30),
-                "{name} ignored SIGTERM"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        };
-        assert!(status.success(), "{name}: {status}");
-    }
+    // AUV 1 last, once the test's session is in the mesh: it is killed on its summary of
+    // scan 2, the moment the session hears it (a sleep after its "every node is up" let the
+    // fleet start without it, or run to the end first).
+    let (mut fleet, out, connect) = start(strategy, &dir, &[0], &sets);
+    let run = format!("test-{strategy}");
+    let session = test_session(&connect).await;
+    wait_for_members(
+        &session,
+        &run,
+        &["source", "world", "channel", "recorder", "auv-0"],
+    )
+    .await;
+    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
+    let kill = signal_at_scan(
+        &session,
+        &run,
+        1,
+        2,
+        fleet.pid("auv-1"),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .await;
+    let killed_at = kill.fired().await;
+    fleet.take("auv-1").wait().unwrap();
+    // The others finish the schedule and leave on their own once the recorder has written.
+    let wait_dir = dir.clone();
+    tokio::task::spawn_blocking(move || wait(fleet, strategy, &wait_dir))
+        .await
+        .unwrap();
+    session.close().await.unwrap();
+    assert!(killed_at < KILL_SCANS, "killed at scan {killed_at}");
     let source = log_of(&dir, "source");
     let finished = source
         .lines()
@@ -311,8 +308,8 @@ fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_counted() 
 /// SIGSTOP of one AUV mid-run (its liveliness token stays up for Zenoh's 10 s lease): the
 /// wall-clock deadline per scan lets the source and the other AUV go on without it, each
 /// counting its misses, and nothing stalls.
-#[test]
-fn a_stalled_auv_does_not_stall_the_fleet_past_the_scan_deadline() {
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_auv_does_not_stall_the_fleet_past_the_scan_deadline() {
     const SCANS: u64 = 8;
     const DEADLINE_MS: u64 = 600;
     let strategy = Strategy::Cmnet;
@@ -326,37 +323,51 @@ fn a_stalled_auv_does_not_stall_the_fleet_past_the_scan_deadline() {
         "--scan-deadline-ms".to_owned(),
         DEADLINE_MS.to_string(),
     ];
-    let (mut fleet, _out, _) = start(strategy, &dir, &[0, 1], &sets);
-    wait_for_log(&dir, "auv-1", "every node is up", Duration::from_secs(60));
-    let victim = fleet.0.iter().find(|(n, _)| n == "auv-1").unwrap().1.id();
-    let stop = |signal: &str| {
-        Command::new("kill")
-            .args([signal, &victim.to_string()])
-            .status()
-            .unwrap()
-    };
-    assert!(stop("-STOP").success());
+    // AUV 1 last, stopped on its summary of scan 1 the moment the test's session hears it:
+    // stopped after its own "every node is up", it could be before the source saw its
+    // token (the run then never started: CI-like load, 1 of 15), and a sleep lets 8
+    // lockstep scans finish first.
+    let (mut fleet, _out, connect) = start(strategy, &dir, &[0], &sets);
+    let run = format!("test-{strategy}");
+    let session = test_session(&connect).await;
+    wait_for_members(
+        &session,
+        &run,
+        &["source", "world", "channel", "recorder", "auv-0"],
+    )
+    .await;
+    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
+    let victim = fleet.pid("auv-1");
+    let stop = signal_at_scan(
+        &session,
+        &run,
+        1,
+        1,
+        victim,
+        nix::sys::signal::Signal::SIGSTOP,
+    )
+    .await;
+    let stopped_at = stop.fired().await;
     let stalled = Instant::now();
+    // Its own fleet: killed (stopped or not) if the test fails.
+    let stalled_auv = Fleet(vec![("auv-1".to_owned(), fleet.take("auv-1"))]);
     wait_for_log(&dir, "source", "schedule finished", Duration::from_secs(30));
     // At most one deadline per scan, well inside the 10 s lease.
     assert!(stalled.elapsed() < Duration::from_millis(DEADLINE_MS * SCANS + 3000));
-    std::thread::sleep(Duration::from_millis(700));
-    let _ = stop("-CONT");
-    for (_, child) in &fleet.0 {
-        let _ = Command::new("kill")
-            .args(["-TERM", &child.id().to_string()])
-            .status();
-    }
-    let started = Instant::now();
-    for (name, child) in &mut fleet.0 {
-        while child.try_wait().unwrap().is_none() {
-            assert!(
-                started.elapsed() < Duration::from_secs(30),
-                "{name} ignored SIGTERM"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
+    // The others leave on their own once the recorder has written, AUV 1 still stopped.
+    let wait_dir = dir.clone();
+    tokio::task::spawn_blocking(move || wait(fleet, strategy, &wait_dir))
+        .await
+        .unwrap();
+    session.close().await.unwrap();
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(victim as i32),
+        nix::sys::signal::Signal::SIGCONT,
+    )
+    .unwrap();
+    let mut stalled_auv = stalled_auv;
+    stop_all(&mut stalled_auv);
+    assert!(stopped_at < SCANS, "stopped at scan {stopped_at}");
     let source = log_of(&dir, "source");
     let finished = source
         .lines()

@@ -124,7 +124,6 @@ pub fn free_port() -> u16 {
 pub struct Fleet(pub Vec<(String, Child)>);
 
 impl Fleet {
-    /// SIGKILLs the node `name` and reaps it; it is no longer in the fleet.
     /// The process id of node `name`.
     pub fn pid(&self, name: &str) -> u32 {
         let (_, child) = self
@@ -135,6 +134,17 @@ impl Fleet {
         child.id()
     }
 
+    /// Node `name`'s process, no longer in the fleet (so no longer killed on drop).
+    pub fn take(&mut self, name: &str) -> Child {
+        let at = self
+            .0
+            .iter()
+            .position(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no {name} in the fleet"));
+        self.0.remove(at).1
+    }
+
+    /// SIGKILLs the node `name` and reaps it; it is no longer in the fleet.
     pub fn sigkill(&mut self, name: &str) {
         let at = self
             .0
@@ -349,6 +359,102 @@ pub async fn wait_for_members(session: &zenoh::Session, run: &str, nodes: &[&str
         let key = sample.key_expr().as_str().to_owned();
         seen.insert(key.rsplit('/').next().unwrap().to_owned());
     }
+}
+
+/// Signals sent to nodes the moment the test's session hears a message of a given scan:
+/// see [`on_scan`].
+pub struct Trigger {
+    /// The scan from which it fires; `u64::MAX`: disarmed.
+    at: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// The scan of the message it fired on; 0 until then.
+    fired: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Trigger {
+    /// Fires (once more) on the first message heard of scan `at` or later.
+    pub fn arm(&self, at: u64) {
+        use std::sync::atomic::Ordering::SeqCst;
+        self.at.store(u64::MAX, SeqCst);
+        self.fired.store(0, SeqCst);
+        self.at.store(at, SeqCst);
+    }
+
+    /// Waits (within the hard timeout) until it fires; returns the scan of the message it
+    /// fired on.
+    pub async fn fired(&self) -> u64 {
+        let started = Instant::now();
+        loop {
+            let scan = self.fired.load(std::sync::atomic::Ordering::SeqCst);
+            if scan > 0 {
+                return scan;
+            }
+            assert!(
+                started.elapsed() < HARD_TIMEOUT,
+                "nothing to fire on within {HARD_TIMEOUT:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+}
+
+/// Sends `signals` (each to its process, in order) once, on the test session's receive
+/// thread, as soon as it hears a `T` on `key` of scan `at` or later (`u64::MAX`: not
+/// before [`Trigger::arm`]). In lockstep the fleet runs a scan in milliseconds: a poll, a
+/// wait for a log line or a sleep before a signal lets it run ahead, on a loaded machine to
+/// the end of the run, before the signal lands (and a node's "every node is up" says it
+/// saw the others, not that they saw it).
+pub async fn on_scan<T: auvnet_msgs::Message>(
+    session: &zenoh::Session,
+    key: String,
+    at: u64,
+    signals: Vec<(u32, nix::sys::signal::Signal)>,
+) -> Trigger {
+    use std::sync::atomic::Ordering::SeqCst;
+    let at = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(at));
+    let fired = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let (from, sink) = (at.clone(), fired.clone());
+    let subscriber = session
+        .declare_subscriber(key)
+        .callback(move |sample| {
+            let Ok(m) = auvnet_msgs::decode::<T>(&sample.payload().to_bytes()) else {
+                return;
+            };
+            let scan = m.header.scan;
+            if scan >= from.load(SeqCst) && sink.compare_exchange(0, scan, SeqCst, SeqCst).is_ok() {
+                for &(pid, signal) in &signals {
+                    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), signal).unwrap();
+                }
+            }
+        })
+        .await
+        .unwrap();
+    Trigger {
+        at,
+        fired,
+        _subscriber: subscriber,
+    }
+}
+
+/// [`on_scan`] of AUV `auv`'s summaries in run `run` (its summary of scan `at` says the
+/// run is under way with it in it), one signal to process `pid`: with the test's session
+/// in the mesh before the AUV starts, it hears the AUV's first summaries (one it misses
+/// fires it a scan later).
+pub async fn signal_at_scan(
+    session: &zenoh::Session,
+    run: &str,
+    auv: u32,
+    at: u64,
+    pid: u32,
+    signal: nix::sys::signal::Signal,
+) -> Trigger {
+    on_scan::<auvnet_msgs::FilterSummary>(
+        session,
+        format!("auvnet/{run}/auv/{auv}/summary"),
+        at,
+        vec![(pid, signal)],
+    )
+    .await
 }
 
 /// The resident memory of process `pid`, kB (Linux).
