@@ -66,42 +66,53 @@ async fn kill_and_rejoin(
     auv1.extend(["--checkpoint".to_owned(), checkpoints.display().to_string()]);
     spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &auv1);
 
-    let started = Instant::now();
-    while !heard.lock().unwrap().contains_key(&(1, KILL_AT)) {
-        assert!(
-            started.elapsed() < HARD_TIMEOUT,
-            "AUV 1 never fused scan {KILL_AT}"
-        );
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
-    fleet.sigkill("auv-1");
+    // AUV 1 is SIGKILLed on its summary of KILL_AT, and the source SIGSTOPped with it, the
+    // moment the test's session hears it: in lockstep the fleet does not wait for a dead
+    // AUV, and AUV 0 alone runs the 50-odd scans left in well under a second, before a
+    // restarted process is up (at sea the pings keep their period and the AUV comes back
+    // mid-run; CI once failed so). The source then goes on GAP scans without it (a gap to
+    // coast over) and is stopped again on the ping of the scan after them, the moment the
+    // test hears it: between two scans, so that the AUV comes back before the next ping,
+    // whatever the machine's load. (Stopped on AUV 0's summary instead, the next ping may
+    // be out already: AUV 0 then fused that scan without the rejoining AUV's report, which
+    // missed its, and the two replicas differed from the first scan back.) The source is
+    // continued once the restarted AUV's token is up: it hears the new token and waits for
+    // it.
+    let source = fleet.pid("source");
+    let kill = on_scan::<FilterSummary>(
+        &session,
+        format!("auvnet/test-{strategy}/auv/1/summary"),
+        KILL_AT,
+        vec![
+            (source, nix::sys::signal::Signal::SIGSTOP),
+            (fleet.pid("auv-1"), nix::sys::signal::Signal::SIGKILL),
+        ],
+    )
+    .await;
+    let killed_at = kill.fired().await;
+    fleet.take("auv-1").wait().unwrap();
     std::fs::rename(dir.join("auv-1.log"), dir.join("auv-1-first.log")).unwrap();
-    // In lockstep the fleet does not wait for a dead AUV: AUV 0 alone runs the 50-odd
-    // scans left in well under a second, before a restarted process is up. At sea the
-    // pings keep their period and the AUV comes back mid-run. Here the fleet goes on
-    // without it for GAP scans past the last it fused (a gap to coast over), then the
-    // source is stopped (SIGSTOP) until the restarted AUV's token is up, so that it comes
-    // back mid-run whatever the machine's load. The source then hears the new token and
-    // waits for it.
     wait_for_token(&alive, "auv-1", false).await;
-    let last = heard
-        .lock()
-        .unwrap()
-        .keys()
-        .filter(|(auv, _)| *auv == 1)
-        .map(|&(_, scan)| scan)
-        .max()
-        .unwrap();
-    while !heard.lock().unwrap().contains_key(&(0, last + GAP)) {
+    // A ping out before the stop is of scan killed_at + 2 at most (AUV 1 had not reported
+    // killed_at + 1 when it published its summary of killed_at).
+    let pause = on_scan::<auvnet_msgs::Ping>(
+        &session,
+        format!("auvnet/test-{strategy}/ping"),
+        killed_at + 2 + GAP,
+        vec![(source, nix::sys::signal::Signal::SIGSTOP)],
+    )
+    .await;
+    signal(source, "-CONT");
+    let back_at = pause.fired().await;
+    // AUV 0 fuses that scan alone: its replica of it is what the rejoining AUV takes up.
+    let started = Instant::now();
+    while !heard.lock().unwrap().contains_key(&(0, back_at)) {
         assert!(
             started.elapsed() < HARD_TIMEOUT,
-            "AUV 0 never fused scan {}",
-            last + GAP
+            "AUV 0 never fused scan {back_at}"
         );
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
-    let source = fleet.pid("source");
-    signal(source, "-STOP");
     let mut again = auv1.clone();
     again.push("--rejoin".to_owned());
     spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &again);
@@ -228,29 +239,21 @@ async fn forged_asks_every_10_ms_cost_a_few_deadlines_not_one_a_scan() {
     let session = test_session(&connect).await;
     let run = format!("test-{strategy}");
     wait_for_members(&session, &run, &["source", "world", "channel", "recorder"]).await;
-    let fused = Arc::new(Mutex::new(0u64));
-    let sink = fused.clone();
-    let _sub = session
-        .declare_subscriber(format!("auvnet/{run}/auv/1/summary"))
-        .callback(move |sample| {
-            if let Ok(m) = decode::<FilterSummary>(&sample.payload().to_bytes()) {
-                let mut last = sink.lock().unwrap();
-                *last = (*last).max(m.header.scan);
-            }
-        })
-        .await
-        .unwrap();
     spawn_auv_with(&mut fleet, 0, &connect, strategy, &dir, &sets);
     spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
-    let started = Instant::now();
-    while *fused.lock().unwrap() < KILL_AT {
-        assert!(
-            started.elapsed() < HARD_TIMEOUT,
-            "AUV 1 never fused scan {KILL_AT}"
-        );
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
-    fleet.sigkill("auv-1");
+    // Killed on its summary of KILL_AT the moment the test hears it: a poll lets the
+    // lockstep fleet run on, to the end on a loaded machine.
+    let kill = signal_at_scan(
+        &session,
+        &run,
+        1,
+        KILL_AT,
+        fleet.pid("auv-1"),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .await;
+    kill.fired().await;
+    fleet.take("auv-1").wait().unwrap();
     let killed = Instant::now();
     let flooder = session.clone();
     let flood = tokio::spawn(async move {
