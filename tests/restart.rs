@@ -37,11 +37,18 @@ fn bin(node: &str) -> &'static str {
 
 /// Runs a 2-AUV fleet whose source, world and channel checkpoint, SIGKILLs `victim` once
 /// AUV 0 has fused scan `KILL_AT`, starts it again with `--rejoin`, and returns the
-/// scratch folder and the output folder once every node has exited cleanly.
-async fn kill_and_restart(victim: &str) -> (PathBuf, PathBuf) {
+/// scratch folder and the output folder once every node has exited cleanly. With
+/// `world_away`, the world is stopped (SIGSTOP) from the kill until the restarted victim
+/// has written its checkpoint of the next ping: the restarted node meets no world.
+async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) {
     let strategy = Strategy::Cnet;
     let run = format!("test-{strategy}");
-    let dir = scratch(&format!("restart-{victim}"));
+    let name = if world_away {
+        format!("restart-{victim}-world-away")
+    } else {
+        format!("restart-{victim}")
+    };
+    let dir = scratch(&name);
     let checkpoints = dir.join("checkpoints");
     let sets = vec!["--set".to_owned(), format!("scans={SCANS}")];
     let mut core = sets.clone();
@@ -114,8 +121,20 @@ async fn kill_and_restart(victim: &str) -> (PathBuf, PathBuf) {
         );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
+    let world = fleet.pid("world");
+    if world_away {
+        signal(world, nix::sys::signal::Signal::SIGSTOP);
+    }
     fleet.sigkill(victim);
     let down_at = fused.load(Ordering::SeqCst);
+    let pinged = || -> u64 {
+        std::fs::read(checkpoints.join(format!("{victim}.json")))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|v| v["state"]["pinged"].as_u64())
+            .unwrap_or(0)
+    };
+    let pinged_before = pinged();
     eprintln!("{victim} SIGKILLed with AUV 0 at scan {down_at} of {SCANS}");
     std::fs::rename(
         dir.join(format!("{victim}.log")),
@@ -133,6 +152,21 @@ async fn kill_and_restart(victim: &str) -> (PathBuf, PathBuf) {
         &run,
         &dir,
     ));
+    if world_away {
+        // The source writes its checkpoint before it puts the ping: the ping is put with
+        // the world still stopped (the 200 ms are for the put to be out, not for a pass).
+        let started = Instant::now();
+        while pinged() <= pinged_before {
+            assert!(
+                started.elapsed() < HARD_TIMEOUT,
+                "the restarted {victim} never pinged; logs in {}",
+                dir.display()
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        signal(world, nix::sys::signal::Signal::SIGCONT);
+    }
     wait(fleet, strategy, &dir);
     assert!(
         down_at < SCANS,
@@ -193,7 +227,7 @@ fn assert_same_as(expected: &engine::RunOutcome, dir: &std::path::Path, out: &st
 }
 
 async fn restart_test(victim: &str) {
-    let (dir, out) = kill_and_restart(victim).await;
+    let (dir, out) = kill_and_restart(victim, false).await;
     assert_same_as_in_process(&dir, &out);
     // Kept for a look on failure (the asserts above panic first); gone on success.
     let _ = std::fs::remove_dir_all(&dir);
@@ -202,6 +236,23 @@ async fn restart_test(victim: &str) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_source_killed_mid_run_takes_up_its_checkpoint_and_the_records_are_unchanged() {
     restart_test("source").await;
+}
+
+/// A source restarted while the world is away (stopped, its token still up: the new
+/// source is linked to it only once it runs again) pings the next scan before it sees the
+/// world's token, and again once it sees it: the world takes the ping and the run goes on,
+/// records unchanged. (Its membership is complete on the recorder's token alone; with the
+/// ping put once, to no world, the run stalled for good: under CI-like load the restart
+/// test met it by chance, 1 run in 8.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_source_restarted_while_the_world_is_away_pings_it_again_once_it_is_back() {
+    let (dir, out) = kill_and_restart("source", true).await;
+    assert_same_as_in_process(&dir, &out);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn signal(pid: u32, signal: nix::sys::signal::Signal) {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), signal).unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -221,7 +272,7 @@ async fn a_channel_killed_mid_run_takes_up_its_checkpoint_and_the_records_are_un
 /// scan missing, the replica-divergence columns of the others differ, as they must).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_recorder_killed_mid_run_goes_on_from_its_journal_with_the_gap_noted() {
-    let (dir, out) = kill_and_restart("recorder").await;
+    let (dir, out) = kill_and_restart("recorder", false).await;
     let lacking = assert_same_but_the_recorders_gap(&in_process(), SCANS, KILL_AT, &dir, &out);
     eprintln!("the recorder's gap: scans {lacking:?}");
     assert!(

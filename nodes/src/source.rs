@@ -121,7 +121,12 @@ pub async fn run(
                         resume.save(&config, "source", &schedule.state())?;
                         out.put(&Topic::Ping, scan, ping).await?;
                         report.pinged = scan;
-                        reping = None;
+                        // A restarted source's membership is complete on the recorder's
+                        // token alone: a ping put before the world's token is seen may reach
+                        // no world (no route to it yet), and the world takes no ping beyond
+                        // the one after its last, so the run would stall for good. It goes
+                        // again once the token is seen (the world drops a duplicate).
+                        reping = (!members.is_alive(&NodeName::world())).then_some(scan);
                     }
                     Action::Finished => {
                         resume.save(&config, "source", &schedule.state())?;
