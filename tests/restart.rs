@@ -97,17 +97,28 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
         ));
     }
     let session = test_session(&connect).await;
-    let fused = Arc::new(AtomicU64::new(0));
-    let sink = fused.clone();
+    // The last scan each AUV fused, as the test heard it.
+    let fused_by: Arc<[AtomicU64; 2]> = Arc::default();
+    let sink = fused_by.clone();
     let _sub = session
-        .declare_subscriber(format!("auvnet/{run}/auv/0/summary"))
+        .declare_subscriber(format!("auvnet/{run}/auv/*/summary"))
         .callback(move |sample| {
             if let Ok(m) = decode::<FilterSummary>(&sample.payload().to_bytes()) {
-                sink.fetch_max(m.header.scan, Ordering::SeqCst);
+                if let Some(at) = sink.get(m.body.auv as usize) {
+                    at.fetch_max(m.header.scan, Ordering::SeqCst);
+                }
             }
         })
         .await
         .unwrap();
+    let fused = &fused_by[0];
+    let both = || {
+        fused_by
+            .iter()
+            .map(|a| a.load(Ordering::SeqCst))
+            .min()
+            .unwrap()
+    };
     wait_for_members(&session, &run, &["source", "world", "channel", "recorder"]).await;
     for auv in [0, 1] {
         spawn_auv_with(&mut fleet, auv, &connect, strategy, &dir, &sets);
@@ -121,10 +132,6 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
         );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
-    let world = fleet.pid("world");
-    if world_away {
-        signal(world, nix::sys::signal::Signal::SIGSTOP);
-    }
     fleet.sigkill(victim);
     let down_at = fused.load(Ordering::SeqCst);
     let pinged = || -> u64 {
@@ -135,6 +142,21 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
             .unwrap_or(0)
     };
     let pinged_before = pinged();
+    let world = fleet.pid("world");
+    if world_away {
+        // Once both AUVs fused the dead source's last ping (the world has done its part
+        // of it), so that the restarted source's next ping is the first the world misses.
+        let started = Instant::now();
+        while both() < pinged_before {
+            assert!(
+                started.elapsed() < HARD_TIMEOUT,
+                "the AUVs never fused scan {pinged_before}; logs in {}",
+                dir.display()
+            );
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        signal(world, nix::sys::signal::Signal::SIGSTOP);
+    }
     eprintln!("{victim} SIGKILLed with AUV 0 at scan {down_at} of {SCANS}");
     std::fs::rename(
         dir.join(format!("{victim}.log")),
