@@ -142,8 +142,8 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
             .unwrap_or(0)
     };
     let pinged_before = pinged();
-    let world = fleet.pid("world");
-    if world_away {
+    let world = world_away.then(|| fleet.pid("world"));
+    if let Some(world) = world {
         // Once both AUVs fused the dead source's last ping (the world has done its part
         // of it), so that the restarted source's next ping is the first the world misses.
         let started = Instant::now();
@@ -174,7 +174,7 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
         &run,
         &dir,
     ));
-    if world_away {
+    if let Some(world) = world {
         // The source writes its checkpoint before it puts the ping: the ping is put with
         // the world still stopped (the 200 ms are for the put to be out, not for a pass).
         let started = Instant::now();
