@@ -194,8 +194,21 @@ fn a_killed_auv_leaves_the_run_written_without_it_and_the_launch_failing() {
             "600",
         ],
     );
-    wait_for(&out, "auv-1", "every node is up");
-    std::thread::sleep(Duration::from_millis(100));
+    // Killed once the recorder has journaled a scan's record (every AUV fused it): after
+    // its own "every node is up" alone, the source might not have its ready word yet,
+    // and the run would never start (the fleet tests failed so under load).
+    let journal = out.join("recorder.journal");
+    let started = Instant::now();
+    while !std::fs::read_to_string(&journal)
+        .unwrap_or_default()
+        .contains("{\"Record\":")
+    {
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "no scan journaled in 60 s"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
     let victim = find_process(&[&format!("--run {run_id}"), "--auv 1"]).expect("auv-1's process");
     assert!(Command::new("kill")
         .args(["-KILL", &victim.to_string()])
