@@ -111,6 +111,19 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
         })
         .await
         .unwrap();
+    // The last ping the test heard: the dead source may have checkpointed a ping it never
+    // put (it writes first, then puts).
+    let heard_ping = Arc::new(AtomicU64::new(0));
+    let ping_sink = heard_ping.clone();
+    let _pings = session
+        .declare_subscriber(format!("auvnet/{run}/ping"))
+        .callback(move |sample| {
+            if let Ok(m) = decode::<auvnet_msgs::Ping>(&sample.payload().to_bytes()) {
+                ping_sink.fetch_max(m.header.scan, Ordering::SeqCst);
+            }
+        })
+        .await
+        .unwrap();
     let fused = &fused_by[0];
     let both = || {
         fused_by
@@ -142,7 +155,26 @@ async fn kill_and_restart(victim: &str, world_away: bool) -> (PathBuf, PathBuf) 
             .unwrap_or(0)
     };
     let pinged_before = pinged();
-    let world = world_away.then(|| fleet.pid("world"));
+    let mut world = world_away.then(|| fleet.pid("world"));
+    if world.is_some() {
+        // A ping put just before the kill may still be on its way to the test.
+        let started = Instant::now();
+        while heard_ping.load(Ordering::SeqCst) < pinged_before
+            && started.elapsed() < Duration::from_millis(500)
+        {
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        if heard_ping.load(Ordering::SeqCst) < pinged_before {
+            // Killed between its checkpoint and its put: the restarted source pings that
+            // scan again itself, and the world cannot be stopped before a ping it never
+            // had (the AUVs would wait for its contacts). The restart is tested as the
+            // plain one is.
+            eprintln!(
+                "the dead source never put its ping {pinged_before}: the world is not stopped"
+            );
+            world = None;
+        }
+    }
     if let Some(world) = world {
         // Once both AUVs fused the dead source's last ping (the world has done its part
         // of it), so that the restarted source's next ping is the first the world misses.
