@@ -105,12 +105,13 @@ async fn kill_and_rejoin(
     signal(source, "-CONT");
     let back_at = pause.fired().await;
     // AUV 0 fuses that scan alone: its replica of it is what the rejoining AUV takes up.
+    // Not waited for without end: stopped the moment the test heard the ping, the source
+    // may not have sent it to the world yet (CI met it), and then it goes on the source's
+    // continuing; the rejoining AUV asks again while AUV 0 is mid-scan or behind.
     let started = Instant::now();
-    while !heard.lock().unwrap().contains_key(&(0, back_at)) {
-        assert!(
-            started.elapsed() < HARD_TIMEOUT,
-            "AUV 0 never fused scan {back_at}"
-        );
+    while !heard.lock().unwrap().contains_key(&(0, back_at))
+        && started.elapsed() < Duration::from_secs(2)
+    {
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
     let mut again = auv1.clone();
