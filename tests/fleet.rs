@@ -247,15 +247,7 @@ async fn killing_an_auv_mid_run_leaves_the_others_finishing_with_the_misses_coun
     // scan 2, the moment the session hears it (a sleep after its "every node is up" let the
     // fleet start without it, or run to the end first).
     let (mut fleet, out, connect) = start(strategy, &dir, &[0], &sets);
-    let run = format!("test-{strategy}");
-    let session = test_session(&connect).await;
-    wait_for_members(
-        &session,
-        &run,
-        &["source", "world", "channel", "recorder", "auv-0"],
-    )
-    .await;
-    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
+    let (run, session) = join_auv_1(&mut fleet, strategy, &dir, &connect, &sets).await;
     let kill = signal_at_scan(
         &session,
         &run,
@@ -328,15 +320,7 @@ async fn a_stalled_auv_does_not_stall_the_fleet_past_the_scan_deadline() {
     // token (the run then never started: CI-like load, 1 of 15), and a sleep lets 8
     // lockstep scans finish first.
     let (mut fleet, _out, connect) = start(strategy, &dir, &[0], &sets);
-    let run = format!("test-{strategy}");
-    let session = test_session(&connect).await;
-    wait_for_members(
-        &session,
-        &run,
-        &["source", "world", "channel", "recorder", "auv-0"],
-    )
-    .await;
-    spawn_auv_with(&mut fleet, 1, &connect, strategy, &dir, &sets);
+    let (run, session) = join_auv_1(&mut fleet, strategy, &dir, &connect, &sets).await;
     let victim = fleet.pid("auv-1");
     let stop = signal_at_scan(
         &session,
@@ -384,4 +368,26 @@ async fn a_stalled_auv_does_not_stall_the_fleet_past_the_scan_deadline() {
     assert!(stopped.contains(&format!("scans: {SCANS},")), "{stopped}");
     assert!(!stopped.contains("misses: {1: 0}"), "{stopped}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The test's session in the mesh with the core nodes and AUV 0, then AUV 1 started
+/// (`sets` as for the others): the run's name and the session, which hears AUV 1 from its
+/// first scan.
+async fn join_auv_1(
+    fleet: &mut Fleet,
+    strategy: Strategy,
+    dir: &std::path::Path,
+    connect: &[String],
+    sets: &[String],
+) -> (String, zenoh::Session) {
+    let run = format!("test-{strategy}");
+    let session = test_session(connect).await;
+    wait_for_members(
+        &session,
+        &run,
+        &["source", "world", "channel", "recorder", "auv-0"],
+    )
+    .await;
+    spawn_auv_with(fleet, 1, connect, strategy, dir, sets);
+    (run, session)
 }
