@@ -1145,14 +1145,21 @@ fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
     detection: &D,
     ratios: &mut [ScaledRatio],
 ) {
+    const B: usize = LIKELIHOOD_BLOCK;
     let n = xs.len();
     debug_assert_eq!(ratios.len(), n);
-    let px: Vec<f64> = xs.iter().map(|x| x[0]).collect();
-    let py: Vec<f64> = xs.iter().map(|x| x[2]).collect();
-    let mut product = vec![1.0f64; n];
-    let mut log_scale = vec![0.0f64; n];
-    let mut pd = Vec::with_capacity(n);
-    let mut ls = vec![0.0f64; n];
+    // The columns are padded to whole blocks, so that every block is a fixed-length array
+    // (the padding's lanes are computed and dropped).
+    let padded = n.div_ceil(B) * B;
+    let column = |coordinate: usize| {
+        let mut c: Vec<f64> = xs.iter().map(|x| x[coordinate]).collect();
+        c.resize(padded, 0.0);
+        c
+    };
+    let (px, py) = (column(0), column(2));
+    let mut product = vec![1.0f64; padded];
+    let mut log_scale = vec![0.0f64; padded];
+    let mut pd = Vec::with_capacity(padded);
     let mut legs: Option<SourceLegs> = None;
     let constant = detection.constant_probability();
     for (d, term) in data.iter().zip(terms) {
@@ -1172,24 +1179,36 @@ fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
         for p in pd.iter_mut() {
             *p = sanitized_probability(*p);
         }
-        for start in (0..n).step_by(LIKELIHOOD_BLOCK) {
-            let end = (start + LIKELIHOOD_BLOCK).min(n);
-            term.block_ratios(
-                &px[start..end],
-                &py[start..end],
-                &pd[start..end],
-                &mut ls[start..end],
+        pd.resize(padded, 0.0);
+        let blocks = px
+            .chunks_exact(B)
+            .zip(py.chunks_exact(B))
+            .zip(pd.chunks_exact(B))
+            .zip(
+                product
+                    .chunks_exact_mut(B)
+                    .zip(log_scale.chunks_exact_mut(B)),
             );
-        }
-        // A receiver that cannot detect the particle leaves its product alone (times 1,
-        // exactly), as the scalar loop's `continue` does.
-        for ((p, &l), &d) in product.iter_mut().zip(&ls).zip(&pd) {
-            *p *= if d <= 0.0 { 1.0 } else { l };
-        }
-        for (p, s) in product.iter_mut().zip(log_scale.iter_mut()) {
-            if !(1e-200..=1e200).contains(p) {
-                *s += p.ln();
-                *p = 1.0;
+        for (k, (((x, y), pd), (product, log_scale))) in blocks.enumerate() {
+            let block = |c: &[f64]| -> [f64; B] { c.try_into().expect("a whole block") };
+            let (x, y, pd) = (block(x), block(y), block(pd));
+            let product: &mut [f64; B] = product.try_into().expect("a whole block");
+            let mut ls = [0.0f64; B];
+            term.block_ratios(&x, &y, (n - k * B).min(B), &pd, &mut ls);
+            // A receiver that cannot detect the particle leaves its product alone (times
+            // 1, exactly), as the scalar loop's `continue` does.
+            let mut escaped = false;
+            for l in 0..B {
+                product[l] *= if pd[l] <= 0.0 { 1.0 } else { ls[l] };
+                escaped |= !(1e-200..=1e200).contains(&product[l]);
+            }
+            if escaped {
+                for (p, s) in product.iter_mut().zip(log_scale.iter_mut()) {
+                    if !(1e-200..=1e200).contains(p) {
+                        *s += p.ln();
+                        *p = 1.0;
+                    }
+                }
             }
         }
     }

@@ -481,45 +481,57 @@ impl ContactLikelihood {
         sum * self.scale
     }
 
-    /// [`Self::likelihood_ratio`] of each target of a block of at most [`LIKELIHOOD_BLOCK`]
-    /// (positions `x[i]`, `y[i]`, detection probability `pd[i]`) into `out[i]`: the same
-    /// bits, in passes the compiler vectorises. Every pass runs over the whole block with
-    /// selects instead of branches: the bistatic range of every target, then for each
-    /// contact the gated exponents and, only where one of them is inside the gate, the
-    /// exponentials. A contact whose range is farther than the gate from every target of
-    /// the block is skipped for the block (its terms would all be 0), which is how the
-    /// clutter far from the particles costs a test, not an exp, per block; the bearings are
-    /// taken only for a block that some contact reaches.
+    /// [`Self::likelihood_ratio`] of each of the first `m` targets of a block (positions
+    /// `x[i]`, `y[i]`, detection probability `pd[i]`) into `out[i]`: the same bits, in passes
+    /// over the whole block that the compiler vectorises and interleaves (a fixed length, with
+    /// selects instead of branches, so that the four register-wide chains of a polynomial
+    /// overlap instead of each waiting on its own latency). The lanes from `m` on may hold
+    /// anything; their results are meaningless and the caller drops them. First the bistatic
+    /// range of every target; then, for each contact within the gate of some target of the
+    /// block, the gated exponents and, only where one of them is inside the gate, the
+    /// exponentials. A contact whose range is farther than the gate from every target of the
+    /// block is skipped for the block (its terms would all be 0), which is how the clutter
+    /// far from the particles costs a test, not an exp, per block; the bearings are taken
+    /// only for a block that some contact reaches.
     #[inline(always)]
-    pub(crate) fn block_ratios(&self, x: &[f64], y: &[f64], pd: &[f64], out: &mut [f64]) {
-        let m = x.len();
-        assert!(m <= LIKELIHOOD_BLOCK && y.len() == m && pd.len() == m && out.len() == m);
-        // Lanes past m keep an infinite range, which no gate admits.
-        let mut b = [f64::INFINITY; LIKELIHOOD_BLOCK];
+    pub(crate) fn block_ratios(
+        &self,
+        x: &[f64; LIKELIHOOD_BLOCK],
+        y: &[f64; LIKELIHOOD_BLOCK],
+        m: usize,
+        pd: &[f64; LIKELIHOOD_BLOCK],
+        out: &mut [f64; LIKELIHOOD_BLOCK],
+    ) {
+        debug_assert!(m <= LIKELIHOOD_BLOCK);
+        let mut b = [0.0f64; LIKELIHOOD_BLOCK];
         let mut sum = [0.0f64; LIKELIHOOD_BLOCK];
         let (rx, ry) = (self.receiver.x, self.receiver.y);
         let (sx, sy) = (self.source.x, self.source.y);
-        // Written as `bistatic` computes them (nalgebra's norm is sqrt(x x + y y)).
-        if self.monostatic {
-            for i in 0..m {
-                let (dx, dy) = (x[i] - rx, y[i] - ry);
-                b[i] = 2.0 * (dx * dx + dy * dy).sqrt();
-            }
-        } else {
-            for i in 0..m {
-                let (dx, dy) = (x[i] - rx, y[i] - ry);
+        // Written as `bistatic` computes them (nalgebra's norm is sqrt(x x + y y)). Lanes
+        // past m get an infinite range, which no gate admits.
+        for i in 0..LIKELIHOOD_BLOCK {
+            let (dx, dy) = (x[i] - rx, y[i] - ry);
+            let to_receiver = (dx * dx + dy * dy).sqrt();
+            let v = if self.monostatic {
+                2.0 * to_receiver
+            } else {
                 let (ux, uy) = (x[i] - sx, y[i] - sy);
-                b[i] = (dx * dx + dy * dy).sqrt() + (ux * ux + uy * uy).sqrt();
-            }
+                to_receiver + (ux * ux + uy * uy).sqrt()
+            };
+            b[i] = if i < m { v } else { f64::INFINITY };
         }
         if !self.ranges.is_empty() {
             let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-            for &v in &b[..m] {
+            for (i, &v) in b.iter().enumerate() {
                 lo = if v < lo { v } else { lo };
-                hi = if v > hi { v } else { hi };
+                hi = if i < m && v > hi { v } else { hi };
             }
             let gate = self.range_gate_m;
-            let mut theta: Option<[f64; LIKELIHOOD_BLOCK]> = None;
+            // Plain loops and no helper closures from here on: whatever is not inlined is
+            // compiled without the caller's AVX2 (a measured 15% of the filter's time, when
+            // an `Option::get_or_insert_with` held the bearings).
+            let mut theta = [0.0f64; LIKELIHOOD_BLOCK];
+            let mut have_theta = false;
             for (&range, &bearing) in self.ranges.iter().zip(&self.bearings) {
                 // Rounding is monotonic, so range - b >= range - hi and b - range >=
                 // lo - range for every target: each has |range - b| > gate, and the
@@ -527,46 +539,32 @@ impl ContactLikelihood {
                 if range - hi > gate || lo - range > gate {
                     continue;
                 }
-                let theta = theta.get_or_insert_with(|| {
-                    let mut theta = [0.0f64; LIKELIHOOD_BLOCK];
-                    for i in 0..m {
+                if !have_theta {
+                    for i in 0..LIKELIHOOD_BLOCK {
                         theta[i] =
                             wrap_difference(fast_atan2(y[i] - ry, x[i] - rx) - self.heading_rad);
                     }
-                    theta
-                });
-                self.add_terms(range, bearing, &b, theta, &mut sum);
+                    have_theta = true;
+                }
+                self.add_terms(range, bearing, &b, &theta, &mut sum);
             }
             for s in sum.iter_mut() {
                 *s *= self.scale;
             }
         }
-        // A whole block as arrays, so that the loop is over a known length and vectorises.
-        if m == LIKELIHOOD_BLOCK {
-            let pd: &[f64; LIKELIHOOD_BLOCK] = pd.try_into().expect("a whole block");
-            let out: &mut [f64; LIKELIHOOD_BLOCK] = out.try_into().expect("a whole block");
-            self.ratios(&b, pd, &sum, out);
-        } else {
-            self.ratios(&b[..m], pd, &sum[..m], out);
-        }
-    }
-
-    /// l = 1 - P_D + P_D sum, 1 beyond b_max, for each target of a block.
-    #[inline(always)]
-    fn ratios(&self, b: &[f64], pd: &[f64], sum: &[f64], out: &mut [f64]) {
-        for (((out, &b), &pd), &sum) in out.iter_mut().zip(b).zip(pd).zip(sum) {
-            let l = 1.0 - pd + pd * sum;
-            *out = if b > self.range_max_m { 1.0 } else { l };
+        // l = 1 - P_D + P_D sum, 1 beyond b_max.
+        for i in 0..LIKELIHOOD_BLOCK {
+            let l = 1.0 - pd[i] + pd[i] * sum[i];
+            out[i] = if b[i] > self.range_max_m { 1.0 } else { l };
         }
     }
 
     /// Adds one contact's term at each target of a block (bistatic ranges `b`, bearings
     /// `theta`) and, for a folded array, its mirror image's, to `sum`: each exactly what
-    /// [`Self::sum_at`] adds. By groups of [`EXP_GROUP`] lanes, each test only where the
-    /// one before passed for some lane of the group: the range gate, then the gated
-    /// exponents, then the exponentials, since most contacts are far from most particles.
-    /// A lane outside the gate gets 0, and adding 0 leaves the sum's bits as the scalar
-    /// path's skip does (the sum is never -0).
+    /// [`Self::sum_at`] adds. Each test only where the one before passed for some lane of
+    /// the block: the range gate, then the gated exponents, then the exponentials, since
+    /// most contacts are far from most particles. A lane outside the gate gets 0, and
+    /// adding 0 leaves the sum's bits as the scalar path's skip does (the sum is never -0).
     #[inline(always)]
     fn add_terms(
         &self,
@@ -576,41 +574,51 @@ impl ContactLikelihood {
         theta: &[f64; LIKELIHOOD_BLOCK],
         sum: &mut [f64; LIKELIHOOD_BLOCK],
     ) {
-        let any = |lanes: [bool; EXP_GROUP]| lanes.iter().fold(false, |any, &x| any | x);
-        for g in (0..LIKELIHOOD_BLOCK).step_by(EXP_GROUP) {
-            let lanes = g..g + EXP_GROUP;
-            let b: [f64; EXP_GROUP] = b[lanes.clone()].try_into().expect("a group");
-            let theta: [f64; EXP_GROUP] = theta[lanes.clone()].try_into().expect("a group");
-            let sum: &mut [f64; EXP_GROUP] = (&mut sum[lanes]).try_into().expect("a group");
-            let db = b.map(|b| range - b);
+        let mut db = [0.0f64; LIKELIHOOD_BLOCK];
+        let mut near = [false; LIKELIHOOD_BLOCK];
+        for l in 0..LIKELIHOOD_BLOCK {
+            db[l] = range - b[l];
             // `<=` where the scalar path skips on `>`: they differ only for a NaN, whose
             // exponent is NaN too and fails the exponent's test either way.
-            let near = db.map(|db| db.abs() <= self.range_gate_m);
-            if !any(near) {
-                continue;
+            near[l] = db[l].abs() <= self.range_gate_m;
+        }
+        if !any(&near) {
+            return;
+        }
+        let mut range_exponent = [0.0f64; LIKELIHOOD_BLOCK];
+        for l in 0..LIKELIHOOD_BLOCK {
+            range_exponent[l] = db[l] * db[l] * self.half_inv_var_range;
+        }
+        let mut e = [0.0f64; LIKELIHOOD_BLOCK];
+        for l in 0..LIKELIHOOD_BLOCK {
+            let d = wrap_difference(bearing - theta[l]);
+            e[l] = range_exponent[l] + d * d * self.half_inv_var_bearing;
+        }
+        self.add_exponentials(sum, &near, &e);
+        if self.folded {
+            for l in 0..LIKELIHOOD_BLOCK {
+                let d = wrap_difference(bearing + theta[l]);
+                e[l] = range_exponent[l] + d * d * self.half_inv_var_bearing;
             }
-            let range_exponent = db.map(|db| db * db * self.half_inv_var_range);
-            let exponent = |angle: [f64; EXP_GROUP]| {
-                std::array::from_fn::<f64, EXP_GROUP, _>(|l| {
-                    let d = wrap_difference(angle[l]);
-                    range_exponent[l] + d * d * self.half_inv_var_bearing
-                })
-            };
-            self.add_group(sum, near, exponent(theta.map(|t| bearing - t)));
-            if self.folded {
-                self.add_group(sum, near, exponent(theta.map(|t| bearing + t)));
-            }
+            self.add_exponentials(sum, &near, &e);
         }
     }
 
-    /// Adds e^-e of the lanes of a group whose exponent `e` is inside the gate (and that
-    /// are `near` in range) to `sum`, 0 to the others; nothing if none is inside.
+    /// Adds e^-e of the lanes of a block whose exponent `e` is inside the gate (and that are
+    /// `near` in range) to `sum`, 0 to the others; nothing if none is inside.
     #[inline(always)]
-    fn add_group(&self, sum: &mut [f64; EXP_GROUP], near: [bool; EXP_GROUP], e: [f64; EXP_GROUP]) {
-        let inside: [bool; EXP_GROUP] =
-            std::array::from_fn(|l| near[l] & (e[l] < self.max_exponent));
-        if inside.iter().fold(false, |any, &x| any | x) {
-            for l in 0..EXP_GROUP {
+    fn add_exponentials(
+        &self,
+        sum: &mut [f64; LIKELIHOOD_BLOCK],
+        near: &[bool; LIKELIHOOD_BLOCK],
+        e: &[f64; LIKELIHOOD_BLOCK],
+    ) {
+        let mut inside = [false; LIKELIHOOD_BLOCK];
+        for l in 0..LIKELIHOOD_BLOCK {
+            inside[l] = near[l] & (e[l] < self.max_exponent);
+        }
+        if any(&inside) {
+            for l in 0..LIKELIHOOD_BLOCK {
                 let t = exp_neg(e[l]);
                 sum[l] += if inside[l] { t } else { 0.0 };
             }
@@ -618,9 +626,11 @@ impl ContactLikelihood {
     }
 }
 
-/// Lanes per exponential of [`ContactLikelihood::add_terms`]: one AVX2 register of f64.
-const EXP_GROUP: usize = 4;
-const _: () = assert!(LIKELIHOOD_BLOCK % EXP_GROUP == 0);
+/// Whether any lane is set, folded without a branch per lane.
+#[inline(always)]
+fn any(lanes: &[bool; LIKELIHOOD_BLOCK]) -> bool {
+    lanes.iter().fold(false, |any, &x| any | x)
+}
 
 /// Targets per block of [`ContactLikelihood::block_ratios`]: its columns (three of them) sit
 /// on the stack and in the L1 cache.
