@@ -185,6 +185,10 @@ pub struct BernoulliFilter {
     /// The resampler's output buffer, swapped with `particles`: a fresh allocation of this
     /// size every scan costs page faults that showed in the profile.
     resampled_buffer: Vec<State>,
+    /// The chunks' sums of the weights, left by the update for the resampler that follows
+    /// it (the same sums, in the same order, that the resampler would take again): `None`
+    /// once anything else has touched the weights.
+    chunk_weights: Option<Vec<f64>>,
 }
 
 /// What a replica's filter holds between scans, all of it: with the run's seed (every draw
@@ -291,6 +295,7 @@ impl BernoulliFilter {
             previous: Vec::new(),
             ratio: Vec::new(),
             resampled_buffer: Vec::new(),
+            chunk_weights: None,
         }
     }
 
@@ -405,6 +410,7 @@ impl BernoulliFilter {
     /// weight p_s q w_i; the B births, drawn from the birth density truncated to the area,
     /// share p_b (1 - q). Returns q-.
     pub fn predict(&mut self, scan: u64) -> f64 {
+        self.chunk_weights = None;
         let q = self.presence;
         let motion = if self.resampled {
             self.jittered_motion
@@ -693,6 +699,7 @@ impl BernoulliFilter {
         });
         let (mean, covariance, first) =
             moments_from_chunks(threads, &self.particles, &self.weights, &firsts);
+        self.chunk_weights = Some(firsts.iter().map(|f| f.weight).collect());
         ScanEstimate {
             scan,
             presence: self.presence,
@@ -718,9 +725,15 @@ impl BernoulliFilter {
         let mut rng = stream(self.seed, scan, Purpose::FilterResample);
         let step = 1.0 / n as f64;
         let offset = rng.random::<f64>();
-        let sums = map_chunks(threads, self.weights.chunks(CHUNK).collect(), |_, ws| {
-            ws.iter().sum::<f64>()
-        });
+        // The update's sums when it came just before (each chunk's weights added in order
+        // from 0, as here): a pass over the weights fewer.
+        let chunks = self.weights.len().div_ceil(CHUNK);
+        let sums = match self.chunk_weights.take() {
+            Some(sums) if sums.len() == chunks => sums,
+            _ => map_chunks(threads, self.weights.chunks(CHUNK).collect(), |_, ws| {
+                ws.iter().fold(0.0, |total, w| total + w)
+            }),
+        };
         // Chunk c takes the draws from the first at or past the weight before it, up to
         // the next chunk's first (the last chunk takes every draw left).
         let mut prefixes = Vec::with_capacity(sums.len());
