@@ -708,6 +708,32 @@ fn the_chunked_systematic_resampler_copies_each_particle_floor_or_ceil_of_n_w_ti
 }
 
 #[test]
+fn the_resampler_after_an_update_chooses_as_with_sums_of_its_own() {
+    // The update leaves its chunks' weight sums for the resampler; a filter that lost them
+    // (as after any other change of the weights) sums again, and must choose the same.
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    let mut filter =
+        BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), 9).unwrap();
+    let mut reused = 0;
+    for scan in 1..=6 {
+        let data = scenario.data(9, scan);
+        let predicted = filter.predict(scan);
+        filter.update(scan, predicted, &data, &scenario.detection);
+        assert!(filter.chunk_weights.is_some());
+        let mut summing = filter.clone();
+        summing.chunk_weights = None;
+        filter.resample(scan);
+        summing.resample(scan);
+        assert!(filter.chunk_weights.is_none());
+        assert_eq!(filter.particles(), summing.particles(), "scan {scan}");
+        assert_eq!(filter.weights(), summing.weights());
+        reused += 1;
+        filter.previous = data;
+    }
+    assert_eq!(reused, 6);
+}
+
+#[test]
 fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
     // Chunks of uneven weights (zeros, runs of zeros, one heavy particle, equal weights
     // whose sums land exactly on the draws), with the draw ranges and prefixes a chunk of
