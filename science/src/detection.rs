@@ -79,6 +79,44 @@ pub trait DetectionModel: Send + Sync {
                 .map(|j| self.detection_probability_with_leg(&legs.get(j), receiver, source)),
         );
     }
+
+    /// The planner's expected miss of one receiver over the legs' targets: the sum, in leg
+    /// order, of (1 - P_D) times the target's `others` (the others' joint miss, 1 without
+    /// them), P_D sanitized ([`miss_sum`] of [`Self::detection_probabilities`]). `scratch`
+    /// may hold the P_D on the way. A model may fuse the sum into its P_D pass; it must give
+    /// the same bits.
+    fn expected_miss(
+        &self,
+        legs: &SourceLegs,
+        receiver: &Receiver,
+        source: Vec2,
+        others: &[f64],
+        scratch: &mut Vec<f64>,
+    ) -> f64 {
+        self.detection_probabilities(legs, receiver, source, scratch);
+        miss_sum(scratch, others)
+    }
+}
+
+/// Sum over j, in order, of (1 - sanitized P_D_j) others_j: what [`DetectionModel::expected_miss`]
+/// adds up, one term at a time from [`MISS_SUM_START`], as `Iterator::sum` does.
+pub fn miss_sum(pd: &[f64], others: &[f64]) -> f64 {
+    debug_assert_eq!(pd.len(), others.len());
+    let mut sum = MISS_SUM_START;
+    for (&pd, &others) in pd.iter().zip(others) {
+        sum += miss_term(pd, others);
+    }
+    sum
+}
+
+/// Where [`miss_sum`] starts: -0, the neutral element `Iterator::sum` of f64 starts from,
+/// so that the sum over no targets is its -0 (and any other its bits too).
+pub(crate) const MISS_SUM_START: f64 = -0.0;
+
+/// One term of [`miss_sum`].
+#[inline(always)]
+pub(crate) fn miss_term(pd: f64, others: f64) -> f64 {
+    (1.0 - sanitized_probability(pd)) * others
 }
 
 /// A target and what P_D needs of its leg to the source, whatever the receiver.
@@ -146,6 +184,50 @@ impl SourceLegs {
             kernel: Vec::with_capacity(capacity),
             tabulated: Vec::with_capacity(capacity),
             source: Vec2::zeros(),
+        }
+    }
+
+    /// The legs of `targets` to `source`, as [`SourceLeg::new`] makes each, with the model's
+    /// `terms` of each leg's range ([`SourceLeg::terms`]): the same columns as pushing the
+    /// legs one by one, built a column at a time (a loop per column, no per-leg growth
+    /// checks), which is what the filter and the planner take every scan.
+    pub fn from_targets(
+        targets: &[State],
+        source: Vec2,
+        terms: impl Fn(f64) -> Option<(f64, f64)>,
+    ) -> Self {
+        let x: Vec<f64> = targets.iter().map(|t| position(t).x).collect();
+        let y: Vec<f64> = targets.iter().map(|t| position(t).y).collect();
+        // As `SourceLeg::new`: source - position, and nalgebra's norm of it.
+        let to_source_x: Vec<f64> = x.iter().map(|&x| source.x - x).collect();
+        let to_source_y: Vec<f64> = y.iter().map(|&y| source.y - y).collect();
+        let range_m: Vec<f64> = to_source_x
+            .iter()
+            .zip(&to_source_y)
+            .map(|(&u, &v)| Vec2::new(u, v).norm())
+            .collect();
+        let n = targets.len();
+        let mut intensity = vec![0.0; n];
+        let mut kernel = vec![0.0; n];
+        let mut tabulated = vec![false; n];
+        for (j, &range_m) in range_m.iter().enumerate() {
+            if let Some((i, k)) = terms(range_m) {
+                intensity[j] = i;
+                kernel[j] = k;
+                tabulated[j] = true;
+            }
+        }
+        Self {
+            targets: targets.to_vec(),
+            x,
+            y,
+            to_source_x,
+            to_source_y,
+            range_m,
+            intensity,
+            kernel,
+            tabulated,
+            source,
         }
     }
 
@@ -226,6 +308,17 @@ impl<D: DetectionModel + ?Sized> DetectionModel for &D {
         out: &mut Vec<f64>,
     ) {
         (**self).detection_probabilities(legs, receiver, source, out)
+    }
+
+    fn expected_miss(
+        &self,
+        legs: &SourceLegs,
+        receiver: &Receiver,
+        source: Vec2,
+        others: &[f64],
+        scratch: &mut Vec<f64>,
+    ) -> f64 {
+        (**self).expected_miss(legs, receiver, source, others, scratch)
     }
 }
 

@@ -391,6 +391,15 @@ pub struct Plan {
     pub admissible: bool,
 }
 
+/// An arc of a decision before it is scored: its poses over the horizon and how long it
+/// stays admissible.
+struct Candidate {
+    arc: ArcChoice,
+    poses: Vec<Pose>,
+    admissible_steps: usize,
+    outside_m: f64,
+}
+
 /// Everything a planning decision reads besides the AUV's own pose.
 pub struct PlanningContext<'a, D: DetectionModel + ?Sized> {
     pub config: &'a PlannerConfig,
@@ -448,45 +457,66 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
         // window (the same for every strategy, at least the horizon): then the AUV can
         // always loop where it is, and no strategy is steered into a corner with no way out.
         let safety = self.config.admissible_scans().max(horizon);
-        let mut best: Option<Plan> = None;
-        // Without an admissible arc: the one admissible longest, then the one whose first
-        // pose is nearest the area (an AUV outside heads back in).
-        let mut fallback: Option<((usize, f64), Plan)> = None;
-        for arc in self.arcs {
-            let mut poses = arc.poses(from, self.period_s, safety);
-            let admissible_steps = poses
-                .iter()
-                .take_while(|p| self.terrain.admissible(p.position))
-                .count();
-            let outside_m = self.terrain.distance_outside(poses[0].position);
-            poses.truncate(horizon);
-            // A model that gives NaN must not make its arc win every comparison.
-            let cost = Some(self.cost(&poses, &legs, &others_miss, &mut scored, &mut scratch))
+        let candidates: Vec<Candidate> = self
+            .arcs
+            .iter()
+            .map(|arc| {
+                let mut poses = arc.poses(from, self.period_s, safety);
+                let admissible_steps = poses
+                    .iter()
+                    .take_while(|p| self.terrain.admissible(p.position))
+                    .count();
+                let outside_m = self.terrain.distance_outside(poses[0].position);
+                poses.truncate(horizon);
+                Candidate {
+                    arc: *arc,
+                    poses,
+                    admissible_steps,
+                    outside_m,
+                }
+            })
+            .collect();
+        // A model that gives NaN must not make its arc win every comparison.
+        let mut cost = |poses: &[Pose]| {
+            Some(self.cost(poses, &legs, &others_miss, &mut scored, &mut scratch))
                 .filter(|c| !c.is_nan())
-                .unwrap_or(f64::INFINITY);
-            let admissible = admissible_steps == safety;
-            let plan = Plan {
-                arc: *arc,
-                poses,
-                cost,
-                admissible,
-            };
-            if admissible {
+                .unwrap_or(f64::INFINITY)
+        };
+        let plan = |candidate: Candidate, cost: f64| Plan {
+            arc: candidate.arc,
+            admissible: candidate.admissible_steps == safety,
+            poses: candidate.poses,
+            cost,
+        };
+        // Only an admissible arc can be chosen while there is one, so only those are
+        // scored (the P_D of an arc is most of a decision; near the area's edge many arcs
+        // leave it): the first of least cost, in arc order.
+        let mut best: Option<Plan> = None;
+        let mut fallback: Option<Candidate> = None;
+        for candidate in candidates {
+            if candidate.admissible_steps == safety {
+                let cost = cost(&candidate.poses);
                 if best.as_ref().is_none_or(|b| cost < b.cost) {
-                    best = Some(plan);
+                    best = Some(plan(candidate, cost));
                 }
             } else if best.is_none() {
-                let key = (admissible_steps, outside_m);
-                let better = fallback.as_ref().is_none_or(|((steps, distance), _)| {
-                    key.0 > *steps || (key.0 == *steps && key.1 < *distance)
+                // Without an admissible arc: the one admissible longest, then the one whose
+                // first pose is nearest the area (an AUV outside heads back in).
+                let better = fallback.as_ref().is_none_or(|f| {
+                    candidate.admissible_steps > f.admissible_steps
+                        || (candidate.admissible_steps == f.admissible_steps
+                            && candidate.outside_m < f.outside_m)
                 });
                 if better {
-                    fallback = Some((key, plan));
+                    fallback = Some(candidate);
                 }
             }
         }
-        best.or(fallback.map(|(_, plan)| plan))
-            .expect("the planner config has at least one arc")
+        best.unwrap_or_else(|| {
+            let candidate = fallback.expect("the planner config has at least one arc");
+            let cost = cost(&candidate.poses);
+            plan(candidate, cost)
+        })
     }
 
     /// rho(tau) = sum_n q_n E[C(X_n, p_n)], C = (1 - P_D(x, p_n)) prod_others (1 - P_D).
@@ -513,18 +543,14 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
                     ],
                 );
                 let miss = *scored.entry(key).or_insert_with(|| {
-                    self.detection.detection_probabilities(
+                    // In particle order: the sum is the same bits however P_D was batched.
+                    self.detection.expected_miss(
                         &legs[n],
                         &pose.receiver(),
                         self.source,
+                        &others_miss[n],
                         scratch,
-                    );
-                    // In particle order: the sum is the same bits however P_D was batched.
-                    scratch
-                        .iter()
-                        .zip(&others_miss[n])
-                        .map(|(&pd, others)| (1.0 - sanitized_probability(pd)) * others)
-                        .sum::<f64>()
+                    )
                 });
                 self.density.presence(n) * miss / self.density.drawn() as f64
             })

@@ -184,6 +184,13 @@ impl DetectionModel for AcousticModel {
         }
     }
 
+    fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
+        match &self.legs {
+            None => self.table.source_legs(targets, source),
+            Some(_) => SourceLegs::from_targets(targets, source, |_| None),
+        }
+    }
+
     #[inline]
     fn detection_probability_with_leg(
         &self,
@@ -217,6 +224,25 @@ impl DetectionModel for AcousticModel {
                         .iter()
                         .map(|target| self.detection_probability(target, receiver, source)),
                 );
+            }
+        }
+    }
+
+    fn expected_miss(
+        &self,
+        legs: &SourceLegs,
+        receiver: &Receiver,
+        source: Vec2,
+        others: &[f64],
+        scratch: &mut Vec<f64>,
+    ) -> f64 {
+        match &self.legs {
+            None => self
+                .table
+                .expected_miss(legs, receiver, source, others, scratch),
+            Some(_) => {
+                self.detection_probabilities(legs, receiver, source, scratch);
+                crate::detection::miss_sum(scratch, others)
             }
         }
     }

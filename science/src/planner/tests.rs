@@ -476,3 +476,146 @@ fn predicted_particles_that_leave_the_area_are_dropped_for_good() {
     );
     assert_eq!(kept.states(horizon - 1).len(), 400);
 }
+
+/// The planner as it was before it scored only admissible arcs: every arc scored, the
+/// first admissible one of least cost, else the one admissible longest and nearest.
+fn plan_scoring_every_arc<D: DetectionModel>(
+    context: &PlanningContext<'_, D>,
+    from: Pose,
+    others: &[&[Pose]],
+) -> Plan {
+    let horizon = context.density.horizon();
+    let legs: Vec<SourceLegs> = (0..horizon)
+        .map(|n| {
+            context
+                .detection
+                .source_legs(context.density.states(n), context.source)
+        })
+        .collect();
+    let mut scratch = Vec::new();
+    let others_miss: Vec<Vec<f64>> = legs
+        .iter()
+        .enumerate()
+        .map(|(n, legs)| {
+            let mut miss = vec![1.0; legs.len()];
+            for poses in others {
+                let pose = poses[n.min(poses.len() - 1)];
+                context.detection.detection_probabilities(
+                    legs,
+                    &pose.receiver(),
+                    context.source,
+                    &mut scratch,
+                );
+                for (miss, &pd) in miss.iter_mut().zip(&scratch) {
+                    *miss *= 1.0 - sanitized_probability(pd);
+                }
+            }
+            miss
+        })
+        .collect();
+    let mut scored = HashMap::new();
+    let safety = context.config.admissible_scans().max(horizon);
+    let mut best: Option<Plan> = None;
+    let mut fallback: Option<((usize, f64), Plan)> = None;
+    for arc in context.arcs {
+        let mut poses = arc.poses(from, context.period_s, safety);
+        let steps = poses
+            .iter()
+            .take_while(|p| context.terrain.admissible(p.position))
+            .count();
+        let outside_m = context.terrain.distance_outside(poses[0].position);
+        poses.truncate(horizon);
+        let cost = Some(context.cost(&poses, &legs, &others_miss, &mut scored, &mut scratch))
+            .filter(|c| !c.is_nan())
+            .unwrap_or(f64::INFINITY);
+        let admissible = steps == safety;
+        let plan = Plan {
+            arc: *arc,
+            poses,
+            cost,
+            admissible,
+        };
+        if admissible {
+            if best.as_ref().is_none_or(|b| cost < b.cost) {
+                best = Some(plan);
+            }
+        } else if best.is_none() {
+            let better = fallback
+                .as_ref()
+                .is_none_or(|((s, d), _)| steps > *s || (steps == *s && outside_m < *d));
+            if better {
+                fallback = Some(((steps, outside_m), plan));
+            }
+        }
+    }
+    best.or(fallback.map(|(_, plan)| plan)).unwrap()
+}
+
+#[test]
+fn scoring_only_admissible_arcs_chooses_as_scoring_every_arc() {
+    let area = Area::new(0.0, 10_000.0, 0.0, 10_000.0).unwrap();
+    let terrain = Terrain::new(area, 100.0, None, 30.0);
+    let config = config();
+    let arcs = config.arcs();
+    let detection = detection();
+    let source = Vec2::new(7000.0, 6000.0);
+    let mut inadmissible_seen = 0;
+    let mut none_admissible_seen = 0;
+    for (mass, from) in [
+        // Near the east edge heading out, the mass beyond it: many arcs leave.
+        (Vec2::new(12_000.0, 5000.0), (9700.0, 5000.0, 0.0)),
+        // In the middle: every arc stays in.
+        (Vec2::new(3000.0, 3000.0), (5000.0, 5000.0, 1.0)),
+        // In a corner heading out.
+        (Vec2::new(9000.0, 9000.0), (9900.0, 9800.0, 0.8)),
+        // Outside the area: no arc is admissible (the fallback heads back in).
+        (Vec2::new(5000.0, 5000.0), (11_000.0, 12_000.0, 2.0)),
+    ] {
+        let density = cloud(mass, 15);
+        let context = PlanningContext {
+            config: &config,
+            arcs: &arcs,
+            density: &density,
+            detection: &detection,
+            source,
+            terrain: &terrain,
+            period_s: 60.0,
+        };
+        let from = Pose {
+            position: Vec2::new(from.0, from.1),
+            heading_rad: from.2,
+        };
+        let other: Vec<Pose> = ArcChoice {
+            speed_mps: 2.0,
+            heading_change_rad: 0.1,
+            turn_scans: None,
+        }
+        .poses(
+            Pose {
+                position: Vec2::new(6000.0, 4000.0),
+                heading_rad: 0.5,
+            },
+            60.0,
+            15,
+        );
+        for others in [&[][..], &[other.as_slice()][..]] {
+            let plan = context.plan(from, others);
+            let reference = plan_scoring_every_arc(&context, from, others);
+            assert_eq!(plan, reference, "from {from:?}");
+            assert_eq!(plan.cost.to_bits(), reference.cost.to_bits());
+        }
+        let safety = config.admissible_scans();
+        let admissible = arcs
+            .iter()
+            .filter(|arc| {
+                arc.poses(from, 60.0, safety)
+                    .iter()
+                    .all(|p| terrain.admissible(p.position))
+            })
+            .count();
+        inadmissible_seen += usize::from(admissible < arcs.len());
+        none_admissible_seen += usize::from(admissible == 0);
+    }
+    // The cases cover arcs left unscored and the fallback.
+    assert!(inadmissible_seen >= 2 && none_admissible_seen == 1);
+}
