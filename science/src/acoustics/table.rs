@@ -541,6 +541,8 @@ impl TabulatedDetection {
                 j += 4;
             }
         }
+        // `j` indexes the legs and `out` too, and `others` is empty without MISS.
+        #[allow(clippy::needless_range_loop)]
         for j in whole..n {
             let pd = self.with_source_leg_of(legs, j, receiver, baseline_sq, source);
             if MISS {
