@@ -79,44 +79,6 @@ pub trait DetectionModel: Send + Sync {
                 .map(|j| self.detection_probability_with_leg(&legs.get(j), receiver, source)),
         );
     }
-
-    /// The planner's expected miss of one receiver over the legs' targets: the sum, in leg
-    /// order, of (1 - P_D) times the target's `others` (the others' joint miss, 1 without
-    /// them), P_D sanitized ([`miss_sum`] of [`Self::detection_probabilities`]). `scratch`
-    /// may hold the P_D on the way. A model may fuse the sum into its P_D pass; it must give
-    /// the same bits.
-    fn expected_miss(
-        &self,
-        legs: &SourceLegs,
-        receiver: &Receiver,
-        source: Vec2,
-        others: &[f64],
-        scratch: &mut Vec<f64>,
-    ) -> f64 {
-        self.detection_probabilities(legs, receiver, source, scratch);
-        miss_sum(scratch, others)
-    }
-}
-
-/// Sum over j, in order, of (1 - sanitized P_D_j) others_j: what [`DetectionModel::expected_miss`]
-/// adds up, one term at a time from [`MISS_SUM_START`], as `Iterator::sum` does.
-pub fn miss_sum(pd: &[f64], others: &[f64]) -> f64 {
-    debug_assert_eq!(pd.len(), others.len());
-    let mut sum = MISS_SUM_START;
-    for (&pd, &others) in pd.iter().zip(others) {
-        sum += miss_term(pd, others);
-    }
-    sum
-}
-
-/// Where [`miss_sum`] starts: -0, the neutral element `Iterator::sum` of f64 starts from,
-/// so that the sum over no targets is its -0 (and any other its bits too).
-pub(crate) const MISS_SUM_START: f64 = -0.0;
-
-/// One term of [`miss_sum`].
-#[inline(always)]
-pub(crate) fn miss_term(pd: f64, others: f64) -> f64 {
-    (1.0 - sanitized_probability(pd)) * others
 }
 
 /// A target and what P_D needs of its leg to the source, whatever the receiver.
@@ -308,17 +270,6 @@ impl<D: DetectionModel + ?Sized> DetectionModel for &D {
         out: &mut Vec<f64>,
     ) {
         (**self).detection_probabilities(legs, receiver, source, out)
-    }
-
-    fn expected_miss(
-        &self,
-        legs: &SourceLegs,
-        receiver: &Receiver,
-        source: Vec2,
-        others: &[f64],
-        scratch: &mut Vec<f64>,
-    ) -> f64 {
-        (**self).expected_miss(legs, receiver, source, others, scratch)
     }
 }
 

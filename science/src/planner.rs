@@ -543,14 +543,18 @@ impl<D: DetectionModel + ?Sized> PlanningContext<'_, D> {
                     ],
                 );
                 let miss = *scored.entry(key).or_insert_with(|| {
-                    // In particle order: the sum is the same bits however P_D was batched.
-                    self.detection.expected_miss(
+                    self.detection.detection_probabilities(
                         &legs[n],
                         &pose.receiver(),
                         self.source,
-                        &others_miss[n],
                         scratch,
-                    )
+                    );
+                    // In particle order: the sum is the same bits however P_D was batched.
+                    scratch
+                        .iter()
+                        .zip(&others_miss[n])
+                        .map(|(&pd, others)| (1.0 - sanitized_probability(pd)) * others)
+                        .sum::<f64>()
                 });
                 self.density.presence(n) * miss / self.density.drawn() as f64
             })

@@ -603,25 +603,6 @@ impl DetectionModel for ScenarioDetection {
             }
         }
     }
-
-    fn expected_miss(
-        &self,
-        legs: &SourceLegs,
-        receiver: &Receiver,
-        source: Vec2,
-        others: &[f64],
-        scratch: &mut Vec<f64>,
-    ) -> f64 {
-        match self {
-            ScenarioDetection::Constant(m) => {
-                m.expected_miss(legs, receiver, source, others, scratch)
-            }
-            ScenarioDetection::Range(m) => m.expected_miss(legs, receiver, source, others, scratch),
-            ScenarioDetection::Acoustic(m) => {
-                m.expected_miss(legs, receiver, source, others, scratch)
-            }
-        }
-    }
 }
 
 /// Sets `key` (dotted; numeric parts index arrays) to `value` in the document. Missing

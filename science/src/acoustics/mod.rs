@@ -227,25 +227,6 @@ impl DetectionModel for AcousticModel {
             }
         }
     }
-
-    fn expected_miss(
-        &self,
-        legs: &SourceLegs,
-        receiver: &Receiver,
-        source: Vec2,
-        others: &[f64],
-        scratch: &mut Vec<f64>,
-    ) -> f64 {
-        match &self.legs {
-            None => self
-                .table
-                .expected_miss(legs, receiver, source, others, scratch),
-            Some(_) => {
-                self.detection_probabilities(legs, receiver, source, scratch);
-                crate::detection::miss_sum(scratch, others)
-            }
-        }
-    }
 }
 
 /// The shelf of SPEC section 4 (100 m of 1500 m/s water over sand, a 3 kHz sonar), shared

@@ -10,9 +10,7 @@
 use super::bathymetric::BathymetricLegs;
 use super::sonar::{in_direct_blast, inverse_snr_weight, Levels, SonarModel};
 use crate::config::{positive, ConfigError};
-use crate::detection::{
-    miss_sum, miss_term, DetectionModel, SourceLeg, SourceLegs, MISS_SUM_START,
-};
+use crate::detection::{DetectionModel, SourceLeg, SourceLegs};
 use crate::geometry::Vec2;
 use crate::sensor::Receiver;
 use crate::target::{position, State};
@@ -309,56 +307,10 @@ impl TabulatedDetection {
         source: Vec2,
         out: &mut Vec<f64>,
     ) {
+        use std::arch::x86_64::*;
         let n = legs.len();
         out.clear();
         out.reserve(n);
-        // SAFETY: `out` has capacity n; the kernel writes all n lanes before the length is
-        // set.
-        unsafe {
-            self.avx2_kernel::<false>(legs, receiver, source, &[], out.as_mut_ptr());
-            out.set_len(n);
-        }
-    }
-
-    /// [`DetectionModel::expected_miss`] in the AVX2 kernel: each lane's P_D goes straight
-    /// into the sum instead of out to memory for a second pass, whose chain of dependent
-    /// additions (one per leg, in order) was a tenth of a planning decision; here it runs
-    /// beside the next lanes' arithmetic. The same bits as [`miss_sum`] of
-    /// [`Self::detection_probabilities_avx2`].
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn expected_miss_avx2(
-        &self,
-        legs: &SourceLegs,
-        receiver: Vec2,
-        source: Vec2,
-        others: &[f64],
-    ) -> f64 {
-        assert_eq!(others.len(), legs.len(), "one joint miss per leg");
-        // SAFETY: `others` has a value per leg (just checked); nothing is written.
-        unsafe { self.avx2_kernel::<true>(legs, receiver, source, others, std::ptr::null_mut()) }
-    }
-
-    /// The kernel behind both: without `MISS`, each leg's P_D is written to `out[j]` and
-    /// 0 returned; with it, nothing is written and the sum of [`miss_term`]s (P_D with
-    /// `others[j]`) returned, added one lane at a time in leg order.
-    ///
-    /// # Safety
-    /// Without `MISS`, `out` must be valid for writes of `legs.len()` values; with it,
-    /// `others` must hold `legs.len()` values.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn avx2_kernel<const MISS: bool>(
-        &self,
-        legs: &SourceLegs,
-        receiver: Vec2,
-        source: Vec2,
-        others: &[f64],
-        out: *mut f64,
-    ) -> f64 {
-        use std::arch::x86_64::*;
-        let n = legs.len();
-        let mut sum = MISS_SUM_START;
         let baseline_sq = (receiver - source).norm_squared();
         let reach = (self.entries.len() - 1) as f64;
         let last = (self.entries.len() - 2) as f64;
@@ -370,12 +322,12 @@ impl TabulatedDetection {
         // SAFETY: AVX2 is enabled on this function; every column load reads lanes j..j + 4
         // of columns of length n >= whole >= j + 4; every row index is clamped into its
         // table (receiver rows: 0..=len - 2 of len - 1; P_D rows: 0..=1023 of 1024), whose
-        // rows are aligned for the aligned loads; `out` (or `others` with MISS) has n
-        // lanes, as the caller promised.
+        // rows are aligned for the aligned loads; `out` has capacity n and its first
+        // `whole` lanes are written before its length is set.
         unsafe {
             let (rx, ry) = (_mm256_set1_pd(receiver.x), _mm256_set1_pd(receiver.y));
             let zero = _mm256_setzero_pd();
-            let one = _mm256_set1_pd(1.0);
+            let out_ptr = out.as_mut_ptr();
             let mut j = 0;
             while j < whole {
                 // Macros, not closures, so that the intrinsics stay in this AVX2 function.
@@ -487,17 +439,16 @@ impl TabulatedDetection {
                 let (ac, be) = (_mm256_set_m128d(c, a), _mm256_set_m128d(e, b));
                 let (pd_lo, pd_rise) = (_mm256_unpacklo_pd(ac, be), _mm256_unpackhi_pd(ac, be));
                 let value = _mm256_add_pd(pd_lo, _mm256_mul_pd(pd_frac, pd_rise));
-                let mut value = _mm256_andnot_pd(blanked, value);
+                let value = _mm256_andnot_pd(blanked, value);
+                _mm256_storeu_pd(out_ptr.add(j), value);
                 let redo = _mm256_movemask_pd(_mm256_andnot_pd(
                     blanked,
                     _mm256_andnot_pd(usable, _mm256_castsi256_pd(_mm256_set1_epi64x(-1))),
                 ));
                 if redo != 0 {
-                    let mut lanes = [0.0f64; 4];
-                    _mm256_storeu_pd(lanes.as_mut_ptr(), value);
-                    for (lane, pd) in lanes.iter_mut().enumerate() {
+                    for lane in 0..4 {
                         if redo & (1 << lane) != 0 {
-                            *pd = self.with_source_leg_of(
+                            *out_ptr.add(j + lane) = self.with_source_leg_of(
                                 legs,
                                 j + lane,
                                 receiver,
@@ -506,53 +457,14 @@ impl TabulatedDetection {
                             );
                         }
                     }
-                    value = _mm256_loadu_pd(lanes.as_ptr());
-                }
-                if MISS {
-                    #[cfg(debug_assertions)]
-                    {
-                        let mut lanes = [0.0f64; 4];
-                        _mm256_storeu_pd(lanes.as_mut_ptr(), value);
-                        for pd in lanes {
-                            debug_assert!(
-                                (0.0..=1.0).contains(&pd),
-                                "a detection model gave P_D = {pd}"
-                            );
-                        }
-                    }
-                    // `miss_term` in each lane: NaN to +0 (the ordered mask), the clamp to
-                    // [0, 1] (a zero's sign may differ from `f64::clamp`'s, which 1 - p
-                    // does not see), 1 - p, times the others' miss; then the four terms
-                    // added in lane order, as `miss_sum` adds them.
-                    let ordered = _mm256_cmp_pd::<_CMP_ORD_Q>(value, value);
-                    let pd = _mm256_min_pd(_mm256_max_pd(_mm256_and_pd(value, ordered), zero), one);
-                    let term = _mm256_mul_pd(_mm256_sub_pd(one, pd), load!(others));
-                    let (low, high) = (
-                        _mm256_castpd256_pd128(term),
-                        _mm256_extractf128_pd::<1>(term),
-                    );
-                    sum += _mm_cvtsd_f64(low);
-                    sum += _mm_cvtsd_f64(_mm_unpackhi_pd(low, low));
-                    sum += _mm_cvtsd_f64(high);
-                    sum += _mm_cvtsd_f64(_mm_unpackhi_pd(high, high));
-                } else {
-                    _mm256_storeu_pd(out.add(j), value);
                 }
                 j += 4;
             }
+            out.set_len(whole);
         }
-        // `j` indexes the legs and `out` too, and `others` is empty without MISS.
-        #[allow(clippy::needless_range_loop)]
         for j in whole..n {
-            let pd = self.with_source_leg_of(legs, j, receiver, baseline_sq, source);
-            if MISS {
-                sum += miss_term(pd, others[j]);
-            } else {
-                // SAFETY: j < n, and `out` has n lanes.
-                unsafe { *out.add(j) = pd };
-            }
+            out.push(self.with_source_leg_of(legs, j, receiver, baseline_sq, source));
         }
-        sum
     }
 
     #[inline(always)]
@@ -795,23 +707,6 @@ impl DetectionModel for TabulatedDetection {
         self.detection_probabilities_at(legs, receiver.position, source, out)
     }
 
-    fn expected_miss(
-        &self,
-        legs: &SourceLegs,
-        receiver: &Receiver,
-        source: Vec2,
-        others: &[f64],
-        scratch: &mut Vec<f64>,
-    ) -> f64 {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { self.expected_miss_avx2(legs, receiver.position, source, others) };
-        }
-        self.detection_probabilities_batched(legs, receiver.position, source, scratch);
-        miss_sum(scratch, others)
-    }
-
     fn blanking_m(&self) -> f64 {
         self.blanking_m
     }
@@ -965,106 +860,38 @@ mod tests {
         }
     }
 
-    /// Legs spread over the fine table, the blast, the coarse table and beyond.
-    fn spread_targets(rng: &mut impl rand::Rng, source: Vec2, n: usize) -> Vec<State> {
-        (0..n)
-            .map(|_| {
-                let r = match rng.random_range(0..4) {
-                    0 => rng.random_range(0.0..3000.0),
-                    1 => rng.random_range(0.0..60.0),
-                    2 => rng.random_range(3000.0..30_000.0),
-                    _ => rng.random_range(30_000.0..40_000.0),
-                };
-                let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                State::new(source.x + r * a.cos(), 0.0, source.y + r * a.sin(), 0.0)
-            })
-            .collect()
-    }
-
-    /// The fused expected miss (the AVX2 kernel's where the CPU has it) against `miss_sum`
-    /// of the P_D batch and against the scalar fold of the planner before the fusion, bit
-    /// for bit, for batch lengths that are and are not multiples of four, with others'
-    /// misses below 1 and legs lacking their source terms.
-    #[test]
-    fn the_fused_expected_miss_is_the_bits_of_the_sum_of_the_batch() {
-        use rand::{Rng, SeedableRng};
-        let table =
-            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 3000.0)
-                .unwrap();
-        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(11);
-        let source = Vec2::new(100.0, -200.0);
-        let mut scratch = Vec::new();
-        let mut batch = Vec::new();
-        for n in [0usize, 1, 2, 3, 4, 7, 64, 999] {
-            let targets = spread_targets(&mut rng, source, n);
-            let mut legs = table.source_legs(&targets, source);
-            for j in (0..n).step_by(5) {
-                legs.tabulated[j] = false;
-            }
-            for k in 0..6 {
-                let others: Vec<f64> = (0..n)
-                    .map(|_| {
-                        if k == 0 {
-                            1.0
-                        } else {
-                            rng.random_range(0.0..=1.0)
-                        }
-                    })
-                    .collect();
-                let receiver = Receiver {
-                    position: Vec2::new(
-                        rng.random_range(-2000.0..2000.0),
-                        rng.random_range(-2000.0..2000.0),
-                    ),
-                    heading_rad: 0.0,
-                    kind: crate::sensor::ArrayKind::TowedLine,
-                };
-                let fused = table.expected_miss(&legs, &receiver, source, &others, &mut scratch);
-                table.detection_probabilities(&legs, &receiver, source, &mut batch);
-                let summed = miss_sum(&batch, &others);
-                let folded = batch
-                    .iter()
-                    .zip(&others)
-                    .map(|(&pd, others)| {
-                        (1.0 - crate::detection::sanitized_probability(pd)) * others
-                    })
-                    .sum::<f64>();
-                assert_eq!(
-                    fused.to_bits(),
-                    summed.to_bits(),
-                    "n {n}: {fused} vs {summed}"
-                );
-                assert_eq!(
-                    fused.to_bits(),
-                    folded.to_bits(),
-                    "n {n}: {fused} vs {folded}"
-                );
-                // Not every target missed outright: the sum depends on the P_D.
-                if n >= 64 {
-                    let total: f64 = others.iter().sum();
-                    assert!(fused < total, "n {n}: {fused} of {total}");
-                }
-            }
-        }
-    }
-
     #[test]
     fn source_legs_a_column_at_a_time_are_the_legs_pushed_one_by_one() {
-        use rand::SeedableRng;
+        use rand::{Rng, SeedableRng};
         let table =
             TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 3000.0)
                 .unwrap();
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
         let source = Vec2::new(-300.0, 450.0);
         for n in [1usize, 5, 257] {
-            let targets = spread_targets(&mut rng, source, n);
+            // Legs on the fine table, in the blast, on the coarse table and beyond both.
+            let targets: Vec<State> = (0..n)
+                .map(|_| {
+                    let r = match rng.random_range(0..4) {
+                        0 => rng.random_range(0.0..3000.0),
+                        1 => rng.random_range(0.0..60.0),
+                        2 => rng.random_range(3000.0..30_000.0),
+                        _ => rng.random_range(30_000.0..40_000.0),
+                    };
+                    let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                    State::new(source.x + r * a.cos(), 0.0, source.y + r * a.sin(), 0.0)
+                })
+                .collect();
             let columns = table.source_legs(&targets, source);
             let mut pushed = SourceLegs::with_capacity(n);
             for target in &targets {
                 pushed.push(table.source_leg(target, source));
             }
             assert_eq!(columns, pushed, "n {n}");
-            // Legs on both tables and beyond them, so that `tabulated` is tested both ways.
+            for (a, b) in columns.range_m.iter().zip(&pushed.range_m) {
+                assert_eq!(a.to_bits(), b.to_bits());
+            }
+            // Legs with and without the table's terms, so that both ways are compared.
             assert!(
                 n < 257
                     || (columns.tabulated.contains(&true) && columns.tabulated.contains(&false))
