@@ -149,6 +149,50 @@ impl SourceLegs {
         }
     }
 
+    /// The legs of `targets` to `source`, as [`SourceLeg::new`] makes each, with the model's
+    /// `terms` of each leg's range ([`SourceLeg::terms`]): the same columns as pushing the
+    /// legs one by one, built a column at a time (a loop per column, no per-leg growth
+    /// checks), which is what the filter and the planner take every scan.
+    pub fn from_targets(
+        targets: &[State],
+        source: Vec2,
+        terms: impl Fn(f64) -> Option<(f64, f64)>,
+    ) -> Self {
+        let x: Vec<f64> = targets.iter().map(|t| position(t).x).collect();
+        let y: Vec<f64> = targets.iter().map(|t| position(t).y).collect();
+        // As `SourceLeg::new`: source - position, and nalgebra's norm of it.
+        let to_source_x: Vec<f64> = x.iter().map(|&x| source.x - x).collect();
+        let to_source_y: Vec<f64> = y.iter().map(|&y| source.y - y).collect();
+        let range_m: Vec<f64> = to_source_x
+            .iter()
+            .zip(&to_source_y)
+            .map(|(&u, &v)| Vec2::new(u, v).norm())
+            .collect();
+        let n = targets.len();
+        let mut intensity = vec![0.0; n];
+        let mut kernel = vec![0.0; n];
+        let mut tabulated = vec![false; n];
+        for (j, &range_m) in range_m.iter().enumerate() {
+            if let Some((i, k)) = terms(range_m) {
+                intensity[j] = i;
+                kernel[j] = k;
+                tabulated[j] = true;
+            }
+        }
+        Self {
+            targets: targets.to_vec(),
+            x,
+            y,
+            to_source_x,
+            to_source_y,
+            range_m,
+            intensity,
+            kernel,
+            tabulated,
+            source,
+        }
+    }
+
     pub fn push(&mut self, leg: SourceLeg) {
         let p = position(&leg.target);
         self.targets.push(leg.target);

@@ -184,6 +184,13 @@ impl DetectionModel for AcousticModel {
         }
     }
 
+    fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
+        match &self.legs {
+            None => self.table.source_legs(targets, source),
+            Some(_) => SourceLegs::from_targets(targets, source, |_| None),
+        }
+    }
+
     #[inline]
     fn detection_probability_with_leg(
         &self,

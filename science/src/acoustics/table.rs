@@ -675,6 +675,10 @@ impl DetectionModel for TabulatedDetection {
         }
     }
 
+    fn source_legs(&self, targets: &[State], source: Vec2) -> SourceLegs {
+        SourceLegs::from_targets(targets, source, |range_m| self.source_terms(range_m))
+    }
+
     #[inline]
     fn detection_probability_with_leg(
         &self,
@@ -852,6 +856,45 @@ mod tests {
             assert!(
                 n < 64 || (zeros > 0 && zeros < 8 * n),
                 "{zeros} zeros of {n}"
+            );
+        }
+    }
+
+    #[test]
+    fn source_legs_a_column_at_a_time_are_the_legs_pushed_one_by_one() {
+        use rand::{Rng, SeedableRng};
+        let table =
+            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 3000.0)
+                .unwrap();
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+        let source = Vec2::new(-300.0, 450.0);
+        for n in [1usize, 5, 257] {
+            // Legs on the fine table, in the blast, on the coarse table and beyond both.
+            let targets: Vec<State> = (0..n)
+                .map(|_| {
+                    let r = match rng.random_range(0..4) {
+                        0 => rng.random_range(0.0..3000.0),
+                        1 => rng.random_range(0.0..60.0),
+                        2 => rng.random_range(3000.0..30_000.0),
+                        _ => rng.random_range(30_000.0..40_000.0),
+                    };
+                    let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                    State::new(source.x + r * a.cos(), 0.0, source.y + r * a.sin(), 0.0)
+                })
+                .collect();
+            let columns = table.source_legs(&targets, source);
+            let mut pushed = SourceLegs::with_capacity(n);
+            for target in &targets {
+                pushed.push(table.source_leg(target, source));
+            }
+            assert_eq!(columns, pushed, "n {n}");
+            for (a, b) in columns.range_m.iter().zip(&pushed.range_m) {
+                assert_eq!(a.to_bits(), b.to_bits());
+            }
+            // Legs with and without the table's terms, so that both ways are compared.
+            assert!(
+                n < 257
+                    || (columns.tabulated.contains(&true) && columns.tabulated.contains(&false))
             );
         }
     }
