@@ -990,3 +990,190 @@ fn the_chunked_likelihood_gives_the_bits_of_the_scalar_reference() {
     }
     assert!(compared > 10_000, "only {compared} informative particles");
 }
+
+/// P_D that depends on the particle through the non-constant (source legs) path: 0, 1,
+/// a subnormal and ordinary values, and in release builds (where debug builds would stop
+/// on them instead) NaN and values outside [0, 1], which the likelihood sanitizes.
+struct PatchyDetection;
+
+impl DetectionModel for PatchyDetection {
+    fn detection_probability(&self, target: &State, _: &Receiver, _: Vec2) -> f64 {
+        let patches: &[f64] = if cfg!(debug_assertions) {
+            &[0.0, 1.0, 0.7, 5e-324, 1.0 - 1e-6]
+        } else {
+            &[0.0, 1.0, 0.7, 5e-324, 1.0 - 1e-6, f64::NAN, 1.5, -0.25]
+        };
+        patches[((target[0].to_bits() >> 7) % patches.len() as u64) as usize]
+    }
+}
+
+/// The chunked likelihood against the scalar reference, bit for bit (products and log
+/// scales), on chunks of every awkward length (1, 15, 16, 17, ... so the last block is
+/// partly padding) cut at shifting offsets from a cloud around the target, with particles
+/// at the range gate's edge of a monostatic sensor, NaN and infinite positions; towed and
+/// range-bearing arrays, monostatic and bistatic, a receiver with no contact; P_D constant
+/// (0, 1, 1 - 1e-6, 0.9), range-dependent and patchy (0, NaN, out of range); and with a
+/// clutter so thin that the ratios are huge (products past 1e200, many log-scale folds) or,
+/// with P_D near 1 and no contact near, tiny (products below 1e-200, and exactly 0).
+#[test]
+fn the_chunked_likelihood_gives_the_reference_bits_on_ragged_chunks_and_extreme_products() {
+    let truth = Vec2::new(5000.0, 5000.0);
+    let source = Vec2::new(4000.0, 6000.0);
+    let mut rng = stream(21, 0, Purpose::FilterInit);
+    let mut xs: Vec<State> = (0..400)
+        .map(|i| {
+            let spread = [3.0, 30.0, 300.0, 3000.0][i % 4];
+            let p = truth
+                + Vec2::new(
+                    spread * (rng.random::<f64>() - 0.5),
+                    spread * (rng.random::<f64>() - 0.5),
+                );
+            State::new(p.x, 1.0, p.y, -1.0)
+        })
+        .collect();
+    // A monostatic range-bearing sensor at `edge` with heading 0: a particle r m east of
+    // it has b = 2 r exactly, so contacts at 2 r +- the gate (90 m) sit on its edge.
+    let edge = Vec2::new(2000.0, 3000.0);
+    for (i, r) in [500.0, 1000.0, 1500.0].into_iter().enumerate() {
+        xs.insert(7 + 16 * i, State::new(edge.x + r, 0.0, edge.y, 0.0));
+    }
+    // NaN positions give a NaN P_D from the range model, which debug builds stop on.
+    let nan = if cfg!(debug_assertions) {
+        0.0
+    } else {
+        f64::NAN
+    };
+    for (i, (x, y)) in [
+        (nan, 5000.0),
+        (5000.0, nan),
+        (nan, nan),
+        (f64::INFINITY, 5000.0),
+        (5000.0, f64::NEG_INFINITY),
+        (f64::INFINITY, f64::INFINITY),
+        (1e300, -1e300),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        xs.insert(15 + 23 * i, State::new(x, 0.0, y, 0.0));
+    }
+    let edge_receiver = Receiver {
+        position: edge,
+        heading_rad: 0.0,
+        kind: ArrayKind::RangeBearing,
+    };
+    let edge_contacts = [1000.0, 2000.0, 3000.0]
+        .into_iter()
+        .flat_map(|b| {
+            [b - 90.0, b + 90.0, (b + 90.0f64).next_up(), b + 89.0].map(|range_m| Contact {
+                range_m,
+                bearing_rad: 0.0,
+            })
+        })
+        .collect::<Vec<_>>();
+    let mut data = vec![ReceiverScan {
+        receiver: edge_receiver,
+        source: edge,
+        contacts: edge_contacts,
+    }];
+    // Many receivers that all hear the target, of both kinds, monostatic and bistatic.
+    for k in 0..24 {
+        let angle = k as f64 * 0.7;
+        let kind = if k % 2 == 0 {
+            ArrayKind::TowedLine
+        } else {
+            ArrayKind::RangeBearing
+        };
+        let receiver = Receiver {
+            position: truth + 2500.0 * Vec2::new(angle.cos(), angle.sin()),
+            heading_rad: angle * 1.3,
+            kind,
+        };
+        let ping = if k % 3 == 0 {
+            receiver.position
+        } else {
+            source
+        };
+        let mut contacts = vec![receiver.observe(truth, ping)];
+        contacts.push(Contact {
+            range_m: contacts[0].range_m + 40.0,
+            bearing_rad: contacts[0].bearing_rad - 0.05,
+        });
+        data.push(ReceiverScan {
+            receiver,
+            source: ping,
+            contacts,
+        });
+    }
+    data.insert(
+        5,
+        ReceiverScan {
+            receiver: Track::fixed(3000.0, 3000.0, 1.0).at(1, 60.0),
+            source,
+            contacts: Vec::new(),
+        },
+    );
+    let constants = [0.0, 1.0, 1.0 - 1e-6, 0.9].map(|p| ConstantDetection { probability: p });
+    let ranged = RangeDetection {
+        max_probability: 0.95,
+        half_range_m: 4000.0,
+        slope: 3.0,
+    };
+    let mut detections: Vec<&dyn DetectionModel> = vec![&ranged, &PatchyDetection];
+    detections.extend(constants.iter().map(|d| d as &dyn DetectionModel));
+    let (mut compared, mut folded_up, mut folded_down) = (0, 0, 0);
+    for clutter in [10.0, 1e-9] {
+        let sensor = sensor(clutter);
+        // Every receiver, and the no-contact receivers only (tiny products with P_D ~ 1).
+        let quiet: Vec<ReceiverScan> = data
+            .iter()
+            .map(|d| ReceiverScan {
+                contacts: Vec::new(),
+                ..d.clone()
+            })
+            .collect();
+        for data in [&data, &quiet] {
+            let terms = contact_terms(data, &sensor, 6.0, 0.0);
+            for &detection in &detections {
+                for len in [1, 2, 15, 16, 17, 31, 32, 33, 47, 63, 64, 65, 100] {
+                    for start in [0, 1, 5, 14, 16, 29, 40, 77] {
+                        let chunk = &xs[start..start + len];
+                        let nan = ScaledRatio {
+                            product: f64::NAN,
+                            log_scale: f64::NAN,
+                        };
+                        let mut chunked = vec![nan; len];
+                        chunk_likelihood_ratios(chunk, data, &terms, detection, &mut chunked);
+                        let mut baseline = vec![nan; len];
+                        chunk_likelihood_ratios_columns(
+                            chunk,
+                            data,
+                            &terms,
+                            detection,
+                            &mut baseline,
+                        );
+                        for ((x, r), b) in chunk.iter().zip(&chunked).zip(&baseline) {
+                            let reference = likelihood_ratio(x, data, &terms, detection);
+                            for got in [r, b] {
+                                assert_eq!(
+                                    (got.product.to_bits(), got.log_scale.to_bits()),
+                                    (reference.product.to_bits(), reference.log_scale.to_bits()),
+                                    "clutter {clutter}, len {len}, start {start}, {x:?}: \
+                                     {got:?} against {reference:?}"
+                                );
+                            }
+                            compared += 1;
+                            folded_up += usize::from(reference.log_scale > 0.0);
+                            folded_down += usize::from(reference.log_scale < 0.0);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert!(compared > 50_000, "{compared}");
+    assert!(
+        folded_up > 1_000 && folded_down > 1_000,
+        "{folded_up} {folded_down}"
+    );
+}
