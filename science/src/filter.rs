@@ -347,6 +347,8 @@ impl BernoulliFilter {
         filter.particles = state.particles;
         filter.weights = state.weights;
         filter.previous = state.previous;
+        // The update's chunk sums were of this filter's weights, not the state's.
+        filter.chunk_weights = None;
         Ok(filter)
     }
 

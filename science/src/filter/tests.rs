@@ -1177,3 +1177,36 @@ fn the_chunked_likelihood_gives_the_reference_bits_on_ragged_chunks_and_extreme_
         "{folded_up} {folded_down}"
     );
 }
+
+/// A filter that has just updated (its chunk sums kept for the resampler) and is then
+/// given another state by `restored` must resample that state's weights, as a filter that
+/// never updated does.
+#[test]
+fn a_restored_filter_resamples_its_new_weights_not_the_last_updates_sums() {
+    let scenario = crossing_pair(Some(walking_target()), 0.9, 10.0);
+    let mut filter =
+        BernoulliFilter::new(target_model(), scenario.sensor, config(), area(), 9).unwrap();
+    let fresh = filter.clone();
+    let predicted = filter.predict(1);
+    filter.update(1, predicted, &scenario.data(9, 1), &scenario.detection);
+    // Another state with as many chunks: this one with its weights moved to the front.
+    let mut other = filter.state();
+    let n = other.weights.len();
+    for (i, w) in other.weights.iter_mut().enumerate() {
+        *w = if i < n / 4 { 4.0 / n as f64 } else { 0.0 };
+    }
+    let mut from_updated = filter.restored(other.clone()).unwrap();
+    let mut from_fresh = fresh.restored(other).unwrap();
+    from_updated.resample(1);
+    from_fresh.resample(1);
+    let differing = (from_updated.particles().iter())
+        .zip(from_fresh.particles())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert_eq!(
+        differing,
+        0,
+        "of {} resampled particles",
+        config().particles
+    );
+}
