@@ -1194,6 +1194,8 @@ fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
         for p in pd.iter_mut() {
             *p = sanitized_probability(*p);
         }
+        // A model that gave too few or too many would otherwise be padded or cut unseen.
+        debug_assert_eq!(pd.len(), n, "one P_D per particle");
         pd.resize(padded, 0.0);
         let blocks = px
             .chunks_exact(B)
