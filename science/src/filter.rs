@@ -604,7 +604,9 @@ impl BernoulliFilter {
             self.config.gate_sigmas,
             detection.blanking_m(),
         );
-        self.ratio.clear();
+        // Every chunk's pass writes all of its ratios, so the buffer keeps last scan's values
+        // and only a longer cloud's new tail is written here: a pass over all the ratios on
+        // one thread fewer (with threads, a tenth of a scan at 100,000 particles).
         self.ratio.resize(
             self.particles.len(),
             ScaledRatio {
@@ -766,8 +768,14 @@ impl BernoulliFilter {
             draws.place(prefixes[c], starts[c], xs, ws, out);
         });
         self.resampled_buffer = std::mem::replace(&mut self.particles, chosen);
-        self.weights.clear();
+        // Equal weights, set chunk by chunk on the threads (the buffer holds N + B, so the
+        // resize is usually a truncation).
         self.weights.resize(n, step);
+        map_chunks(
+            threads,
+            self.weights.chunks_mut(CHUNK).collect(),
+            |_, ws| ws.fill(step),
+        );
         self.resampled = true;
     }
 }
