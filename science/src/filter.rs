@@ -560,11 +560,18 @@ impl BernoulliFilter {
         let mut normals = vec![0.0; 8 * births];
         LaneNormals::seed_from_u64(rng.next_u64()).fill(&mut normals);
         let velocity_std = self.config.birth_velocity_std_mps;
+        // The contact of birth i is sources[i mod |sources|], taken by a wrapping index
+        // rather than a division per birth.
+        let mut next_source = 0;
         (0..births)
             .zip(normals.chunks_exact(8))
             .filter_map(|(i, n)| {
                 let from_contact = (i < births - uniform).then(|| {
-                    let (data, contact) = sources[i % sources.len()];
+                    let (data, contact) = sources[next_source];
+                    next_source += 1;
+                    if next_source == sources.len() {
+                        next_source = 0;
+                    }
                     let sampled = Contact {
                         range_m: contact.range_m + noise.sigma_range_m * n[0],
                         bearing_rad: contact.bearing_rad + noise.sigma_bearing_rad() * n[1],
