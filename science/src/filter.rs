@@ -856,12 +856,45 @@ impl SystematicDraws {
     /// sequential merge ([`Self::place_by_merge`], the test's reference).
     fn place(&self, prefix: f64, first: usize, xs: &[State], ws: &[f64], out: &mut [State]) {
         let m = out.len();
-        let last = xs.len() - 1;
+        debug_assert_eq!(xs.len(), ws.len());
         // One slot more, for the marks of particles after the chunk's last draw.
         let mut marks = vec![0u32; m + 1];
-        let mut cumulative = prefix;
-        let mut before = 0;
-        for (i, &w) in ws.iter().enumerate() {
+        self.mark(prefix, first, ws, &mut marks);
+        let mut source = 0;
+        for (slot, &mark) in out.iter_mut().zip(&marks) {
+            source = source.max(mark as usize);
+            *slot = xs[source];
+        }
+    }
+
+    /// The marks of [`Self::place`]: slot E_(i-1) of `marks` (m + 1 slots for m draws) is
+    /// set to i for each particle i in order, E_i being the count of the draws first..
+    /// first + m at or below the particle's cumulative weight (the last particle's is m).
+    fn mark(&self, prefix: f64, first: usize, ws: &[f64], marks: &mut [u32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { self.mark_avx2(prefix, first, ws, marks) };
+            return;
+        }
+        self.mark_from(0, prefix, 0, first, ws, marks);
+    }
+
+    /// [`Self::mark`] from particle `from` on, the weight before it being `cumulative` and
+    /// the count of the particle before it `before`, one particle at a time.
+    #[inline(always)]
+    fn mark_from(
+        &self,
+        from: usize,
+        mut cumulative: f64,
+        mut before: usize,
+        first: usize,
+        ws: &[f64],
+        marks: &mut [u32],
+    ) {
+        let m = marks.len() - 1;
+        let last = ws.len() - 1;
+        for (i, &w) in ws.iter().enumerate().skip(from) {
             marks[before] = i as u32;
             cumulative += w;
             before = if i == last {
@@ -870,11 +903,85 @@ impl SystematicDraws {
                 self.at_or_below(cumulative, first, m)
             };
         }
-        let mut source = 0;
-        for (slot, &mark) in out.iter_mut().zip(&marks) {
-            source = source.max(mark as usize);
-            *slot = xs[source];
+    }
+
+    /// [`Self::mark`] with the counts of four particles at a time in AVX registers: the
+    /// running sum is still taken particle by particle (the same additions in the same
+    /// order), and then the guess, its clamp, and the checks of the draws on either side of
+    /// it run on four lanes, each operation the one [`Self::at_or_below`] does, lane by lane
+    /// (IEEE arithmetic, no fused multiply-add, a truncation where it converts to an integer
+    /// and back), so a guess that passes both checks is its count. Four lanes of which any
+    /// guess fails a check, or any sum is a NaN, are counted by [`Self::at_or_below`]
+    /// itself.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn mark_avx2(&self, prefix: f64, first: usize, ws: &[f64], marks: &mut [u32]) {
+        use std::arch::x86_64::*;
+
+        const L: usize = 4;
+        let m = marks.len() - 1;
+        let last = ws.len() - 1;
+        if first + m > i32::MAX as usize {
+            // Past the lanes' 32-bit conversion of the counts (never in practice).
+            self.mark_from(0, prefix, 0, first, ws, marks);
+            return;
         }
+        let n = _mm256_set1_pd(self.n as f64);
+        let offset = _mm256_set1_pd(self.offset);
+        let step = _mm256_set1_pd(self.step);
+        let one = _mm256_set1_pd(1.0);
+        let (low, high) = (
+            _mm256_set1_pd(first as f64),
+            _mm256_set1_pd((first + m) as f64),
+        );
+        let threshold = |k: __m256d| _mm256_mul_pd(_mm256_add_pd(k, offset), step);
+        let mut cumulative = prefix;
+        let mut before = 0;
+        let mut i = 0;
+        // Whole blocks of particles before the last, whose count is m whatever its sum.
+        while i + L <= last {
+            let w: &[f64; L] = ws[i..i + L].try_into().expect("a whole block");
+            let s0 = cumulative + w[0];
+            let s1 = s0 + w[1];
+            let s2 = s1 + w[2];
+            let s3 = s2 + w[3];
+            cumulative = s3;
+            let sums = [s0, s1, s2, s3];
+            // From registers: four stores read back as one vector would wait on the stores.
+            let c = _mm256_set_pd(s3, s2, s1, s0);
+            let guess = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(c, n), offset), one);
+            let clamped = _mm256_min_pd(_mm256_max_pd(guess, low), high);
+            let count = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(clamped);
+            // The guess is the count unless rounding put a draw on its wrong side, which
+            // the draws on either side of it tell (rare: those four are counted again).
+            let up = _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_LT_OQ>(count, high),
+                _mm256_cmp_pd::<_CMP_LE_OQ>(threshold(count), c),
+            );
+            let down = _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GT_OQ>(count, low),
+                _mm256_cmp_pd::<_CMP_GT_OQ>(threshold(_mm256_sub_pd(count, one)), c),
+            );
+            let nan = _mm256_cmp_pd::<_CMP_UNORD_Q>(c, c);
+            let unsure = _mm256_or_pd(_mm256_or_pd(up, down), nan);
+            if _mm256_movemask_pd(unsure) == 0 {
+                // Exact integers in [first, first + m], below 2^31: truncation is exact.
+                let mut counts = [0i32; L];
+                // SAFETY: `counts` has L elements of 32 bits.
+                unsafe { _mm_storeu_si128(counts.as_mut_ptr().cast(), _mm256_cvttpd_epi32(count)) };
+                for (l, &count) in counts.iter().enumerate() {
+                    marks[before] = (i + l) as u32;
+                    before = count as usize - first;
+                }
+            } else {
+                for (l, &sum) in sums.iter().enumerate() {
+                    marks[before] = (i + l) as u32;
+                    before = self.at_or_below(sum, first, m);
+                }
+            }
+            i += L;
+        }
+        self.mark_from(i, cumulative, before, first, ws, marks);
     }
 
     /// The sequential merge that [`Self::place`] replaces, kept as its reference.

@@ -744,8 +744,8 @@ fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
         .collect();
     let mut cases = 0;
     for trial in 0..400 {
-        let len = [1, 2, 3, 17, 512, CHUNK][trial % 6];
-        let n = [1, 7, 1_000, 3_000, 10_000][(trial / 6) % 5];
+        let len = [1, 2, 3, 4, 5, 17, 512, CHUNK][trial % 8];
+        let n = [1, 7, 1_000, 3_000, 10_000][(trial / 8) % 5];
         let ws: Vec<f64> = (0..len)
             .map(|i| match trial % 4 {
                 0 => rng.random::<f64>(),
@@ -788,6 +788,12 @@ fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
             draws.place(prefix, from, &xs[..len], &ws, &mut fast);
             draws.place_by_merge(prefix, from, &xs[..len], &ws, &mut merged);
             assert_eq!(fast, merged, "trial {trial}, draws {from}..{to}");
+            // The marks of the build chosen at run time (AVX2 here) against the baseline's.
+            let mut chosen = vec![0u32; to - from + 1];
+            let mut baseline = chosen.clone();
+            draws.mark(prefix, from, &ws, &mut chosen);
+            draws.mark_from(0, prefix, 0, from, &ws, &mut baseline);
+            assert_eq!(chosen, baseline, "trial {trial}, draws {from}..{to}");
             cases += 1;
         }
         // The counts by the guess against the search, at and around the draws.
