@@ -628,14 +628,7 @@ impl BernoulliFilter {
             .zip(self.particles.chunks(CHUNK).zip(self.weights.chunks(CHUNK)))
             .collect();
         let likelihoods = map_chunks(threads, jobs, |_, (ratios, (xs, ws))| {
-            chunk_likelihood_ratios(xs, data, &terms, detection, ratios);
-            let mut sums = ChunkLikelihood::default();
-            for (r, &w) in ratios.iter().zip(ws) {
-                sums.prior += w;
-                sums.posterior += w * r.product;
-                sums.needs_logs |= r.log_scale != 0.0;
-            }
-            sums
+            chunk_likelihood_ratios(xs, ws, data, &terms, detection, ratios)
         });
         // Sums over particles are taken per chunk and added in chunk order: the same bits
         // for any number of threads.
@@ -1248,55 +1241,68 @@ impl ScaledRatio {
 /// rounds as in scalar code (no multiply-add is fused; Rust never contracts).
 fn chunk_likelihood_ratios<D: DetectionModel + ?Sized>(
     xs: &[State],
+    ws: &[f64],
     data: &[ReceiverScan],
     terms: &[ContactLikelihood],
     detection: &D,
     ratios: &mut [ScaledRatio],
-) {
+) -> ChunkLikelihood {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
-        unsafe { chunk_likelihood_ratios_avx2(xs, data, terms, detection, ratios) };
-        return;
+        return unsafe { chunk_likelihood_ratios_avx2(xs, ws, data, terms, detection, ratios) };
     }
-    chunk_likelihood_ratios_columns(xs, data, terms, detection, ratios);
+    chunk_likelihood_ratios_columns(xs, ws, data, terms, detection, ratios)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn chunk_likelihood_ratios_avx2<D: DetectionModel + ?Sized>(
     xs: &[State],
+    ws: &[f64],
     data: &[ReceiverScan],
     terms: &[ContactLikelihood],
     detection: &D,
     ratios: &mut [ScaledRatio],
-) {
-    chunk_likelihood_ratios_columns(xs, data, terms, detection, ratios);
+) -> ChunkLikelihood {
+    chunk_likelihood_ratios_columns(xs, ws, data, terms, detection, ratios)
 }
 
 #[inline(always)]
 fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
     xs: &[State],
+    ws: &[f64],
     data: &[ReceiverScan],
     terms: &[ContactLikelihood],
     detection: &D,
     ratios: &mut [ScaledRatio],
-) {
+) -> ChunkLikelihood {
     const B: usize = LIKELIHOOD_BLOCK;
     let n = xs.len();
     debug_assert_eq!(ratios.len(), n);
+    debug_assert_eq!(ws.len(), n);
     // The columns are padded to whole blocks, so that every block is a fixed-length array
-    // (the padding's lanes are computed and dropped).
+    // (the padding's lanes are computed and dropped). They are the thread's own buffers,
+    // kept from one chunk to the next.
     let padded = n.div_ceil(B) * B;
-    let column = |coordinate: usize| {
-        let mut c: Vec<f64> = xs.iter().map(|x| x[coordinate]).collect();
+    let mut columns = LIKELIHOOD_COLUMNS.take();
+    let LikelihoodColumns {
+        px,
+        py,
+        product,
+        log_scale,
+        pd,
+    } = &mut columns;
+    for c in [&mut *px, &mut *py, &mut *log_scale] {
+        c.clear();
         c.resize(padded, 0.0);
-        c
-    };
-    let (px, py) = (column(0), column(2));
-    let mut product = vec![1.0f64; padded];
-    let mut log_scale = vec![0.0f64; padded];
-    let mut pd = Vec::with_capacity(padded);
+    }
+    for ((x, y), state) in px.iter_mut().zip(py.iter_mut()).zip(xs) {
+        *x = state[0];
+        *y = state[2];
+    }
+    product.clear();
+    product.resize(padded, 1.0);
     let mut legs: Option<SourceLegs> = None;
     let constant = detection.constant_probability();
     for (d, term) in data.iter().zip(terms) {
@@ -1310,7 +1316,7 @@ fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
                     legs = Some(detection.source_legs(xs, d.source));
                 }
                 let legs = legs.as_ref().expect("just set");
-                detection.detection_probabilities(legs, &d.receiver, d.source, &mut pd);
+                detection.detection_probabilities(legs, &d.receiver, d.source, pd);
             }
         }
         for p in pd.iter_mut() {
@@ -1351,12 +1357,35 @@ fn chunk_likelihood_ratios_columns<D: DetectionModel + ?Sized>(
             }
         }
     }
-    for ((r, &p), &s) in ratios.iter_mut().zip(&product).zip(&log_scale) {
+    // The chunk's sums of the update, in particle order, as the ratios are written.
+    let mut sums = ChunkLikelihood::default();
+    for (((r, &p), &s), &w) in ratios.iter_mut().zip(&*product).zip(&*log_scale).zip(ws) {
         *r = ScaledRatio {
             product: p,
             log_scale: s,
         };
+        sums.prior += w;
+        sums.posterior += w * p;
+        sums.needs_logs |= s != 0.0;
     }
+    LIKELIHOOD_COLUMNS.set(columns);
+    sums
+}
+
+/// The columns of [`chunk_likelihood_ratios`], each padded to whole blocks.
+#[derive(Debug, Default)]
+struct LikelihoodColumns {
+    px: Vec<f64>,
+    py: Vec<f64>,
+    product: Vec<f64>,
+    log_scale: Vec<f64>,
+    pd: Vec<f64>,
+}
+
+thread_local! {
+    /// Each thread's [`LikelihoodColumns`], taken for a chunk and put back after it: five
+    /// allocations a chunk fewer.
+    static LIKELIHOOD_COLUMNS: std::cell::Cell<LikelihoodColumns> = Default::default();
 }
 
 /// l(x) = prod_s [1 - P_D,s(x) + P_D,s(x) sum_j f_t(z_sj | x) / (lambda c)] for one particle:

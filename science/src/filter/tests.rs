@@ -979,10 +979,18 @@ fn the_chunked_likelihood_gives_the_bits_of_the_scalar_reference() {
                     };
                     chunk.len()
                 ];
-                chunk_likelihood_ratios(chunk, &data, &terms, detection, &mut chunked);
+                let ws = vec![1.0; chunk.len()];
+                chunk_likelihood_ratios(chunk, &ws, &data, &terms, detection, &mut chunked);
                 // The baseline build of the same passes, whatever the CPU.
                 let mut baseline = chunked.clone();
-                chunk_likelihood_ratios_columns(chunk, &data, &terms, detection, &mut baseline);
+                chunk_likelihood_ratios_columns(
+                    chunk,
+                    &ws,
+                    &data,
+                    &terms,
+                    detection,
+                    &mut baseline,
+                );
                 assert_eq!(baseline, chunked);
                 for (x, r) in chunk.iter().zip(&chunked) {
                     let reference = likelihood_ratio(x, &data, &terms, detection);
@@ -1149,15 +1157,38 @@ fn the_chunked_likelihood_gives_the_reference_bits_on_ragged_chunks_and_extreme_
                             log_scale: f64::NAN,
                         };
                         let mut chunked = vec![nan; len];
-                        chunk_likelihood_ratios(chunk, data, &terms, detection, &mut chunked);
-                        let mut baseline = vec![nan; len];
-                        chunk_likelihood_ratios_columns(
+                        let ws: Vec<f64> = (0..len).map(|i| 1.0 / (i + start + 1) as f64).collect();
+                        let sums = chunk_likelihood_ratios(
                             chunk,
+                            &ws,
+                            data,
+                            &terms,
+                            detection,
+                            &mut chunked,
+                        );
+                        let mut baseline = vec![nan; len];
+                        let baseline_sums = chunk_likelihood_ratios_columns(
+                            chunk,
+                            &ws,
                             data,
                             &terms,
                             detection,
                             &mut baseline,
                         );
+                        // The update's sums, as a pass over the ratios in order takes them.
+                        let (mut prior, mut posterior) = (0.0f64, 0.0f64);
+                        for (w, r) in ws.iter().zip(&chunked) {
+                            prior += w;
+                            posterior += w * r.product;
+                        }
+                        let needs_logs = chunked.iter().any(|r| r.log_scale != 0.0);
+                        for got in [&sums, &baseline_sums] {
+                            assert_eq!(
+                                (got.prior.to_bits(), got.posterior.to_bits(), got.needs_logs),
+                                (prior.to_bits(), posterior.to_bits(), needs_logs),
+                                "len {len}, start {start}"
+                            );
+                        }
                         for ((x, r), b) in chunk.iter().zip(&chunked).zip(&baseline) {
                             let reference = likelihood_ratio(x, data, &terms, detection);
                             for got in [r, b] {
