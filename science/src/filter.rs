@@ -562,38 +562,39 @@ impl BernoulliFilter {
         let velocity_std = self.config.birth_velocity_std_mps;
         // The contact of birth i is sources[i mod |sources|], taken by a wrapping index
         // rather than a division per birth.
+        let mut born = Vec::with_capacity(births);
         let mut next_source = 0;
-        (0..births)
-            .zip(normals.chunks_exact(8))
-            .filter_map(|(i, n)| {
-                let from_contact = (i < births - uniform).then(|| {
-                    let (data, contact) = sources[next_source];
-                    next_source += 1;
-                    if next_source == sources.len() {
-                        next_source = 0;
-                    }
-                    let sampled = Contact {
-                        range_m: contact.range_m + noise.sigma_range_m * n[0],
-                        bearing_rad: contact.bearing_rad + noise.sigma_bearing_rad() * n[1],
-                    };
-                    let side = match data.receiver.kind {
-                        ArrayKind::TowedLine if rng.random::<bool>() => Side::Starboard,
-                        _ => Side::Port,
-                    };
-                    data.receiver.invert(&sampled, side, data.source)
-                });
-                let place = match from_contact {
-                    // No ellipse for this draw (a range inside the direct path): no birth.
-                    Some(None) => None,
-                    Some(Some(p)) => Some(p),
-                    None => Some(self.area.sample_uniform(&mut rng)),
+        for (i, n) in normals.chunks_exact(8).enumerate() {
+            let place = if i < births - uniform {
+                let (data, contact) = sources[next_source];
+                next_source += 1;
+                if next_source == sources.len() {
+                    next_source = 0;
+                }
+                let sampled = Contact {
+                    range_m: contact.range_m + noise.sigma_range_m * n[0],
+                    bearing_rad: contact.bearing_rad + noise.sigma_bearing_rad() * n[1],
                 };
-                let place = place.filter(|p| self.area.contains(*p))?;
-                let born = state(place, Vec2::new(velocity_std * n[2], velocity_std * n[3]));
-                let moved = self.motion.apply(&born, &[n[4], n[5], n[6], n[7]]);
-                self.area.contains(position(&moved)).then_some(moved)
-            })
-            .collect()
+                let side = match data.receiver.kind {
+                    ArrayKind::TowedLine if rng.random::<bool>() => Side::Starboard,
+                    _ => Side::Port,
+                };
+                // None when there is no ellipse for this draw (a range inside the direct
+                // path): no birth.
+                data.receiver.invert(&sampled, side, data.source)
+            } else {
+                Some(self.area.sample_uniform(&mut rng))
+            };
+            let Some(place) = place.filter(|p| self.area.contains(*p)) else {
+                continue;
+            };
+            let x = state(place, Vec2::new(velocity_std * n[2], velocity_std * n[3]));
+            let moved = self.motion.apply(&x, &[n[4], n[5], n[6], n[7]]);
+            if self.area.contains(position(&moved)) {
+                born.push(moved);
+            }
+        }
+        born
     }
 
     /// Step 2: l(x) = prod_s [1 - P_D,s(x) + P_D,s(x) sum_j f_t(z_sj | x) / (lambda c)],
