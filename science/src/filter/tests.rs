@@ -813,6 +813,187 @@ fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
     assert_eq!(cases, 1_600);
 }
 
+/// The marks of the build chosen at run time against the scalar path's, or the same panic.
+fn marks_as_the_scalar_path(
+    draws: &SystematicDraws,
+    prefix: f64,
+    first: usize,
+    m: usize,
+    ws: &[f64],
+) -> bool {
+    use std::panic::{catch_unwind, AssertUnwindSafe};
+    let chosen = catch_unwind(AssertUnwindSafe(|| {
+        let mut marks = vec![0u32; m + 1];
+        draws.mark(prefix, first, ws, &mut marks);
+        marks
+    }));
+    let baseline = catch_unwind(AssertUnwindSafe(|| {
+        let mut marks = vec![0u32; m + 1];
+        draws.mark_from(0, prefix, 0, first, ws, &mut marks);
+        marks
+    }));
+    match (&chosen, &baseline) {
+        (Ok(a), Ok(b)) => assert_eq!(
+            a, b,
+            "n {} offset {:e} prefix {prefix:e} draws {first}+{m} ws {ws:?}",
+            draws.n, draws.offset
+        ),
+        (Err(_), Err(_)) => {}
+        _ => panic!(
+            "one path panicked: chosen ok {} baseline ok {}; n {} offset {:e} prefix {prefix:e} \
+             draws {first}+{m} ws {ws:?}",
+            chosen.is_ok(),
+            baseline.is_ok(),
+            draws.n,
+            draws.offset
+        ),
+    }
+    baseline.is_ok()
+}
+
+#[test]
+fn the_resampler_marks_as_the_scalar_path_on_sums_at_the_draws_and_odd_weights() {
+    // Sums exactly at, just below and just above the draws (where the guess's rounding
+    // decides), zeros, denormals, NaN, infinities, negative weights, prefixes and offsets at
+    // 0 and near 1, chunk lengths 1..=9 and 1024, and ranges past the chunk's weight.
+    let mut rng = stream(11, 0, Purpose::Statistics);
+    let xs: Vec<State> = (0..CHUNK)
+        .map(|i| state(Vec2::new(i as f64, 0.0), Vec2::zeros()))
+        .collect();
+    let (mut agreed, mut merged) = (0, 0);
+    let near_one = 1.0f64.next_down();
+    for &n in &[1usize, 2, 3, 7, 10, 1_000, 3_000, 10_007, 1_000_000] {
+        for &offset in &[0.0, 0.5, near_one, 1e-300] {
+            let draws = SystematicDraws {
+                offset,
+                step: 1.0 / n as f64,
+                n,
+            };
+            for len in (1..=9).chain([16, 1_024]) {
+                for family in 0..10 {
+                    // Targets for the cumulative sums: draws' thresholds and their neighbours.
+                    let start = rng.random_range(0..n);
+                    let mut ws = Vec::with_capacity(len);
+                    let mut s = 0.0f64;
+                    for i in 0..len {
+                        let k = (start + i * rng.random_range(0..3usize)).min(n - 1);
+                        let t = draws.threshold(k);
+                        let target = match family {
+                            0 => t,
+                            1 => t.next_down(),
+                            2 => t.next_up(),
+                            3 => [t, t.next_down(), t.next_up()][rng.random_range(0..3usize)],
+                            _ => 0.0,
+                        };
+                        let w = match family {
+                            0..=3 => (target - s).max(0.0),
+                            4 => 0.0,
+                            5 => f64::from_bits(rng.random_range(1..1u64 << 52)), // denormal
+                            6 => draws.step,
+                            7 => [0.0, draws.step, 5e-324, 0.5 * draws.step][i % 4],
+                            8 => rng.random::<f64>() * 2.0 * draws.step,
+                            _ => rng.random::<f64>(),
+                        };
+                        s += w;
+                        ws.push(w);
+                    }
+                    let total: f64 = ws.iter().sum();
+                    for prefix in [0.0, near_one, rng.random::<f64>(), draws.threshold(start)] {
+                        let first =
+                            ((prefix * n as f64 - offset).ceil().clamp(0.0, n as f64)) as usize;
+                        let end = (((prefix + total) * n as f64 - offset)
+                            .ceil()
+                            .clamp(0.0, n as f64)) as usize;
+                        let end = end.max(first);
+                        for (from, to) in [
+                            (first, end),
+                            (first.saturating_sub(3), end + 3),
+                            (0, n.min(4_096)),
+                            (first, first),
+                        ] {
+                            let to = to.max(from);
+                            if marks_as_the_scalar_path(&draws, prefix, from, to - from, &ws) {
+                                agreed += 1;
+                            }
+                            let mut fast = vec![State::zeros(); to - from];
+                            let mut merge = fast.clone();
+                            draws.place(prefix, from, &xs[..len], &ws, &mut fast);
+                            draws.place_by_merge(prefix, from, &xs[..len], &ws, &mut merge);
+                            assert_eq!(fast, merge, "n {n} offset {offset:e} prefix {prefix:e} draws {from}..{to} ws {ws:?}");
+                            merged += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Odd weights: NaN, infinities, negatives, in every lane, prefixes NaN and infinite.
+    let odd = [
+        f64::NAN,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        -1e-3,
+        -0.0,
+        f64::MAX,
+        1e308,
+    ];
+    for &n in &[1usize, 5, 1_000] {
+        let draws = SystematicDraws {
+            offset: 0.25,
+            step: 1.0 / n as f64,
+            n,
+        };
+        for len in 1..=9 {
+            for &bad in &odd {
+                for at in 0..len {
+                    let mut ws = vec![0.5 / len as f64; len];
+                    ws[at] = bad;
+                    for prefix in [0.0, 0.3, f64::NAN, f64::INFINITY, -0.5] {
+                        for (from, m) in [(0, n), (0, 0), (n / 2, n - n / 2), (1, n - 1)] {
+                            if marks_as_the_scalar_path(&draws, prefix, from, m, &ws) {
+                                agreed += 1;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // The lanes' 32-bit bound: first + m at i32::MAX (the lanes) and just past it (scalar).
+    let big = i32::MAX as usize;
+    for &n in &[big + 1, big + 10, 1usize << 40] {
+        for &offset in &[0.0, 0.5] {
+            let draws = SystematicDraws {
+                offset,
+                step: 1.0 / n as f64,
+                n,
+            };
+            for (first, m) in [
+                (big - 8, 8),
+                (big - 7, 8),
+                (big - 9, 8),
+                (big - 1, 1),
+                (big, 1),
+                (big - 1_000, 1_000),
+            ] {
+                let prefix = draws.threshold(first).next_down();
+                for len in 1..=9 {
+                    for scale in [0.5, 1.0, 2.0] {
+                        let ws = vec![scale * draws.step; len];
+                        if marks_as_the_scalar_path(&draws, prefix, first, m, &ws) {
+                            agreed += 1;
+                        }
+                        if marks_as_the_scalar_path(&draws, draws.threshold(first), first, m, &ws) {
+                            agreed += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert!(agreed > 10_000 && merged > 10_000, "{agreed} {merged}");
+}
+
 #[test]
 fn the_scatter_by_rows_gives_the_bits_of_the_upper_triangle_both_builds() {
     // The covariance pass's reference: the ten distinct entries, each summed in order.
