@@ -328,137 +328,164 @@ impl TabulatedDetection {
             let (rx, ry) = (_mm256_set1_pd(receiver.x), _mm256_set1_pd(receiver.y));
             let zero = _mm256_setzero_pd();
             let out_ptr = out.as_mut_ptr();
-            let mut j = 0;
-            while j < whole {
-                // Macros, not closures, so that the intrinsics stay in this AVX2 function.
-                macro_rules! load {
-                    ($column:expr) => {
-                        _mm256_loadu_pd($column.as_ptr().add(j))
-                    };
+            // Each batch of BATCH legs in two passes: the receiver leg up to the weight,
+            // then the P_D table's rows. One pass of both was bound by one lane group's
+            // chain of dependent steps (the square root, the rows, the division, the P_D
+            // row: about 110 cycles), of which the reorder window held about two; split,
+            // each pass's chain is shorter and more groups are in flight. The same
+            // operations on the same lanes, so the same bits.
+            let mut weights = [0.0f64; BATCH];
+            let mut blanked_lanes = [0.0f64; BATCH];
+            let mut redo_lanes = [0u8; BATCH / 4];
+            let every_lane = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+            // Macros, not closures, so that the intrinsics stay in this AVX2 function.
+            // Each lane's row of a table (`$load` of row `index[lane]`), one load a
+            // lane. The indices are in 0..=last and 0..=1023, the tables' rows.
+            macro_rules! rows {
+                ($load:ident, $table:expr, $index:expr) => {
+                    [
+                        $load($table.add(_mm_cvtsi128_si32($index) as usize).cast()),
+                        $load($table.add(_mm_extract_epi32::<1>($index) as usize).cast()),
+                        $load($table.add(_mm_extract_epi32::<2>($index) as usize).cast()),
+                        $load($table.add(_mm_extract_epi32::<3>($index) as usize).cast()),
+                    ]
+                };
+            }
+            // A table position's row and its fraction past it: the position clamped
+            // in f64 to 0..=$last and truncated. maxpd returns its second operand (0)
+            // for a NaN, as f64::max does, and the clamped value truncates exactly,
+            // so this is the scalar paths' `at.max(0.0).min(last) as i32` and, for
+            // the P_D table, `(at as i32).clamp(0, 1023)` (that cast takes NaN to 0
+            // and saturates).
+            macro_rules! row_and_fraction {
+                ($at:expr, $last:expr) => {{
+                    let at = $at;
+                    let row = _mm256_cvttpd_epi32(_mm256_min_pd(
+                        _mm256_max_pd(at, zero),
+                        _mm256_set1_pd($last),
+                    ));
+                    (row, _mm256_sub_pd(at, _mm256_cvtepi32_pd(row)))
+                }};
+            }
+            let mut start = 0;
+            while start < whole {
+                let end = (start + BATCH).min(whole);
+                let mut j = start;
+                while j < end {
+                    macro_rules! load {
+                        ($column:expr) => {
+                            _mm256_loadu_pd($column.as_ptr().add(j))
+                        };
+                    }
+                    let r1 = load!(legs.range_m);
+                    // As nalgebra's norm and dot of v = receiver - target.
+                    let vx = _mm256_sub_pd(rx, load!(legs.x));
+                    let vy = _mm256_sub_pd(ry, load!(legs.y));
+                    let r2 =
+                        _mm256_sqrt_pd(_mm256_add_pd(_mm256_mul_pd(vx, vx), _mm256_mul_pd(vy, vy)));
+                    let dot = _mm256_add_pd(
+                        _mm256_mul_pd(load!(legs.to_source_x), vx),
+                        _mm256_mul_pd(load!(legs.to_source_y), vy),
+                    );
+                    let excess =
+                        _mm256_sub_pd(_mm256_add_pd(r1, r2), _mm256_set1_pd(self.blanking_m));
+                    let blanked = _mm256_or_pd(
+                        _mm256_cmp_pd::<_CMP_LE_OQ>(excess, zero),
+                        _mm256_cmp_pd::<_CMP_LT_OQ>(
+                            _mm256_mul_pd(excess, excess),
+                            _mm256_set1_pd(baseline_sq),
+                        ),
+                    );
+                    let at = _mm256_mul_pd(r2, _mm256_set1_pd(self.inv_step));
+                    // NaN fails the ordered comparison, so it is off the table too.
+                    let on_table = _mm256_cmp_pd::<_CMP_LT_OQ>(at, _mm256_set1_pd(reach));
+                    let t = legs.tabulated.as_ptr().add(j);
+                    let tabulated = _mm256_castsi256_pd(_mm256_cmpgt_epi64(
+                        _mm256_set_epi64x(
+                            i64::from(*t.add(3)),
+                            i64::from(*t.add(2)),
+                            i64::from(*t.add(1)),
+                            i64::from(*t),
+                        ),
+                        _mm256_setzero_si256(),
+                    ));
+                    let usable = _mm256_and_pd(on_table, tabulated);
+                    let (index, frac) = row_and_fraction!(at, last);
+                    // The receiver leg's range functions: each lane's row (start and rise of
+                    // r^2 I and of r K), transposed into four columns.
+                    let [a, b, c, e] = rows!(_mm256_load_pd, rows, index);
+                    let (ab_lo, ab_hi) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+                    let (ce_lo, ce_hi) = (_mm256_unpacklo_pd(c, e), _mm256_unpackhi_pd(c, e));
+                    let t2_lo = _mm256_permute2f128_pd::<0x20>(ab_lo, ce_lo);
+                    let t2_rise = _mm256_permute2f128_pd::<0x20>(ab_hi, ce_hi);
+                    let k2_lo = _mm256_permute2f128_pd::<0x31>(ab_lo, ce_lo);
+                    let k2_rise = _mm256_permute2f128_pd::<0x31>(ab_hi, ce_hi);
+                    let t2 = _mm256_add_pd(t2_lo, _mm256_mul_pd(frac, t2_rise));
+                    let k2 = _mm256_add_pd(k2_lo, _mm256_mul_pd(frac, k2_rise));
+                    // `inverse_snr_weight`, operation for operation.
+                    let p = _mm256_mul_pd(r1, r2);
+                    let d = _mm256_add_pd(p, dot);
+                    let reverberation = _mm256_mul_pd(
+                        _mm256_mul_pd(
+                            _mm256_mul_pd(_mm256_set1_pd(levels.reverberation), r2),
+                            load!(legs.kernel),
+                        ),
+                        k2,
+                    );
+                    let interference = _mm256_mul_pd(
+                        _mm256_mul_pd(p, p),
+                        _mm256_add_pd(
+                            reverberation,
+                            _mm256_mul_pd(_mm256_set1_pd(levels.noise), d),
+                        ),
+                    );
+                    let signal = _mm256_mul_pd(
+                        _mm256_mul_pd(
+                            _mm256_mul_pd(_mm256_set1_pd(levels.signal), load!(legs.intensity)),
+                            t2,
+                        ),
+                        d,
+                    );
+                    let w = _mm256_div_pd(interference, _mm256_add_pd(interference, signal));
+                    let lane = j - start;
+                    _mm256_storeu_pd(weights.as_mut_ptr().add(lane), w);
+                    _mm256_storeu_pd(blanked_lanes.as_mut_ptr().add(lane), blanked);
+                    redo_lanes[lane / 4] = _mm256_movemask_pd(_mm256_andnot_pd(
+                        blanked,
+                        _mm256_andnot_pd(usable, every_lane),
+                    )) as u8;
+                    j += 4;
                 }
-                // Each lane's row of a table (`$load` of row `index[lane]`), one load a
-                // lane. The indices are in 0..=last and 0..=1023, the tables' rows.
-                macro_rules! rows {
-                    ($load:ident, $table:expr, $index:expr) => {
-                        [
-                            $load($table.add(_mm_cvtsi128_si32($index) as usize).cast()),
-                            $load($table.add(_mm_extract_epi32::<1>($index) as usize).cast()),
-                            $load($table.add(_mm_extract_epi32::<2>($index) as usize).cast()),
-                            $load($table.add(_mm_extract_epi32::<3>($index) as usize).cast()),
-                        ]
-                    };
-                }
-                // A table position's row and its fraction past it: the position clamped
-                // in f64 to 0..=$last and truncated. maxpd returns its second operand (0)
-                // for a NaN, as f64::max does, and the clamped value truncates exactly,
-                // so this is the scalar paths' `at.max(0.0).min(last) as i32` and, for
-                // the P_D table, `(at as i32).clamp(0, 1023)` (that cast takes NaN to 0
-                // and saturates).
-                macro_rules! row_and_fraction {
-                    ($at:expr, $last:expr) => {{
-                        let at = $at;
-                        let row = _mm256_cvttpd_epi32(_mm256_min_pd(
-                            _mm256_max_pd(at, zero),
-                            _mm256_set1_pd($last),
-                        ));
-                        (row, _mm256_sub_pd(at, _mm256_cvtepi32_pd(row)))
-                    }};
-                }
-                let r1 = load!(legs.range_m);
-                // As nalgebra's norm and dot of v = receiver - target.
-                let vx = _mm256_sub_pd(rx, load!(legs.x));
-                let vy = _mm256_sub_pd(ry, load!(legs.y));
-                let r2 =
-                    _mm256_sqrt_pd(_mm256_add_pd(_mm256_mul_pd(vx, vx), _mm256_mul_pd(vy, vy)));
-                let dot = _mm256_add_pd(
-                    _mm256_mul_pd(load!(legs.to_source_x), vx),
-                    _mm256_mul_pd(load!(legs.to_source_y), vy),
-                );
-                let excess = _mm256_sub_pd(_mm256_add_pd(r1, r2), _mm256_set1_pd(self.blanking_m));
-                let blanked = _mm256_or_pd(
-                    _mm256_cmp_pd::<_CMP_LE_OQ>(excess, zero),
-                    _mm256_cmp_pd::<_CMP_LT_OQ>(
-                        _mm256_mul_pd(excess, excess),
-                        _mm256_set1_pd(baseline_sq),
-                    ),
-                );
-                let at = _mm256_mul_pd(r2, _mm256_set1_pd(self.inv_step));
-                // NaN fails the ordered comparison, so it is off the table too.
-                let on_table = _mm256_cmp_pd::<_CMP_LT_OQ>(at, _mm256_set1_pd(reach));
-                let t = legs.tabulated.as_ptr().add(j);
-                let tabulated = _mm256_castsi256_pd(_mm256_cmpgt_epi64(
-                    _mm256_set_epi64x(
-                        i64::from(*t.add(3)),
-                        i64::from(*t.add(2)),
-                        i64::from(*t.add(1)),
-                        i64::from(*t),
-                    ),
-                    _mm256_setzero_si256(),
-                ));
-                let usable = _mm256_and_pd(on_table, tabulated);
-                let (index, frac) = row_and_fraction!(at, last);
-                // The receiver leg's range functions: each lane's row (start and rise of
-                // r^2 I and of r K), transposed into four columns.
-                let [a, b, c, e] = rows!(_mm256_load_pd, rows, index);
-                let (ab_lo, ab_hi) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
-                let (ce_lo, ce_hi) = (_mm256_unpacklo_pd(c, e), _mm256_unpackhi_pd(c, e));
-                let t2_lo = _mm256_permute2f128_pd::<0x20>(ab_lo, ce_lo);
-                let t2_rise = _mm256_permute2f128_pd::<0x20>(ab_hi, ce_hi);
-                let k2_lo = _mm256_permute2f128_pd::<0x31>(ab_lo, ce_lo);
-                let k2_rise = _mm256_permute2f128_pd::<0x31>(ab_hi, ce_hi);
-                let t2 = _mm256_add_pd(t2_lo, _mm256_mul_pd(frac, t2_rise));
-                let k2 = _mm256_add_pd(k2_lo, _mm256_mul_pd(frac, k2_rise));
-                // `inverse_snr_weight`, operation for operation.
-                let p = _mm256_mul_pd(r1, r2);
-                let d = _mm256_add_pd(p, dot);
-                let reverberation = _mm256_mul_pd(
-                    _mm256_mul_pd(
-                        _mm256_mul_pd(_mm256_set1_pd(levels.reverberation), r2),
-                        load!(legs.kernel),
-                    ),
-                    k2,
-                );
-                let interference = _mm256_mul_pd(
-                    _mm256_mul_pd(p, p),
-                    _mm256_add_pd(
-                        reverberation,
-                        _mm256_mul_pd(_mm256_set1_pd(levels.noise), d),
-                    ),
-                );
-                let signal = _mm256_mul_pd(
-                    _mm256_mul_pd(
-                        _mm256_mul_pd(_mm256_set1_pd(levels.signal), load!(legs.intensity)),
-                        t2,
-                    ),
-                    d,
-                );
-                let w = _mm256_div_pd(interference, _mm256_add_pd(interference, signal));
-                let at = _mm256_mul_pd(w, _mm256_set1_pd(PD_INTERVALS as f64));
-                let (k, pd_frac) = row_and_fraction!(at, pd_last);
-                let [a, b, c, e] = rows!(_mm_load_pd, pd_rows, k);
-                let (ac, be) = (_mm256_set_m128d(c, a), _mm256_set_m128d(e, b));
-                let (pd_lo, pd_rise) = (_mm256_unpacklo_pd(ac, be), _mm256_unpackhi_pd(ac, be));
-                let value = _mm256_add_pd(pd_lo, _mm256_mul_pd(pd_frac, pd_rise));
-                let value = _mm256_andnot_pd(blanked, value);
-                _mm256_storeu_pd(out_ptr.add(j), value);
-                let redo = _mm256_movemask_pd(_mm256_andnot_pd(
-                    blanked,
-                    _mm256_andnot_pd(usable, _mm256_castsi256_pd(_mm256_set1_epi64x(-1))),
-                ));
-                if redo != 0 {
-                    for lane in 0..4 {
-                        if redo & (1 << lane) != 0 {
-                            *out_ptr.add(j + lane) = self.with_source_leg_of(
-                                legs,
-                                j + lane,
-                                receiver,
-                                baseline_sq,
-                                source,
-                            );
+                let mut j = start;
+                while j < end {
+                    let lane = j - start;
+                    let w = _mm256_loadu_pd(weights.as_ptr().add(lane));
+                    let blanked = _mm256_loadu_pd(blanked_lanes.as_ptr().add(lane));
+                    let at = _mm256_mul_pd(w, _mm256_set1_pd(PD_INTERVALS as f64));
+                    let (k, pd_frac) = row_and_fraction!(at, pd_last);
+                    let [a, b, c, e] = rows!(_mm_load_pd, pd_rows, k);
+                    let (ac, be) = (_mm256_set_m128d(c, a), _mm256_set_m128d(e, b));
+                    let (pd_lo, pd_rise) = (_mm256_unpacklo_pd(ac, be), _mm256_unpackhi_pd(ac, be));
+                    let value = _mm256_add_pd(pd_lo, _mm256_mul_pd(pd_frac, pd_rise));
+                    let value = _mm256_andnot_pd(blanked, value);
+                    _mm256_storeu_pd(out_ptr.add(j), value);
+                    let redo = redo_lanes[lane / 4];
+                    if redo != 0 {
+                        for slot in 0..4 {
+                            if redo & (1 << slot) != 0 {
+                                *out_ptr.add(j + slot) = self.with_source_leg_of(
+                                    legs,
+                                    j + slot,
+                                    receiver,
+                                    baseline_sq,
+                                    source,
+                                );
+                            }
                         }
                     }
+                    j += 4;
                 }
-                j += 4;
+                start = end;
             }
             out.set_len(whole);
         }
