@@ -1,8 +1,9 @@
 //! `auvnet soak`: a fleet run under faults, checked. It launches the fleet with `--restart`
 //! over lossy links, SIGKILLs an AUV every few scans and, every [`SoakArgs::core_every`]th
 //! kill, the source, world, channel or recorder in their turn instead (which AUV and when
-//! drawn from the seed; one node down at a time, an AUV until its rejoin is heard, a core
-//! node until its liveliness token is back; none in the last scans, so that each has time
+//! drawn from the seed; one node down at a time, an AUV until its rejoin is heard (and
+//! [`SETTLE_SCANS`] more), a core node until its liveliness token is back; none in the last
+//! scans, so that each has time
 //! to come back), feeds every node's keys seeded garbage for the whole run
 //! (`auvnet_nodes::garbage`) and samples every node's resident memory from `/proc`. It
 //! then checks, and prints as JSON:
@@ -218,7 +219,15 @@ struct Watch {
     tokens: Arc<Mutex<BTreeMap<String, u64>>>,
     /// The core node down: its kill's index and its token count at the kill.
     core_down: Option<(usize, u64)>,
+    /// The scan at which every AUV killed so far was first seen back (rejoins heard).
+    all_back_at: Option<u64>,
 }
+
+/// Scans to wait, once every killed AUV's rejoin is heard, before the next kill: the
+/// recorder takes a rejoin in (journals it and releases the scans it held for the AUV) when
+/// it receives it, about when the soak hears it, and a recorder killed in that moment loses
+/// both (the scans' rows from its journal, the rejoin from `summary.json`).
+const SETTLE_SCANS: u64 = 2;
 
 pub fn soak(args: &SoakArgs) -> Result<()> {
     let report = run_soak(args)?;
@@ -616,8 +625,14 @@ fn observe(
         .into_iter()
         .any(|(auv, n)| rejoined.get(&auv).copied().unwrap_or(0) < n);
     if pending {
+        watch.all_back_at = None;
         return;
     }
+    let back_at = *watch.all_back_at.get_or_insert(scan);
+    if scan < back_at + SETTLE_SCANS {
+        return;
+    }
+    watch.all_back_at = None;
     // Every core_every-th kill is of a core node, the four in turn.
     let core = (core_every > 0 && (watch.kills.len() + 1) % core_every == 0).then(|| {
         let turn = (watch.kills.len() + 1) / core_every - 1;
