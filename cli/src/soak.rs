@@ -3,8 +3,7 @@
 //! kill, the source, world, channel or recorder in their turn instead (which AUV and when
 //! drawn from the seed; one node down at a time, an AUV until its rejoin is heard (and
 //! [`SETTLE_SCANS`] more), a core node until its liveliness token is back; none in the last
-//! scans, so that each has time
-//! to come back), feeds every node's keys seeded garbage for the whole run
+//! scans, so that each has time to come back), feeds every node's keys seeded garbage for the whole run
 //! (`auvnet_nodes::garbage`) and samples every node's resident memory from `/proc`. It
 //! then checks, and prints as JSON:
 //!

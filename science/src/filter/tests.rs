@@ -739,9 +739,7 @@ fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
     // whose sums land exactly on the draws), with the draw ranges and prefixes a chunk of
     // the real resampler sees, and ranges that start before or end past the chunk's weight.
     let mut rng = stream(5, 0, Purpose::Statistics);
-    let xs: Vec<State> = (0..CHUNK)
-        .map(|i| state(Vec2::new(i as f64, 0.0), Vec2::zeros()))
-        .collect();
+    let xs = numbered_chunk();
     let mut cases = 0;
     for trial in 0..400 {
         let len = [1, 2, 3, 4, 5, 17, 512, CHUNK][trial % 8];
@@ -789,11 +787,10 @@ fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
             draws.place_by_merge(prefix, from, &xs[..len], &ws, &mut merged);
             assert_eq!(fast, merged, "trial {trial}, draws {from}..{to}");
             // The marks of the build chosen at run time (AVX2 here) against the baseline's.
-            let mut chosen = vec![0u32; to - from + 1];
-            let mut baseline = chosen.clone();
-            draws.mark(prefix, from, &ws, &mut chosen);
-            draws.mark_from(0, prefix, 0, from, &ws, &mut baseline);
-            assert_eq!(chosen, baseline, "trial {trial}, draws {from}..{to}");
+            assert!(
+                marks_as_the_scalar_path(&draws, prefix, from, to - from, &ws),
+                "trial {trial}, draws {from}..{to}"
+            );
             cases += 1;
         }
         // The counts by the guess against the search, at and around the draws.
@@ -811,6 +808,13 @@ fn the_resampler_without_the_merge_chooses_as_the_sequential_merge() {
         }
     }
     assert_eq!(cases, 1_600);
+}
+
+/// A chunk of particles that tell which one a draw took: particle i sits at x = i.
+fn numbered_chunk() -> Vec<State> {
+    (0..CHUNK)
+        .map(|i| state(Vec2::new(i as f64, 0.0), Vec2::zeros()))
+        .collect()
 }
 
 /// The marks of the build chosen at run time against the scalar path's, or the same panic.
@@ -857,9 +861,7 @@ fn the_resampler_marks_as_the_scalar_path_on_sums_at_the_draws_and_odd_weights()
     // decides), zeros, denormals, NaN, infinities, negative weights, prefixes and offsets at
     // 0 and near 1, chunk lengths 1..=9 and 1024, and ranges past the chunk's weight.
     let mut rng = stream(11, 0, Purpose::Statistics);
-    let xs: Vec<State> = (0..CHUNK)
-        .map(|i| state(Vec2::new(i as f64, 0.0), Vec2::zeros()))
-        .collect();
+    let xs = numbered_chunk();
     let (mut agreed, mut merged) = (0, 0);
     let near_one = 1.0f64.next_down();
     for &n in &[1usize, 2, 3, 7, 10, 1_000, 3_000, 10_007, 1_000_000] {
