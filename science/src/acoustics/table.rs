@@ -888,6 +888,52 @@ mod tests {
     }
 
     #[test]
+    fn the_avx2_kernel_gives_the_baseline_bits_on_hostile_positions() {
+        // NaN, infinite, huge, zero and denormal coordinates, for the targets and the
+        // receiver, on counts around the kernel's lane groups and its batches of 64.
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let table =
+            TabulatedDetection::new(exact(PropagationKind::Flux, Detector::Swerling1), 3000.0)
+                .unwrap();
+        let source = Vec2::new(100.0, -200.0);
+        let odd = [
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e300,
+            -1e300,
+            0.0,
+            -0.0,
+            5e-324,
+            100.0,
+            -200.0,
+        ];
+        for n in [2usize, 4, 7, 63, 64, 65, 128, 129, 300] {
+            let targets: Vec<State> = (0..n)
+                .map(|j| State::new(odd[j % odd.len()], 0.0, odd[(j * 7 + 3) % odd.len()], 0.0))
+                .collect();
+            let legs = table.source_legs(&targets, source);
+            for receiver in [
+                Vec2::new(0.0, 0.0),
+                Vec2::new(f64::NAN, 1.0),
+                Vec2::new(1e300, -1e300),
+                source,
+            ] {
+                let (mut fast, mut slow) = (Vec::new(), Vec::new());
+                // SAFETY: the CPU has AVX2, checked above.
+                unsafe { table.detection_probabilities_avx2(&legs, receiver, source, &mut fast) };
+                table.detection_probabilities_batched(&legs, receiver, source, &mut slow);
+                assert_eq!(fast.len(), n);
+                for (a, b) in fast.iter().zip(&slow) {
+                    assert_eq!(a.to_bits(), b.to_bits(), "n {n}, receiver {receiver:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn source_legs_a_column_at_a_time_are_the_legs_pushed_one_by_one() {
         use rand::{Rng, SeedableRng};
         let table =
